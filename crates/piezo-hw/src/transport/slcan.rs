@@ -120,19 +120,22 @@ impl<S: TimeoutStream> SlcanTransport<S> {
     fn on_event(&mut self, ev: SlcanEvent) -> Option<Result<Msg, TransportError>> {
         match ev {
             SlcanEvent::Frame(frame, _) => {
+                let ours = !frame.extended
+                    && !frame.remote
+                    && matches!(classic::parse_can_id(frame.id), Some((_, n)) if n == self.node);
+                if !ours {
+                    self.stats.foreign_frames += 1;
+                    return None;
+                }
                 let r = if frame.fd {
                     fd::decode_frame(&frame)
                 } else {
                     classic::decode_frame(&frame)
                 };
                 match r {
-                    Ok((node, msg)) if node == self.node => {
+                    Ok((_, msg)) => {
                         self.stats.messages += 1;
                         Some(Ok(msg))
-                    }
-                    Ok(_) | Err(crate::protocol::DecodeError::UnknownCanId(_)) => {
-                        self.stats.foreign_frames += 1;
-                        None
                     }
                     Err(_) => {
                         self.stats.bad_frames += 1;
