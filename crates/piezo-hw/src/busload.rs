@@ -63,7 +63,7 @@ impl fmt::Display for LinkConfig {
 pub enum BusLoadError {
     /// The traffic needs more than the allowed share of the link.
     #[error(
-        "bus load {:.1} % exceeds the limit of {:.1} % ({link}, {loop_hz} Hz loop)",
+        "bus load {:.2} % exceeds the limit of {:.1} % ({link}, {loop_hz} Hz loop)",
         load * 100.0,
         limit * 100.0
     )]

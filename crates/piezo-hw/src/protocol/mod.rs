@@ -275,9 +275,12 @@ pub fn negotiate(hello: &Hello, supported: Capabilities, sample_rate_hz: u32) ->
             sample_rate_hz: 0,
         };
     }
+    // PROTOCOL_MINOR is 0 today, so clippy sees a no-op; the rule is what matters.
+    #[allow(clippy::unnecessary_min_or_max)]
+    let minor = hello.minor.min(PROTOCOL_MINOR);
     HelloAck {
         major: PROTOCOL_MAJOR,
-        minor: hello.minor.min(PROTOCOL_MINOR),
+        minor,
         capabilities: Capabilities(hello.capabilities.0 & supported.0),
         sample_rate_hz,
     }
