@@ -1,0 +1,37 @@
+//! Runs every scenario of the default configuration and prints its metrics.
+//! `cargo run --release -p piezo-core --example experiments`
+use piezo_core::config::Config;
+use piezo_core::scenario::run;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let text = match std::env::args().nth(1) {
+        Some(path) => std::fs::read_to_string(path)?,
+        None => piezo_core::config::DEFAULT_CONFIG_TOML.to_string(),
+    };
+    let cfg: Config = toml::from_str(&text)?;
+    if let Err(e) = cfg.validate() { println!("validate: {e}"); }
+    let a = cfg.analysis();
+    println!("spectral radius: observer {:.4} position {:.4} comp-open {:.4} comp-pos {:.4}; margins obs mm {:.3} gm {:.3}, pos mm {:.3} gm {:.3}",
+        a.observer.spectral_radius, a.position.spectral_radius, a.compensated_open_loop.spectral_radius, a.compensated_position.spectral_radius,
+        a.observer.modulus_margin, a.observer.gain_margin, a.position.modulus_margin, a.position.gain_margin);
+    for r in [&a.observer, &a.position, &a.compensated_open_loop, &a.compensated_position] { println!("{:?}", r.poles().iter().map(|p| format!("{:.3}{:+.3}i", p.re, p.im)).collect::<Vec<_>>()); }
+    for (name, sc) in &cfg.scenario {
+        let s = sc.scenario();
+        let mut max_obs: f64 = 0.0;
+        let (mut max_nom, mut max_trk, mut ss_trk, mut ss_f, mut n) = (0.0f64, 0.0f64, 0.0, 0.0, 0usize);
+        let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
+            if r.time_s >= s.metric_from_s {
+                max_obs = max_obs.max((r.x_m - r.x_hat_m).abs());
+                max_nom = max_nom.max((r.x_m - r.x_nominal_m).abs());
+                max_trk = max_trk.max((r.reference - r.x_m).abs());
+                ss_trk += (r.reference - r.x_m).powi(2);
+                ss_f += (r.f_ext_hat_n - r.f_ext_n).powi(2);
+                n += 1;
+            }
+        })?;
+        let n = n as f64;
+        println!("{name}: fault {:?} | max|x-xhat| {:.2} nm | max|x-xnom| {:.2} nm | trk rms {:.2} nm max {:.2} nm | F rms {:.3} N",
+            summary.first_fault, max_obs * 1e9, max_nom * 1e9, (ss_trk / n).sqrt() * 1e9, max_trk * 1e9, (ss_f / n).sqrt());
+    }
+    Ok(())
+}

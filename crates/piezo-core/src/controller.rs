@@ -1,0 +1,127 @@
+//! The sliding-mode position controller, eq. (14) on `sigma_x` with closed loop
+//! (17), and the sliding-mode force controller on the external-force estimate.
+//!
+//! Both add the increment of (14) (their input raises their output). The
+//! position controller adds the nominal equivalent control of the reference,
+//! `v_ff = (m_N x_ref'' + c_N x_ref' + k_N x_ref) / T_N`, evaluated half a period
+//! plus the amplifier's lag ahead (the command is held over the period): on the compensated plant (15)
+//! that is the control that keeps `sigma_x = 0`, and (14) only has to correct
+//! what the nominal model misses. See `docs/gains.md`.
+
+use crate::filter::VelocityEstimator;
+use crate::params::{PlantParams, SmcGains};
+use crate::reference::Setpoint;
+use crate::smc::IncrementalSmc;
+
+/// Sliding-mode position controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PositionController {
+    law: IncrementalSmc,
+    velocity: VelocityEstimator,
+    c: f64,
+    nominal: PlantParams,
+    lead_s: f64,
+    feedforward: bool,
+}
+
+/// What a controller yields each period.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ControllerOutput {
+    /// Control voltage `v_ctr` in V (feed-forward plus the law's output).
+    pub v_ctr_v: f64,
+    /// The sliding variable (m/s for position, N/s for force).
+    pub sigma: f64,
+    /// The tracking error (m or N).
+    pub error: f64,
+}
+
+impl PositionController {
+    /// A controller with `gains`, the nominal model for the feed-forward, period
+    /// `sample_time_s`, velocity filter `velocity_cutoff_hz`, output bound
+    /// `u_limit_v` on the law's accumulated output, and the feed-forward's lead
+    /// `lead_s` (half a period for the hold plus the amplifier's lag).
+    pub fn new(
+        gains: SmcGains,
+        nominal: PlantParams,
+        sample_time_s: f64,
+        velocity_cutoff_hz: f64,
+        u_limit_v: f64,
+        lead_s: f64,
+    ) -> Self {
+        Self {
+            law: IncrementalSmc::new(gains, sample_time_s, -u_limit_v, u_limit_v),
+            velocity: VelocityEstimator::new(velocity_cutoff_hz, sample_time_s),
+            c: gains.c,
+            nominal,
+            lead_s,
+            feedforward: true,
+        }
+    }
+
+    /// Turns the nominal feed-forward on or off (off: the law (14) alone).
+    pub fn set_feedforward(&mut self, on: bool) {
+        self.feedforward = on;
+    }
+
+    /// Forgets the state.
+    pub fn reset(&mut self) {
+        self.law.reset_to(0.0);
+        self.velocity.reset();
+    }
+
+    /// The nominal equivalent control of a reference, evaluated `lead_s` ahead.
+    #[inline]
+    pub fn feedforward_v(&self, r: &Setpoint) -> f64 {
+        let l = self.lead_s;
+        let x = r.value + l * r.rate + 0.5 * l * l * r.accel;
+        let v = r.rate + l * r.accel;
+        let n = &self.nominal;
+        (n.mass_kg * r.accel + n.damping_n_s_per_m * v + n.stiffness_n_per_m * x) / n.transformer_ratio_n_per_v
+    }
+
+    /// One period: reference `r` (m) and measured position `x_m`.
+    #[inline]
+    pub fn update(&mut self, r: &Setpoint, x_m: f64) -> ControllerOutput {
+        let e = r.value - x_m;
+        let sigma = self.velocity.update(e) + self.c * e;
+        let u = self.law.update(sigma, 1.0);
+        let ff = if self.feedforward { self.feedforward_v(r) } else { 0.0 };
+        ControllerOutput { v_ctr_v: ff + u, sigma, error: e }
+    }
+}
+
+/// Sliding-mode force controller on the external-force estimate:
+/// `sigma_F = (F_ref - F_ext_hat)' + C (F_ref - F_ext_hat)` and (14).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ForceController {
+    law: IncrementalSmc,
+    velocity: VelocityEstimator,
+    c: f64,
+}
+
+impl ForceController {
+    /// A controller with `gains`, period `sample_time_s`, velocity filter
+    /// `velocity_cutoff_hz` and output bounds `[u_min_v, u_max_v]`.
+    pub fn new(gains: SmcGains, sample_time_s: f64, velocity_cutoff_hz: f64, u_min_v: f64, u_max_v: f64) -> Self {
+        Self {
+            law: IncrementalSmc::new(gains, sample_time_s, u_min_v, u_max_v),
+            velocity: VelocityEstimator::new(velocity_cutoff_hz, sample_time_s),
+            c: gains.c,
+        }
+    }
+
+    /// Forgets the state and starts from `v0_v`.
+    pub fn reset_to(&mut self, v0_v: f64) {
+        self.law.reset_to(v0_v);
+        self.velocity.reset();
+    }
+
+    /// One period: force reference `r` (N) and force estimate `f_n`.
+    #[inline]
+    pub fn update(&mut self, r: &Setpoint, f_n: f64) -> ControllerOutput {
+        let e = r.value - f_n;
+        let sigma = self.velocity.update(e) + self.c * e;
+        let u = self.law.update(sigma, 1.0);
+        ControllerOutput { v_ctr_v: u, sigma, error: e }
+    }
+}

@@ -1,0 +1,193 @@
+//! Exact zero-order-hold discretisation of the small linear models the kernel and
+//! the loop analysis use. Computed once at construction, never in the step.
+
+use nalgebra::{Matrix2, Matrix3, Matrix4, SMatrix, Vector2, Vector3};
+
+use crate::params::PlantParams;
+
+/// The nominal mechanical model `m x'' + c x' + k x = T u` sampled with a held
+/// input: `s(k+1) = phi s(k) + gamma u(k)`, `s = [x, x']`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Mechanics {
+    /// State transition over one period.
+    pub phi: Matrix2<f64>,
+    /// Input gain over one period, per V.
+    pub gamma: Vector2<f64>,
+}
+
+impl Mechanics {
+    /// Discretises the mechanical part of `p` for a period `ts`.
+    pub fn zoh(p: &PlantParams, ts: f64) -> Self {
+        let (m, c, k, t) = (p.mass_kg, p.damping_n_s_per_m, p.stiffness_n_per_m, p.transformer_ratio_n_per_v);
+        // Augmented matrix [[A, B], [0, 0]] * Ts, exponentiated.
+        #[rustfmt::skip]
+        let aug = Matrix3::new(
+            0.0,      1.0,      0.0,
+            -k / m,   -c / m,   t / m,
+            0.0,      0.0,      0.0,
+        ) * ts;
+        let e = expm(&aug);
+        Self {
+            phi: Matrix2::new(e[(0, 0)], e[(0, 1)], e[(1, 0)], e[(1, 1)]),
+            gamma: Vector2::new(e[(0, 2)], e[(1, 2)]),
+        }
+    }
+
+    /// The transfer function from input to position, `num(z) / den(z)`, with
+    /// coefficients in descending powers of z (den monic, degree 2; num degree 1).
+    pub fn position_tf(&self) -> ([f64; 2], [f64; 3]) {
+        let den = charpoly2(&self.phi);
+        // num = det(zI - phi + gamma c^T) - det(zI - phi), c = [1, 0].
+        let closed = self.phi - Matrix2::new(self.gamma[0], 0.0, self.gamma[1], 0.0);
+        let d2 = charpoly2(&closed);
+        ([d2[1] - den[1], d2[2] - den[2]], den)
+    }
+}
+
+/// The amplifier (first-order lag `tau`) in series with the mechanics, sampled
+/// with a held command: state `[x, x', v]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AmplifiedMechanics {
+    /// State transition over one period.
+    pub phi: Matrix3<f64>,
+    /// Input gain over one period, per V of command.
+    pub gamma: Vector3<f64>,
+}
+
+impl AmplifiedMechanics {
+    /// Discretises amplifier and mechanics of `p` for a period `ts`.
+    pub fn zoh(p: &PlantParams, tau_s: f64, ts: f64) -> Self {
+        let (m, c, k, t) = (p.mass_kg, p.damping_n_s_per_m, p.stiffness_n_per_m, p.transformer_ratio_n_per_v);
+        #[rustfmt::skip]
+        let aug = Matrix4::new(
+            0.0,    1.0,    0.0,        0.0,
+            -k / m, -c / m, t / m,      0.0,
+            0.0,    0.0,    -1.0 / tau_s, 1.0 / tau_s,
+            0.0,    0.0,    0.0,        0.0,
+        ) * ts;
+        let e = expm(&aug);
+        Self {
+            phi: Matrix3::from_fn(|i, j| e[(i, j)]),
+            gamma: Vector3::new(e[(0, 3)], e[(1, 3)], e[(2, 3)]),
+        }
+    }
+
+    /// Transfer function from command to position (den monic degree 3, num degree 2).
+    pub fn position_tf(&self) -> ([f64; 3], [f64; 4]) {
+        let den = charpoly3(&self.phi);
+        let mut bc = Matrix3::zeros();
+        for i in 0..3 {
+            bc[(i, 0)] = self.gamma[i];
+        }
+        let d2 = charpoly3(&(self.phi - bc));
+        ([d2[1] - den[1], d2[2] - den[2], d2[3] - den[3]], den)
+    }
+
+    /// Numerator of `c^T (zI - phi_m)^{-1} b` for the 2x2 mechanical block
+    /// `phi_m` and an input vector `b` (descending powers, degree 1).
+    pub fn mechanical_numerator(&self, b: &Vector2<f64>) -> [f64; 2] {
+        // c^T adj(zI - phi) b with c = [1, 0]: adj row 0 = [z - p11, p01].
+        let p = &self.phi;
+        [b[0], -p[(1, 1)] * b[0] + p[(0, 1)] * b[1]]
+    }
+
+    /// Transfer function from command to the sampled amplifier voltage.
+    pub fn voltage_tf(&self) -> ([f64; 3], [f64; 4]) {
+        let den = charpoly3(&self.phi);
+        let mut bc = Matrix3::zeros();
+        for i in 0..3 {
+            bc[(i, 2)] = self.gamma[i];
+        }
+        let d2 = charpoly3(&(self.phi - bc));
+        ([d2[1] - den[1], d2[2] - den[2], d2[3] - den[3]], den)
+    }
+}
+
+/// Matrix exponential by scaling and squaring with a degree-16 Taylor series
+/// (ample for the small, well-scaled matrices here; tested against known cases).
+pub fn expm<const D: usize>(a: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
+    let norm = a.iter().fold(0.0f64, |m, v| m.max(v.abs())) * D as f64;
+    let mut squarings = 0u32;
+    let mut scale = 1.0;
+    while norm * scale > 0.5 && squarings < 60 {
+        scale *= 0.5;
+        squarings += 1;
+    }
+    let x = a * scale;
+    let mut term = SMatrix::<f64, D, D>::identity();
+    let mut sum = term;
+    for k in 1..=16 {
+        term = term * x / k as f64;
+        sum += term;
+    }
+    for _ in 0..squarings {
+        sum = sum * sum;
+    }
+    sum
+}
+
+/// Characteristic polynomial `det(zI - a)` of a 2x2 matrix, descending powers.
+fn charpoly2(a: &Matrix2<f64>) -> [f64; 3] {
+    [1.0, -a.trace(), a.determinant()]
+}
+
+/// Characteristic polynomial `det(zI - a)` of a 3x3 matrix, descending powers.
+fn charpoly3(a: &Matrix3<f64>) -> [f64; 4] {
+    let minors = a[(0, 0)] * a[(1, 1)] - a[(0, 1)] * a[(1, 0)] + a[(0, 0)] * a[(2, 2)] - a[(0, 2)] * a[(2, 0)]
+        + a[(1, 1)] * a[(2, 2)]
+        - a[(1, 2)] * a[(2, 1)];
+    [1.0, -a.trace(), minors, -a.determinant()]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::HysteresisParams;
+
+    fn rig() -> PlantParams {
+        PlantParams {
+            mass_kg: 3.4e-3,
+            damping_n_s_per_m: 21.3,
+            stiffness_n_per_m: 13.3e6,
+            transformer_ratio_n_per_v: 7.0,
+            capacitance_f: 4.0e-6,
+            hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
+        }
+    }
+
+    #[test]
+    fn expm_of_a_rotation_and_a_decay() {
+        let w = 3.0;
+        let e = expm(&Matrix2::new(0.0, w, -w, 0.0));
+        assert!((e[(0, 0)] - w.cos()).abs() < 1e-12 && (e[(0, 1)] - w.sin()).abs() < 1e-12);
+        let e = expm(&Matrix2::new(-50.0, 0.0, 0.0, -0.1));
+        assert!((e[(0, 0)] - (-50.0f64).exp()).abs() < 1e-15 && (e[(1, 1)] - (-0.1f64).exp()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn static_gain_is_t_over_k() {
+        let mech = Mechanics::zoh(&rig(), 1e-4);
+        let (num, den) = mech.position_tf();
+        let dc = (num[0] + num[1]) / (den[0] + den[1] + den[2]);
+        assert!((dc - 7.0 / 13.3e6).abs() < 1e-12 * 1e6, "{dc}");
+        let amp = AmplifiedMechanics::zoh(&rig(), 20e-6, 1e-4);
+        let (num, den) = amp.position_tf();
+        let dc = num.iter().sum::<f64>() / den.iter().sum::<f64>();
+        assert!((dc / (7.0 / 13.3e6) - 1.0).abs() < 1e-9, "{dc}");
+        let (num, den) = amp.voltage_tf();
+        let dc = num.iter().sum::<f64>() / den.iter().sum::<f64>();
+        assert!((dc - 1.0).abs() < 1e-9, "{dc}");
+    }
+
+    #[test]
+    fn sampled_resonance_aliases_near_dc() {
+        // The ~10 kHz mode sampled at 10 kHz: poles near |z| = exp(-zeta w Ts) ~ 0.73,
+        // angle near 0 (paper-notes item 4).
+        let mech = Mechanics::zoh(&rig(), 1e-4);
+        let (_, den) = mech.position_tf();
+        let disc = den[1] * den[1] - 4.0 * den[2];
+        let modulus = den[2].sqrt();
+        assert!((modulus - 0.731).abs() < 0.01, "{modulus}");
+        assert!(disc.abs() < 0.01);
+    }
+}

@@ -1,0 +1,139 @@
+//! Measurement filtering: a first-order low-pass (the paper's "cut-off filter")
+//! and the velocity estimator that the sliding manifolds need, since velocity is
+//! not measured (paper-notes item 5).
+
+use core::f64::consts::PI;
+
+/// A first-order low-pass, discretised exactly for a held input:
+/// `y(k) = y(k-1) + g (u(k) - y(k-1))` with `g = 1 - exp(-2 pi f_c Ts)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LowPass {
+    gain: f64,
+    y: f64,
+    started: bool,
+}
+
+impl LowPass {
+    /// A low-pass with cut-off `cutoff_hz` sampled every `sample_time_s`.
+    pub fn new(cutoff_hz: f64, sample_time_s: f64) -> Self {
+        Self { gain: Self::gain_for(cutoff_hz, sample_time_s), y: 0.0, started: false }
+    }
+
+    /// The smoothing gain `g` for a cut-off and period.
+    pub fn gain_for(cutoff_hz: f64, sample_time_s: f64) -> f64 {
+        1.0 - libm::exp(-2.0 * PI * cutoff_hz * sample_time_s)
+    }
+
+    /// The smoothing gain `g`.
+    pub fn gain(&self) -> f64 {
+        self.gain
+    }
+
+    /// Filters one sample. The first sample initialises the state (no start-up transient).
+    #[inline]
+    pub fn update(&mut self, u: f64) -> f64 {
+        if self.started {
+            self.y += self.gain * (u - self.y);
+        } else {
+            self.y = u;
+            self.started = true;
+        }
+        self.y
+    }
+
+    /// The last output.
+    pub fn value(&self) -> f64 {
+        self.y
+    }
+
+    /// Forgets the state; the next sample initialises it.
+    pub fn reset(&mut self) {
+        self.started = false;
+        self.y = 0.0;
+    }
+}
+
+/// Velocity from a sampled signal: the backward difference `(u(k) - u(k-1)) / Ts`
+/// smoothed by a first-order low-pass at `cutoff_hz`. Its transfer function is
+/// `V(z) = g (z - 1) / (Ts (z - (1 - g)))`, which the loop analysis uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VelocityEstimator {
+    sample_time_s: f64,
+    lowpass: LowPass,
+    last: f64,
+    started: bool,
+}
+
+impl VelocityEstimator {
+    /// An estimator with the given cut-off and period.
+    pub fn new(cutoff_hz: f64, sample_time_s: f64) -> Self {
+        Self { sample_time_s, lowpass: LowPass::new(cutoff_hz, sample_time_s), last: 0.0, started: false }
+    }
+
+    /// Takes one sample, returns the velocity estimate (unit of the signal per s).
+    #[inline]
+    pub fn update(&mut self, u: f64) -> f64 {
+        let raw = if self.started { (u - self.last) / self.sample_time_s } else { 0.0 };
+        self.started = true;
+        self.last = u;
+        if self.lowpass.started {
+            self.lowpass.update(raw)
+        } else {
+            // Start from rest rather than from the first raw difference.
+            self.lowpass.started = true;
+            self.lowpass.y = 0.0;
+            self.lowpass.update(raw)
+        }
+    }
+
+    /// The last estimate.
+    pub fn value(&self) -> f64 {
+        self.lowpass.value()
+    }
+
+    /// The low-pass gain `g`.
+    pub fn gain(&self) -> f64 {
+        self.lowpass.gain()
+    }
+
+    /// Forgets the state.
+    pub fn reset(&mut self) {
+        self.lowpass.reset();
+        self.started = false;
+        self.last = 0.0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lowpass_settles_to_a_constant_and_has_the_right_gain() {
+        let mut f = LowPass::new(100.0, 1e-4);
+        f.update(0.0);
+        for _ in 0..2000 {
+            f.update(1.0);
+        }
+        assert!((f.value() - 1.0).abs() < 1e-9);
+        // One time constant (1 / (2 pi 100) s = 15.9 samples) reaches 1 - 1/e.
+        let mut f = LowPass::new(100.0, 1e-4);
+        f.update(0.0);
+        let n = (1.0 / (2.0 * PI * 100.0) / 1e-4) as usize;
+        let mut y = 0.0;
+        for _ in 0..n {
+            y = f.update(1.0);
+        }
+        assert!((y - (1.0 - (-1.0f64).exp())).abs() < 0.02, "{y}");
+    }
+
+    #[test]
+    fn velocity_of_a_ramp_is_its_slope() {
+        let mut v = VelocityEstimator::new(500.0, 1e-4);
+        let mut est = 0.0;
+        for k in 0..1000 {
+            est = v.update(3.0e-3 * k as f64 * 1e-4);
+        }
+        assert!((est - 3.0e-3).abs() < 1e-9, "{est}");
+    }
+}

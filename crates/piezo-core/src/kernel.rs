@@ -1,0 +1,371 @@
+//! The kernel: one [`Kernel::step`] call runs a whole control period.
+//!
+//! ```text
+//! measurement -> checks -> observer (9)-(14) -> v_h estimator (7) -> F_ext_hat (16)
+//!             -> controller (open loop | position (14)/(17) | force) -> + u_c (compensation, (15))
+//!             -> slew limit -> clamp -> command
+//! ```
+//!
+//! The step allocates nothing, takes no lock, makes no system call, never
+//! panics, and is deterministic: the same inputs give the same outputs. A fault
+//! latches and drives the output to `limits.safe_voltage_v` in the same period.
+
+#[cfg(feature = "serde")]
+use serde::Deserialize;
+
+use crate::controller::{ForceController, PositionController};
+use crate::duhem::{Duhem, HysteresisEstimator};
+use crate::filter::LowPass;
+use crate::observer::{DisturbanceObserver, ObserverOutput};
+use crate::params::{KernelParams, ParamError};
+use crate::reference::Setpoint;
+use crate::safety::{Channel, Fault};
+
+/// What the kernel controls.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(rename_all = "snake_case"))]
+pub enum Mode {
+    /// The setpoint is the control voltage `v_ctr` in V.
+    #[default]
+    OpenLoop,
+    /// The setpoint is the position `x_ref` in m; controller (14) on `sigma_x`.
+    Position,
+    /// The setpoint is the external force `F_ref` in N; controller on `F_ext_hat`.
+    Force,
+}
+
+impl Mode {
+    /// Lower-case name, as in configuration files and logs.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Mode::OpenLoop => "open_loop",
+            Mode::Position => "position",
+            Mode::Force => "force",
+        }
+    }
+}
+
+/// One sample of the rig's sensors.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Measurement {
+    /// Sequence number of the sample; it must advance every period.
+    pub sequence: u32,
+    /// Position in m.
+    pub position_m: f64,
+    /// Force (load cell, compressive positive) in N.
+    pub force_n: f64,
+    /// Amplifier output voltage in V.
+    pub voltage_v: f64,
+}
+
+/// Where the kernel is.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum State {
+    /// Normal operation.
+    #[default]
+    Running,
+    /// Ramping to the safe voltage at the slew limit after [`Kernel::request_stop`].
+    Stopping,
+    /// At the safe voltage after a stop.
+    Stopped,
+    /// A fault latched; the output is the safe voltage.
+    Faulted(Fault),
+}
+
+impl State {
+    /// The latched fault, if any.
+    pub fn fault(&self) -> Option<Fault> {
+        match self {
+            State::Faulted(f) => Some(*f),
+            _ => None,
+        }
+    }
+}
+
+/// Internal signals of one period, for logging and analysis.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Telemetry {
+    /// Observer outputs (`x_hat`, `u_c`, `F_d_hat`, `sigma`).
+    pub observer: ObserverOutput,
+    /// Estimated hysteresis voltage `v_h_hat` in V.
+    pub v_h_hat_v: f64,
+    /// Estimated hysteresis force `F_hys_hat = T_N v_h_hat` in N.
+    pub f_hys_hat_n: f64,
+    /// Estimated external force `F_ext_hat = F_d_hat - F_hys_hat` in N (compressive positive).
+    pub f_ext_hat_n: f64,
+    /// Control voltage before compensation, `v_ctr`, in V.
+    pub v_ctr_v: f64,
+    /// The controller's sliding variable (0 in open loop).
+    pub sigma_ctr: f64,
+    /// The controller's tracking error (m or N; 0 in open loop).
+    pub error: f64,
+    /// Whether the slew-rate or range limit changed the command this period.
+    pub limited: bool,
+    /// Whether the `v_h` estimator met an ill-posed state and held its value
+    /// this period (a fault in force mode).
+    pub hysteresis_held: bool,
+}
+
+/// The kernel's answer for one period.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Output {
+    /// Voltage command to the amplifier in V.
+    pub voltage_v: f64,
+    /// State after this period.
+    pub state: State,
+    /// Internal signals.
+    pub telemetry: Telemetry,
+}
+
+/// The real-time control kernel.
+#[derive(Debug, Clone)]
+pub struct Kernel {
+    params: KernelParams,
+    mode: Mode,
+    compensation: bool,
+    observer: DisturbanceObserver,
+    hysteresis: HysteresisEstimator,
+    hysteresis_input: LowPass,
+    position: PositionController,
+    force: ForceController,
+    state: State,
+    last_output_v: f64,
+    last_sequence: Option<u32>,
+    stale_periods: u32,
+    started: bool,
+}
+
+impl Kernel {
+    /// A kernel for `params`, in `mode`, with (`compensation = true`) or without
+    /// disturbance compensation `v = v_ctr + u_c`.
+    ///
+    /// # Errors
+    /// The first invalid parameter, by name.
+    pub fn new(params: KernelParams, mode: Mode, compensation: bool) -> Result<Self, ParamError> {
+        params.validate()?;
+        let ts = params.sample_time_s;
+        let amp = params.amplifier;
+        let span = amp.voltage_max_v - amp.voltage_min_v;
+        let n = params.nominal;
+        Ok(Self {
+            params,
+            mode,
+            compensation,
+            observer: DisturbanceObserver::new(
+                n,
+                amp.time_constant_s,
+                params.observer,
+                ts,
+                params.filter.velocity_cutoff_hz,
+            ),
+            hysteresis: HysteresisEstimator::new(Duhem {
+                params: n.hysteresis,
+                capacitance_f: n.capacitance_f,
+                transformer_ratio_n_per_v: n.transformer_ratio_n_per_v,
+            }),
+            hysteresis_input: LowPass::new(params.filter.hysteresis_input_cutoff_hz, ts),
+            position: PositionController::new(
+                params.controller,
+                n,
+                ts,
+                params.filter.velocity_cutoff_hz,
+                span,
+                0.5 * ts + amp.time_constant_s,
+            ),
+            force: ForceController::new(
+                params.force_controller,
+                ts,
+                params.filter.velocity_cutoff_hz,
+                amp.voltage_min_v,
+                amp.voltage_max_v,
+            ),
+            state: State::Running,
+            last_output_v: params.limits.safe_voltage_v,
+            last_sequence: None,
+            stale_periods: 0,
+            started: false,
+        })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &KernelParams {
+        &self.params
+    }
+
+    /// The mode.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// Whether disturbance compensation is on.
+    pub fn compensation(&self) -> bool {
+        self.compensation
+    }
+
+    /// The current state.
+    pub fn state(&self) -> State {
+        self.state
+    }
+
+    /// Turns the position controller's nominal feed-forward on or off.
+    pub fn set_feedforward(&mut self, on: bool) {
+        self.position.set_feedforward(on);
+    }
+
+    /// Starts a clean stop: the output ramps to the safe voltage at the slew
+    /// limit, then the state becomes [`State::Stopped`]. No effect when faulted.
+    pub fn request_stop(&mut self) {
+        if matches!(self.state, State::Running) {
+            self.state = State::Stopping;
+        }
+    }
+
+    /// Clears a fault or a stop and restarts all estimators from the next measurement.
+    pub fn reset(&mut self) {
+        self.observer.reset();
+        self.hysteresis.reset();
+        self.hysteresis_input.reset();
+        self.position.reset();
+        self.force.reset_to(self.params.limits.safe_voltage_v);
+        self.state = State::Running;
+        self.last_sequence = None;
+        self.stale_periods = 0;
+        self.started = false;
+    }
+
+    /// Latches `fault` (from outside the kernel, e.g. a dead bus): the next and
+    /// every later output is the safe voltage.
+    pub fn inject_fault(&mut self, fault: Fault) {
+        self.state = State::Faulted(fault);
+        self.last_output_v = self.params.limits.safe_voltage_v;
+    }
+
+    fn check(&mut self, m: &Measurement) -> Result<(), Fault> {
+        let s = &self.params.sensors;
+        let a = &self.params.amplifier;
+        let v_margin = 0.05 * (a.voltage_max_v - a.voltage_min_v);
+        let checks = [
+            (Channel::Position, m.position_m, s.position.range_m[0], s.position.range_m[1]),
+            (Channel::Force, m.force_n, s.force.range_n[0], s.force.range_n[1]),
+            (Channel::Voltage, m.voltage_v, a.voltage_min_v - v_margin, a.voltage_max_v + v_margin),
+        ];
+        for (channel, value, min, max) in checks {
+            if !value.is_finite() {
+                return Err(Fault::NonFiniteMeasurement { channel });
+            }
+            if value < min || value > max {
+                return Err(Fault::OutOfRange { channel, value, min, max });
+            }
+        }
+        if self.last_sequence == Some(m.sequence) {
+            self.stale_periods = self.stale_periods.saturating_add(1);
+            if self.stale_periods >= self.params.limits.stale_after_periods {
+                return Err(Fault::StaleMeasurement { periods: self.stale_periods });
+            }
+        } else {
+            self.stale_periods = 0;
+        }
+        self.last_sequence = Some(m.sequence);
+        Ok(())
+    }
+
+    fn safe(&mut self, fault: Fault, telemetry: Telemetry) -> Output {
+        self.inject_fault(fault);
+        Output { voltage_v: self.last_output_v, state: self.state, telemetry }
+    }
+
+    /// Runs one control period on `measurement` with `setpoint` (V, m or N by
+    /// mode) and returns the command.
+    pub fn step(&mut self, measurement: &Measurement, setpoint: &Setpoint) -> Output {
+        let limits = self.params.limits;
+        let mut telemetry = Telemetry::default();
+        if let State::Faulted(_) = self.state {
+            return Output { voltage_v: limits.safe_voltage_v, state: self.state, telemetry };
+        }
+        if let Err(f) = self.check(measurement) {
+            return self.safe(f, telemetry);
+        }
+        if !(setpoint.value.is_finite() && setpoint.rate.is_finite() && setpoint.accel.is_finite()) {
+            return self.safe(Fault::NonFiniteSetpoint, telemetry);
+        }
+        let x = measurement.position_m;
+        let v = measurement.voltage_v;
+        if !self.started {
+            self.started = true;
+            self.last_output_v = v;
+        }
+
+        // Disturbance observer and the estimates that hang on it.
+        let obs = self.observer.update(x, v, self.last_output_v);
+        telemetry.observer = obs;
+        let x_hys = self.hysteresis_input.update(x);
+        // The v_h estimate only feeds the force estimate: an ill-posed state is a
+        // fault in force mode; elsewhere the estimate holds and is flagged.
+        let v_h = match self.hysteresis.update(v, x_hys) {
+            Ok(v_h) => v_h,
+            Err(e) if self.mode == Mode::Force => return self.safe(Fault::Model(e), telemetry),
+            Err(_) => {
+                telemetry.hysteresis_held = true;
+                self.hysteresis.hold(v, x_hys)
+            }
+        };
+        let t_n = self.params.nominal.transformer_ratio_n_per_v;
+        telemetry.v_h_hat_v = v_h;
+        telemetry.f_hys_hat_n = t_n * v_h;
+        telemetry.f_ext_hat_n = obs.f_d_hat_n - telemetry.f_hys_hat_n;
+
+        // Controller.
+        let ctr = match self.mode {
+            Mode::OpenLoop => {
+                // The amplifier lags by tau: lead the (smooth, known) setpoint by it.
+                let v = setpoint.value + self.params.amplifier.time_constant_s * setpoint.rate;
+                crate::controller::ControllerOutput { v_ctr_v: v, sigma: 0.0, error: 0.0 }
+            }
+            Mode::Position => {
+                let out = self.position.update(setpoint, x);
+                if out.error.abs() > limits.following_error_max_m {
+                    return self.safe(
+                        Fault::FollowingError { error_m: out.error.abs(), limit_m: limits.following_error_max_m },
+                        telemetry,
+                    );
+                }
+                out
+            }
+            Mode::Force => {
+                let out = self.force.update(setpoint, telemetry.f_ext_hat_n);
+                if out.error.abs() > limits.force_error_max_n {
+                    return self.safe(
+                        Fault::ForceError { error_n: out.error.abs(), limit_n: limits.force_error_max_n },
+                        telemetry,
+                    );
+                }
+                out
+            }
+        };
+        telemetry.v_ctr_v = ctr.v_ctr_v;
+        telemetry.sigma_ctr = ctr.sigma;
+        telemetry.error = ctr.error;
+
+        // Compensation (15).
+        let wanted = if self.compensation { ctr.v_ctr_v + obs.u_c_v } else { ctr.v_ctr_v };
+        let lead = match self.state {
+            State::Stopping | State::Stopped => limits.safe_voltage_v,
+            _ => wanted,
+        };
+        if !lead.is_finite() {
+            return self.safe(Fault::NonFiniteCommand, telemetry);
+        }
+
+        // Limits: slew rate, then the amplifier range.
+        let amp = self.params.amplifier;
+        let max_step = limits.slew_rate_v_per_s * self.params.sample_time_s;
+        let slewed = lead.clamp(self.last_output_v - max_step, self.last_output_v + max_step);
+        let out = slewed.clamp(amp.voltage_min_v, amp.voltage_max_v);
+        telemetry.limited = out != lead;
+        self.last_output_v = out;
+        if self.state == State::Stopping && (out - limits.safe_voltage_v).abs() <= f64::EPSILON * 1e3 {
+            self.state = State::Stopped;
+        }
+        Output { voltage_v: out, state: self.state, telemetry }
+    }
+}

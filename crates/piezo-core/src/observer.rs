@@ -1,0 +1,216 @@
+//! The sliding-mode disturbance observer, eqs. (9)-(14), in discrete time.
+//!
+//! The observer runs the nominal model (9),
+//! `m_N x_hat'' + c_N x_hat' + k_N x_hat = T_N (v - u_c)`,
+//! and moves `u_c` with the incremental law (14) until `x_hat` tracks the measured
+//! `x`. Then `T_N u_c` is the lumped disturbance `F_d = T v_h + F_ext + ...` of (8).
+//!
+//! # Signs (paper-notes item 2)
+//!
+//! With `e = x - x_hat` and `sigma = e' + C e`, subtracting (9) from (8) gives
+//! `m_N e'' = T_N u_c - F_d - c_N e' - k_N e`: a larger `u_c` pulls `x_hat`
+//! *down* and so *raises* `e` and `sigma`. To get `sigma' = -D sigma` the
+//! increment of (14) must therefore be **subtracted**:
+//! `u_c(k) = u_c(k-1) - K_u (D sigma(k) + (sigma(k) - sigma(k-1)) / Ts)`.
+//! (Eq. (13) as printed, `u_c = u_ceq + D sigma`, has the sign of a controller,
+//! whose input raises the output.) The test `observer_converges_from_mismatch`
+//! shows an initial mismatch decaying with this sign and growing with the other.
+//!
+//! # Discretisation (paper-notes item 4)
+//!
+//! The nominal model is discretised exactly for a held input (zero-order hold),
+//! not by Euler, which is unstable for a 10 kHz mode sampled at 10 kHz. The
+//! sampled mode aliases to near DC: the model's own velocity one period after a
+//! voltage step has the opposite sign of the step. So `x_hat'` in `sigma` is not
+//! the model's state velocity but the same velocity estimator as the measurement
+//! applied to `x_hat`, i.e. `sigma = V(z) e + C e` with `V` the filtered
+//! difference of [`crate::filter::VelocityEstimator`]; both sides see the same
+//! filter and the loop keeps its sign.
+//!
+//! # Timing and the amplifier
+//!
+//! The voltage at the stack is not held over a period: after each command the
+//! amplifier approaches it with its lag `tau`. The model advances over the period
+//! that just ended with the voltage as it really moved there: from the measured
+//! `v(k-1)` towards the command `v_cmd(k-1)` that the kernel issued, through the
+//! amplifier's first-order lag (exact, as part of the zero-order-hold
+//! discretisation), and with `u_c(k-1)` held. Then `e(k) = x(k) - x_hat(k)`
+//! updates `u_c(k)`. Feeding the model with the held end-of-period voltage
+//! instead leaves a mismatch of the order of `tau / Ts` of every voltage step,
+//! which the loop analysis shows destabilises the compensated loop.
+
+use nalgebra::Vector2;
+
+use crate::discrete::{AmplifiedMechanics, Mechanics};
+use crate::filter::VelocityEstimator;
+use crate::params::{PlantParams, SmcGains};
+use crate::smc::IncrementalSmc;
+
+/// What the observer yields each period.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ObserverOutput {
+    /// Estimated position `x_hat` in m.
+    pub x_hat_m: f64,
+    /// Observer control `u_c` in V: the disturbance in volts, `F_d / T_N`.
+    pub u_c_v: f64,
+    /// Estimated lumped disturbance `F_d_hat = T_N u_c` in N.
+    pub f_d_hat_n: f64,
+    /// Sliding variable `sigma = (x - x_hat)' + C (x - x_hat)` in m/s.
+    pub sigma_m_per_s: f64,
+}
+
+/// The discrete sliding-mode disturbance observer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DisturbanceObserver {
+    mech: Mechanics,
+    voltage_gain: Vector2<f64>,
+    command_gain: Vector2<f64>,
+    last_v: f64,
+    nominal: PlantParams,
+    c: f64,
+    law: IncrementalSmc,
+    velocity: VelocityEstimator,
+    state: Vector2<f64>,
+    started: bool,
+}
+
+/// Largest `|u_c|` the observer accumulates, in V (anti-windup bound).
+pub const U_C_LIMIT_V: f64 = 1.0e4;
+
+impl DisturbanceObserver {
+    /// An observer of the nominal model `nominal` behind an amplifier of lag
+    /// `amplifier_tau_s`, with gains `gains`, sampled every `sample_time_s`, with
+    /// the velocity filter at `velocity_cutoff_hz`.
+    pub fn new(
+        nominal: PlantParams,
+        amplifier_tau_s: f64,
+        gains: SmcGains,
+        sample_time_s: f64,
+        velocity_cutoff_hz: f64,
+    ) -> Self {
+        let amp = AmplifiedMechanics::zoh(&nominal, amplifier_tau_s, sample_time_s);
+        Self {
+            mech: Mechanics::zoh(&nominal, sample_time_s),
+            voltage_gain: Vector2::new(amp.phi[(0, 2)], amp.phi[(1, 2)]),
+            command_gain: Vector2::new(amp.gamma[0], amp.gamma[1]),
+            last_v: 0.0,
+            nominal,
+            c: gains.c,
+            law: IncrementalSmc::new(gains, sample_time_s, -U_C_LIMIT_V, U_C_LIMIT_V),
+            velocity: VelocityEstimator::new(velocity_cutoff_hz, sample_time_s),
+            state: Vector2::zeros(),
+            started: false,
+        }
+    }
+
+    /// Forgets the state; the next update starts at the measurement.
+    pub fn reset(&mut self) {
+        self.started = false;
+        self.law.reset_to(0.0);
+        self.velocity.reset();
+        self.state = Vector2::zeros();
+    }
+
+    /// Starts from a given estimate instead of the first measurement (used to
+    /// test convergence from a mismatch).
+    pub fn start_at(&mut self, x_hat_m: f64, u_c_v: f64, v_v: f64) {
+        self.state = Vector2::new(x_hat_m, 0.0);
+        self.last_v = v_v;
+        self.law.reset_to(u_c_v);
+        self.velocity.reset();
+        self.started = true;
+    }
+
+    /// One period: measured position `x_m` and amplifier voltage `v_v`, and the
+    /// command `last_command_v` the kernel issued one period ago.
+    #[inline]
+    pub fn update(&mut self, x_m: f64, v_v: f64, last_command_v: f64) -> ObserverOutput {
+        if self.started {
+            self.state = self.mech.phi * self.state + self.voltage_gain * self.last_v + self.command_gain * last_command_v
+                - self.mech.gamma * self.law.output();
+            self.last_v = v_v;
+        } else {
+            self.last_v = v_v;
+            // Bumpless start: the model at the measurement, at rest, and u_c at
+            // the static disturbance v - k x / T.
+            self.started = true;
+            self.state = Vector2::new(x_m, 0.0);
+            let u0 = v_v - self.nominal.stiffness_n_per_m / self.nominal.transformer_ratio_n_per_v * x_m;
+            self.law.reset_to(u0);
+        }
+        let e = x_m - self.state[0];
+        let sigma = self.velocity.update(e) + self.c * e;
+        let u_c = self.law.update(sigma, -1.0);
+        ObserverOutput {
+            x_hat_m: self.state[0],
+            u_c_v: u_c,
+            f_d_hat_n: self.nominal.transformer_ratio_n_per_v * u_c,
+            sigma_m_per_s: sigma,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::HysteresisParams;
+
+    fn nominal() -> PlantParams {
+        PlantParams {
+            mass_kg: 3.4e-3,
+            damping_n_s_per_m: 21.3,
+            stiffness_n_per_m: 13.3e6,
+            transformer_ratio_n_per_v: 7.0,
+            capacitance_f: 4.0e-6,
+            hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
+        }
+    }
+
+    fn gains() -> SmcGains {
+        crate::defaults::OBSERVER
+    }
+
+    /// Run the observer on a plant that equals the nominal model plus a constant
+    /// disturbance, starting 1 um off; return the error history.
+    fn run(sign_ok: bool) -> (f64, f64, f64) {
+        let ts = 1e-4;
+        let p = nominal();
+        let mech = Mechanics::zoh(&p, ts);
+        let mut obs = DisturbanceObserver::new(p, 20e-6, gains(), ts, 1000.0);
+        let disturbance_v = 12.0; // F_d = T * 12 V
+        let v = 60.0;
+        // Plant at its equilibrium for v and the disturbance.
+        let x_eq = p.transformer_ratio_n_per_v * (v - disturbance_v) / p.stiffness_n_per_m;
+        let mut s = Vector2::new(x_eq, 0.0);
+        obs.start_at(x_eq + 1.0e-6, 0.0, v);
+        if !sign_ok {
+            // The sign of eq. (13) as printed: flip the law.
+            let mut g = gains();
+            g.k_u = -g.k_u;
+            obs.law = IncrementalSmc::new(g, ts, -U_C_LIMIT_V, U_C_LIMIT_V);
+        }
+        let mut first = 0.0;
+        let mut last = 0.0;
+        let mut u_c = 0.0;
+        for k in 0..2000 {
+            s = mech.phi * s + mech.gamma * (v - disturbance_v);
+            let out = obs.update(s[0], v, v);
+            if k == 0 {
+                first = (s[0] - out.x_hat_m).abs();
+            }
+            last = (s[0] - out.x_hat_m).abs();
+            u_c = out.u_c_v;
+        }
+        (first, last, u_c)
+    }
+
+    #[test]
+    fn observer_converges_from_mismatch() {
+        let (first, last, u_c) = run(true);
+        assert!(first > 0.5e-6, "starts off: {first}");
+        assert!(last < 1e-12, "error decays: {last}");
+        assert!((u_c - 12.0).abs() < 1e-6, "u_c recovers the disturbance: {u_c}");
+        let (_, last_bad, _) = run(false);
+        assert!(!(last_bad < 1e-6), "the opposite sign diverges: {last_bad}");
+    }
+}

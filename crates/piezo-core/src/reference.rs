@@ -1,0 +1,327 @@
+//! Reference generators: allocation-free signals of time with their first two
+//! derivatives (the feed-forward and the sliding manifold use them).
+//!
+//! The unit of a reference is the unit of the channel it drives: V in open loop,
+//! m in position mode, N in force mode or as a prescribed external force.
+
+use core::f64::consts::PI;
+
+#[cfg(feature = "serde")]
+use serde::Deserialize;
+
+use crate::params::ParamError;
+
+/// One sample of a reference: value and its first two time derivatives.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Setpoint {
+    /// Value (V, m or N).
+    pub value: f64,
+    /// First derivative (per s).
+    pub rate: f64,
+    /// Second derivative (per s^2).
+    pub accel: f64,
+}
+
+impl Setpoint {
+    /// A constant setpoint.
+    pub const fn constant(value: f64) -> Self {
+        Self { value, rate: 0.0, accel: 0.0 }
+    }
+}
+
+/// Anything that yields a setpoint at a time.
+pub trait Signal {
+    /// The setpoint at time `t_s`.
+    fn sample(&self, t_s: f64) -> Setpoint;
+}
+
+/// The analytic reference generators.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields))]
+pub enum Reference {
+    /// `value` for all time.
+    Constant {
+        /// The value.
+        value: f64,
+    },
+    /// `initial` before `time_s`, `final` from then on.
+    Step {
+        /// Value before the step.
+        initial: f64,
+        /// Value after the step.
+        #[cfg_attr(feature = "serde", serde(rename = "final"))]
+        final_: f64,
+        /// Time of the step in s.
+        time_s: f64,
+    },
+    /// A periodic trapezoid: `low` for `delay_s`, a linear ramp to `high` over
+    /// `rise_s`, `high` for `hold_s`, a ramp back over `fall_s`, `low` until the
+    /// end of `period_s`.
+    Trapezoid {
+        /// Low level.
+        low: f64,
+        /// High level.
+        high: f64,
+        /// Time at `low` before the rise, in s.
+        delay_s: f64,
+        /// Rise time in s.
+        rise_s: f64,
+        /// Time at `high`, in s.
+        hold_s: f64,
+        /// Fall time in s.
+        fall_s: f64,
+        /// Period in s (at least the sum of the four phases).
+        period_s: f64,
+    },
+    /// `offset + amplitude sin(2 pi frequency_hz t + phase_rad)`.
+    Sine {
+        /// Mean value.
+        offset: f64,
+        /// Amplitude.
+        amplitude: f64,
+        /// Frequency in Hz.
+        frequency_hz: f64,
+        /// Phase in rad (`-pi/2` turns the sine into `-cos`).
+        #[cfg_attr(feature = "serde", serde(default))]
+        phase_rad: f64,
+    },
+    /// A linear chirp from `start_hz` to `end_hz` over `duration_s`, then held at `end_hz`:
+    /// `offset + amplitude sin(phi(t))`.
+    Chirp {
+        /// Mean value.
+        offset: f64,
+        /// Amplitude.
+        amplitude: f64,
+        /// Frequency at t = 0, in Hz.
+        start_hz: f64,
+        /// Frequency at `duration_s`, in Hz.
+        end_hz: f64,
+        /// Sweep time in s.
+        duration_s: f64,
+    },
+}
+
+impl Reference {
+    /// Checks the parameters; `field` names the configuration key.
+    pub fn validate(&self, field: &'static str) -> Result<(), ParamError> {
+        use crate::params::{finite, non_negative, positive};
+        match *self {
+            Reference::Constant { value } => finite(field, value),
+            Reference::Step { initial, final_, time_s } => {
+                finite(field, initial)?;
+                finite(field, final_)?;
+                finite(field, time_s)
+            }
+            Reference::Trapezoid { low, high, delay_s, rise_s, hold_s, fall_s, period_s } => {
+                finite(field, low)?;
+                finite(field, high)?;
+                non_negative(field, delay_s)?;
+                positive(field, rise_s)?;
+                non_negative(field, hold_s)?;
+                positive(field, fall_s)?;
+                positive(field, period_s)?;
+                if delay_s + rise_s + hold_s + fall_s > period_s * (1.0 + 1e-12) {
+                    return Err(ParamError { field, reason: "trapezoid phases exceed period_s", value: period_s });
+                }
+                Ok(())
+            }
+            Reference::Sine { offset, amplitude, frequency_hz, phase_rad } => {
+                finite(field, offset)?;
+                finite(field, amplitude)?;
+                non_negative(field, frequency_hz)?;
+                finite(field, phase_rad)
+            }
+            Reference::Chirp { offset, amplitude, start_hz, end_hz, duration_s } => {
+                finite(field, offset)?;
+                finite(field, amplitude)?;
+                non_negative(field, start_hz)?;
+                non_negative(field, end_hz)?;
+                positive(field, duration_s)
+            }
+        }
+    }
+}
+
+impl Signal for Reference {
+    fn sample(&self, t_s: f64) -> Setpoint {
+        match *self {
+            Reference::Constant { value } => Setpoint::constant(value),
+            Reference::Step { initial, final_, time_s } => {
+                Setpoint::constant(if t_s < time_s { initial } else { final_ })
+            }
+            Reference::Trapezoid { low, high, delay_s, rise_s, hold_s, fall_s, period_s } => {
+                let tau = t_s - period_s * libm::floor(t_s / period_s);
+                let span = high - low;
+                let t1 = delay_s;
+                let t2 = t1 + rise_s;
+                let t3 = t2 + hold_s;
+                let t4 = t3 + fall_s;
+                if tau < t1 {
+                    Setpoint::constant(low)
+                } else if tau < t2 {
+                    Setpoint { value: low + span * (tau - t1) / rise_s, rate: span / rise_s, accel: 0.0 }
+                } else if tau < t3 {
+                    Setpoint::constant(high)
+                } else if tau < t4 {
+                    Setpoint { value: high - span * (tau - t3) / fall_s, rate: -span / fall_s, accel: 0.0 }
+                } else {
+                    Setpoint::constant(low)
+                }
+            }
+            Reference::Sine { offset, amplitude, frequency_hz, phase_rad } => {
+                let w = 2.0 * PI * frequency_hz;
+                let ph = w * t_s + phase_rad;
+                let (s, c) = (libm::sin(ph), libm::cos(ph));
+                Setpoint { value: offset + amplitude * s, rate: amplitude * w * c, accel: -amplitude * w * w * s }
+            }
+            Reference::Chirp { offset, amplitude, start_hz, end_hz, duration_s } => {
+                let k = (end_hz - start_hz) / duration_s;
+                let (phase, f, df) = if t_s < duration_s {
+                    (2.0 * PI * (start_hz * t_s + 0.5 * k * t_s * t_s), start_hz + k * t_s, k)
+                } else {
+                    let p_end = 2.0 * PI * (start_hz * duration_s + 0.5 * k * duration_s * duration_s);
+                    (p_end + 2.0 * PI * end_hz * (t_s - duration_s), end_hz, 0.0)
+                };
+                let w = 2.0 * PI * f;
+                let dw = 2.0 * PI * df;
+                let (s, c) = (libm::sin(phase), libm::cos(phase));
+                Setpoint {
+                    value: offset + amplitude * s,
+                    rate: amplitude * w * c,
+                    accel: amplitude * (dw * c - w * w * s),
+                }
+            }
+        }
+    }
+}
+
+/// A trajectory sampled at a fixed interval, linearly interpolated; the rate is
+/// the slope of the current segment, the acceleration the change of slope.
+/// Before the first sample it holds the first value, after the last the last.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampledReference<'a> {
+    samples: &'a [f64],
+    interval_s: f64,
+}
+
+impl<'a> SampledReference<'a> {
+    /// Wraps `samples` taken every `interval_s`.
+    ///
+    /// # Errors
+    /// An empty slice, a non-positive interval or a non-finite sample.
+    pub fn new(samples: &'a [f64], interval_s: f64) -> Result<Self, ParamError> {
+        if samples.is_empty() {
+            return Err(ParamError { field: "reference.samples", reason: "must not be empty", value: 0.0 });
+        }
+        crate::params::positive("reference.interval_s", interval_s)?;
+        if let Some(bad) = samples.iter().find(|v| !v.is_finite()) {
+            return Err(ParamError { field: "reference.samples", reason: "every sample must be finite", value: *bad });
+        }
+        Ok(Self { samples, interval_s })
+    }
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    /// Whether there are no samples (never true for a constructed reference).
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    fn slope(&self, i: usize) -> f64 {
+        match (self.samples.get(i), self.samples.get(i + 1)) {
+            (Some(a), Some(b)) => (b - a) / self.interval_s,
+            _ => 0.0,
+        }
+    }
+}
+
+impl Signal for SampledReference<'_> {
+    fn sample(&self, t_s: f64) -> Setpoint {
+        let n = self.samples.len();
+        let first = self.samples.first().copied().unwrap_or(0.0);
+        let last = self.samples.last().copied().unwrap_or(0.0);
+        if !(t_s > 0.0) {
+            return Setpoint::constant(first);
+        }
+        let pos = t_s / self.interval_s;
+        if pos >= (n - 1) as f64 {
+            return Setpoint::constant(last);
+        }
+        let i = libm::floor(pos) as usize;
+        let frac = pos - i as f64;
+        let a = self.samples[i];
+        let b = self.samples[(i + 1).min(n - 1)];
+        let slope = self.slope(i);
+        let prev = if i > 0 { self.slope(i - 1) } else { slope };
+        Setpoint { value: a + (b - a) * frac, rate: slope, accel: (slope - prev) / self.interval_s }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn derivative_check(r: &Reference, t: f64) {
+        let h = 1e-6;
+        let a = r.sample(t - h);
+        let b = r.sample(t + h);
+        let s = r.sample(t);
+        let rate = (b.value - a.value) / (2.0 * h);
+        let accel = (b.rate - a.rate) / (2.0 * h);
+        let scale = 1.0 + s.rate.abs();
+        assert!((rate - s.rate).abs() < 1e-4 * scale, "rate {rate} vs {}", s.rate);
+        let scale = 1.0 + s.accel.abs();
+        assert!((accel - s.accel).abs() < 1e-3 * scale, "accel {accel} vs {}", s.accel);
+    }
+
+    #[test]
+    fn sine_and_chirp_derivatives_match_finite_differences() {
+        let sine = Reference::Sine { offset: 24e-6, amplitude: 24e-6, frequency_hz: 5.0, phase_rad: 0.3 };
+        let chirp = Reference::Chirp { offset: 1.0, amplitude: 2.0, start_hz: 1.0, end_hz: 50.0, duration_s: 1.0 };
+        for t in [0.013, 0.21, 0.5, 0.77, 1.3] {
+            derivative_check(&sine, t);
+            derivative_check(&chirp, t);
+        }
+    }
+
+    #[test]
+    fn trapezoid_of_experiment_e1() {
+        let r = Reference::Trapezoid { low: 0.0, high: 100.0, delay_s: 0.01, rise_s: 0.04, hold_s: 0.05, fall_s: 0.04, period_s: 0.2 };
+        assert_eq!(r.sample(0.005).value, 0.0);
+        assert!((r.sample(0.03).value - 50.0).abs() < 1e-9);
+        assert_eq!(r.sample(0.03).rate, 2500.0);
+        assert_eq!(r.sample(0.07).value, 100.0);
+        assert!((r.sample(0.12).value - 50.0).abs() < 1e-9);
+        assert_eq!(r.sample(0.19).value, 0.0);
+        assert!((r.sample(0.23).value - 50.0).abs() < 1e-9, "periodic");
+        assert!(r.validate("r").is_ok());
+        let bad = Reference::Trapezoid { low: 0.0, high: 1.0, delay_s: 0.1, rise_s: 0.1, hold_s: 0.1, fall_s: 0.1, period_s: 0.2 };
+        assert!(bad.validate("r").is_err());
+    }
+
+    #[test]
+    fn step_and_constant() {
+        let s = Reference::Step { initial: 1.0, final_: 3.0, time_s: 0.5 };
+        assert_eq!(s.sample(0.49).value, 1.0);
+        assert_eq!(s.sample(0.5).value, 3.0);
+        assert_eq!(Reference::Constant { value: 7.0 }.sample(123.0), Setpoint::constant(7.0));
+    }
+
+    #[test]
+    fn sampled_interpolates_and_holds_ends() {
+        let data = [0.0, 1.0, 4.0];
+        let r = SampledReference::new(&data, 0.5).expect("valid");
+        assert_eq!(r.sample(-1.0).value, 0.0);
+        assert!((r.sample(0.25).value - 0.5).abs() < 1e-12);
+        assert!((r.sample(0.75).value - 2.5).abs() < 1e-12);
+        assert_eq!(r.sample(0.75).rate, 6.0);
+        assert_eq!(r.sample(10.0).value, 4.0);
+        assert_eq!(r.sample(f64::NAN).value, 0.0);
+        assert!(SampledReference::new(&[], 0.1).is_err());
+        assert!(SampledReference::new(&[1.0, f64::NAN], 0.1).is_err());
+        assert!(SampledReference::new(&[1.0], 0.0).is_err());
+    }
+}

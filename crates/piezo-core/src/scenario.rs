@@ -1,0 +1,240 @@
+//! A scenario run on the simulated rig: the kernel in closed loop with the
+//! plant, one period at a time, every signal of interest recorded.
+//!
+//! The runner allocates nothing: it hands each period's [`Record`] to a sink.
+
+use crate::discrete::Mechanics;
+use crate::kernel::{Kernel, Measurement, Mode, Output, State};
+use crate::params::{KernelParams, ParamError, RigParams};
+use crate::plant::{ExternalForce, SimError, SimulatedRig};
+use crate::reference::{Reference, Setpoint, Signal};
+use crate::safety::Fault;
+use nalgebra::Vector2;
+
+/// What to run: mode, compensation, reference, environment, length, seed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scenario {
+    /// Control mode.
+    pub mode: Mode,
+    /// Disturbance compensation `v = v_ctr + u_c` on or off.
+    pub compensation: bool,
+    /// Position controller's nominal feed-forward on or off.
+    pub feedforward: bool,
+    /// Length of the run in s.
+    pub duration_s: f64,
+    /// Metrics are computed on `t >= metric_from_s`.
+    pub metric_from_s: f64,
+    /// Noise seed.
+    pub seed: u64,
+    /// The reference (V, m or N by mode).
+    pub reference: Reference,
+    /// The environment.
+    pub external_force: ExternalForce,
+}
+
+impl Scenario {
+    /// Checks the parameters.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        crate::params::positive("scenario.duration_s", self.duration_s)?;
+        crate::params::non_negative("scenario.metric_from_s", self.metric_from_s)?;
+        if self.metric_from_s >= self.duration_s {
+            return Err(ParamError {
+                field: "scenario.metric_from_s",
+                reason: "must be before scenario.duration_s",
+                value: self.metric_from_s,
+            });
+        }
+        self.reference.validate("scenario.reference")?;
+        self.external_force.validate()
+    }
+
+    /// Number of control periods in the run.
+    pub fn periods(&self, sample_time_s: f64) -> usize {
+        libm::round(self.duration_s / sample_time_s) as usize
+    }
+}
+
+/// Every signal of one period. Sampled at `time_s`, before the command of the
+/// period is applied.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Record {
+    /// Time in s.
+    pub time_s: f64,
+    /// The reference value (V, m or N by mode).
+    pub reference: f64,
+    /// True position in m.
+    pub x_m: f64,
+    /// Measured position in m.
+    pub x_measured_m: f64,
+    /// Observer estimate `x_hat` in m.
+    pub x_hat_m: f64,
+    /// Nominal model (15) driven by the same `v_ctr`, in m.
+    pub x_nominal_m: f64,
+    /// Command to the amplifier in V.
+    pub voltage_command_v: f64,
+    /// Amplifier output (true) in V.
+    pub voltage_v: f64,
+    /// Measured amplifier voltage in V.
+    pub voltage_measured_v: f64,
+    /// Control voltage before compensation in V.
+    pub v_ctr_v: f64,
+    /// Observer control `u_c` in V.
+    pub u_c_v: f64,
+    /// True hysteresis voltage in V.
+    pub v_h_v: f64,
+    /// Estimated hysteresis voltage in V.
+    pub v_h_hat_v: f64,
+    /// True external force in N.
+    pub f_ext_n: f64,
+    /// Measured force (load cell) in N.
+    pub f_measured_n: f64,
+    /// Estimated lumped disturbance `F_d_hat` in N.
+    pub f_d_hat_n: f64,
+    /// Estimated external force `F_ext_hat` in N.
+    pub f_ext_hat_n: f64,
+    /// True disturbance `T v_h + F_ext` in N.
+    pub f_d_n: f64,
+    /// Fault code (0: none), see [`Fault::code`].
+    pub fault_code: u16,
+}
+
+/// Why a run stopped early.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum RunError {
+    /// A parameter is invalid.
+    #[error(transparent)]
+    Param(#[from] ParamError),
+    /// The simulator failed.
+    #[error("simulation failed at t = {time_s} s: {error}")]
+    Sim {
+        /// Time in s.
+        time_s: f64,
+        /// The error.
+        error: SimError,
+    },
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Summary {
+    /// Periods run.
+    pub periods: usize,
+    /// The first fault the kernel latched, and when.
+    pub first_fault: Option<(f64, Fault)>,
+}
+
+/// The kernel and the simulated rig in closed loop.
+#[derive(Debug, Clone)]
+pub struct Simulation {
+    /// The simulated rig.
+    pub rig: SimulatedRig,
+    /// The kernel.
+    pub kernel: Kernel,
+    nominal: Mechanics,
+    nominal_state: Vector2<f64>,
+    sample_time_s: f64,
+    period: u64,
+}
+
+impl Simulation {
+    /// Builds rig and kernel for a scenario (reference and run length are the caller's).
+    ///
+    /// # Errors
+    /// The first invalid parameter.
+    pub fn new(rig: RigParams, kernel: KernelParams, scenario: &Scenario) -> Result<Self, ParamError> {
+        scenario.validate()?;
+        if (rig.sample_time_s - kernel.sample_time_s).abs() > 1e-15 {
+            return Err(ParamError {
+                field: "loop.sample_time_s",
+                reason: "rig and kernel must share one sample time",
+                value: kernel.sample_time_s,
+            });
+        }
+        let rig_sim = SimulatedRig::new(rig, scenario.external_force, scenario.seed)?;
+        let mut k = Kernel::new(kernel, scenario.mode, scenario.compensation)?;
+        k.set_feedforward(scenario.feedforward);
+        let x0 = rig_sim.state().x_m;
+        Ok(Self {
+            rig: rig_sim,
+            kernel: k,
+            nominal: Mechanics::zoh(&kernel.nominal, kernel.sample_time_s),
+            nominal_state: Vector2::new(x0, 0.0),
+            sample_time_s: kernel.sample_time_s,
+            period: 0,
+        })
+    }
+
+    /// Time of the next period in s.
+    pub fn time_s(&self) -> f64 {
+        self.period as f64 * self.sample_time_s
+    }
+
+    /// One control period with setpoint `sp`: measure, step the kernel, advance the plant.
+    ///
+    /// # Errors
+    /// A simulator failure (the kernel's faults are recorded, not errors).
+    pub fn step(&mut self, sp: &Setpoint) -> Result<Record, RunError> {
+        let t = self.time_s();
+        let m: Measurement = self.rig.measure();
+        let out: Output = self.kernel.step(&m, sp);
+        let s = *self.rig.state();
+        let f_ext = self.rig.external_force_n();
+        let t_ratio = self.rig.params().plant.transformer_ratio_n_per_v;
+        let tel = out.telemetry;
+        let rec = Record {
+            time_s: t,
+            reference: sp.value,
+            x_m: s.x_m,
+            x_measured_m: m.position_m,
+            x_hat_m: tel.observer.x_hat_m,
+            x_nominal_m: self.nominal_state[0],
+            voltage_command_v: out.voltage_v,
+            voltage_v: s.voltage_v,
+            voltage_measured_v: m.voltage_v,
+            v_ctr_v: tel.v_ctr_v,
+            u_c_v: tel.observer.u_c_v,
+            v_h_v: s.v_h_v,
+            v_h_hat_v: tel.v_h_hat_v,
+            f_ext_n: f_ext,
+            f_measured_n: m.force_n,
+            f_d_hat_n: tel.observer.f_d_hat_n,
+            f_ext_hat_n: tel.f_ext_hat_n,
+            f_d_n: t_ratio * s.v_h_v + f_ext,
+            fault_code: out.state.fault().map_or(0, |f| f.code()),
+        };
+        self.rig.advance(out.voltage_v).map_err(|error| RunError::Sim { time_s: t, error })?;
+        self.nominal_state = self.nominal.phi * self.nominal_state + self.nominal.gamma * tel.v_ctr_v;
+        self.period += 1;
+        Ok(rec)
+    }
+
+    /// Runs `periods` periods of `reference`, handing each record to `sink`.
+    ///
+    /// # Errors
+    /// A simulator failure.
+    pub fn run<S: Signal, F: FnMut(&Record)>(&mut self, reference: &S, periods: usize, mut sink: F) -> Result<Summary, RunError> {
+        let mut summary = Summary::default();
+        for _ in 0..periods {
+            let sp = reference.sample(self.time_s());
+            let rec = self.step(&sp)?;
+            if summary.first_fault.is_none() {
+                if let State::Faulted(f) = self.kernel.state() {
+                    summary.first_fault = Some((rec.time_s, f));
+                }
+            }
+            summary.periods += 1;
+            sink(&rec);
+        }
+        Ok(summary)
+    }
+}
+
+/// Runs a whole scenario on its own reference.
+///
+/// # Errors
+/// Invalid parameters or a simulator failure.
+pub fn run<F: FnMut(&Record)>(rig: RigParams, kernel: KernelParams, scenario: &Scenario, sink: F) -> Result<Summary, RunError> {
+    let mut sim = Simulation::new(rig, kernel, scenario)?;
+    let n = scenario.periods(kernel.sample_time_s);
+    sim.run(&scenario.reference, n, sink)
+}

@@ -1,0 +1,100 @@
+//! The incremental sliding-mode law, eq. (14), shared by the disturbance observer
+//! and the position and force controllers:
+//!
+//! ```text
+//! u(k) = u(k-1) + K_u ( D sigma(k) + (sigma(k) - sigma(k-1)) / Ts )
+//! ```
+//!
+//! It drives `sigma' + D sigma` to zero (the reaching law (10)). `K_u` is not
+//! multiplied by `Ts` (paper-notes item 3): it carries the units (V s^2/m when
+//! `sigma` is in m/s). The sign of the increment is the caller's business: the
+//! controllers add it, the observer subtracts it (see [`crate::observer`]).
+
+use crate::params::SmcGains;
+
+/// State of one incremental sliding-mode law.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IncrementalSmc {
+    gains: SmcGains,
+    sample_time_s: f64,
+    u: f64,
+    sigma_prev: f64,
+    started: bool,
+    u_min: f64,
+    u_max: f64,
+}
+
+impl IncrementalSmc {
+    /// A law with output bounds `[u_min, u_max]` (anti-windup: the accumulated
+    /// output never leaves them).
+    pub fn new(gains: SmcGains, sample_time_s: f64, u_min: f64, u_max: f64) -> Self {
+        Self { gains, sample_time_s, u: 0.0, sigma_prev: 0.0, started: false, u_min, u_max }
+    }
+
+    /// The gains.
+    pub fn gains(&self) -> &SmcGains {
+        &self.gains
+    }
+
+    /// The increment `K_u (D sigma + (sigma - sigma_prev) / Ts)` for a new `sigma`,
+    /// and remembers `sigma`. The first call has no previous `sigma`: its
+    /// difference term is zero.
+    #[inline]
+    pub fn increment(&mut self, sigma: f64) -> f64 {
+        let prev = if self.started { self.sigma_prev } else { sigma };
+        self.started = true;
+        self.sigma_prev = sigma;
+        self.gains.k_u * (self.gains.d * sigma + (sigma - prev) / self.sample_time_s)
+    }
+
+    /// Applies `sign * increment(sigma)` to the output and returns it, clamped
+    /// to the bounds.
+    #[inline]
+    pub fn update(&mut self, sigma: f64, sign: f64) -> f64 {
+        let du = self.increment(sigma);
+        self.u = (self.u + sign * du).clamp(self.u_min, self.u_max);
+        self.u
+    }
+
+    /// The current output.
+    pub fn output(&self) -> f64 {
+        self.u
+    }
+
+    /// Sets the output (for bumpless start) and forgets `sigma(k-1)`.
+    pub fn reset_to(&mut self, u: f64) {
+        self.u = u.clamp(self.u_min, self.u_max);
+        self.started = false;
+        self.sigma_prev = 0.0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn increment_follows_eq_14() {
+        let g = SmcGains { c: 100.0, d: 800.0, k_u: 2.0 };
+        let mut law = IncrementalSmc::new(g, 1e-4, -1e9, 1e9);
+        assert_eq!(law.update(1.0, 1.0), 2.0 * 800.0); // first call: no difference term
+        let expected = 1600.0 + 2.0 * (800.0 * 3.0 + (3.0 - 1.0) / 1e-4);
+        assert!((law.update(3.0, 1.0) - expected).abs() < 1e-6);
+        law.reset_to(5.0);
+        assert_eq!(law.output(), 5.0);
+    }
+
+    #[test]
+    fn output_is_clamped() {
+        let g = SmcGains { c: 1.0, d: 1.0, k_u: 10.0 };
+        let mut law = IncrementalSmc::new(g, 1e-4, -1.0, 1.0);
+        for _ in 0..10 {
+            law.update(100.0, 1.0);
+        }
+        assert_eq!(law.output(), 1.0);
+        for _ in 0..10 {
+            law.update(100.0, -1.0);
+        }
+        assert_eq!(law.output(), -1.0);
+    }
+}
