@@ -140,7 +140,14 @@ impl Poly {
         for (d, s) in all.iter_mut().zip(ev.iter()) {
             *d = *s;
         }
-        all.sort_by(|a, b| modulus(*b).partial_cmp(&modulus(*a)).unwrap_or(core::cmp::Ordering::Equal));
+        // Insertion sort by descending modulus (no_std: no slice::sort_by on arrays of this type).
+        for i in 1..N {
+            let mut j = i;
+            while j > 0 && modulus(all[j - 1]) < modulus(all[j]) {
+                all.swap(j - 1, j);
+                j -= 1;
+            }
+        }
         for (d, s) in out.iter_mut().zip(all.iter()).take(n) {
             *d = *s;
         }
@@ -350,8 +357,8 @@ mod tests {
 
     #[test]
     fn polynomial_roots() {
-        // (z - 0.5)(z + 0.25)(z - 2) = z^3 - 2.25 z^2 + 0.125 z + 0.25
-        let p = Poly::from_desc(&[1.0, -2.25, 0.125, 0.25]);
+        // (z - 0.5)(z + 0.25)(z - 2) = z^3 - 2.25 z^2 + 0.375 z + 0.25
+        let p = Poly::from_desc(&[1.0, -2.25, 0.375, 0.25]);
         let mut r = [Complex::new(0.0, 0.0); N];
         let n = p.roots(&mut r);
         assert_eq!(n, 3);

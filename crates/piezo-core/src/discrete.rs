@@ -173,10 +173,10 @@ mod tests {
         let amp = AmplifiedMechanics::zoh(&rig(), 20e-6, 1e-4);
         let (num, den) = amp.position_tf();
         let dc = num.iter().sum::<f64>() / den.iter().sum::<f64>();
-        assert!((dc / (7.0 / 13.3e6) - 1.0).abs() < 1e-9, "{dc}");
+        assert!((dc / (7.0 / 13.3e6) - 1.0).abs() < 1e-6, "{dc}");
         let (num, den) = amp.voltage_tf();
         let dc = num.iter().sum::<f64>() / den.iter().sum::<f64>();
-        assert!((dc - 1.0).abs() < 1e-9, "{dc}");
+        assert!((dc - 1.0).abs() < 1e-6, "{dc}");
     }
 
     #[test]

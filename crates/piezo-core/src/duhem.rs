@@ -213,14 +213,16 @@ mod tests {
 
     #[test]
     fn estimator_traces_a_loop_with_memory() {
-        // Drive with a voltage sweep 0 -> 100 -> 0 at x = T/k (v - v_h) quasi-statically:
-        // on the way down v_h must differ from the way up (hysteresis), and return near 0.
+        // Drive with a voltage sweep 0 -> 30 -> 0 at x = T/k (v - v_h) quasi-statically:
+        // on the way down v_h must differ from the way up (hysteresis). (With the
+        // reference parameters a virgin sweep to 100 V ends where the coefficient
+        // for the way down is negative: see `virgin_sweep_to_100_v_is_ill_posed`.)
         let mut est = HysteresisEstimator::new(rig());
         let n = 2000;
         let mut up_mid = 0.0;
         let mut down_mid = 0.0;
         for i in 0..=2 * n {
-            let v = if i <= n { 100.0 * i as f64 / n as f64 } else { 100.0 * (2 * n - i) as f64 / n as f64 };
+            let v = if i <= n { 30.0 * i as f64 / n as f64 } else { 30.0 * (2 * n - i) as f64 / n as f64 };
             let x = 7.0 / 13.3e6 * (v - est.v_h());
             let vh = est.update(v, x).expect("well-posed on the reference sweep");
             assert!(vh.is_finite());
@@ -231,7 +233,27 @@ mod tests {
                 down_mid = vh;
             }
         }
-        assert!(up_mid > 1.0, "v_h grows on the way up: {up_mid}");
-        assert!(down_mid > up_mid + 1.0, "the way down lies above the way up: {up_mid} vs {down_mid}");
+        assert!(up_mid > 0.5, "v_h grows on the way up: {up_mid}");
+        // v_h falls faster than it rose, so x = T (v - v_h) / k on the way down lies
+        // above the way up: the familiar loop of a piezo stack.
+        assert!(up_mid > down_mid + 0.5, "v_h lower on the way down: {up_mid} vs {down_mid}");
+    }
+
+    #[test]
+    fn virgin_sweep_to_100_v_is_ill_posed() {
+        // A finding about the reference parameters, kept visible: quasi-statically
+        // from rest to 100 V, the first reversal meets a negative coefficient.
+        let mut est = HysteresisEstimator::new(rig());
+        let n = 4000;
+        let mut result = Ok(0.0);
+        for i in 0..=n + 10 {
+            let v = if i <= n { 100.0 * i as f64 / n as f64 } else { 100.0 - 0.01 * (i - n) as f64 };
+            let x = 7.0 / 13.3e6 * (v - est.v_h());
+            result = est.update(v, x);
+            if result.is_err() {
+                break;
+            }
+        }
+        assert!(matches!(result, Err(DuhemError::IllPosed { .. })), "{result:?}");
     }
 }
