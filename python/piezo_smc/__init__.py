@@ -1,0 +1,31 @@
+"""piezo-smc: sliding-mode control of piezo stack actuators.
+
+The kernel, the simulated rig and the configuration live in Rust
+(``piezo_core``); this package re-exports the bindings from the compiled
+``piezo_smc._native`` module and adds the paper's experiments and the
+``piezo`` command line.
+"""
+
+from ._native import (
+    DEFAULT_CONFIG_TOML,
+    Config,
+    ConfigError,
+    RECORD_FIELDS,
+    Kernel,
+    Simulation,
+    SimulationError,
+    __version__,
+    simulate,
+)
+
+__all__ = [
+    "DEFAULT_CONFIG_TOML",
+    "Config",
+    "ConfigError",
+    "Kernel",
+    "RECORD_FIELDS",
+    "Simulation",
+    "SimulationError",
+    "__version__",
+    "simulate",
+]
