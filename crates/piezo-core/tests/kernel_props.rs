@@ -1,0 +1,52 @@
+//! Property tests: random parameters within bounds and random inputs (NaN,
+//! infinities, extremes) never make the kernel panic or command a non-finite or
+//! out-of-range voltage.
+
+use piezo_core::config::Config;
+use piezo_core::{Kernel, Measurement, Mode, Setpoint};
+use proptest::prelude::*;
+
+fn any_value() -> impl Strategy<Value = f64> {
+    prop_oneof![
+        4 => -1.0e3..1.0e3f64,
+        2 => -1.0e-4..1.0e-4f64,
+        1 => Just(f64::NAN),
+        1 => Just(f64::INFINITY),
+        1 => Just(f64::NEG_INFINITY),
+        1 => Just(f64::MAX),
+        1 => Just(0.0),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+
+    #[test]
+    fn kernel_never_panics_and_commands_stay_in_range(
+        scale_m in 0.5..2.0f64, scale_k in 0.5..2.0f64, scale_t in 0.5..2.0f64,
+        obs_ku in 1e-4..0.02f64, ctl_ku in 1e-4..0.002f64,
+        mode in 0usize..3, compensation in any::<bool>(),
+        inputs in proptest::collection::vec((any_value(), any_value(), any_value(), any_value(), 0u32..3), 1..200),
+    ) {
+        let cfg = Config::default_config().expect("default");
+        let mut p = cfg.kernel_params();
+        p.nominal.mass_kg *= scale_m;
+        p.nominal.stiffness_n_per_m *= scale_k;
+        p.nominal.transformer_ratio_n_per_v *= scale_t;
+        p.observer.k_u = obs_ku;
+        p.controller.k_u = ctl_ku;
+        let mode = [Mode::OpenLoop, Mode::Position, Mode::Force][mode];
+        let mut k = Kernel::new(p, mode, compensation).expect("valid parameters");
+        let mut seq = 0u32;
+        for (x, f, v, sp, advance) in inputs {
+            seq = seq.wrapping_add(advance);
+            let m = Measurement { sequence: seq, position_m: x * 1e-7, force_n: f, voltage_v: v };
+            let out = k.step(&m, &Setpoint { value: sp, rate: 0.0, accel: 0.0 });
+            prop_assert!(out.voltage_v.is_finite());
+            prop_assert!(out.voltage_v >= p.amplifier.voltage_min_v && out.voltage_v <= p.amplifier.voltage_max_v);
+            if let Some(_f) = out.state.fault() {
+                prop_assert_eq!(out.voltage_v, p.limits.safe_voltage_v);
+            }
+        }
+    }
+}

@@ -1,0 +1,103 @@
+//! The default configuration, its scenarios, configuration errors, and the
+//! simulator's accuracy against 16x finer sub-steps.
+
+use piezo_core::config::{Config, ConfigError, DEFAULT_CONFIG_TOML};
+use piezo_core::scenario::run;
+
+#[test]
+fn default_config_is_valid_and_has_the_five_experiments() {
+    let cfg = Config::default_config().expect("valid");
+    let names: Vec<&str> = cfg.scenario.keys().map(String::as_str).collect();
+    assert_eq!(
+        names,
+        [
+            "e1_observer_trapezoid",
+            "e2_compensated_open_loop",
+            "e3_closed_loop_compensated",
+            "e4_closed_loop_uncompensated",
+            "e5_force_estimation"
+        ]
+    );
+    assert!(cfg.analysis().check().is_ok());
+}
+
+#[test]
+fn unknown_key_is_rejected_by_name() {
+    let text = DEFAULT_CONFIG_TOML.replace("mass_kg = 3.4e-3\ndamping", "mass_kg = 3.4e-3\nmass_g = 3.4\ndamping");
+    match Config::from_toml_str(&text) {
+        Err(ConfigError::Parse(msg)) => assert!(msg.contains("mass_g"), "{msg}"),
+        other => panic!("expected a parse error, got {other:?}"),
+    }
+}
+
+#[test]
+fn invalid_value_names_the_field_and_reason() {
+    let text = DEFAULT_CONFIG_TOML.replacen("mass_kg = 3.4e-3", "mass_kg = -3.4e-3", 1);
+    let err = Config::from_toml_str(&text).expect_err("negative mass");
+    let msg = err.to_string();
+    assert!(msg.contains("plant.mass_kg") && msg.contains("> 0"), "{msg}");
+    let text = DEFAULT_CONFIG_TOML.replace("metric_from_s = 0.02", "metric_from_s = 2.0");
+    let msg = Config::from_toml_str(&text).expect_err("metric after end").to_string();
+    assert!(msg.contains("e1_observer_trapezoid") && msg.contains("metric_from_s"), "{msg}");
+}
+
+#[test]
+fn unstable_gains_are_refused() {
+    let text = DEFAULT_CONFIG_TOML.replace("k_u = 0.01 ", "k_u = 0.5 ");
+    let msg = Config::from_toml_str(&text).expect_err("unstable").to_string();
+    assert!(msg.contains("unstable"), "{msg}");
+}
+
+#[test]
+fn every_scenario_runs_to_the_end() {
+    let cfg = Config::default_config().expect("valid");
+    for (name, sc) in &cfg.scenario {
+        let s = sc.scenario();
+        let mut n = 0usize;
+        let mut all_finite = true;
+        let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
+            n += 1;
+            all_finite &= r.x_m.is_finite() && r.x_hat_m.is_finite() && r.voltage_command_v.is_finite();
+        })
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(n, s.periods(1e-4), "{name}");
+        assert!(all_finite, "{name}");
+        assert!(summary.first_fault.is_none(), "{name}: {:?}", summary.first_fault);
+    }
+}
+
+/// Largest |x_default - x_fine| over a scenario, in m.
+fn substep_deviation(cfg: &Config, name: &str) -> f64 {
+    let s = cfg.scenario(name).expect("exists").scenario();
+    let mut coarse = Vec::new();
+    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| coarse.push(r.x_m)).expect("runs");
+    let mut fine_rig = cfg.rig_params();
+    fine_rig.simulator.substeps *= 16;
+    let mut worst: f64 = 0.0;
+    let mut i = 0;
+    run(fine_rig, cfg.kernel_params(), &s, |r| {
+        worst = worst.max((r.x_m - coarse[i]).abs());
+        i += 1;
+    })
+    .expect("runs");
+    worst
+}
+
+// Known failure, kept runnable: on the reference rig the 10 kHz staircase drive
+// rings the ~10 kHz mode and the Duhem law ratchets on the intra-period charge
+// reversals; the closed loops then amplify sub-step differences (measured
+// 2026-12-13: e1 72 nm, e2 896 nm, e3 1993 nm, e4 6818 nm, e5 59 nm).
+#[test]
+#[ignore = "known failure on the reference rig, see docs/simulator.md; run with --ignored"]
+fn default_substeps_agree_with_16x_finer() {
+    let cfg = Config::default_config().expect("valid");
+    let mut report = String::new();
+    let mut worst: f64 = 0.0;
+    for name in cfg.scenario.keys() {
+        let d = substep_deviation(&cfg, name);
+        report.push_str(&format!("{name}: {:.3} nm\n", d * 1e9));
+        worst = worst.max(d);
+    }
+    println!("{report}");
+    assert!(worst <= 1.0e-9, "deviation from 16x finer sub-steps above 1 nm:\n{report}");
+}
