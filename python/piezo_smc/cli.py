@@ -1,0 +1,165 @@
+"""The ``piezo`` command line.
+
+Exit codes: 0 success (for ``experiments``: every paper bound met), 1 some
+paper bound not met, 2 usage or configuration error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+from ._native import Config, ConfigError, SimulationError, simulate
+from . import experiments as ex
+
+EXIT_OK, EXIT_BOUND_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def _load(path: Optional[str]) -> Config:
+    return Config.default() if path is None else Config.load(path)
+
+
+def _format_analysis(cfg: Config, poles: bool) -> str:
+    lines = [f"{'loop':<24} {'spectral radius':>15} {'modulus margin':>15} {'gain margin':>12}  stable"]
+    for name, r in cfg.analysis().items():
+        lines.append(f"{name:<24} {r['spectral_radius']:>15.4f} {r['modulus_margin']:>15.4f} "
+                     f"{r['gain_margin']:>12.4g}  {'yes' if r['stable'] else 'NO'}")
+        if poles:
+            lines.append("    poles: " + ", ".join(f"{p.real:.4f}{p.imag:+.4f}j" for p in r["poles"]))
+    return "\n".join(lines)
+
+
+def cmd_experiments(args: argparse.Namespace) -> int:
+    cfg = _load(args.config)
+    out = Path(args.out) if args.out else None
+    results = ex.run_experiments(cfg, out_dir=out, progress=ex.stderr_progress)
+    rows = ex.bounds(results)
+    robustness = ex.run_robustness(cfg, progress=ex.stderr_progress) if args.robustness else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+        (out / "bounds.json").write_text(json.dumps(rows, indent=2) + "\n")
+        if robustness is not None:
+            (out / "robustness.json").write_text(json.dumps(robustness, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(results, indent=2))
+    else:
+        print(ex.format_table(rows))
+        if robustness is not None:
+            print("\nrobustness (reported, not gated):")
+            for label, case in robustness.items():
+                if "error" in case:
+                    print(f"  {label}: configuration rejected: {case['error']}")
+                    continue
+                r = case["results"]
+                print(f"  {label}: e1 max {r[ex.E1]['max_error_m']:.3g} m, e2 max {r[ex.E2]['max_error_m']:.3g} m, "
+                      f"e3 rms {r[ex.E3]['rms_error_m']:.3g} m, e4 rms {r[ex.E4]['rms_error_m']:.3g} m, "
+                      f"e5 rel {r[ex.E5]['rms_error_relative']:.3g}; bounds met: "
+                      f"{sum(case['bounds'].values())}/{len(case['bounds'])}")
+        if out is not None:
+            print(f"\nfigures and JSON in {out}/")
+    failed = [r["experiment"] for r in rows if not r["pass"]]
+    if failed:
+        print(f"paper bounds not met: {', '.join(failed)}", file=sys.stderr)
+        return EXIT_BOUND_FAILED
+    return EXIT_OK
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    cfg = Config.load(args.config)
+    names: List[str] = [args.scenario] if args.scenario else cfg.scenario_names()
+    if not names:
+        print("error: the configuration has no scenarios", file=sys.stderr)
+        return EXIT_USAGE
+    arrays: Dict[str, Any] = {}
+    for i, name in enumerate(names, 1):
+        if len(names) > 1:
+            ex.stderr_progress(f"[{i}/{len(names)}] {name}")
+        run = simulate(cfg, name)
+        err = run["reference"] - run["x_m"]
+        print(f"{name}: {len(run['time_s'])} periods, first fault: {run['first_fault'] or 'none'}, "
+              f"max |reference - x| = {abs(err).max():.4g}")
+        prefix = "" if len(names) == 1 else f"{name}."
+        for k, v in run.items():
+            if isinstance(v, np.ndarray):
+                arrays[prefix + k] = v
+        if args.plot:
+            plot = Path(args.plot)
+            if len(names) > 1:
+                plot = plot.with_name(f"{plot.stem}_{name}{plot.suffix or '.png'}")
+            ex.plot_run(run, plot, title=name)
+    if args.out:
+        np.savez_compressed(args.out, **arrays)
+    return EXIT_OK
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    cfg = Config.load(args.config)
+    print(f"{args.config}: valid; scenarios: {', '.join(cfg.scenario_names()) or 'none'}")
+    print(_format_analysis(cfg, poles=False))
+    return EXIT_OK
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    cfg = _load(args.config)
+    print(f"configuration: {args.config or 'built-in default (configs/pst150.toml)'}; "
+          f"sample time {cfg.sample_time_s:g} s")
+    print(_format_analysis(cfg, poles=True))
+    for name in cfg.scenario_names():
+        info = cfg.scenario_info(name)
+        paper = info["paper_value"] if info["paper_value"] is not None else info["paper_claim"]
+        print(f"  {name}: mode {info['mode']}, compensation {info['compensation']}, "
+              f"{info['duration_s']} s, paper: {paper}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="piezo", description="piezo-smc: sliding-mode control of piezo stacks")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    e = sub.add_parser("experiments", help="run the paper's experiments e1..e5 and compare with its bounds")
+    e.add_argument("--config", help="configuration file (default: the built-in configs/pst150.toml)")
+    e.add_argument("--out", metavar="DIR", help="write one PNG per experiment and the JSON results here")
+    e.add_argument("--json", action="store_true", help="print only the results as a JSON object")
+    e.add_argument("--robustness", action="store_true", help="also run with a mismatched nominal model")
+    e.set_defaults(func=cmd_experiments)
+
+    s = sub.add_parser("simulate", help="run a scenario of a configuration")
+    s.add_argument("config", metavar="CONFIG")
+    s.add_argument("--scenario", metavar="NAME", help="scenario to run (default: all)")
+    s.add_argument("--out", metavar="FILE.npz", help="save every recorded signal")
+    s.add_argument("--plot", metavar="FILE.png", help="save a figure")
+    s.set_defaults(func=cmd_simulate)
+
+    c = sub.add_parser("check-config", help="validate a configuration and print its loop analysis")
+    c.add_argument("config", metavar="CONFIG")
+    c.set_defaults(func=cmd_check_config)
+
+    a = sub.add_parser("analyze", help="loop analysis (poles, margins) of a configuration")
+    a.add_argument("config", metavar="CONFIG", nargs="?")
+    a.set_defaults(func=cmd_analyze)
+    return p
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ConfigError as e:
+        print(f"error: invalid configuration: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except (OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except SimulationError as e:
+        print(f"error: simulation failed: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,275 @@
+"""The paper's experiments e1..e5 (section IV, Figs 7-10) on the simulated rig.
+
+Metrics are computed on ``t >= metric_from_s`` of each scenario, against the
+TRUE plant state recorded by the simulator:
+
+* e1: max / rms ``|x - x_hat|`` (observer tracking, open loop);
+* e2: max / rms ``|x - x_nominal|`` (compensated open loop follows the nominal model);
+* e3, e4: rms / max ``|x_ref - x|`` (closed loop with / without compensation);
+* e5: rms ``|F_ext_hat - F_ext|`` in N and relative to the 100 N amplitude.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import sys
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
+
+import numpy as np
+
+from ._native import Config, simulate
+
+E1 = "e1_observer_trapezoid"
+E2 = "e2_compensated_open_loop"
+E3 = "e3_closed_loop_compensated"
+E4 = "e4_closed_loop_uncompensated"
+E5 = "e5_force_estimation"
+EXPERIMENTS = (E1, E2, E3, E4, E5)
+
+#: Amplitude of the e5 external force, N (the relative error's denominator).
+E5_FORCE_AMPLITUDE_N = 100.0
+
+Progress = Callable[[str], None]
+
+
+def stderr_progress(msg: str) -> None:
+    """A simple progress line on stderr."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(a))))
+
+
+def _max(a: np.ndarray) -> float:
+    return float(np.max(np.abs(a)))
+
+
+def metrics(name: str, run: Dict[str, Any], metric_from_s: float) -> Dict[str, float]:
+    """The metric of experiment ``name`` from one ``simulate`` result."""
+    sel = run["time_s"] >= metric_from_s
+    if name == E1:
+        e = run["x_m"][sel] - run["x_hat_m"][sel]
+        return {"max_error_m": _max(e), "rms_error_m": _rms(e)}
+    if name == E2:
+        e = run["x_m"][sel] - run["x_nominal_m"][sel]
+        return {"max_error_m": _max(e), "rms_error_m": _rms(e)}
+    if name in (E3, E4):
+        e = run["reference"][sel] - run["x_m"][sel]
+        return {"rms_error_m": _rms(e), "max_error_m": _max(e)}
+    if name == E5:
+        e = run["f_ext_hat_n"][sel] - run["f_ext_n"][sel]
+        rms = _rms(e)
+        return {"rms_error_n": rms, "rms_error_relative": rms / E5_FORCE_AMPLITUDE_N}
+    raise ValueError(f"unknown experiment `{name}` (expected one of: {', '.join(EXPERIMENTS)})")
+
+
+def run_experiments(
+    config: Optional[Config] = None,
+    out_dir: Optional[Path] = None,
+    progress: Optional[Progress] = None,
+    label: str = "",
+) -> Dict[str, Dict[str, float]]:
+    """Runs e1..e5; returns ``{experiment: {metric: value}}``; writes one PNG per
+    experiment into ``out_dir`` when given."""
+    cfg = config if config is not None else Config.default()
+    results: Dict[str, Dict[str, float]] = {}
+    for i, name in enumerate(EXPERIMENTS, 1):
+        if progress:
+            progress(f"[{i}/{len(EXPERIMENTS)}]{label} {name}")
+        info = cfg.scenario_info(name)
+        run = simulate(cfg, name)
+        results[name] = metrics(name, run, info["metric_from_s"])
+        if out_dir is not None:
+            plot_experiment(name, run, info["metric_from_s"], Path(out_dir) / f"{name.split('_')[0]}.png")
+    return results
+
+
+#: (experiment, metric, bound, description). e4 is checked against e3 (see `bounds`).
+PAPER_BOUNDS = (
+    (E1, "max_error_m", 0.2e-6, "max |x - x_hat| <= 0.2 um (Fig. 7b)"),
+    (E2, "max_error_m", 50e-9, "max |x - x_nominal| <= 50 nm (Fig. 7d)"),
+    (E3, "rms_error_m", 10e-9, "rms |x_ref - x| <= 10 nm (Fig. 9b)"),
+    (E4, "rms_error_m", None, "rms |x_ref - x| worse than e3 (Fig. 9a)"),
+    (E5, "rms_error_relative", 0.05, "rms |F_ext_hat - F_ext| <= 5 % of 100 N (Fig. 10)"),
+)
+
+
+def bounds(results: Dict[str, Dict[str, float]]) -> List[Dict[str, Any]]:
+    """The paper-bounds table: one row per bound with value, bound and pass/fail."""
+    rows = []
+    for name, metric, bound, text in PAPER_BOUNDS:
+        value = results[name][metric]
+        if bound is None:  # e4 must be worse than e3
+            bound = results[E3]["rms_error_m"]
+            ok = math.isfinite(value) and value > bound
+            relation = ">"
+        else:
+            ok = math.isfinite(value) and value <= bound
+            relation = "<="
+        rows.append({"experiment": name, "metric": metric, "value": value, "relation": relation,
+                     "bound": bound, "paper": text, "pass": bool(ok)})
+    return rows
+
+
+def format_table(rows: List[Dict[str, Any]]) -> str:
+    """The bounds table as text."""
+    lines = [f"{'experiment':<30} {'metric':<20} {'value':>12} {'':2} {'bound':>10}  {'':4}  paper"]
+    for r in rows:
+        lines.append(f"{r['experiment']:<30} {r['metric']:<20} {r['value']:>12.4g} {r['relation']:>2} "
+                     f"{r['bound']:>10.4g}  {'PASS' if r['pass'] else 'FAIL':4}  {r['paper']}")
+    return "\n".join(lines)
+
+
+# --- robustness --------------------------------------------------------------
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+MECHANICAL_KEYS = ("mass_kg", "damping_n_s_per_m", "stiffness_n_per_m", "transformer_ratio_n_per_v")
+HYSTERESIS_KEYS = ("alpha_per_v", "a_f", "b_f")
+
+
+def scale_nominal(text: str, mechanical: float = 1.0, hysteresis: float = 1.0,
+                  factors: Optional[Dict[str, float]] = None) -> str:
+    """The TOML ``text`` with [nominal] m, c, k, T scaled by ``mechanical`` and
+    [nominal.hysteresis] alpha, a, b scaled by ``hysteresis`` (comments kept).
+    ``factors`` ({"nominal.mass_kg": 1.1, ...}) overrides single keys."""
+    scale = {f"nominal.{k}": mechanical for k in MECHANICAL_KEYS}
+    scale.update({f"nominal.hysteresis.{k}": hysteresis for k in HYSTERESIS_KEYS})
+    for key, f in (factors or {}).items():
+        if key not in scale:
+            raise ValueError(f"cannot scale `{key}` (have: {', '.join(scale)})")
+        scale[key] = f
+    table = ""
+    found = set()
+    out = []
+    for line in text.splitlines(keepends=True):
+        m = re.match(r"\s*\[\s*([A-Za-z0-9_.\"]+)\s*\]", line)
+        if m and not line.lstrip().startswith("[["):
+            table = m.group(1).replace(" ", "")
+        else:
+            m = re.match(rf"(\s*)([A-Za-z0-9_]+)(\s*=\s*)({_NUM})(.*)", line, re.S)
+            key = f"{table}.{m.group(2)}" if m else ""
+            if m and key in scale:
+                value = float(m.group(4)) * scale[key]
+                line = f"{m.group(1)}{m.group(2)}{m.group(3)}{value!r}{m.group(5)}"
+                found.add(key)
+        out.append(line)
+    missing = [k for k in scale if k not in found]
+    if missing:
+        raise ValueError(f"cannot scale: keys not found as plain numbers: {', '.join(missing)}")
+    return "".join(out)
+
+
+#: (label, mechanical factor, hysteresis factor, single-key overrides).
+#: Scaling m, c, k and T by one factor leaves the nominal x/v transfer function
+#: T / (m s^2 + c s + k) unchanged, so those two cases only move the force and
+#: hysteresis estimates; the single-key cases perturb the mechanics themselves.
+ROBUSTNESS_CASES = (
+    ("nominal m,c,k,T x0.9, hysteresis x1.1", 0.9, 1.1, None),
+    ("nominal m,c,k,T x1.1, hysteresis x1.1", 1.1, 1.1, None),
+    ("nominal k x0.9 only", 1.0, 1.0, {"nominal.stiffness_n_per_m": 0.9}),
+    ("nominal T x1.1 only", 1.0, 1.0, {"nominal.transformer_ratio_n_per_v": 1.1}),
+)
+
+
+def run_robustness(config: Optional[Config] = None, progress: Optional[Progress] = None) -> Dict[str, Any]:
+    """e1..e5 with a mismatched nominal model. Reported, not gated; a case whose
+    configuration is rejected (e.g. an unstable loop) reports the error."""
+    cfg = config if config is not None else Config.default()
+    report: Dict[str, Any] = {}
+    for label, mech, hyst, factors in ROBUSTNESS_CASES:
+        try:
+            case = Config.from_toml(scale_nominal(cfg.text, mech, hyst, factors))
+            res = run_experiments(case, progress=progress, label=f" ({label})")
+            report[label] = {"results": res, "bounds": {r["experiment"]: r["pass"] for r in bounds(res)}}
+        except ValueError as e:  # ConfigError included
+            report[label] = {"error": str(e)}
+    return report
+
+
+# --- figures -----------------------------------------------------------------
+
+
+def plot_experiment(name: str, run: Dict[str, Any], metric_from_s: float, path: Path) -> None:
+    """One figure like the paper's Figs 7-10: signals on top, error below."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = run["time_s"]
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5), constrained_layout=True)
+    um, nm = 1e6, 1e9
+    if name == E1:
+        ax1.plot(t, run["x_m"] * um, label="x (true)")
+        ax1.plot(t, run["x_hat_m"] * um, "--", label="x_hat (observer)")
+        ax1.set_ylabel("position [um]")
+        ax2.plot(t, (run["x_m"] - run["x_hat_m"]) * um)
+        ax2.set_ylabel("x - x_hat [um]")
+        title = "e1: observer tracking, trapezoidal voltage (cf. Fig. 7a/b)"
+    elif name == E2:
+        ax1.plot(t, run["x_m"] * um, label="x (compensated plant)")
+        ax1.plot(t, run["x_nominal_m"] * um, "--", label="x_nominal (model 15)")
+        ax1.set_ylabel("position [um]")
+        ax2.plot(t, (run["x_m"] - run["x_nominal_m"]) * nm)
+        ax2.set_ylabel("x - x_nominal [nm]")
+        title = "e2: compensated open loop (cf. Fig. 7c/d)"
+    elif name in (E3, E4):
+        ax1.plot(t, run["reference"] * um, label="x_ref")
+        ax1.plot(t, run["x_m"] * um, "--", label="x (true)")
+        ax1.set_ylabel("position [um]")
+        ax2.plot(t, (run["reference"] - run["x_m"]) * nm)
+        ax2.set_ylabel("x_ref - x [nm]")
+        title = ("e3: closed loop with compensation (cf. Fig. 8/9b)" if name == E3
+                 else "e4: closed loop without compensation (cf. Fig. 9a)")
+    elif name == E5:
+        ax1.plot(t, run["f_ext_n"], label="F_ext (true)")
+        ax1.plot(t, run["f_ext_hat_n"], "--", label="F_ext_hat (estimate)")
+        ax1.set_ylabel("force [N]")
+        ax2.plot(t, run["f_ext_hat_n"] - run["f_ext_n"])
+        ax2.set_ylabel("F_ext_hat - F_ext [N]")
+        title = "e5: external force estimation (cf. Fig. 10)"
+    else:
+        raise ValueError(f"unknown experiment `{name}`")
+    for ax in (ax1, ax2):
+        ax.axvline(metric_from_s, color="grey", lw=0.8, ls=":")
+        ax.grid(True, alpha=0.3)
+    ax1.legend(loc="best", fontsize=8)
+    ax1.set_title(title, fontsize=10)
+    ax2.set_xlabel("time [s]")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_run(run: Dict[str, Any], path: Path, title: str = "") -> None:
+    """A generic figure of one `simulate` result: reference/positions, voltages, forces."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = run["time_s"]
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 7), constrained_layout=True)
+    axes[0].plot(t, run["x_m"] * 1e6, label="x")
+    axes[0].plot(t, run["x_hat_m"] * 1e6, "--", label="x_hat")
+    axes[0].set_ylabel("position [um]")
+    axes[1].plot(t, run["voltage_v"], label="v")
+    axes[1].plot(t, run["v_ctr_v"], "--", label="v_ctr")
+    axes[1].plot(t, run["v_h_v"], ":", label="v_h")
+    axes[1].set_ylabel("voltage [V]")
+    axes[2].plot(t, run["f_ext_n"], label="F_ext")
+    axes[2].plot(t, run["f_ext_hat_n"], "--", label="F_ext_hat")
+    axes[2].set_ylabel("force [N]")
+    axes[2].set_xlabel("time [s]")
+    for ax in axes:
+        ax.legend(loc="best", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_title(title, fontsize=10)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
