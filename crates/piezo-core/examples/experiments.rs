@@ -10,17 +10,39 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let mut cfg: Config = toml::from_str(&text)?;
     let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
-    if let Some(v) = env("OBS_KU") { cfg.observer.k_u = v; }
-    if let Some(v) = env("OBS_C") { cfg.observer.c = v; }
-    if let Some(v) = env("OBS_D") { cfg.observer.d = v; }
-    if let Some(v) = env("CTL_KU") { cfg.controller.k_u = v; }
-    if let Some(v) = env("CTL_C") { cfg.controller.c = v; }
-    if let Some(v) = env("CTL_D") { cfg.controller.d = v; }
-    if let Some(v) = env("VEL_FC") { cfg.filter.velocity_cutoff_hz = v; }
-    if let Some(v) = env("NOM_K") { cfg.nominal.stiffness_n_per_m = v; }
-    if let Some(v) = env("NOM_T") { cfg.nominal.transformer_ratio_n_per_v = v; }
-    if let Some(v) = env("SLEW") { cfg.limits.slew_rate_v_per_s = v; }
-    if let Err(e) = cfg.validate() { println!("validate: {e}"); }
+    if let Some(v) = env("OBS_KU") {
+        cfg.observer.k_u = v;
+    }
+    if let Some(v) = env("OBS_C") {
+        cfg.observer.c = v;
+    }
+    if let Some(v) = env("OBS_D") {
+        cfg.observer.d = v;
+    }
+    if let Some(v) = env("CTL_KU") {
+        cfg.controller.k_u = v;
+    }
+    if let Some(v) = env("CTL_C") {
+        cfg.controller.c = v;
+    }
+    if let Some(v) = env("CTL_D") {
+        cfg.controller.d = v;
+    }
+    if let Some(v) = env("VEL_FC") {
+        cfg.filter.velocity_cutoff_hz = v;
+    }
+    if let Some(v) = env("NOM_K") {
+        cfg.nominal.stiffness_n_per_m = v;
+    }
+    if let Some(v) = env("NOM_T") {
+        cfg.nominal.transformer_ratio_n_per_v = v;
+    }
+    if let Some(v) = env("SLEW") {
+        cfg.limits.slew_rate_v_per_s = v;
+    }
+    if let Err(e) = cfg.validate() {
+        println!("validate: {e}");
+    }
     let a = cfg.analysis();
     println!("spectral radius: observer {:.4} position {:.4} comp-open {:.4} comp-pos {:.4}; margins obs mm {:.3} gm {:.3}, pos mm {:.3} gm {:.3}",
         a.observer.spectral_radius, a.position.spectral_radius, a.compensated_open_loop.spectral_radius, a.compensated_position.spectral_radius,
@@ -28,7 +50,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for (name, sc) in &cfg.scenario {
         let s = sc.scenario();
         let mut max_obs: f64 = 0.0;
-        let (mut max_nom, mut max_trk, mut ss_trk, mut ss_f, mut n) = (0.0f64, 0.0f64, 0.0, 0.0, 0usize);
+        let (mut max_nom, mut max_trk, mut ss_trk, mut ss_f, mut n) =
+            (0.0f64, 0.0f64, 0.0, 0.0, 0usize);
         let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
             if r.time_s >= s.metric_from_s {
                 max_obs = max_obs.max((r.x_m - r.x_hat_m).abs());

@@ -108,7 +108,10 @@ impl Poly {
     }
 
     fn eval(&self, z: Complex<f64>) -> Complex<f64> {
-        self.c.iter().rev().fold(Complex::new(0.0, 0.0), |acc, a| acc * z + *a)
+        self.c
+            .iter()
+            .rev()
+            .fold(Complex::new(0.0, 0.0), |acc, a| acc * z + *a)
     }
 
     /// The roots, by the eigenvalues of the companion matrix.
@@ -164,7 +167,10 @@ struct Tf {
 
 impl Tf {
     fn series(&self, o: &Tf) -> Tf {
-        Tf { num: self.num.mul(&o.num), den: self.den.mul(&o.den) }
+        Tf {
+            num: self.num.mul(&o.num),
+            den: self.den.mul(&o.den),
+        }
     }
 
     fn eval(&self, z: Complex<f64>) -> Complex<f64> {
@@ -176,7 +182,10 @@ impl Tf {
 fn law(g: &SmcGains, ts: f64, filter_gain: f64) -> Tf {
     let k = g.k_u;
     let a = 1.0 - filter_gain;
-    let increment = Tf { num: Poly::from_asc(&[-k, k * (g.d * ts + 1.0)]), den: Poly::from_asc(&[-ts, ts]) };
+    let increment = Tf {
+        num: Poly::from_asc(&[-k, k * (g.d * ts + 1.0)]),
+        den: Poly::from_asc(&[-ts, ts]),
+    };
     let sliding = Tf {
         num: Poly::from_asc(&[-filter_gain - g.c * ts * a, filter_gain + g.c * ts]),
         den: Poly::from_asc(&[-ts * a, ts]),
@@ -186,7 +195,10 @@ fn law(g: &SmcGains, ts: f64, filter_gain: f64) -> Tf {
 
 fn nominal_tf(p: &PlantParams, ts: f64) -> Tf {
     let (num, den) = Mechanics::zoh(p, ts).position_tf();
-    Tf { num: Poly::from_desc(&num), den: Poly::from_desc(&den) }
+    Tf {
+        num: Poly::from_desc(&num),
+        den: Poly::from_desc(&den),
+    }
 }
 
 /// Stability of one loop, or of the whole closed loop.
@@ -240,7 +252,13 @@ fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
         let mut prev: Option<Complex<f64>> = None;
         for i in 0..=steps {
             // Log-spaced from 0.01 Hz to Nyquist.
-            let w = 2.0 * core::f64::consts::PI * 0.01 * libm::pow(nyq / (2.0 * core::f64::consts::PI * 0.01), i as f64 / steps as f64);
+            let w = 2.0
+                * core::f64::consts::PI
+                * 0.01
+                * libm::pow(
+                    nyq / (2.0 * core::f64::consts::PI * 0.01),
+                    i as f64 / steps as f64,
+                );
             let z = Complex::new(libm::cos(w * ts), libm::sin(w * ts));
             let lz = l.eval(z);
             let d = modulus(lz + 1.0);
@@ -259,7 +277,13 @@ fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
             prev = Some(lz);
         }
     }
-    LoopReport { poles, pole_count: n, spectral_radius, modulus_margin, gain_margin }
+    LoopReport {
+        poles,
+        pole_count: n,
+        spectral_radius,
+        modulus_margin,
+        gain_margin,
+    }
 }
 
 /// The loop analysis of a kernel configuration on a rig.
@@ -286,7 +310,10 @@ impl Analysis {
         let gn = nominal_tf(&kernel.nominal, ts);
         let am = AmplifiedMechanics::zoh(plant, kernel.amplifier.time_constant_s, ts);
         let (fnum, fden) = am.position_tf();
-        let f = Tf { num: Poly::from_desc(&fnum), den: Poly::from_desc(&fden) };
+        let f = Tf {
+            num: Poly::from_desc(&fnum),
+            den: Poly::from_desc(&fden),
+        };
         // The amplifier: v(k) = e v(k-1) + (1 - e) v_cmd(k-1), A(z) = (1 - e) / (z - e).
         let e = libm::exp(-ts / kernel.amplifier.time_constant_s);
         let (an, ad) = (Poly::from_asc(&[1.0 - e]), Poly::from_asc(&[-e, 1.0]));
@@ -297,13 +324,25 @@ impl Analysis {
         let gamma_cmd = nalgebra::Vector2::new(nom.gamma[0], nom.gamma[1]);
         let nv = Poly::from_desc(&nom.mechanical_numerator(&phi_v));
         let nc = Poly::from_desc(&nom.mechanical_numerator(&gamma_cmd));
-        let p = Tf { num: nv.mul(&an).add(&nc.mul(&ad)), den: gn.den.mul(&ad) };
+        let p = Tf {
+            num: nv.mul(&an).add(&nc.mul(&ad)),
+            den: gn.den.mul(&ad),
+        };
 
         let obs_char = h.den.mul(&gn.den).add(&h.num.mul(&gn.num));
         let pos_char = hc.den.mul(&f.den).add(&hc.num.mul(&f.num));
         // (dC dF + nC nF)(dH dN + nH nN) dP - nH dC dN (nP dF - nF dP)
-        let coupling = |dc: &Poly| h.num.mul(dc).mul(&gn.den).mul(&p.num.mul(&f.den).sub(&f.num.mul(&p.den)));
-        let open_char = f.den.mul(&obs_char).mul(&p.den).sub(&coupling(&Poly::one()));
+        let coupling = |dc: &Poly| {
+            h.num
+                .mul(dc)
+                .mul(&gn.den)
+                .mul(&p.num.mul(&f.den).sub(&f.num.mul(&p.den)))
+        };
+        let open_char = f
+            .den
+            .mul(&obs_char)
+            .mul(&p.den)
+            .sub(&coupling(&Poly::one()));
         let comp_char = pos_char.mul(&obs_char).mul(&p.den).sub(&coupling(&hc.den));
         let l_obs = h.series(&gn);
         let l_pos = hc.series(&f);
@@ -334,7 +373,10 @@ impl Analysis {
             ("compensated position", &self.compensated_position),
         ] {
             if !r.is_stable() {
-                return Err(UnstableLoop { loop_name: name, spectral_radius: r.spectral_radius });
+                return Err(UnstableLoop {
+                    loop_name: name,
+                    spectral_radius: r.spectral_radius,
+                });
             }
         }
         Ok(())
@@ -364,6 +406,11 @@ mod tests {
         assert_eq!(n, 3);
         let mut mods: [f64; 3] = [modulus(r[0]), modulus(r[1]), modulus(r[2])];
         mods.sort_by(|a, b| a.partial_cmp(b).unwrap_or(core::cmp::Ordering::Equal));
-        assert!((mods[0] - 0.25).abs() < 1e-9 && (mods[1] - 0.5).abs() < 1e-9 && (mods[2] - 2.0).abs() < 1e-9, "{mods:?}");
+        assert!(
+            (mods[0] - 0.25).abs() < 1e-9
+                && (mods[1] - 0.5).abs() < 1e-9
+                && (mods[2] - 2.0).abs() < 1e-9,
+            "{mods:?}"
+        );
     }
 }

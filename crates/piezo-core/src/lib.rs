@@ -16,6 +16,7 @@
 //! * `config` (feature `std`): the TOML configuration.
 //!
 //! `no_std` without the default `std` feature. SI units throughout.
+#![doc = include_str!("../README.md")]
 #![cfg_attr(not(feature = "std"), no_std)]
 #![forbid(unsafe_code)]
 

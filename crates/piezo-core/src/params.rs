@@ -24,7 +24,11 @@ pub(crate) fn positive(field: &'static str, value: f64) -> Result<(), ParamError
     if value.is_finite() && value > 0.0 {
         Ok(())
     } else {
-        Err(ParamError { field, reason: "must be finite and > 0", value })
+        Err(ParamError {
+            field,
+            reason: "must be finite and > 0",
+            value,
+        })
     }
 }
 
@@ -32,7 +36,11 @@ pub(crate) fn non_negative(field: &'static str, value: f64) -> Result<(), ParamE
     if value.is_finite() && value >= 0.0 {
         Ok(())
     } else {
-        Err(ParamError { field, reason: "must be finite and >= 0", value })
+        Err(ParamError {
+            field,
+            reason: "must be finite and >= 0",
+            value,
+        })
     }
 }
 
@@ -40,7 +48,11 @@ pub(crate) fn finite(field: &'static str, value: f64) -> Result<(), ParamError> 
     if value.is_finite() {
         Ok(())
     } else {
-        Err(ParamError { field, reason: "must be finite", value })
+        Err(ParamError {
+            field,
+            reason: "must be finite",
+            value,
+        })
     }
 }
 
@@ -50,7 +62,11 @@ fn range(field: &'static str, r: [f64; 2]) -> Result<(), ParamError> {
     if r[1] > r[0] {
         Ok(())
     } else {
-        Err(ParamError { field, reason: "upper bound must exceed lower bound", value: r[1] })
+        Err(ParamError {
+            field,
+            reason: "upper bound must exceed lower bound",
+            value: r[1],
+        })
     }
 }
 
@@ -58,7 +74,11 @@ fn bits(field: &'static str, b: u8) -> Result<(), ParamError> {
     if (1..=32).contains(&b) {
         Ok(())
     } else {
-        Err(ParamError { field, reason: "must be between 1 and 32", value: f64::from(b) })
+        Err(ParamError {
+            field,
+            reason: "must be between 1 and 32",
+            value: f64::from(b),
+        })
     }
 }
 
@@ -78,9 +98,21 @@ pub struct HysteresisParams {
 impl HysteresisParams {
     /// Checks each field; `prefix` is the table the set was read from.
     pub fn validate(&self, prefix: Prefix) -> Result<(), ParamError> {
-        positive(prefix.pick("plant.hysteresis.alpha_per_v", "nominal.hysteresis.alpha_per_v"), self.alpha_per_v)?;
-        positive(prefix.pick("plant.hysteresis.a_f", "nominal.hysteresis.a_f"), self.a_f)?;
-        positive(prefix.pick("plant.hysteresis.b_f", "nominal.hysteresis.b_f"), self.b_f)
+        positive(
+            prefix.pick(
+                "plant.hysteresis.alpha_per_v",
+                "nominal.hysteresis.alpha_per_v",
+            ),
+            self.alpha_per_v,
+        )?;
+        positive(
+            prefix.pick("plant.hysteresis.a_f", "nominal.hysteresis.a_f"),
+            self.a_f,
+        )?;
+        positive(
+            prefix.pick("plant.hysteresis.b_f", "nominal.hysteresis.b_f"),
+            self.b_f,
+        )
     }
 }
 
@@ -127,14 +159,29 @@ pub struct PlantParams {
 impl PlantParams {
     /// Checks each field; `prefix` is the table the set was read from.
     pub fn validate(&self, prefix: Prefix) -> Result<(), ParamError> {
-        positive(prefix.pick("plant.mass_kg", "nominal.mass_kg"), self.mass_kg)?;
-        non_negative(prefix.pick("plant.damping_n_s_per_m", "nominal.damping_n_s_per_m"), self.damping_n_s_per_m)?;
-        positive(prefix.pick("plant.stiffness_n_per_m", "nominal.stiffness_n_per_m"), self.stiffness_n_per_m)?;
         positive(
-            prefix.pick("plant.transformer_ratio_n_per_v", "nominal.transformer_ratio_n_per_v"),
+            prefix.pick("plant.mass_kg", "nominal.mass_kg"),
+            self.mass_kg,
+        )?;
+        non_negative(
+            prefix.pick("plant.damping_n_s_per_m", "nominal.damping_n_s_per_m"),
+            self.damping_n_s_per_m,
+        )?;
+        positive(
+            prefix.pick("plant.stiffness_n_per_m", "nominal.stiffness_n_per_m"),
+            self.stiffness_n_per_m,
+        )?;
+        positive(
+            prefix.pick(
+                "plant.transformer_ratio_n_per_v",
+                "nominal.transformer_ratio_n_per_v",
+            ),
             self.transformer_ratio_n_per_v,
         )?;
-        positive(prefix.pick("plant.capacitance_f", "nominal.capacitance_f"), self.capacitance_f)?;
+        positive(
+            prefix.pick("plant.capacitance_f", "nominal.capacitance_f"),
+            self.capacitance_f,
+        )?;
         self.hysteresis.validate(prefix)
     }
 
@@ -162,7 +209,10 @@ impl AmplifierParams {
     /// Checks each field.
     pub fn validate(&self) -> Result<(), ParamError> {
         positive("amplifier.time_constant_s", self.time_constant_s)?;
-        range("amplifier.voltage_max_v", [self.voltage_min_v, self.voltage_max_v])?;
+        range(
+            "amplifier.voltage_max_v",
+            [self.voltage_min_v, self.voltage_max_v],
+        )?;
         bits("amplifier.dac_bits", self.dac_bits)
     }
 }
@@ -203,7 +253,10 @@ pub struct VoltageSensorParams {
 
 impl Default for VoltageSensorParams {
     fn default() -> Self {
-        Self { noise_rms_v: 0.0, adc_bits: 16 }
+        Self {
+            noise_rms_v: 0.0,
+            adc_bits: 16,
+        }
     }
 }
 
@@ -255,7 +308,11 @@ impl SmcGains {
         let (c, d, k) = match table {
             GainTable::Observer => ("observer.c", "observer.d", "observer.k_u"),
             GainTable::Controller => ("controller.c", "controller.d", "controller.k_u"),
-            GainTable::ForceController => ("force_controller.c", "force_controller.d", "force_controller.k_u"),
+            GainTable::ForceController => (
+                "force_controller.c",
+                "force_controller.d",
+                "force_controller.k_u",
+            ),
         };
         non_negative(c, self.c)?;
         non_negative(d, self.d)?;
@@ -290,7 +347,10 @@ impl FilterParams {
     /// Checks each field against the sampling rate.
     pub fn validate(&self, sample_time_s: f64) -> Result<(), ParamError> {
         positive("filter.velocity_cutoff_hz", self.velocity_cutoff_hz)?;
-        positive("filter.hysteresis_input_cutoff_hz", self.hysteresis_input_cutoff_hz)?;
+        positive(
+            "filter.hysteresis_input_cutoff_hz",
+            self.hysteresis_input_cutoff_hz,
+        )?;
         let nyquist = 0.5 / sample_time_s;
         if self.velocity_cutoff_hz >= nyquist {
             return Err(ParamError {
@@ -342,7 +402,11 @@ impl LimitsParams {
             });
         }
         if self.stale_after_periods == 0 {
-            return Err(ParamError { field: "limits.stale_after_periods", reason: "must be >= 1", value: 0.0 });
+            return Err(ParamError {
+                field: "limits.stale_after_periods",
+                reason: "must be >= 1",
+                value: 0.0,
+            });
         }
         Ok(())
     }
@@ -370,7 +434,9 @@ pub struct SimulatorParams {
 
 impl Default for SimulatorParams {
     fn default() -> Self {
-        Self { substeps: DEFAULT_SUBSTEPS }
+        Self {
+            substeps: DEFAULT_SUBSTEPS,
+        }
     }
 }
 
@@ -383,7 +449,11 @@ impl SimulatorParams {
         if (1..=10_000).contains(&self.substeps) {
             Ok(())
         } else {
-            Err(ParamError { field: "simulator.substeps", reason: "must be between 1 and 10000", value: f64::from(self.substeps) })
+            Err(ParamError {
+                field: "simulator.substeps",
+                reason: "must be between 1 and 10000",
+                value: f64::from(self.substeps),
+            })
         }
     }
 }
@@ -401,7 +471,11 @@ impl LoopParams {
     pub fn validate(&self) -> Result<(), ParamError> {
         positive("loop.sample_time_s", self.sample_time_s)?;
         if self.sample_time_s > 0.1 {
-            return Err(ParamError { field: "loop.sample_time_s", reason: "must be at most 0.1 s", value: self.sample_time_s });
+            return Err(ParamError {
+                field: "loop.sample_time_s",
+                reason: "must be at most 0.1 s",
+                value: self.sample_time_s,
+            });
         }
         Ok(())
     }
@@ -434,7 +508,10 @@ pub struct KernelParams {
 impl KernelParams {
     /// Validates every part.
     pub fn validate(&self) -> Result<(), ParamError> {
-        LoopParams { sample_time_s: self.sample_time_s }.validate()?;
+        LoopParams {
+            sample_time_s: self.sample_time_s,
+        }
+        .validate()?;
         self.nominal.validate(Prefix::Nominal)?;
         self.amplifier.validate()?;
         self.sensors.validate()?;
@@ -464,7 +541,10 @@ pub struct RigParams {
 impl RigParams {
     /// Validates every part.
     pub fn validate(&self) -> Result<(), ParamError> {
-        LoopParams { sample_time_s: self.sample_time_s }.validate()?;
+        LoopParams {
+            sample_time_s: self.sample_time_s,
+        }
+        .validate()?;
         self.plant.validate(Prefix::Plant)?;
         self.amplifier.validate()?;
         self.sensors.validate()?;

@@ -32,7 +32,11 @@ use serde::Deserialize;
 
 /// The force the environment applies to the stack (compressive positive).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields))]
+#[cfg_attr(
+    feature = "serde",
+    derive(Deserialize),
+    serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)
+)]
 pub enum ExternalForce {
     /// No contact.
     #[default]
@@ -58,7 +62,10 @@ impl ExternalForce {
         match self {
             ExternalForce::None => 0.0,
             ExternalForce::Prescribed { force_n } => force_n.sample(t_s).value,
-            ExternalForce::Contact { stiffness_n_per_m, position_m } => {
+            ExternalForce::Contact {
+                stiffness_n_per_m,
+                position_m,
+            } => {
                 if x_m > *position_m {
                     stiffness_n_per_m * (x_m - position_m)
                 } else {
@@ -72,9 +79,17 @@ impl ExternalForce {
     pub fn validate(&self) -> Result<(), ParamError> {
         match self {
             ExternalForce::None => Ok(()),
-            ExternalForce::Prescribed { force_n } => force_n.validate("scenario.external_force.force_n"),
-            ExternalForce::Contact { stiffness_n_per_m, position_m } => {
-                crate::params::positive("scenario.external_force.stiffness_n_per_m", *stiffness_n_per_m)?;
+            ExternalForce::Prescribed { force_n } => {
+                force_n.validate("scenario.external_force.force_n")
+            }
+            ExternalForce::Contact {
+                stiffness_n_per_m,
+                position_m,
+            } => {
+                crate::params::positive(
+                    "scenario.external_force.stiffness_n_per_m",
+                    *stiffness_n_per_m,
+                )?;
                 crate::params::finite("scenario.external_force.position_m", *position_m)
             }
         }
@@ -149,11 +164,19 @@ impl SimulatedRig {
     ///
     /// # Errors
     /// The first invalid parameter, by name.
-    pub fn new(params: RigParams, environment: ExternalForce, seed: u64) -> Result<Self, ParamError> {
+    pub fn new(
+        params: RigParams,
+        environment: ExternalForce,
+        seed: u64,
+    ) -> Result<Self, ParamError> {
         params.validate()?;
         environment.validate()?;
         let p = params.plant;
-        let v0 = params.amplifier.voltage_min_v.max(0.0).min(params.amplifier.voltage_max_v);
+        let v0 = params
+            .amplifier
+            .voltage_min_v
+            .max(0.0)
+            .min(params.amplifier.voltage_max_v);
         let mut rig = Self {
             params,
             duhem: Duhem {
@@ -169,7 +192,8 @@ impl SimulatedRig {
             rng: Xoshiro256PlusPlus::seed_from_u64(seed),
         };
         rig.state.voltage_v = v0;
-        rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
+        rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0))
+            / p.stiffness_n_per_m;
         Ok(rig)
     }
 
@@ -195,7 +219,8 @@ impl SimulatedRig {
 
     /// The true charge `q` now, in C.
     pub fn charge_c(&self) -> f64 {
-        self.duhem.charge_c(self.state.voltage_v, self.state.v_h_v, self.state.x_m)
+        self.duhem
+            .charge_c(self.state.voltage_v, self.state.v_h_v, self.state.x_m)
     }
 
     /// The command after the DAC: clamped to the amplifier range and quantised.
@@ -218,7 +243,12 @@ impl SimulatedRig {
             - p.damping_n_s_per_m * s.v_m_per_s
             - p.stiffness_n_per_m * s.x_m)
             / p.mass_kg;
-        Ok(PlantState { x_m: s.v_m_per_s, v_m_per_s: acc, voltage_v: dv, v_h_v: dvh })
+        Ok(PlantState {
+            x_m: s.v_m_per_s,
+            v_m_per_s: acc,
+            voltage_v: dv,
+            v_h_v: dvh,
+        })
     }
 
     /// Advances one control period with `command_v` (before the DAC) held.
@@ -244,11 +274,19 @@ impl SimulatedRig {
             let k4 = self.derivative(&s.axpy(h, &k3), t + h, u)?;
             let next = PlantState {
                 x_m: s.x_m + h / 6.0 * (k1.x_m + 2.0 * k2.x_m + 2.0 * k3.x_m + k4.x_m),
-                v_m_per_s: s.v_m_per_s + h / 6.0 * (k1.v_m_per_s + 2.0 * k2.v_m_per_s + 2.0 * k3.v_m_per_s + k4.v_m_per_s),
-                voltage_v: s.voltage_v + h / 6.0 * (k1.voltage_v + 2.0 * k2.voltage_v + 2.0 * k3.voltage_v + k4.voltage_v),
+                v_m_per_s: s.v_m_per_s
+                    + h / 6.0
+                        * (k1.v_m_per_s + 2.0 * k2.v_m_per_s + 2.0 * k3.v_m_per_s + k4.v_m_per_s),
+                voltage_v: s.voltage_v
+                    + h / 6.0
+                        * (k1.voltage_v + 2.0 * k2.voltage_v + 2.0 * k3.voltage_v + k4.voltage_v),
                 v_h_v: s.v_h_v + h / 6.0 * (k1.v_h_v + 2.0 * k2.v_h_v + 2.0 * k3.v_h_v + k4.v_h_v),
             };
-            if !(next.x_m.is_finite() && next.v_m_per_s.is_finite() && next.voltage_v.is_finite() && next.v_h_v.is_finite()) {
+            if !(next.x_m.is_finite()
+                && next.v_m_per_s.is_finite()
+                && next.voltage_v.is_finite()
+                && next.v_h_v.is_finite())
+            {
                 return Err(SimError::NonFiniteState { time_s: t + h });
             }
             self.state = next;
@@ -276,7 +314,12 @@ impl SimulatedRig {
         let v = self.state.voltage_v + self.noise(s.voltage.noise_rms_v);
         Measurement {
             sequence: self.sequence,
-            position_m: quantise(x, s.position.range_m[0], s.position.range_m[1], s.position.adc_bits),
+            position_m: quantise(
+                x,
+                s.position.range_m[0],
+                s.position.range_m[1],
+                s.position.adc_bits,
+            ),
             force_n: quantise(f, s.force.range_n[0], s.force.range_n[1], s.force.adc_bits),
             voltage_v: quantise(v, a.voltage_min_v, a.voltage_max_v, s.voltage.adc_bits),
         }

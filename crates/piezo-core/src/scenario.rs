@@ -141,7 +141,11 @@ impl Simulation {
     ///
     /// # Errors
     /// The first invalid parameter.
-    pub fn new(rig: RigParams, kernel: KernelParams, scenario: &Scenario) -> Result<Self, ParamError> {
+    pub fn new(
+        rig: RigParams,
+        kernel: KernelParams,
+        scenario: &Scenario,
+    ) -> Result<Self, ParamError> {
         scenario.validate()?;
         if (rig.sample_time_s - kernel.sample_time_s).abs() > 1e-15 {
             return Err(ParamError {
@@ -202,8 +206,11 @@ impl Simulation {
             f_d_n: t_ratio * s.v_h_v + f_ext,
             fault_code: out.state.fault().map_or(0, |f| f.code()),
         };
-        self.rig.advance(out.voltage_v).map_err(|error| RunError::Sim { time_s: t, error })?;
-        self.nominal_state = self.nominal.phi * self.nominal_state + self.nominal.gamma * tel.v_ctr_v;
+        self.rig
+            .advance(out.voltage_v)
+            .map_err(|error| RunError::Sim { time_s: t, error })?;
+        self.nominal_state =
+            self.nominal.phi * self.nominal_state + self.nominal.gamma * tel.v_ctr_v;
         self.period += 1;
         Ok(rec)
     }
@@ -212,7 +219,12 @@ impl Simulation {
     ///
     /// # Errors
     /// A simulator failure.
-    pub fn run<S: Signal, F: FnMut(&Record)>(&mut self, reference: &S, periods: usize, mut sink: F) -> Result<Summary, RunError> {
+    pub fn run<S: Signal, F: FnMut(&Record)>(
+        &mut self,
+        reference: &S,
+        periods: usize,
+        mut sink: F,
+    ) -> Result<Summary, RunError> {
         let mut summary = Summary::default();
         for _ in 0..periods {
             let sp = reference.sample(self.time_s());
@@ -233,7 +245,12 @@ impl Simulation {
 ///
 /// # Errors
 /// Invalid parameters or a simulator failure.
-pub fn run<F: FnMut(&Record)>(rig: RigParams, kernel: KernelParams, scenario: &Scenario, sink: F) -> Result<Summary, RunError> {
+pub fn run<F: FnMut(&Record)>(
+    rig: RigParams,
+    kernel: KernelParams,
+    scenario: &Scenario,
+    sink: F,
+) -> Result<Summary, RunError> {
     let mut sim = Simulation::new(rig, kernel, scenario)?;
     let n = scenario.periods(kernel.sample_time_s);
     sim.run(&scenario.reference, n, sink)
