@@ -1,3 +1,4 @@
+//! The Duhem ratchet of docs/simulator.md: a 0 -> 100 V ramp with the command updated at 10, 100 and 1000 kHz.
 use piezo_core::config::Config;
 use piezo_core::plant::{ExternalForce, SimulatedRig};
 fn main() {

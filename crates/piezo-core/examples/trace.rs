@@ -1,3 +1,4 @@
+//! Prints a scenario's signals every N periods: `cargo run --release -p piezo-core --example trace -- NAME N`.
 use piezo_core::config::Config;
 use piezo_core::reference::Signal;
 use piezo_core::scenario::Simulation;
