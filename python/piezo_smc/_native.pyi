@@ -9,8 +9,8 @@ import numpy.typing as npt
 __version__: str
 DEFAULT_CONFIG_TOML: str
 
-Mode = Literal["open_loop", "position", "force"]
-StateName = Literal["running", "stopping", "stopped", "faulted"]
+_Mode = Literal["open_loop", "position", "force"]
+_StateName = Literal["running", "stopping", "stopped", "faulted"]
 
 class ConfigError(ValueError):
     """A configuration that cannot be used (the message names the key and the reason)."""
@@ -18,17 +18,17 @@ class ConfigError(ValueError):
 class SimulationError(RuntimeError):
     """The simulated rig failed during a run."""
 
-class LoopInfo(TypedDict):
+class _LoopInfo(TypedDict):
     spectral_radius: float
     modulus_margin: float
     gain_margin: float
     poles: list[complex]
     stable: bool
 
-class ScenarioInfo(TypedDict):
+class _ScenarioInfo(TypedDict):
     name: str
     description: Optional[str]
-    mode: Mode
+    mode: _Mode
     compensation: bool
     feedforward: bool
     duration_s: float
@@ -52,8 +52,8 @@ class Config:
     @property
     def sample_time_s(self) -> float: ...
     def scenario_names(self) -> list[str]: ...
-    def scenario_info(self, name: str) -> ScenarioInfo: ...
-    def analysis(self) -> dict[str, LoopInfo]: ...
+    def scenario_info(self, name: str) -> _ScenarioInfo: ...
+    def analysis(self) -> dict[str, _LoopInfo]: ...
 
 def simulate(config: Config, scenario_name: str) -> dict[str, Any]:
     """Runs a whole scenario in Rust with the GIL released.
@@ -65,7 +65,7 @@ def simulate(config: Config, scenario_name: str) -> dict[str, Any]:
 class Kernel:
     """The real-time kernel, one ``step`` per control period."""
 
-    def __init__(self, config: Config, mode: Mode = "position", compensation: bool = False) -> None: ...
+    def __init__(self, config: Config, mode: _Mode = "position", compensation: bool = False) -> None: ...
     def step(
         self,
         sequence: int,
@@ -77,11 +77,11 @@ class Kernel:
         accel: float = 0.0,
     ) -> dict[str, Any]: ...
     @property
-    def state(self) -> StateName: ...
+    def state(self) -> _StateName: ...
     @property
     def fault(self) -> Optional[str]: ...
     @property
-    def mode(self) -> Mode: ...
+    def mode(self) -> _Mode: ...
     @property
     def compensation(self) -> bool: ...
     def request_stop(self) -> None: ...
@@ -97,6 +97,6 @@ class Simulation:
     @property
     def periods(self) -> int: ...
     @property
-    def state(self) -> StateName: ...
+    def state(self) -> _StateName: ...
 
 RECORD_FIELDS: tuple[str, ...]

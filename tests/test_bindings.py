@@ -1,0 +1,120 @@
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import piezo_smc
+from piezo_smc import Config, ConfigError, Kernel, Simulation, simulate
+
+E3 = "e3_closed_loop_compensated"
+
+
+def test_simulate_arrays(default_config):
+    run = simulate(default_config, E3)
+    n = default_config.scenario_info(E3)["periods"]
+    assert n == 10000
+    for name in piezo_smc.RECORD_FIELDS:
+        a = run[name]
+        assert isinstance(a, np.ndarray), name
+        assert a.shape == (n,), name
+        assert a.dtype == (np.uint16 if name == "fault_code" else np.float64), name
+        assert np.all(np.isfinite(a)), name
+    assert set(run) == set(piezo_smc.RECORD_FIELDS) | {"first_fault", "first_fault_time_s"}
+    assert run["first_fault"] is None and run["first_fault_time_s"] is None
+    assert np.allclose(np.diff(run["time_s"]), default_config.sample_time_s)
+
+
+def test_simulate_releases_gil(default_config):
+    """simulate runs with the GIL released: the main thread keeps running meanwhile,
+    and two runs in threads give the same result as one in the main thread."""
+    expected = simulate(default_config, E3)["x_m"]
+    results = {}
+    ticks = []
+
+    def worker(i):
+        results[i] = simulate(default_config, E3)["x_m"]
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    while any(t.is_alive() for t in threads):
+        ticks.append(time.perf_counter())
+        time.sleep(0.001)
+    for t in threads:
+        t.join()
+    for i in range(2):
+        np.testing.assert_array_equal(results[i], expected)
+    assert len(ticks) >= 5, "the main thread was blocked during simulate (GIL held?)"
+
+
+def test_simulation_step_matches_simulate(default_config):
+    run = simulate(default_config, E3)
+    sim = Simulation(default_config, E3)
+    assert sim.periods == 10000 and sim.time_s == 0.0
+    for k in range(200):
+        rec = sim.step()
+        for name in piezo_smc.RECORD_FIELDS:
+            assert rec[name] == run[name][k], (name, k)
+    assert math.isclose(sim.time_s, 200 * default_config.sample_time_s)
+    assert sim.state == "running"
+
+
+def test_unknown_scenario(default_config):
+    with pytest.raises(ValueError, match="no scenario `nope`.*e3_closed_loop_compensated"):
+        simulate(default_config, "nope")
+    with pytest.raises(ValueError, match="nope"):
+        Simulation(default_config, "nope")
+    with pytest.raises(ValueError, match="nope"):
+        default_config.scenario_info("nope")
+
+
+def test_kernel_bad_arguments(default_config):
+    with pytest.raises(ValueError, match="unknown mode `velocity`"):
+        Kernel(default_config, "velocity")
+    k = Kernel(default_config, "position")
+    with pytest.raises(ValueError, match="sequence"):
+        k.step(-1, 0.0, 0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="sequence"):
+        k.step(2**32, 0.0, 0.0, 0.0, 0.0)
+    with pytest.raises(TypeError):
+        k.step("a", 0.0, 0.0, 0.0, 0.0)
+
+
+def test_kernel_step_and_nan_fault(default_config):
+    k = Kernel(default_config, "position", compensation=True)
+    assert k.state == "running" and k.mode == "position" and k.compensation
+    out = k.step(0, 1e-6, 0.0, 10.0, 1e-6)
+    assert out["state"] == "running" and out["fault"] is None and out["fault_code"] == 0
+    assert math.isfinite(out["voltage_v"])
+    out = k.step(1, float("nan"), 0.0, 10.0, 1e-6)
+    assert out["state"] == "faulted"
+    assert out["fault_code"] != 0 and "non_finite" in out["fault"]
+    assert k.state == "faulted" and k.fault is not None
+    assert out["voltage_v"] == 0.0  # limits.safe_voltage_v
+    k.reset()
+    assert k.state == "running" and k.fault is None
+
+
+def test_kernel_nan_setpoint_faults(default_config):
+    k = Kernel(default_config, "open_loop")
+    out = k.step(0, 0.0, 0.0, 0.0, float("nan"))
+    assert out["state"] == "faulted" and out["fault_code"] != 0
+
+
+def test_analysis(default_config):
+    a = default_config.analysis()
+    assert set(a) == {"observer", "position", "compensated_open_loop", "compensated_position"}
+    for r in a.values():
+        assert r["stable"] is True
+        assert 0 <= r["spectral_radius"] < 1
+        assert all(isinstance(p, complex) for p in r["poles"]) and r["poles"]
+        assert max(abs(p) for p in r["poles"]) == pytest.approx(r["spectral_radius"])
+
+
+def test_default_config_text():
+    cfg = Config.from_toml(piezo_smc.DEFAULT_CONFIG_TOML)
+    assert cfg.scenario_names() == Config.default().scenario_names()
+    assert cfg.text == piezo_smc.DEFAULT_CONFIG_TOML
+    assert issubclass(ConfigError, ValueError)

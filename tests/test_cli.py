@@ -1,0 +1,59 @@
+import json
+
+from conftest import run_cli
+
+
+def test_experiments_json_exit_code():
+    p = run_cli("experiments", "--json")
+    results = json.loads(p.stdout)  # only the JSON object on stdout
+    assert set(results) == {"e1_observer_trapezoid", "e2_compensated_open_loop", "e3_closed_loop_compensated",
+                            "e4_closed_loop_uncompensated", "e5_force_estimation"}
+    assert "[1/5]" in p.stderr  # progress on stderr
+    from piezo_smc import experiments as ex
+
+    all_pass = all(r["pass"] for r in ex.bounds(results))
+    assert p.returncode == (0 if all_pass else 1), p.stderr
+
+
+def test_experiments_table_and_out(tmp_path):
+    p = run_cli("experiments", "--out", str(tmp_path))
+    assert p.returncode in (0, 1), p.stderr
+    assert "e3_closed_loop_compensated" in p.stdout and ("PASS" in p.stdout or "FAIL" in p.stdout)
+    assert (tmp_path / "e3.png").exists() and (tmp_path / "results.json").exists()
+
+
+def test_check_config(tmp_path, root):
+    p = run_cli("check-config", str(root / "configs" / "pst150.toml"))
+    assert p.returncode == 0, p.stderr
+    assert "spectral radius" in p.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text((root / "configs" / "pst150.toml").read_text().replace("[plant]", "[plant]\nbogus = 1", 1))
+    p = run_cli("check-config", str(bad))
+    assert p.returncode == 2 and "bogus" in p.stderr
+    p = run_cli("check-config", str(tmp_path / "missing.toml"))
+    assert p.returncode == 2
+
+
+def test_usage_errors():
+    assert run_cli().returncode == 2
+    assert run_cli("frobnicate").returncode == 2
+    assert run_cli("experiments", "--bogus").returncode == 2
+
+
+def test_simulate(tmp_path, root):
+    import numpy as np
+
+    out, plot = tmp_path / "e3.npz", tmp_path / "e3.png"
+    p = run_cli("simulate", str(root / "configs" / "pst150.toml"), "--scenario", "e3_closed_loop_compensated",
+                "--out", str(out), "--plot", str(plot))
+    assert p.returncode == 0, p.stderr
+    data = np.load(out)
+    assert data["x_m"].shape == (10000,) and data["fault_code"].dtype == np.uint16
+    assert plot.exists()
+    p = run_cli("simulate", str(root / "configs" / "pst150.toml"), "--scenario", "nope")
+    assert p.returncode == 2 and "nope" in p.stderr
+
+
+def test_analyze():
+    p = run_cli("analyze")
+    assert p.returncode == 0 and "poles" in p.stdout
