@@ -235,6 +235,14 @@ def plot_experiment(name: str, run: Dict[str, Any], metric_from_s: float, path: 
         title = "e5: external force estimation (cf. Fig. 10)"
     else:
         raise ValueError(f"unknown experiment `{name}`")
+    # scale the error axis to the metric window (the start-up transient is off-scale)
+    err = ax2.lines[0].get_ydata()
+    window = np.asarray(err)[t >= metric_from_s]
+    if window.size and np.all(np.isfinite(window)):
+        lo, hi = float(window.min()), float(window.max())
+        pad = 0.1 * (hi - lo) or 1.0
+        ax2.set_ylim(lo - pad, hi + pad)
+    ax2.set_title("error (axis scaled to t >= metric_from_s)", fontsize=8, color="grey", loc="right")
     for ax in (ax1, ax2):
         ax.axvline(metric_from_s, color="grey", lw=0.8, ls=":")
         ax.grid(True, alpha=0.3)
