@@ -6,10 +6,7 @@ use piezo_hw::busload::{bus_load, check, LinkConfig, DEFAULT_LOAD_LIMIT};
 fn main() {
     let links = [
         LinkConfig::ClassicCan { bitrate: 1_000_000 },
-        LinkConfig::CanFd {
-            arbitration_bitrate: 1_000_000,
-            data_bitrate: 5_000_000,
-        },
+        LinkConfig::CanFd { arbitration_bitrate: 1_000_000, data_bitrate: 5_000_000 },
         LinkConfig::Serial { baud: 3_000_000 },
     ];
     let rates = [1_000.0, 2_000.0, 5_000.0, 10_000.0, 20_000.0];
@@ -23,11 +20,7 @@ fn main() {
         let Ok(base) = bus_load(link, 1.0) else {
             continue;
         };
-        print!(
-            "| {link} | {:.1} us | {:.0} Hz |",
-            base.cycle_time_s * 1e6,
-            base.max_loop_hz
-        );
+        print!("| {link} | {:.1} us | {:.0} Hz |", base.cycle_time_s * 1e6, base.max_loop_hz);
         for r in rates {
             match check(link, r, DEFAULT_LOAD_LIMIT) {
                 Ok(l) => print!(" {:.1} % |", l.load * 100.0),

@@ -49,10 +49,9 @@ impl fmt::Display for LinkConfig {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             LinkConfig::ClassicCan { bitrate } => write!(f, "classic CAN at {bitrate} bit/s"),
-            LinkConfig::CanFd {
-                arbitration_bitrate,
-                data_bitrate,
-            } => write!(f, "CAN FD at {arbitration_bitrate}/{data_bitrate} bit/s"),
+            LinkConfig::CanFd { arbitration_bitrate, data_bitrate } => {
+                write!(f, "CAN FD at {arbitration_bitrate}/{data_bitrate} bit/s")
+            }
             LinkConfig::Serial { baud } => write!(f, "serial at {baud} baud"),
         }
     }
@@ -149,9 +148,7 @@ fn fd_len(kind: MsgKind) -> u32 {
 /// Load of the cyclic traffic of a `loop_hz` loop on `link`.
 pub fn bus_load(link: &LinkConfig, loop_hz: f64) -> Result<BusLoad, BusLoadError> {
     if !(loop_hz.is_finite() && loop_hz > 0.0) {
-        return Err(BusLoadError::Invalid(
-            "loop rate must be positive and finite",
-        ));
+        return Err(BusLoadError::Invalid("loop rate must be positive and finite"));
     }
     // Heartbeats per second, per direction.
     let hb_hz = 1.0 / HEARTBEAT_PERIOD.as_secs_f64();
@@ -165,10 +162,7 @@ pub fn bus_load(link: &LinkConfig, loop_hz: f64) -> Result<BusLoad, BusLoadError
             let cycle = 2.0 * frame;
             (cycle, cycle * loop_hz + 2.0 * hb_hz * frame)
         }
-        LinkConfig::CanFd {
-            arbitration_bitrate,
-            data_bitrate,
-        } => {
+        LinkConfig::CanFd { arbitration_bitrate, data_bitrate } => {
             if arbitration_bitrate == 0 || data_bitrate == 0 {
                 return Err(BusLoadError::Invalid("bit rate is zero"));
             }
@@ -190,29 +184,18 @@ pub fn bus_load(link: &LinkConfig, loop_hz: f64) -> Result<BusLoad, BusLoadError
             (busier, busier * loop_hz + hb_hz * hb)
         }
     };
-    Ok(BusLoad {
-        load: per_second,
-        cycle_time_s: cycle,
-        max_loop_hz: 1.0 / cycle,
-    })
+    Ok(BusLoad { load: per_second, cycle_time_s: cycle, max_loop_hz: 1.0 / cycle })
 }
 
 /// [`bus_load`], refused with [`BusLoadError::Overloaded`] if the load
 /// exceeds `limit` (a fraction, e.g. [`DEFAULT_LOAD_LIMIT`]).
 pub fn check(link: &LinkConfig, loop_hz: f64, limit: f64) -> Result<BusLoad, BusLoadError> {
     if !(limit.is_finite() && limit > 0.0) {
-        return Err(BusLoadError::Invalid(
-            "load limit must be positive and finite",
-        ));
+        return Err(BusLoadError::Invalid("load limit must be positive and finite"));
     }
     let l = bus_load(link, loop_hz)?;
     if l.load > limit {
-        return Err(BusLoadError::Overloaded {
-            load: l.load,
-            limit,
-            link: *link,
-            loop_hz,
-        });
+        return Err(BusLoadError::Overloaded { load: l.load, limit, link: *link, loop_hz });
     }
     Ok(l)
 }
@@ -253,10 +236,7 @@ mod tests {
     #[test]
     fn invalid_inputs() {
         let link = LinkConfig::Serial { baud: 0 };
-        assert!(matches!(
-            bus_load(&link, 1.0),
-            Err(BusLoadError::Invalid(_))
-        ));
+        assert!(matches!(bus_load(&link, 1.0), Err(BusLoadError::Invalid(_))));
         let link = LinkConfig::Serial { baud: 3_000_000 };
         assert!(bus_load(&link, f64::NAN).is_err());
         assert!(bus_load(&link, -1.0).is_err());

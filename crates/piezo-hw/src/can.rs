@@ -9,10 +9,7 @@ pub const FD_DLC_LEN: [u8; 16] = [0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32,
 /// DLC code for a payload of `len` bytes (the smallest one that holds it),
 /// `None` above 64 bytes.
 pub fn len_to_dlc(len: usize) -> Option<u8> {
-    FD_DLC_LEN
-        .iter()
-        .position(|&l| usize::from(l) >= len)
-        .and_then(|p| u8::try_from(p).ok())
+    FD_DLC_LEN.iter().position(|&l| usize::from(l) >= len).and_then(|p| u8::try_from(p).ok())
 }
 
 /// Payload length of DLC code `dlc` (`None` above 15).
@@ -72,15 +69,7 @@ impl CanFrame {
         let mut buf = [0u8; FD_MAX_LEN];
         let n = data.len().min(FD_MAX_LEN);
         buf[..n].copy_from_slice(&data[..n]);
-        CanFrame {
-            id,
-            extended,
-            remote: false,
-            fd,
-            brs: false,
-            len: n as u8,
-            data: buf,
-        }
+        CanFrame { id, extended, remote: false, fd, brs: false, len: n as u8, data: buf }
     }
 
     /// The payload bytes.

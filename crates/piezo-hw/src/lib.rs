@@ -13,6 +13,11 @@
 //! * [`busload`] — the load of the cyclic traffic, and a check that
 //!   refuses what a link cannot carry.
 //! * [`transport`] — blocking transports with timeouts over the codecs.
+//! * [`link`] — a transport from a `--link` address and a protocol name.
+//! * [`rt`] — the real-time loop of `piezo-rt` (kernel + transport + log).
+//! * [`emu`] — the emulated rig of `piezo-rig-emu`.
+//! * [`mcaplog`] — MCAP logging off the real-time thread.
+//! * [`sys`] — pseudo-terminals and the real-time thread set-up (Linux).
 //!
 //! The wire format is specified in `docs/protocol.md`.
 //!
@@ -35,6 +40,11 @@
 
 pub mod busload;
 pub mod can;
+pub mod emu;
+pub mod link;
+pub mod mcaplog;
 pub mod protocol;
+pub mod rt;
 pub mod slcan;
+pub mod sys;
 pub mod transport;

@@ -151,11 +151,7 @@ impl Writer<'_> {
 /// Length of the SLCAN line for `frame`, including `\r`.
 pub fn frame_line_len(frame: &CanFrame) -> usize {
     let id = if frame.extended { 8 } else { 3 };
-    let data = if frame.remote {
-        0
-    } else {
-        2 * usize::from(frame.len)
-    };
+    let data = if frame.remote { 0 } else { 2 * usize::from(frame.len) };
     1 + id + 1 + data + 1
 }
 
@@ -168,9 +164,7 @@ pub fn encode_frame(frame: &CanFrame, out: &mut [u8]) -> Result<usize, SlcanEnco
     let len = usize::from(frame.len);
     let dlc = if frame.fd {
         if frame.remote {
-            return Err(SlcanEncodeError::InvalidFrame(
-                "CAN FD has no remote frames",
-            ));
+            return Err(SlcanEncodeError::InvalidFrame("CAN FD has no remote frames"));
         }
         let dlc = len_to_dlc(len).ok_or(SlcanEncodeError::InvalidFrame("length"))?;
         if dlc_to_len(dlc) != Some(len) {
@@ -251,8 +245,7 @@ fn hex_val(c: u8) -> Result<u8, SlcanLineError> {
 }
 
 fn hex_num(s: &[u8]) -> Result<u32, SlcanLineError> {
-    s.iter()
-        .try_fold(0u32, |acc, &c| Ok((acc << 4) | u32::from(hex_val(c)?)))
+    s.iter().try_fold(0u32, |acc, &c| Ok((acc << 4) | u32::from(hex_val(c)?)))
 }
 
 fn parse_frame(line: &[u8]) -> Result<SlcanEvent, SlcanLineError> {
@@ -299,18 +292,7 @@ fn parse_frame(line: &[u8]) -> Result<SlcanEvent, SlcanLineError> {
     for (i, pair) in body[..data_digits].chunks_exact(2).enumerate() {
         data[i] = (hex_val(pair[0])? << 4) | hex_val(pair[1])?;
     }
-    Ok(SlcanEvent::Frame(
-        CanFrame {
-            id,
-            extended,
-            remote,
-            fd,
-            brs,
-            len: len as u8,
-            data,
-        },
-        timestamp,
-    ))
+    Ok(SlcanEvent::Frame(CanFrame { id, extended, remote, fd, brs, len: len as u8, data }, timestamp))
 }
 
 /// Decode one line, without its `\r`.
@@ -333,14 +315,11 @@ pub fn decode_line(line: &[u8]) -> Result<SlcanEvent, SlcanLineError> {
         b'Y' => Ok(SlcanEvent::Command(SlcanCommand::DataBitrate(arg(line)?))),
         b'z' if line.len() == 1 => Ok(SlcanEvent::TxAck),
         b'Z' if line.len() == 1 => Ok(SlcanEvent::TxAck),
-        b'Z' => Ok(SlcanEvent::Command(SlcanCommand::Timestamps(
-            arg(line)? != 0,
-        ))),
+        b'Z' => Ok(SlcanEvent::Command(SlcanCommand::Timestamps(arg(line)? != 0))),
         b'V' if line.len() == 1 => Ok(SlcanEvent::Command(SlcanCommand::Version)),
-        b'V' if line.len() == 5 => Ok(SlcanEvent::Version {
-            hw: hex_num(&line[1..3])? as u8,
-            sw: hex_num(&line[3..5])? as u8,
-        }),
+        b'V' if line.len() == 5 => {
+            Ok(SlcanEvent::Version { hw: hex_num(&line[1..3])? as u8, sw: hex_num(&line[3..5])? as u8 })
+        }
         b'F' if line.len() == 1 => Ok(SlcanEvent::Command(SlcanCommand::StatusFlags)),
         b'F' if line.len() == 3 => Ok(SlcanEvent::Status(hex_num(&line[1..3])? as u8)),
         b'N' if line.len() == 1 => Ok(SlcanEvent::Command(SlcanCommand::SerialNumber)),
@@ -387,10 +366,7 @@ impl StreamDecoder {
             buf: [0; MAX_LINE_LEN],
             len: 0,
             overflow: false,
-            stats: SlcanStats {
-                lines_ok: 0,
-                lines_bad: 0,
-            },
+            stats: SlcanStats { lines_ok: 0, lines_bad: 0 },
         }
     }
 
@@ -438,11 +414,7 @@ impl StreamDecoder {
     }
 
     /// Feed a chunk, calling `on_line` for every completed line.
-    pub fn feed(
-        &mut self,
-        bytes: &[u8],
-        mut on_line: impl FnMut(Result<SlcanEvent, SlcanLineError>),
-    ) {
+    pub fn feed(&mut self, bytes: &[u8], mut on_line: impl FnMut(Result<SlcanEvent, SlcanLineError>)) {
         for &b in bytes {
             if let Some(r) = self.push(b) {
                 on_line(r);
@@ -493,14 +465,8 @@ mod tests {
         assert_eq!((f.len, ts), (0, 0xEA60));
         assert_eq!(decode_line(b""), Ok(SlcanEvent::Ok));
         assert_eq!(decode_line(b"z"), Ok(SlcanEvent::TxAck));
-        assert_eq!(
-            decode_line(b"S8"),
-            Ok(SlcanEvent::Command(SlcanCommand::Bitrate(8)))
-        );
-        assert_eq!(
-            decode_line(b"V1013"),
-            Ok(SlcanEvent::Version { hw: 0x10, sw: 0x13 })
-        );
+        assert_eq!(decode_line(b"S8"), Ok(SlcanEvent::Command(SlcanCommand::Bitrate(8))));
+        assert_eq!(decode_line(b"V1013"), Ok(SlcanEvent::Version { hw: 0x10, sw: 0x13 }));
         assert_eq!(decode_line(b"t1239"), Err(SlcanLineError::Malformed));
         assert_eq!(decode_line(b"t12X0"), Err(SlcanLineError::BadHex));
         assert_eq!(decode_line(b"t8000"), Err(SlcanLineError::Malformed));

@@ -4,9 +4,8 @@
 
 use piezo_hw::can::{CanFrame, FD_DLC_LEN, FD_MAX_LEN};
 use piezo_hw::protocol::{
-    classic, cobs, fd, serial, voltage_from_code, Capabilities, Channel, Command, FaultCode,
-    Heartbeat, Hello, HelloAck, Measurement, Msg, Origin, SensorInfo, Setpoint, State, Status,
-    I24_MAX, I24_MIN,
+    classic, cobs, fd, serial, voltage_from_code, Capabilities, Channel, Command, FaultCode, Heartbeat, Hello,
+    HelloAck, Measurement, Msg, Origin, SensorInfo, Setpoint, State, Status, I24_MAX, I24_MIN,
 };
 use piezo_hw::slcan;
 use proptest::prelude::*;
@@ -19,13 +18,7 @@ fn arb_setpoint() -> impl Strategy<Value = Setpoint> {
 }
 
 fn arb_state() -> impl Strategy<Value = State> {
-    prop_oneof![
-        Just(State::Init),
-        Just(State::Idle),
-        Just(State::Running),
-        Just(State::SafeState),
-        Just(State::Fault),
-    ]
+    prop_oneof![Just(State::Init), Just(State::Idle), Just(State::Running), Just(State::SafeState), Just(State::Fault),]
 }
 
 prop_compose! {
@@ -77,13 +70,7 @@ prop_compose! {
 }
 
 fn arb_msg() -> impl Strategy<Value = Msg> {
-    prop_oneof![
-        arb_command(),
-        arb_measurement(),
-        arb_heartbeat(),
-        arb_sensor_info(),
-        arb_hello(),
-    ]
+    prop_oneof![arb_command(), arb_measurement(), arb_heartbeat(), arb_sensor_info(), arb_hello(),]
 }
 
 fn arb_frame() -> impl Strategy<Value = CanFrame> {
@@ -98,11 +85,7 @@ fn arb_frame() -> impl Strategy<Value = CanFrame> {
     )
         .prop_map(|(ext, fd, brs, remote, id, dlc, bytes)| {
             let remote = remote && !fd;
-            let len = if fd {
-                usize::from(FD_DLC_LEN[dlc])
-            } else {
-                dlc.min(8)
-            };
+            let len = if fd { usize::from(FD_DLC_LEN[dlc]) } else { dlc.min(8) };
             let mut data = [0u8; FD_MAX_LEN];
             if !remote {
                 data[..len].copy_from_slice(&bytes[..len]);

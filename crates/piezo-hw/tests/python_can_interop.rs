@@ -41,15 +41,9 @@ fn python_can_slcan_interop() {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let port = listener.local_addr().unwrap().port();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/slcan_interop.py");
-    let mut child = Proc::new("python3")
-        .arg(script)
-        .arg(port.to_string())
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = Proc::new("python3").arg(script).arg(port.to_string()).stdout(Stdio::piped()).spawn().unwrap();
     let (mut sock, _) = listener.accept().unwrap();
-    sock.set_read_timeout(Some(Duration::from_secs(10)))
-        .unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
 
     // Act as the adapter: answer commands, collect the two command frames.
     let mut dec = slcan::StreamDecoder::new();
@@ -78,15 +72,7 @@ fn python_can_slcan_interop() {
     }
     // python-can 4.x opens with C, S8, an empty data-bit-rate line, O
     // (end of `set_bitrate`), and O again (end of `__init__`).
-    assert_eq!(
-        commands,
-        vec![
-            SlcanCommand::Close,
-            SlcanCommand::Bitrate(8),
-            SlcanCommand::Open,
-            SlcanCommand::Open
-        ]
-    );
+    assert_eq!(commands, vec![SlcanCommand::Close, SlcanCommand::Bitrate(8), SlcanCommand::Open, SlcanCommand::Open]);
     let text = String::from_utf8_lossy(&raw);
     assert!(text.contains("t1018"), "{text:?}");
     assert!(text.contains("b1019"), "{text:?}");
@@ -136,9 +122,7 @@ fn python_can_slcan_interop() {
     let status = child.wait().unwrap();
     assert!(status.success(), "python side failed: {lines:?}");
     assert_eq!(lines.len(), 2, "{lines:?}");
-    let hex = |f: &piezo_hw::can::CanFrame| -> String {
-        f.payload().iter().map(|b| format!("{b:02X}")).collect()
-    };
+    let hex = |f: &piezo_hw::can::CanFrame| -> String { f.payload().iter().map(|b| format!("{b:02X}")).collect() };
     // Classic: id 0x181 = 385, cmd_seq low byte 0x34, status low byte 0x41.
     let l0 = &lines[0];
     assert!(l0.contains("\"id\": 385"), "{l0}");
@@ -149,10 +133,7 @@ fn python_can_slcan_interop() {
     assert!(l0.contains("\"status\": 65"), "{l0}");
     // FD: full fields.
     let l1 = &lines[1];
-    assert!(
-        l1.contains("\"fd\": true") && l1.contains("\"brs\": true"),
-        "{l1}"
-    );
+    assert!(l1.contains("\"fd\": true") && l1.contains("\"brs\": true"), "{l1}");
     assert!(l1.contains("\"len\": 16"), "{l1}");
     assert!(l1.contains(&format!("\"hex\": \"{}\"", hex(&ff))), "{l1}");
     assert!(l1.contains("\"seq\": 48879"), "{l1}");

@@ -23,8 +23,5 @@ fn command_over_vcan0() {
     });
     target.send(&cmd).unwrap();
     assert_eq!(rig.recv(Duration::from_secs(1)).unwrap(), cmd);
-    assert!(matches!(
-        rig.recv(Duration::from_millis(20)),
-        Err(TransportError::Timeout(_))
-    ));
+    assert!(matches!(rig.recv(Duration::from_millis(20)), Err(TransportError::Timeout(_))));
 }

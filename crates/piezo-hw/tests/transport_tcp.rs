@@ -4,9 +4,7 @@
 
 use piezo_hw::protocol::{Command, Measurement, Msg, Setpoint, Status};
 use piezo_hw::slcan::{self, SlcanCommand, SlcanEvent};
-use piezo_hw::transport::{
-    SerialTransport, SlcanConfig, SlcanTransport, Transport, TransportError,
-};
+use piezo_hw::transport::{SerialTransport, SlcanConfig, SlcanTransport, Transport, TransportError};
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::thread;
@@ -86,10 +84,7 @@ fn recv_times_out_instead_of_hanging() {
     let r = t.recv(Duration::from_millis(50));
     let took = start.elapsed();
     assert!(matches!(r, Err(TransportError::Timeout(_))), "{r:?}");
-    assert!(
-        took >= Duration::from_millis(50) && took < Duration::from_secs(2),
-        "{took:?}"
-    );
+    assert!(took >= Duration::from_millis(50) && took < Duration::from_secs(2), "{took:?}");
 }
 
 #[test]
@@ -97,10 +92,7 @@ fn recv_reports_closed_link() {
     let (a, b) = pair();
     drop(b);
     let mut t = SerialTransport::new(a).unwrap();
-    assert!(matches!(
-        t.recv(Duration::from_secs(2)),
-        Err(TransportError::Closed)
-    ));
+    assert!(matches!(t.recv(Duration::from_secs(2)), Err(TransportError::Closed)));
 }
 
 /// An SLCAN adapter + rig emulator: answers set-up commands (BEL to the
@@ -135,9 +127,7 @@ fn emulated_adapter(mut s: TcpStream, fd: bool, n: usize) -> Vec<SlcanCommand> {
                     piezo_hw::protocol::classic::decode_frame(&f)
                 }
                 .unwrap();
-                let Msg::Command(c) = msg else {
-                    panic!("expected a command")
-                };
+                let Msg::Command(c) = msg else { panic!("expected a command") };
                 out.extend_from_slice(b"z\r");
                 // Foreign traffic on the bus must be ignored by the host.
                 out.extend_from_slice(b"t7FF0\rt1850\r");
@@ -162,20 +152,12 @@ fn emulated_adapter(mut s: TcpStream, fd: bool, n: usize) -> Vec<SlcanCommand> {
 fn slcan_loop(fd: bool) {
     let (a, b) = pair();
     let adapter = thread::spawn(move || emulated_adapter(b, fd, 50));
-    let cfg = SlcanConfig {
-        node: 3,
-        bitrate: 1_000_000,
-        data_bitrate: fd.then_some(5_000_000),
-    };
+    let cfg = SlcanConfig { node: 3, bitrate: 1_000_000, data_bitrate: fd.then_some(5_000_000) };
     let mut host = SlcanTransport::open(a, cfg).unwrap();
     for s in 0..50u16 {
         host.send(&cmd(s)).unwrap();
         let got = host.recv(Duration::from_secs(5)).unwrap();
-        let want = if fd {
-            meas(s)
-        } else {
-            meas(s).classic_projection()
-        };
+        let want = if fd { meas(s) } else { meas(s).classic_projection() };
         assert_eq!(got, want);
     }
     let cmds = adapter.join().unwrap();
@@ -205,19 +187,9 @@ fn slcan_bell_after_setup_is_an_error() {
     let (a, mut b) = pair();
     let mut host = SlcanTransport::new(a, 1, false).unwrap();
     b.write_all(b"\x07").unwrap();
+    assert!(matches!(host.recv(Duration::from_secs(2)), Err(TransportError::AdapterError)));
     assert!(matches!(
-        host.recv(Duration::from_secs(2)),
-        Err(TransportError::AdapterError)
-    ));
-    assert!(matches!(
-        SlcanTransport::open(
-            pair().0,
-            SlcanConfig {
-                node: 1,
-                bitrate: 123,
-                data_bitrate: None
-            }
-        ),
+        SlcanTransport::open(pair().0, SlcanConfig { node: 1, bitrate: 123, data_bitrate: None }),
         Err(TransportError::Config(_))
     ));
 }

@@ -26,8 +26,8 @@
 //!   layout, see `docs/protocol.md`.
 
 use super::{
-    check_in, check_out, decode_small, encode_small, get_u16, get_u32, put_u16, put_u32, Command,
-    DecodeError, EncodeError, Measurement, Msg, MsgKind, Setpoint, Status,
+    check_in, check_out, decode_small, encode_small, get_u16, get_u32, put_u16, put_u32, Command, DecodeError,
+    EncodeError, Measurement, Msg, MsgKind, Setpoint, Status,
 };
 use crate::can::CanFrame;
 
@@ -65,10 +65,7 @@ pub fn parse_can_id(id: u32) -> Option<(MsgKind, u8)> {
     }
     let base = (id & 0x780) as u16;
     let node = (id & 0x7F) as u8;
-    MsgKind::ALL
-        .iter()
-        .find(|k| id_base(**k) == base)
-        .map(|k| (*k, node))
+    MsgKind::ALL.iter().find(|k| id_base(**k) == base).map(|k| (*k, node))
 }
 
 /// Encode `msg` for rig `node` into `out` (at least 8 bytes). Returns the
@@ -108,10 +105,7 @@ pub fn decode(id: u32, data: &[u8]) -> Result<(u8, Msg), DecodeError> {
             let flags = data[1];
             Msg::Command(Command {
                 seq: u16::from(data[0]),
-                setpoint: Setpoint::from_wire(
-                    get_u16(data, 2),
-                    flags & super::command_flags::VOLTAGE != 0,
-                ),
+                setpoint: Setpoint::from_wire(get_u16(data, 2), flags & super::command_flags::VOLTAGE != 0),
                 enable: flags & super::command_flags::ENABLE != 0,
                 safe_state: flags & super::command_flags::SAFE_STATE != 0,
                 target_timestamp_us: get_u32(data, 4),
@@ -197,9 +191,6 @@ mod tests {
         let f = encode_frame(&hb, 1).expect("encode");
         assert_eq!(f.id, 0x701);
         assert_eq!(decode_frame(&f), Ok((1, hb)));
-        assert!(matches!(
-            decode(0x701, &f.payload()[..7]),
-            Err(DecodeError::TooShort { .. })
-        ));
+        assert!(matches!(decode(0x701, &f.payload()[..7]), Err(DecodeError::TooShort { .. })));
     }
 }

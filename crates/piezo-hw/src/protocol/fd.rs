@@ -15,8 +15,8 @@
 
 use super::classic::{can_id, parse_can_id};
 use super::{
-    check_in, check_out, command_flags, decode_small, encode_small, get_u16, get_u32, put_u16,
-    put_u32, Command, DecodeError, EncodeError, Measurement, Msg, MsgKind, Setpoint, Status,
+    check_in, check_out, command_flags, decode_small, encode_small, get_u16, get_u32, put_u16, put_u32, Command,
+    DecodeError, EncodeError, Measurement, Msg, MsgKind, Setpoint, Status,
 };
 use crate::can::{fd_padded_len, CanFrame, FD_MAX_LEN};
 
@@ -72,10 +72,7 @@ pub fn decode_payload(kind: MsgKind, data: &[u8]) -> Result<Msg, DecodeError> {
             let flags = data[2];
             Ok(Msg::Command(Command {
                 seq: get_u16(data, 0),
-                setpoint: Setpoint::from_wire(
-                    get_u16(data, 3),
-                    flags & command_flags::VOLTAGE != 0,
-                ),
+                setpoint: Setpoint::from_wire(get_u16(data, 3), flags & command_flags::VOLTAGE != 0),
                 enable: flags & command_flags::ENABLE != 0,
                 safe_state: flags & command_flags::SAFE_STATE != 0,
                 target_timestamp_us: get_u32(data, 5),
@@ -145,10 +142,7 @@ mod tests {
         let mut out = [0xEEu8; 16];
         let (id, n) = encode(&c, 2, &mut out).expect("encode");
         assert_eq!((id, n), (0x102, 12));
-        assert_eq!(
-            &out[..12],
-            &[0x01, 0x02, 0x05, 200, 0, 0x0D, 0x0C, 0x0B, 0x0A, 0, 0, 0]
-        );
+        assert_eq!(&out[..12], &[0x01, 0x02, 0x05, 200, 0, 0x0D, 0x0C, 0x0B, 0x0A, 0, 0, 0]);
         assert_eq!(decode(u32::from(id), &out[..n]), Ok((2, c)));
     }
 }

@@ -224,12 +224,7 @@ pub struct Hello {
 impl Hello {
     /// A `Hello` for this crate's protocol version.
     pub const fn new(capabilities: Capabilities, sample_rate_hz: u32) -> Self {
-        Hello {
-            major: PROTOCOL_MAJOR,
-            minor: PROTOCOL_MINOR,
-            capabilities,
-            sample_rate_hz,
-        }
+        Hello { major: PROTOCOL_MAJOR, minor: PROTOCOL_MINOR, capabilities, sample_rate_hz }
     }
 }
 
@@ -289,10 +284,7 @@ pub fn negotiate(hello: &Hello, supported: Capabilities, sample_rate_hz: u32) ->
 /// Target side of the version negotiation: accept a [`HelloAck`] or refuse it.
 pub fn check_ack(ack: &HelloAck) -> Result<(), VersionError> {
     if ack.major != PROTOCOL_MAJOR {
-        return Err(VersionError::MajorMismatch {
-            ours: PROTOCOL_MAJOR,
-            theirs: ack.major,
-        });
+        return Err(VersionError::MajorMismatch { ours: PROTOCOL_MAJOR, theirs: ack.major });
     }
     Ok(())
 }
@@ -366,12 +358,7 @@ impl SensorInfo {
             }
             Ok(u as i32)
         };
-        let info = SensorInfo {
-            channel,
-            bits,
-            min_units: conv(min, "min")?,
-            max_units: conv(max, "max")?,
-        };
+        let info = SensorInfo { channel, bits, min_units: conv(min, "min")?, max_units: conv(max, "max")? };
         info.validate()?;
         Ok(info)
     }
@@ -674,10 +661,7 @@ impl Msg {
     /// is exact.
     pub fn classic_projection(&self) -> Msg {
         match *self {
-            Msg::Command(c) => Msg::Command(Command {
-                seq: c.seq & 0xFF,
-                ..c
-            }),
+            Msg::Command(c) => Msg::Command(Command { seq: c.seq & 0xFF, ..c }),
             Msg::Measurement(m) => Msg::Measurement(Measurement {
                 seq: m.cmd_seq & 0xFF,
                 cmd_seq: m.cmd_seq & 0xFF,
@@ -724,21 +708,14 @@ fn get_i24(buf: &[u8], at: usize) -> i32 {
 
 pub(crate) fn check_out(buf: &[u8], needed: usize) -> Result<(), EncodeError> {
     if buf.len() < needed {
-        return Err(EncodeError::BufferTooSmall {
-            needed,
-            available: buf.len(),
-        });
+        return Err(EncodeError::BufferTooSmall { needed, available: buf.len() });
     }
     Ok(())
 }
 
 pub(crate) fn check_in(kind: MsgKind, data: &[u8], needed: usize) -> Result<(), DecodeError> {
     if data.len() < needed {
-        return Err(DecodeError::TooShort {
-            kind,
-            needed,
-            got: data.len(),
-        });
+        return Err(DecodeError::TooShort { kind, needed, got: data.len() });
     }
     Ok(())
 }
@@ -749,18 +726,8 @@ pub(crate) fn check_in(kind: MsgKind, data: &[u8], needed: usize) -> Result<(), 
 pub(crate) fn encode_small(msg: &Msg, out: &mut [u8]) -> Result<usize, EncodeError> {
     check_out(out, SMALL_PAYLOAD_LEN)?;
     match msg {
-        Msg::Hello(Hello {
-            major,
-            minor,
-            capabilities,
-            sample_rate_hz,
-        })
-        | Msg::HelloAck(HelloAck {
-            major,
-            minor,
-            capabilities,
-            sample_rate_hz,
-        }) => {
+        Msg::Hello(Hello { major, minor, capabilities, sample_rate_hz })
+        | Msg::HelloAck(HelloAck { major, minor, capabilities, sample_rate_hz }) => {
             out[0] = *major;
             out[1] = *minor;
             put_u16(out, 2, capabilities.0);
@@ -780,9 +747,7 @@ pub(crate) fn encode_small(msg: &Msg, out: &mut [u8]) -> Result<usize, EncodeErr
             put_u16(out, 4, h.frames_dropped);
             put_u16(out, 6, h.crc_errors);
         }
-        Msg::Command(_) | Msg::Measurement(_) => {
-            return Err(EncodeError::OutOfRange { field: "kind" })
-        }
+        Msg::Command(_) | Msg::Measurement(_) => return Err(EncodeError::OutOfRange { field: "kind" }),
     }
     Ok(SMALL_PAYLOAD_LEN)
 }
@@ -798,51 +763,25 @@ pub(crate) fn decode_small(kind: MsgKind, data: &[u8]) -> Result<Msg, DecodeErro
             let capabilities = Capabilities(get_u16(data, 2));
             let sample_rate_hz = get_u32(data, 4);
             if kind == MsgKind::Hello {
-                Msg::Hello(Hello {
-                    major,
-                    minor,
-                    capabilities,
-                    sample_rate_hz,
-                })
+                Msg::Hello(Hello { major, minor, capabilities, sample_rate_hz })
             } else {
-                Msg::HelloAck(HelloAck {
-                    major,
-                    minor,
-                    capabilities,
-                    sample_rate_hz,
-                })
+                Msg::HelloAck(HelloAck { major, minor, capabilities, sample_rate_hz })
             }
         }
         MsgKind::SensorInfo => {
-            let channel = Channel::from_u8(data[0]).ok_or(DecodeError::InvalidField {
-                field: "channel",
-                value: u32::from(data[0]),
-            })?;
+            let channel = Channel::from_u8(data[0])
+                .ok_or(DecodeError::InvalidField { field: "channel", value: u32::from(data[0]) })?;
             let bits = data[1];
             if bits == 0 || bits > 16 {
-                return Err(DecodeError::InvalidField {
-                    field: "bits",
-                    value: u32::from(bits),
-                });
+                return Err(DecodeError::InvalidField { field: "bits", value: u32::from(bits) });
             }
-            Msg::SensorInfo(SensorInfo {
-                channel,
-                bits,
-                min_units: get_i24(data, 2),
-                max_units: get_i24(data, 5),
-            })
+            Msg::SensorInfo(SensorInfo { channel, bits, min_units: get_i24(data, 2), max_units: get_i24(data, 5) })
         }
         MsgKind::HeartbeatTarget | MsgKind::HeartbeatRig => {
-            let state = State::from_u8(data[0]).ok_or(DecodeError::InvalidField {
-                field: "state",
-                value: u32::from(data[0]),
-            })?;
+            let state = State::from_u8(data[0])
+                .ok_or(DecodeError::InvalidField { field: "state", value: u32::from(data[0]) })?;
             Msg::Heartbeat(Heartbeat {
-                origin: if kind == MsgKind::HeartbeatTarget {
-                    Origin::Target
-                } else {
-                    Origin::Rig
-                },
+                origin: if kind == MsgKind::HeartbeatTarget { Origin::Target } else { Origin::Rig },
                 state,
                 fault: FaultCode(data[1]),
                 fault_reason: get_u16(data, 2),
@@ -850,9 +789,7 @@ pub(crate) fn decode_small(kind: MsgKind, data: &[u8]) -> Result<Msg, DecodeErro
                 crc_errors: get_u16(data, 6),
             })
         }
-        MsgKind::Command | MsgKind::Measurement => {
-            return Err(DecodeError::UnknownType(kind.type_byte()))
-        }
+        MsgKind::Command | MsgKind::Measurement => return Err(DecodeError::UnknownType(kind.type_byte())),
     })
 }
 
@@ -890,12 +827,8 @@ mod tests {
 
     #[test]
     fn negotiation() {
-        let hello = Hello {
-            major: PROTOCOL_MAJOR,
-            minor: 9,
-            capabilities: Capabilities(0b111),
-            sample_rate_hz: 10_000,
-        };
+        let hello =
+            Hello { major: PROTOCOL_MAJOR, minor: 9, capabilities: Capabilities(0b111), sample_rate_hz: 10_000 };
         let ack = negotiate(&hello, Capabilities(0b101), 10_000);
         assert_eq!(ack.minor, PROTOCOL_MINOR);
         assert_eq!(ack.capabilities, Capabilities(0b101));
@@ -904,9 +837,6 @@ mod tests {
         assert_eq!(bad.capabilities, Capabilities(0));
         assert_eq!(bad.sample_rate_hz, 0);
         let theirs = HelloAck { major: 2, ..ack };
-        assert!(matches!(
-            check_ack(&theirs),
-            Err(VersionError::MajorMismatch { theirs: 2, .. })
-        ));
+        assert!(matches!(check_ack(&theirs), Err(VersionError::MajorMismatch { theirs: 2, .. })));
     }
 }

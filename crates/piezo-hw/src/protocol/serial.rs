@@ -43,15 +43,9 @@ pub fn encode(msg: &Msg, out: &mut [u8]) -> Result<usize, EncodeError> {
     let body = &body[..3 + n];
     let needed = cobs::max_encoded_len(body.len()) + 1;
     if out.len() < needed {
-        return Err(EncodeError::BufferTooSmall {
-            needed,
-            available: out.len(),
-        });
+        return Err(EncodeError::BufferTooSmall { needed, available: out.len() });
     }
-    let m = cobs::encode(body, out).map_err(|_| EncodeError::BufferTooSmall {
-        needed,
-        available: out.len(),
-    })?;
+    let m = cobs::encode(body, out).map_err(|_| EncodeError::BufferTooSmall { needed, available: out.len() })?;
     out[m] = 0;
     Ok(m + 1)
 }
@@ -120,11 +114,7 @@ impl StreamDecoder {
             buf: [0; MAX_FRAME_LEN],
             len: 0,
             overflow: false,
-            stats: StreamStats {
-                frames_ok: 0,
-                frames_bad: 0,
-                overflows: 0,
-            },
+            stats: StreamStats { frames_ok: 0, frames_bad: 0, overflows: 0 },
         }
     }
 

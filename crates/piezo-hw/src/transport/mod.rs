@@ -116,11 +116,7 @@ struct RxBuffer {
 
 impl RxBuffer {
     const fn new() -> Self {
-        RxBuffer {
-            buf: [0; RX_CHUNK],
-            pos: 0,
-            len: 0,
-        }
+        RxBuffer { buf: [0; RX_CHUNK], pos: 0, len: 0 }
     }
 
     /// Next buffered byte, if any.
@@ -136,11 +132,7 @@ impl RxBuffer {
 
     /// Refill from `stream`, waiting until `deadline` at most. Returns
     /// `Ok(false)` if the deadline passed without data.
-    fn fill<S: TimeoutStream>(
-        &mut self,
-        stream: &mut S,
-        deadline: Instant,
-    ) -> Result<bool, TransportError> {
+    fn fill<S: TimeoutStream>(&mut self, stream: &mut S, deadline: Instant) -> Result<bool, TransportError> {
         loop {
             let now = Instant::now();
             if now >= deadline {
@@ -158,9 +150,7 @@ impl RxBuffer {
                 Err(e)
                     if matches!(
                         e.kind(),
-                        io::ErrorKind::WouldBlock
-                            | io::ErrorKind::TimedOut
-                            | io::ErrorKind::Interrupted
+                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
                     ) => {}
                 Err(e) => return Err(TransportError::Io(e)),
             }
@@ -171,7 +161,5 @@ impl RxBuffer {
 /// `now + timeout`, saturating far in the future instead of overflowing.
 fn deadline_after(timeout: Duration) -> Instant {
     let now = Instant::now();
-    now.checked_add(timeout)
-        .or_else(|| now.checked_add(Duration::from_secs(365 * 24 * 3600)))
-        .unwrap_or(now)
+    now.checked_add(timeout).or_else(|| now.checked_add(Duration::from_secs(365 * 24 * 3600))).unwrap_or(now)
 }

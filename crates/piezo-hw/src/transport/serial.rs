@@ -23,12 +23,7 @@ impl<S: TimeoutStream> SerialTransport<S> {
     /// Wrap `stream`; sets its write timeout to [`DEFAULT_WRITE_TIMEOUT`].
     pub fn new(mut stream: S) -> Result<Self, TransportError> {
         stream.set_write_timeout(Some(DEFAULT_WRITE_TIMEOUT))?;
-        Ok(SerialTransport {
-            stream,
-            rx: RxBuffer::new(),
-            decoder: StreamDecoder::new(),
-            flushed: false,
-        })
+        Ok(SerialTransport { stream, rx: RxBuffer::new(), decoder: StreamDecoder::new(), flushed: false })
     }
 
     /// Counters of the receive decoder (frames good, bad, overflowed).

@@ -4,8 +4,8 @@ use super::DEFAULT_WRITE_TIMEOUT;
 use super::{deadline_after, RxBuffer, TimeoutStream, Transport, TransportError};
 use crate::protocol::{classic, fd, Msg};
 use crate::slcan::{
-    bitrate_code, data_bitrate_code, encode_command, encode_frame, SlcanCommand, SlcanEvent,
-    StreamDecoder, MAX_LINE_LEN,
+    bitrate_code, data_bitrate_code, encode_command, encode_frame, SlcanCommand, SlcanEvent, StreamDecoder,
+    MAX_LINE_LEN,
 };
 use std::time::Duration;
 
@@ -54,13 +54,12 @@ impl<S: TimeoutStream> SlcanTransport<S> {
     /// Like python-can, this does not wait for the adapter's answers; they
     /// are consumed (and a BEL to the initial `C` forgiven) by later reads.
     pub fn open(stream: S, config: SlcanConfig) -> Result<Self, TransportError> {
-        let s = bitrate_code(config.bitrate).ok_or(TransportError::Config(
-            "bit rate is not an SLCAN rate (10k..1M, 83.3k)",
-        ))?;
+        let s = bitrate_code(config.bitrate)
+            .ok_or(TransportError::Config("bit rate is not an SLCAN rate (10k..1M, 83.3k)"))?;
         let y = match config.data_bitrate {
-            Some(b) => Some(data_bitrate_code(b).ok_or(TransportError::Config(
-                "CAN FD data bit rate must be 2 or 5 Mbit/s",
-            ))?),
+            Some(b) => {
+                Some(data_bitrate_code(b).ok_or(TransportError::Config("CAN FD data bit rate must be 2 or 5 Mbit/s"))?)
+            }
             None => None,
         };
         let mut t = Self::new(stream, config.node, y.is_some())?;
@@ -127,11 +126,7 @@ impl<S: TimeoutStream> SlcanTransport<S> {
                     self.stats.foreign_frames += 1;
                     return None;
                 }
-                let r = if frame.fd {
-                    fd::decode_frame(&frame)
-                } else {
-                    classic::decode_frame(&frame)
-                };
+                let r = if frame.fd { fd::decode_frame(&frame) } else { classic::decode_frame(&frame) };
                 match r {
                     Ok((_, msg)) => {
                         self.stats.messages += 1;
@@ -162,11 +157,7 @@ impl<S: TimeoutStream> SlcanTransport<S> {
 
 impl<S: TimeoutStream> Transport for SlcanTransport<S> {
     fn send(&mut self, msg: &Msg) -> Result<(), TransportError> {
-        let frame = if self.fd {
-            fd::encode_frame(msg, self.node)?
-        } else {
-            classic::encode_frame(msg, self.node)?
-        };
+        let frame = if self.fd { fd::encode_frame(msg, self.node)? } else { classic::encode_frame(msg, self.node)? };
         let mut line = [0u8; MAX_LINE_LEN];
         let n = encode_frame(&frame, &mut line)?;
         self.stream.write_all(&line[..n])?;

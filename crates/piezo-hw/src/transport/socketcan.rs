@@ -3,9 +3,7 @@
 use super::{deadline_after, Transport, TransportError};
 use crate::can::CanFrame;
 use crate::protocol::{classic, fd, Msg};
-use socketcan::{
-    CanAnyFrame, CanDataFrame, CanFdFrame, CanFdSocket, EmbeddedFrame, Frame, Socket, StandardId,
-};
+use socketcan::{CanAnyFrame, CanDataFrame, CanFdFrame, CanFdSocket, EmbeddedFrame, Frame, Socket, StandardId};
 use std::io;
 use std::time::{Duration, Instant};
 
@@ -32,9 +30,7 @@ impl SocketCanTransport {
 
     fn to_ours(frame: &CanAnyFrame) -> Option<CanFrame> {
         match frame {
-            CanAnyFrame::Normal(f) if !f.is_extended() => {
-                CanFrame::classic(f.raw_id() as u16, f.data())
-            }
+            CanAnyFrame::Normal(f) if !f.is_extended() => CanFrame::classic(f.raw_id() as u16, f.data()),
             CanAnyFrame::Fd(f) if !f.is_extended() => {
                 let mut c = CanFrame::fd(f.raw_id() as u16, f.data())?;
                 c.brs = f.is_brs();
@@ -47,21 +43,14 @@ impl SocketCanTransport {
 
 impl Transport for SocketCanTransport {
     fn send(&mut self, msg: &Msg) -> Result<(), TransportError> {
-        let frame = if self.fd {
-            fd::encode_frame(msg, self.node)?
-        } else {
-            classic::encode_frame(msg, self.node)?
-        };
-        let id = StandardId::new(frame.id as u16)
-            .ok_or(TransportError::Config("CAN id out of range"))?;
+        let frame = if self.fd { fd::encode_frame(msg, self.node)? } else { classic::encode_frame(msg, self.node)? };
+        let id = StandardId::new(frame.id as u16).ok_or(TransportError::Config("CAN id out of range"))?;
         if self.fd {
-            let mut f = CanFdFrame::new(id, frame.payload())
-                .ok_or(TransportError::Config("bad CAN FD frame"))?;
+            let mut f = CanFdFrame::new(id, frame.payload()).ok_or(TransportError::Config("bad CAN FD frame"))?;
             f.set_brs(true);
             self.socket.write_frame(&f)?;
         } else {
-            let f = CanDataFrame::new(id, frame.payload())
-                .ok_or(TransportError::Config("bad CAN frame"))?;
+            let f = CanDataFrame::new(id, frame.payload()).ok_or(TransportError::Config("bad CAN frame"))?;
             self.socket.write_frame(&f)?;
         }
         Ok(())
@@ -74,16 +63,13 @@ impl Transport for SocketCanTransport {
             if now >= deadline {
                 return Err(TransportError::Timeout(timeout));
             }
-            self.socket
-                .set_read_timeout((deadline - now).max(Duration::from_millis(1)))?;
+            self.socket.set_read_timeout((deadline - now).max(Duration::from_millis(1)))?;
             let frame = match self.socket.read_frame() {
                 Ok(f) => f,
                 Err(e)
                     if matches!(
                         e.kind(),
-                        io::ErrorKind::WouldBlock
-                            | io::ErrorKind::TimedOut
-                            | io::ErrorKind::Interrupted
+                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
                     ) =>
                 {
                     continue
@@ -93,11 +79,7 @@ impl Transport for SocketCanTransport {
             let Some(ours) = Self::to_ours(&frame) else {
                 continue;
             };
-            let r = if ours.fd {
-                fd::decode_frame(&ours)
-            } else {
-                classic::decode_frame(&ours)
-            };
+            let r = if ours.fd { fd::decode_frame(&ours) } else { classic::decode_frame(&ours) };
             if let Ok((node, msg)) = r {
                 if node == self.node {
                     return Ok(msg);

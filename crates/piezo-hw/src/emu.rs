@@ -1,0 +1,576 @@
+//! The emulated rig behind `piezo-rig-emu`: a [`SimulatedRig`] speaking the
+//! wire protocol on a byte stream (TCP or a pseudo-terminal), as an SLCAN
+//! adapter with the rig on the bus, or as a serial bridge.
+//!
+//! **Timing: lockstep with a free-running fallback.** Each received
+//! `Command` advances the plant by one period with that command and is
+//! answered by one `Measurement` sampled at the end of the period, so
+//! plant time is exactly `periods x T` whatever the host's jitter and a run
+//! reproduces the pure simulation. When commands stop for more than 1.5
+//! periods, the rig runs on its own clock at the loop rate with the last
+//! command held (flagging `STALE_COMMAND`, sending no measurement); after
+//! [`crate::protocol::COMMAND_WATCHDOG_PERIODS`] such periods its watchdog
+//! ramps the output to the safe voltage at the configured slew limit, sets
+//! `WATCHDOG` and reports fault 4 in its heartbeat until the next `Hello`.
+//!
+//! The sample rate is the one the target asks for in `Hello` (the plant's
+//! RK4 sub-steps are scaled to keep the configured step length).
+//!
+//! Fault injection ([`FaultPlan`]): "every N" counts received commands;
+//! "after S" is plant time since the session started.
+
+use crate::link::Protocol;
+use crate::protocol::{
+    classic, negotiate, serial, Capabilities, Channel, Command, FaultCode, Heartbeat, Hello, Measurement, Msg, Origin,
+    SensorInfo, Setpoint, State, Status, COMMAND_WATCHDOG_PERIODS, HEARTBEAT_PERIOD,
+};
+use crate::slcan::{self, SlcanCommand, SlcanEvent};
+use crate::transport::{TimeoutStream, TransportError};
+use piezo_core::config::Config;
+use piezo_core::{ExternalForce, SimulatedRig};
+use std::collections::VecDeque;
+use std::io;
+use std::time::{Duration, Instant};
+
+/// Injected faults.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FaultPlan {
+    /// Do not answer every Nth command (the measurement is lost).
+    pub drop_every: Option<u64>,
+    /// Answer every Nth command `late_us` late.
+    pub late_every: Option<u64>,
+    /// Delay of the late answers, us.
+    pub late_us: u64,
+    /// Corrupt every Nth measurement on the wire (a bad SLCAN hex digit,
+    /// or a flipped bit that fails the serial CRC).
+    pub corrupt_every: Option<u64>,
+    /// Position reading frozen after this plant time, s.
+    pub stuck_position_after_s: Option<f64>,
+    /// Position reads the saturated ADC code with `SENSOR_FAULT` set after this plant time, s.
+    pub nan_position_after_s: Option<f64>,
+    /// The rig stops answering (bus off) after this plant time, s.
+    pub bus_off_after_s: Option<f64>,
+    /// The amplifier fault flag is set (output disabled) after this plant time, s.
+    pub amplifier_fault_after_s: Option<f64>,
+}
+
+/// Settings of the emulator.
+#[derive(Debug, Clone)]
+pub struct EmuOptions {
+    /// The rig's configuration (plant, amplifier, sensors, limits).
+    pub config: Config,
+    /// External force and seed (default: none, seed 1).
+    pub external_force: ExternalForce,
+    /// Sensor noise seed.
+    pub seed: u64,
+    /// Framing.
+    pub protocol: Protocol,
+    /// CAN node id of the rig.
+    pub node: u8,
+    /// Injected faults.
+    pub faults: FaultPlan,
+    /// Command watchdog, periods.
+    pub watchdog_periods: u32,
+}
+
+impl EmuOptions {
+    /// Defaults for `config`: no external force, seed 1, SLCAN, node 1, no faults.
+    pub fn new(config: Config) -> EmuOptions {
+        EmuOptions {
+            config,
+            external_force: ExternalForce::default(),
+            seed: 1,
+            protocol: Protocol::Slcan,
+            node: 1,
+            faults: FaultPlan::default(),
+            watchdog_periods: COMMAND_WATCHDOG_PERIODS,
+        }
+    }
+}
+
+/// Counters of one connection.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EmuStats {
+    /// Commands received.
+    pub commands: u64,
+    /// Measurements sent (on time or late).
+    pub measurements: u64,
+    /// Measurements dropped on purpose.
+    pub dropped: u64,
+    /// Measurements sent late on purpose.
+    pub late: u64,
+    /// Measurements corrupted on purpose.
+    pub corrupted: u64,
+    /// Periods the rig ran on its own clock (no command).
+    pub free_periods: u64,
+    /// Frames or lines that did not decode.
+    pub bad_frames: u64,
+    /// Whether the watchdog fired.
+    pub watchdog: bool,
+    /// Plant time reached, s.
+    pub plant_time_s: f64,
+    /// Last voltage applied to the plant, V.
+    pub last_command_v: f64,
+    /// Whether the last command carried the safe-state request.
+    pub last_safe_request: bool,
+}
+
+impl EmuStats {
+    /// One JSON line.
+    pub fn to_json(&self) -> String {
+        format!(
+            "{{\"commands\":{},\"measurements\":{},\"dropped\":{},\"late\":{},\"corrupted\":{},\"free_periods\":{},\"bad_frames\":{},\"watchdog\":{},\"plant_time_s\":{},\"last_command_v\":{},\"last_safe_request\":{}}}",
+            self.commands,
+            self.measurements,
+            self.dropped,
+            self.late,
+            self.corrupted,
+            self.free_periods,
+            self.bad_frames,
+            self.watchdog,
+            self.plant_time_s,
+            self.last_command_v,
+            self.last_safe_request
+        )
+    }
+}
+
+const SUPPORTED: u16 = Capabilities::VOLTAGE_SETPOINT
+    | Capabilities::DAC_SETPOINT
+    | Capabilities::FORCE_SENSOR
+    | Capabilities::VOLTAGE_MONITOR
+    | Capabilities::RIG_TIMESTAMPS
+    | Capabilities::WATCHDOG;
+
+/// Highest sample rate the emulator grants, Hz.
+pub const MAX_RATE_HZ: u32 = 100_000;
+
+struct Session {
+    rig: SimulatedRig,
+    period: Duration,
+    ts: f64,
+    infos: [SensorInfo; 3],
+    meas_seq: u16,
+    held_v: f64,
+    enabled: bool,
+    watchdog: bool,
+    amp_fault: bool,
+    internal_fault: bool,
+    stuck_counts: Option<u16>,
+    last_command: Instant,
+    free_periods: u32,
+    commanded: bool,
+}
+
+/// The emulator on one connection.
+pub struct Emulator<S: TimeoutStream> {
+    stream: S,
+    opts: EmuOptions,
+    slcan_rx: slcan::StreamDecoder,
+    serial_rx: serial::StreamDecoder,
+    session: Option<Session>,
+    pending: VecDeque<(Instant, Vec<u8>)>,
+    next_heartbeat: Instant,
+    started: Instant,
+    stats: EmuStats,
+    bus_off: bool,
+}
+
+fn counts(value: f64, info: &SensorInfo) -> u16 {
+    let full = f64::from((1u32 << info.bits) - 1);
+    let span = info.max_si() - info.min_si();
+    if !(span > 0.0) || !value.is_finite() {
+        return 0;
+    }
+    ((value - info.min_si()) / span * full).round().clamp(0.0, full) as u16
+}
+
+impl<S: TimeoutStream> Emulator<S> {
+    /// An emulator on `stream`.
+    pub fn new(stream: S, opts: EmuOptions) -> Emulator<S> {
+        let now = Instant::now();
+        Emulator {
+            stream,
+            opts,
+            slcan_rx: slcan::StreamDecoder::new(),
+            serial_rx: serial::StreamDecoder::new(),
+            session: None,
+            pending: VecDeque::new(),
+            next_heartbeat: now + HEARTBEAT_PERIOD,
+            started: now,
+            stats: EmuStats::default(),
+            bus_off: false,
+        }
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> EmuStats {
+        self.stats
+    }
+
+    /// Serve until the peer closes the stream (`Ok`) or an I/O error.
+    ///
+    /// # Errors
+    /// An I/O error of the stream other than a timeout.
+    pub fn run(&mut self) -> Result<EmuStats, TransportError> {
+        let mut buf = [0u8; 512];
+        loop {
+            let now = Instant::now();
+            let mut wake = self.next_heartbeat;
+            if let Some((due, _)) = self.pending.front() {
+                wake = wake.min(*due);
+            }
+            if let Some(s) = self.session.as_ref().filter(|s| s.commanded) {
+                wake = wake.min(s.last_command + s.period.mul_f64(1.5));
+            }
+            let wait = wake.saturating_duration_since(now).max(Duration::from_micros(50));
+            self.stream.set_read_timeout(Some(wait))?;
+            match self.stream.read(&mut buf) {
+                Ok(0) => return Ok(self.stats),
+                Ok(n) => {
+                    for &b in &buf[..n] {
+                        self.on_byte(b)?;
+                    }
+                }
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
+                    ) => {}
+                Err(e) => return Err(TransportError::Io(e)),
+            }
+            self.on_timers()?;
+        }
+    }
+
+    fn on_byte(&mut self, b: u8) -> Result<(), TransportError> {
+        match self.opts.protocol {
+            Protocol::Slcan => match self.slcan_rx.push(b) {
+                Some(Ok(SlcanEvent::Frame(frame, _))) => {
+                    if frame.extended || frame.remote {
+                        return Ok(());
+                    }
+                    match classic::decode_frame(&frame) {
+                        Ok((node, msg)) if node == self.opts.node => self.on_msg(msg),
+                        Ok(_) => Ok(()),
+                        Err(_) => {
+                            self.stats.bad_frames += 1;
+                            Ok(())
+                        }
+                    }
+                }
+                Some(Ok(SlcanEvent::Command(c))) => self.on_adapter_command(c),
+                Some(Ok(_)) => Ok(()),
+                Some(Err(_)) => {
+                    self.stats.bad_frames += 1;
+                    Ok(())
+                }
+                None => Ok(()),
+            },
+            Protocol::Serial => match self.serial_rx.push(b) {
+                Some(Ok(msg)) => self.on_msg(msg),
+                Some(Err(_)) => {
+                    self.stats.bad_frames += 1;
+                    Ok(())
+                }
+                None => Ok(()),
+            },
+        }
+    }
+
+    fn on_adapter_command(&mut self, c: SlcanCommand) -> Result<(), TransportError> {
+        if self.bus_off {
+            return Ok(());
+        }
+        let answer: &[u8] = match c {
+            SlcanCommand::Version => b"V1013\r",
+            SlcanCommand::SerialNumber => b"NPZ01\r",
+            SlcanCommand::StatusFlags => b"F00\r",
+            _ => b"\r",
+        };
+        self.write_now(answer)
+    }
+
+    fn write_now(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+        self.stream.write_all(bytes)?;
+        self.stream.flush()?;
+        Ok(())
+    }
+
+    fn encode(&self, msg: &Msg) -> Result<Vec<u8>, TransportError> {
+        match self.opts.protocol {
+            Protocol::Slcan => {
+                let frame = classic::encode_frame(msg, self.opts.node)?;
+                let mut line = [0u8; slcan::MAX_LINE_LEN];
+                let n = slcan::encode_frame(&frame, &mut line)?;
+                Ok(line[..n].to_vec())
+            }
+            Protocol::Serial => {
+                let mut buf = [0u8; serial::MAX_SENT_FRAME_LEN];
+                let n = serial::encode(msg, &mut buf)?;
+                Ok(buf[..n].to_vec())
+            }
+        }
+    }
+
+    fn send(&mut self, msg: &Msg) -> Result<(), TransportError> {
+        let bytes = self.encode(msg)?;
+        self.write_now(&bytes)
+    }
+
+    fn plant_time(&self) -> f64 {
+        self.session.as_ref().map_or(0.0, |s| s.rig.time_s())
+    }
+
+    fn after(&self, t: Option<f64>) -> bool {
+        t.is_some_and(|t| self.plant_time() >= t)
+    }
+
+    fn on_msg(&mut self, msg: Msg) -> Result<(), TransportError> {
+        if !self.bus_off && self.after(self.opts.faults.bus_off_after_s) {
+            self.bus_off = true;
+        }
+        if self.bus_off {
+            if let Msg::Command(_) = msg {
+                self.stats.commands += 1;
+            }
+            return Ok(());
+        }
+        match msg {
+            Msg::Hello(h) => self.on_hello(&h),
+            Msg::Command(c) => self.on_command(&c),
+            _ => Ok(()),
+        }
+    }
+
+    fn on_hello(&mut self, h: &Hello) -> Result<(), TransportError> {
+        let rate = if (1..=MAX_RATE_HZ).contains(&h.sample_rate_hz) { h.sample_rate_hz } else { 0 };
+        let ack = negotiate(h, Capabilities(SUPPORTED), rate);
+        self.send(&Msg::HelloAck(ack))?;
+        if ack.sample_rate_hz == 0 {
+            self.session = None;
+            return Ok(());
+        }
+        let cfg = self.opts.config.clone();
+        let mut rp = cfg.rig_params();
+        let h0 = rp.sample_time_s / f64::from(rp.simulator.substeps.max(1));
+        rp.sample_time_s = 1.0 / f64::from(ack.sample_rate_hz);
+        rp.simulator.substeps = ((rp.sample_time_s / h0).ceil() as u32).max(1);
+        let rig = SimulatedRig::new(rp, self.opts.external_force, self.opts.seed)
+            .map_err(|_| TransportError::Config("rig parameters invalid at the granted rate"))?;
+        let s = &cfg.sensors;
+        let a = &cfg.amplifier;
+        let infos = [
+            SensorInfo::from_si(Channel::Position, s.position.adc_bits, s.position.range_m[0], s.position.range_m[1])?,
+            SensorInfo::from_si(Channel::Force, s.force.adc_bits, s.force.range_n[0], s.force.range_n[1])?,
+            SensorInfo::from_si(Channel::Voltage, s.voltage.adc_bits, a.voltage_min_v, a.voltage_max_v)?,
+        ];
+        for i in infos {
+            self.send(&Msg::SensorInfo(i))?;
+        }
+        let safe = cfg.limits.safe_voltage_v;
+        self.session = Some(Session {
+            rig,
+            period: Duration::from_secs_f64(rp.sample_time_s),
+            ts: rp.sample_time_s,
+            infos,
+            meas_seq: 0,
+            held_v: safe,
+            enabled: false,
+            watchdog: false,
+            amp_fault: false,
+            internal_fault: false,
+            stuck_counts: None,
+            last_command: Instant::now(),
+            free_periods: 0,
+            commanded: false,
+        });
+        self.started = Instant::now();
+        Ok(())
+    }
+
+    fn on_command(&mut self, c: &Command) -> Result<(), TransportError> {
+        self.stats.commands += 1;
+        let n = self.stats.commands;
+        let faults = self.opts.faults;
+        let amp_fault_now = self.after(faults.amplifier_fault_after_s);
+        let stuck_now = self.after(faults.stuck_position_after_s);
+        let nan_now = self.after(faults.nan_position_after_s);
+        let safe = self.opts.config.limits.safe_voltage_v;
+        let Some(s) = self.session.as_mut() else {
+            return Ok(());
+        };
+        let amp = s.rig.params().amplifier;
+        if amp_fault_now {
+            s.amp_fault = true;
+        }
+        let mut status = 0u16;
+        let wanted = match c.setpoint {
+            Setpoint::Voltage(v) => f64::from(v),
+            Setpoint::DacCode(code) => {
+                amp.voltage_min_v + (amp.voltage_max_v - amp.voltage_min_v) * f64::from(code) / 65535.0
+            }
+        };
+        let latched = s.watchdog || s.amp_fault || s.internal_fault;
+        if c.safe_state || !c.enable || latched {
+            s.held_v = safe;
+            s.enabled = false;
+        } else {
+            if wanted < amp.voltage_min_v || wanted > amp.voltage_max_v {
+                status |= Status::CLIPPED;
+            }
+            s.held_v = wanted.clamp(amp.voltage_min_v, amp.voltage_max_v);
+            s.enabled = true;
+        }
+        s.last_command = Instant::now();
+        s.free_periods = 0;
+        s.commanded = true;
+        if s.rig.advance(s.held_v).is_err() {
+            s.internal_fault = true;
+            s.held_v = safe;
+        }
+        self.stats.last_command_v = s.held_v;
+        self.stats.last_safe_request = c.safe_state;
+        self.stats.plant_time_s = s.rig.time_s();
+        let m = s.rig.measure();
+        let mut pos = counts(m.position_m, &s.infos[0]);
+        if stuck_now {
+            pos = *s.stuck_counts.get_or_insert(pos);
+        }
+        if nan_now {
+            pos = u16::MAX >> (16 - u32::from(s.infos[0].bits));
+            status |= Status::SENSOR_FAULT;
+        }
+        if s.enabled {
+            status |= Status::ENABLED;
+        } else {
+            status |= Status::SAFE_STATE;
+        }
+        if s.amp_fault {
+            status |= Status::AMP_FAULT;
+        }
+        if s.watchdog {
+            status |= Status::WATCHDOG;
+        }
+        let meas = Measurement {
+            seq: s.meas_seq,
+            cmd_seq: c.seq,
+            rig_timestamp_us: self.started.elapsed().as_micros() as u32,
+            position: pos,
+            force: counts(m.force_n, &s.infos[1]),
+            voltage: counts(m.voltage_v, &s.infos[2]),
+            status: Status(status),
+        };
+        s.meas_seq = s.meas_seq.wrapping_add(1);
+        if faults.drop_every.is_some_and(|k| k > 0 && n % k == 0) {
+            self.stats.dropped += 1;
+            return Ok(());
+        }
+        let mut bytes = self.encode(&Msg::Measurement(meas))?;
+        if faults.corrupt_every.is_some_and(|k| k > 0 && n % k == 0) {
+            self.stats.corrupted += 1;
+            corrupt(&mut bytes, self.opts.protocol);
+        }
+        self.stats.measurements += 1;
+        if faults.late_every.is_some_and(|k| k > 0 && n % k == 0) {
+            self.stats.late += 1;
+            let due = Instant::now() + Duration::from_micros(faults.late_us);
+            self.pending.push_back((due, bytes));
+            return Ok(());
+        }
+        if self.pending.is_empty() {
+            self.write_now(&bytes)
+        } else {
+            // Keep the order of the stream behind a late answer.
+            self.pending.push_back((Instant::now(), bytes));
+            Ok(())
+        }
+    }
+
+    fn on_timers(&mut self) -> Result<(), TransportError> {
+        let now = Instant::now();
+        while self.pending.front().is_some_and(|(due, _)| *due <= now) {
+            if let Some((_, b)) = self.pending.pop_front() {
+                if !self.bus_off {
+                    self.write_now(&b)?;
+                }
+            }
+        }
+        let wd = self.opts.watchdog_periods.max(1);
+        let slew = self.opts.config.limits.slew_rate_v_per_s;
+        let safe = self.opts.config.limits.safe_voltage_v;
+        if let Some(s) = self.session.as_mut() {
+            // Free-running: advance on the rig's clock while no command comes.
+            while s.commanded && now >= s.last_command + s.period.mul_f64(1.5) {
+                s.last_command += s.period;
+                s.free_periods += 1;
+                self.stats.free_periods += 1;
+                if s.enabled && s.free_periods >= wd {
+                    s.watchdog = true;
+                    self.stats.watchdog = true;
+                }
+                if s.watchdog || s.amp_fault {
+                    let step = slew * s.ts;
+                    s.held_v = safe.clamp(s.held_v - step, s.held_v + step);
+                    if s.held_v == safe {
+                        s.enabled = false;
+                    }
+                }
+                if s.rig.advance(s.held_v).is_err() {
+                    s.internal_fault = true;
+                    s.held_v = safe;
+                }
+                self.stats.plant_time_s = s.rig.time_s();
+                self.stats.last_command_v = s.held_v;
+            }
+        }
+        if now >= self.next_heartbeat {
+            self.next_heartbeat = now + HEARTBEAT_PERIOD;
+            if !self.bus_off && !self.after(self.opts.faults.bus_off_after_s) {
+                let hb = self.heartbeat();
+                self.send(&Msg::Heartbeat(hb))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn heartbeat(&self) -> Heartbeat {
+        let sat = |v: u64| v.min(u64::from(u16::MAX)) as u16;
+        let (state, fault, reason) = match &self.session {
+            None => (State::Init, FaultCode::NONE, 0),
+            Some(s) if s.amp_fault => (State::Fault, FaultCode::AMPLIFIER, 1),
+            Some(s) if s.internal_fault => (State::Fault, FaultCode::INTERNAL, 1),
+            Some(s) if s.watchdog => (State::SafeState, FaultCode::WATCHDOG, sat(u64::from(s.free_periods))),
+            Some(s) if s.stuck_counts.is_some() => (State::Running, FaultCode::NONE, 0),
+            Some(s) if s.enabled => (State::Running, FaultCode::NONE, 0),
+            Some(_) => (State::Idle, FaultCode::NONE, 0),
+        };
+        Heartbeat {
+            origin: Origin::Rig,
+            state,
+            fault,
+            fault_reason: reason,
+            frames_dropped: sat(self.stats.dropped),
+            crc_errors: sat(self.stats.bad_frames),
+        }
+    }
+}
+
+/// Damage an encoded frame so that the receiver must drop it: an SLCAN
+/// line gets a non-hex digit in its data; a serial frame gets one bit
+/// flipped before its delimiter (caught by the CRC).
+fn corrupt(bytes: &mut [u8], protocol: Protocol) {
+    let n = bytes.len();
+    match protocol {
+        Protocol::Slcan if n > 6 => bytes[6] = b'G',
+        Protocol::Serial if n > 3 => bytes[n / 2] ^= 0x10,
+        _ => {}
+    }
+    // A flipped bit can make a zero byte, which would end the frame early:
+    // the receiver then drops two short frames instead of one, still no panic.
+    if let (Protocol::Serial, true) = (protocol, n > 3) {
+        if bytes[n / 2] == 0 {
+            bytes[n / 2] = 0x10;
+        }
+    }
+}

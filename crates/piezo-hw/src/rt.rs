@@ -1,0 +1,812 @@
+//! The real-time loop behind `piezo-rt`: the kernel of `piezo-core` in
+//! closed loop with a rig over a [`Transport`].
+//!
+//! Per period: send the `Command` computed in the previous period, wait
+//! for the rig's `Measurement` until a deadline (`timeout_fraction` of the
+//! period after the period started), step the kernel, log. A measurement
+//! that does not arrive in time is *missing*: the kernel sees the previous
+//! one again (its sequence does not advance), so after
+//! `limits.stale_after_periods` missing ones it faults. A measurement of an
+//! earlier period that arrives late is discarded and counted.
+//!
+//! Accounting: `commands_sent == measurements_received + measurements_missing`,
+//! where the safe-state command sent on a fault counts like any other.
+//!
+//! Exit codes ([`ExitCode`]): 0 clean stop, 1 I/O or internal error, 2 bad
+//! configuration or usage, 3 bus load too high, 4 kernel or rig fault,
+//! 5 dead link or no session, 6 protocol version mismatch.
+
+use crate::busload::{self, LinkConfig};
+use crate::link::{self, LinkAddr, Protocol};
+use crate::mcaplog::{self, Event, EventKind, LogProducer, Logger, LoggerConfig, LoggerStats, Sample};
+use crate::protocol::{
+    check_ack, Capabilities, Channel, Command, FaultCode, Heartbeat, Hello, Msg, Origin, SensorInfo,
+    Setpoint as WireSetpoint, State as WireState, Status, VersionError, HEARTBEAT_PERIOD,
+};
+use crate::transport::{Transport, TransportError};
+use piezo_core::config::Config;
+use piezo_core::{Fault, Kernel, Measurement, Signal, State};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Exit codes of `piezo-rt`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExitCode {
+    /// Clean stop (end of run or SIGINT/SIGTERM, ramped to the safe voltage).
+    Ok = 0,
+    /// I/O error (log file) or internal error.
+    Internal = 1,
+    /// Bad configuration or usage.
+    Usage = 2,
+    /// The link cannot carry the loop (bus-load check).
+    BusLoad = 3,
+    /// A kernel fault or a fault reported by the rig.
+    Fault = 4,
+    /// Dead link: no session, timeouts for too many periods, or closed.
+    DeadLink = 5,
+    /// The rig speaks another protocol major version.
+    Version = 6,
+}
+
+/// Settings of a run.
+#[derive(Debug, Clone)]
+pub struct RtOptions {
+    /// The configuration's TOML text (logged in `/piezo/meta`).
+    pub config_text: String,
+    /// Scenario name.
+    pub scenario: String,
+    /// Where the rig is.
+    pub link: LinkAddr,
+    /// Framing on byte streams.
+    pub protocol: Protocol,
+    /// Bit rate (CAN) or baud (serial) of the physical link, for the bus-load check.
+    pub bitrate: Option<u32>,
+    /// CAN node id of the rig.
+    pub node: u8,
+    /// Run length, s (default: the scenario's).
+    pub duration_s: Option<f64>,
+    /// Loop rate, Hz (default: 1 / `loop.sample_time_s`).
+    pub rate_hz: Option<f64>,
+    /// MCAP log file.
+    pub log: Option<PathBuf>,
+    /// Pin the loop thread to this CPU.
+    pub cpu: Option<usize>,
+    /// Try `SCHED_FIFO` and `mlockall`.
+    pub realtime: bool,
+    /// `SCHED_FIFO` priority.
+    pub priority: i32,
+    /// Bus-load limit (fraction).
+    pub load_limit: f64,
+    /// Consecutive missing measurements after which the link is dead.
+    pub dead_after_periods: u32,
+    /// Measurement deadline as a fraction of the period.
+    pub timeout_fraction: f64,
+    /// Periods the safe voltage is held (link kept alive) after a fault.
+    pub hold_periods: u32,
+    /// One `/piezo/sample` JSON message every this many samples (0: ~1 kHz).
+    pub json_decimation: u32,
+}
+
+impl RtOptions {
+    /// Defaults for a config text and a link.
+    pub fn new(config_text: String, link: LinkAddr, protocol: Protocol) -> RtOptions {
+        RtOptions {
+            config_text,
+            scenario: "e3_closed_loop_compensated".to_string(),
+            link,
+            protocol,
+            bitrate: None,
+            node: 1,
+            duration_s: None,
+            rate_hz: None,
+            log: None,
+            cpu: None,
+            realtime: true,
+            priority: 80,
+            load_limit: busload::DEFAULT_LOAD_LIMIT,
+            dead_after_periods: 10,
+            timeout_fraction: 0.8,
+            hold_periods: 50,
+            json_decimation: 0,
+        }
+    }
+}
+
+/// Latency statistics of one quantity, us.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Quantiles {
+    /// Median.
+    pub median: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Maximum.
+    pub max: f64,
+    /// Number of values.
+    pub count: u64,
+}
+
+/// A preallocated histogram of microsecond values (0.5 us bins up to 50 ms).
+#[derive(Debug, Clone)]
+pub struct Histogram {
+    bins: Vec<u32>,
+    max: f64,
+    count: u64,
+}
+
+const HIST_BIN_US: f64 = 0.5;
+const HIST_BINS: usize = 100_000;
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Histogram {
+    /// An empty histogram (allocates once, here).
+    pub fn new() -> Histogram {
+        Histogram { bins: vec![0; HIST_BINS + 1], max: 0.0, count: 0 }
+    }
+
+    /// Record a value in us (no allocation).
+    #[inline]
+    pub fn record(&mut self, us: f64) {
+        if !us.is_finite() {
+            return;
+        }
+        let i = ((us.max(0.0) / HIST_BIN_US) as usize).min(HIST_BINS);
+        self.bins[i] = self.bins[i].saturating_add(1);
+        self.max = self.max.max(us);
+        self.count += 1;
+    }
+
+    /// Value below which a fraction `q` of the records lie (bin upper edge).
+    pub fn quantile(&self, q: f64) -> f64 {
+        if self.count == 0 {
+            return f64::NAN;
+        }
+        let target = (q * self.count as f64).ceil().max(1.0) as u64;
+        let mut acc = 0u64;
+        for (i, &b) in self.bins.iter().enumerate() {
+            acc += u64::from(b);
+            if acc >= target {
+                return ((i + 1) as f64 * HIST_BIN_US).min(self.max);
+            }
+        }
+        self.max
+    }
+
+    /// Median, p99, max.
+    pub fn summary(&self) -> Quantiles {
+        Quantiles { median: self.quantile(0.5), p99: self.quantile(0.99), max: self.max, count: self.count }
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default)]
+pub struct RunStats {
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// Periods run.
+    pub periods: u64,
+    /// Commands sent.
+    pub commands_sent: u64,
+    /// Measurements received in time.
+    pub measurements_received: u64,
+    /// Measurements missing at their deadline.
+    pub measurements_missing: u64,
+    /// Late measurements of earlier periods, discarded.
+    pub late_discarded: u64,
+    /// Periods that ended after their deadline.
+    pub overruns: u64,
+    /// Start of period minus schedule, us.
+    pub jitter_us: Quantiles,
+    /// Command to measurement, us.
+    pub rtt_us: Quantiles,
+    /// Loop work without I/O, us.
+    pub compute_us: Quantiles,
+    /// RMS tracking error (controller error, measured) from `metric_from_s`.
+    pub rms_error: f64,
+    /// Max tracking error from `metric_from_s`.
+    pub max_error: f64,
+    /// Samples the log queue dropped.
+    pub log_dropped: u64,
+    /// Logger results, if logging.
+    pub logger: Option<LoggerStats>,
+    /// Period of the first fault.
+    pub fault_period: Option<u64>,
+    /// Command after the fault, V.
+    pub command_after_fault_v: Option<f64>,
+    /// Real-time set-up warnings.
+    pub rt_warnings: Vec<String>,
+}
+
+impl RunStats {
+    /// One JSON object.
+    pub fn to_json(&self) -> String {
+        let q = |q: &Quantiles| {
+            format!(
+                "{{\"median\":{},\"p99\":{},\"max\":{},\"count\":{}}}",
+                num(q.median),
+                num(q.p99),
+                num(q.max),
+                q.count
+            )
+        };
+        let (lb, lcpu, lsamples) = self.logger.map_or((0, 0.0, 0), |l| (l.bytes, l.cpu_s, l.samples));
+        format!(
+            "{{\"rate_hz\":{},\"periods\":{},\"commands_sent\":{},\"measurements_received\":{},\"measurements_missing\":{},\"late_discarded\":{},\"overruns\":{},\"jitter_us\":{},\"rtt_us\":{},\"compute_us\":{},\"rms_error\":{},\"max_error\":{},\"log_dropped\":{},\"log_bytes\":{},\"log_samples\":{},\"logger_cpu_s\":{},\"fault_period\":{},\"command_after_fault_v\":{}}}",
+            self.rate_hz,
+            self.periods,
+            self.commands_sent,
+            self.measurements_received,
+            self.measurements_missing,
+            self.late_discarded,
+            self.overruns,
+            q(&self.jitter_us),
+            q(&self.rtt_us),
+            q(&self.compute_us),
+            num(self.rms_error),
+            num(self.max_error),
+            self.log_dropped,
+            lb,
+            lsamples,
+            num(lcpu),
+            self.fault_period.map_or("null".to_string(), |p| p.to_string()),
+            self.command_after_fault_v.map_or("null".to_string(), |v| v.to_string()),
+        )
+    }
+}
+
+fn num(x: f64) -> String {
+    if x.is_finite() {
+        x.to_string()
+    } else {
+        "null".to_string()
+    }
+}
+
+/// How a run ended.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// Exit code.
+    pub exit: ExitCode,
+    /// Why (empty for a clean stop).
+    pub message: String,
+    /// Counters and timings.
+    pub stats: RunStats,
+}
+
+impl RunReport {
+    fn early(exit: ExitCode, message: String) -> RunReport {
+        RunReport { exit, message, stats: RunStats::default() }
+    }
+}
+
+/// The checked configuration of a run.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// The configuration (loop rate overridden if asked).
+    pub config: Config,
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// The link for the bus-load check.
+    pub link: LinkConfig,
+    /// Its load at the loop rate.
+    pub load: f64,
+}
+
+/// Parse and check the configuration, the scenario and the bus load.
+///
+/// # Errors
+/// A report with exit code 2 (configuration) or 3 (bus load).
+pub fn prepare(opts: &RtOptions) -> Result<Prepared, RunReport> {
+    let mut config = Config::from_toml_str(&opts.config_text)
+        .map_err(|e| RunReport::early(ExitCode::Usage, format!("bad configuration: {e}")))?;
+    if let Some(r) = opts.rate_hz {
+        if !(r.is_finite() && r > 0.0) {
+            return Err(RunReport::early(ExitCode::Usage, format!("bad --rate-hz {r}")));
+        }
+        config.loop_.sample_time_s = 1.0 / r;
+        config
+            .validate()
+            .map_err(|e| RunReport::early(ExitCode::Usage, format!("configuration invalid at --rate-hz {r}: {e}")))?;
+    }
+    config.scenario(&opts.scenario).map_err(|e| RunReport::early(ExitCode::Usage, e.to_string()))?;
+    let rate_hz = 1.0 / config.loop_.sample_time_s;
+    let lc = link::link_config(&opts.link, opts.protocol, opts.bitrate);
+    let load = busload::check(&lc, rate_hz, opts.load_limit)
+        .map_err(|e| RunReport::early(ExitCode::BusLoad, format!("refused: {e}")))?;
+    Ok(Prepared { config, rate_hz, link: lc, load: load.load })
+}
+
+enum Got {
+    Fresh(crate::protocol::Measurement),
+    Missing,
+}
+
+struct Link {
+    t: Box<dyn Transport + Send>,
+    seq: u16,
+    seq_mask: u16,
+    sent: u64,
+    received: u64,
+    missing: u64,
+    late: u64,
+    rig_fault: Option<(u8, u16)>,
+    t0: Instant,
+    next_heartbeat: Instant,
+}
+
+impl Link {
+    fn send_command(&mut self, v: f64, safe: bool) -> Result<u16, TransportError> {
+        self.seq = self.seq.wrapping_add(1);
+        let v = (v as f32).clamp(crate::protocol::VOLTAGE_MIN_V, crate::protocol::VOLTAGE_MAX_V);
+        self.t.send(&Msg::Command(Command {
+            seq: self.seq,
+            setpoint: WireSetpoint::Voltage(v),
+            enable: !safe,
+            safe_state: safe,
+            target_timestamp_us: self.t0.elapsed().as_micros() as u32,
+        }))?;
+        self.sent += 1;
+        Ok(self.seq)
+    }
+
+    fn heartbeat(&mut self, state: WireState, fault: u8) -> Result<(), TransportError> {
+        let now = Instant::now();
+        if now >= self.next_heartbeat {
+            self.next_heartbeat = now + HEARTBEAT_PERIOD;
+            self.t.send(&Msg::Heartbeat(Heartbeat {
+                origin: Origin::Target,
+                state,
+                fault: FaultCode(fault),
+                fault_reason: 0,
+                frames_dropped: self.missing.min(u64::from(u16::MAX)) as u16,
+                crc_errors: 0,
+            }))?;
+        }
+        Ok(())
+    }
+
+    /// Wait for the answer to command `seq` until `deadline`.
+    fn await_measurement(&mut self, seq: u16, deadline: Instant) -> Result<(Got, bool), TransportError> {
+        let mut late = false;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                self.missing += 1;
+                return Ok((Got::Missing, late));
+            }
+            match self.t.recv(left) {
+                Ok(Msg::Measurement(m)) => {
+                    if (m.cmd_seq & self.seq_mask) == (seq & self.seq_mask) {
+                        self.received += 1;
+                        return Ok((Got::Fresh(m), late));
+                    }
+                    self.late += 1;
+                    late = true;
+                }
+                Ok(Msg::Heartbeat(h)) if h.origin == Origin::Rig => {
+                    if h.fault != FaultCode::NONE && self.rig_fault.is_none() {
+                        self.rig_fault = Some((h.fault.0, h.fault_reason));
+                    }
+                }
+                Ok(_) => {}
+                Err(TransportError::Timeout(_)) => {
+                    self.missing += 1;
+                    return Ok((Got::Missing, late));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+}
+
+fn session(link: &mut Link, rate_hz: f64) -> Result<[SensorInfo; 3], RunReport> {
+    let caps = Capabilities(
+        Capabilities::VOLTAGE_SETPOINT
+            | Capabilities::FORCE_SENSOR
+            | Capabilities::VOLTAGE_MONITOR
+            | Capabilities::WATCHDOG,
+    );
+    let dead = |m: String| RunReport::early(ExitCode::DeadLink, m);
+    link.t
+        .send(&Msg::Hello(Hello::new(caps, rate_hz.round() as u32)))
+        .map_err(|e| dead(format!("cannot send Hello: {e}")))?;
+    let deadline = Instant::now() + Duration::from_secs(2);
+    let mut infos: [Option<SensorInfo>; 3] = [None; 3];
+    let mut acked = false;
+    while !(acked && infos.iter().all(Option::is_some)) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match link.t.recv(left.max(Duration::from_millis(1))) {
+            Ok(Msg::HelloAck(a)) => {
+                check_ack(&a).map_err(|e: VersionError| {
+                    RunReport::early(ExitCode::Version, format!("rig refused the session: {e}"))
+                })?;
+                if a.sample_rate_hz == 0 {
+                    return Err(dead(format!("rig refused the loop rate {rate_hz} Hz")));
+                }
+                acked = true;
+            }
+            Ok(Msg::SensorInfo(i)) => {
+                let k = match i.channel {
+                    Channel::Position => 0,
+                    Channel::Force => 1,
+                    Channel::Voltage => 2,
+                };
+                infos[k] = Some(i);
+            }
+            Ok(_) => {}
+            Err(TransportError::Timeout(_)) => {
+                return Err(dead("no HelloAck / SensorInfo from the rig within 2 s".to_string()))
+            }
+            Err(e) => return Err(dead(format!("link failed during the session set-up: {e}"))),
+        }
+    }
+    match infos {
+        [Some(p), Some(f), Some(v)] => Ok([p, f, v]),
+        _ => Err(dead("incomplete SensorInfo".to_string())),
+    }
+}
+
+fn to_si(m: &crate::protocol::Measurement, infos: &[SensorInfo; 3], sequence: u32) -> Measurement {
+    let full = |i: &SensorInfo| ((1u32 << i.bits) - 1) as u16;
+    let mut x = infos[0].to_si(m.position);
+    if m.status.contains(Status::SENSOR_FAULT) {
+        x = f64::NAN;
+    } else if m.position >= full(&infos[0]) {
+        // A saturated ADC: read as one LSB beyond full scale (out of range).
+        x = infos[0].max_si() + (infos[0].max_si() - infos[0].min_si()) / f64::from(full(&infos[0]));
+    }
+    Measurement { sequence, position_m: x, force_n: infos[1].to_si(m.force), voltage_v: infos[2].to_si(m.voltage) }
+}
+
+fn state_code(s: State) -> u8 {
+    match s {
+        State::Running => 0,
+        State::Stopping => 1,
+        State::Stopped => 2,
+        State::Faulted(_) => 3,
+    }
+}
+
+fn sleep_until(t: Instant) {
+    let now = Instant::now();
+    if t > now {
+        let d = t - now;
+        if d > Duration::from_micros(200) {
+            std::thread::sleep(d - Duration::from_micros(150));
+        }
+        while Instant::now() < t {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+fn meta_json(opts: &RtOptions, p: &Prepared, rt: &crate::sys::RtSetup) -> String {
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    format!(
+        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"batch_len\":{},\"record_len\":{},\"config_toml\":{}}}",
+        env!("CARGO_PKG_VERSION"),
+        crate::protocol::PROTOCOL_MAJOR,
+        crate::protocol::PROTOCOL_MINOR,
+        now,
+        mcaplog::json_str(&opts.scenario),
+        p.rate_hz,
+        mcaplog::json_str(&format!("{:?}", opts.link)),
+        opts.protocol.name(),
+        mcaplog::json_str(&p.link.to_string()),
+        p.load,
+        rt.fifo.is_ok(),
+        rt.mlock.is_ok(),
+        mcaplog::BATCH_LEN,
+        mcaplog::SAMPLE_RECORD_LEN,
+        mcaplog::json_str(&opts.config_text),
+    )
+}
+
+/// Run the loop until the end of the run, a stop request (`stop` set by a
+/// signal handler), a fault or a dead link.
+pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
+    let p = match prepare(opts) {
+        Ok(p) => p,
+        Err(r) => return r,
+    };
+    let cfg = &p.config;
+    let sc = match cfg.scenario(&opts.scenario) {
+        Ok(s) => s.scenario(),
+        Err(e) => return RunReport::early(ExitCode::Usage, e.to_string()),
+    };
+    let mut kernel = match Kernel::new(cfg.kernel_params(), sc.mode, sc.compensation) {
+        Ok(k) => k,
+        Err(e) => return RunReport::early(ExitCode::Usage, format!("kernel parameters: {e}")),
+    };
+    kernel.set_feedforward(sc.feedforward);
+    let ts = cfg.loop_.sample_time_s;
+    let period = Duration::from_secs_f64(ts);
+    let duration = opts.duration_s.unwrap_or(sc.duration_s);
+    let n_periods = (duration / ts).round().max(1.0) as u64;
+    let safe_v = cfg.limits.safe_voltage_v;
+
+    let rt = if opts.realtime {
+        crate::sys::realtime_setup(opts.priority, opts.cpu)
+    } else {
+        crate::sys::RtSetup {
+            fifo: Err("disabled by --no-rt".to_string()),
+            mlock: Err("disabled by --no-rt".to_string()),
+            affinity: None,
+        }
+    };
+    let mut stats = RunStats {
+        rate_hz: p.rate_hz,
+        rt_warnings: if opts.realtime { rt.warnings() } else { Vec::new() },
+        ..RunStats::default()
+    };
+
+    let t = match link::open(&opts.link, opts.protocol, opts.node, opts.bitrate) {
+        Ok(t) => t,
+        Err(e) => return RunReport::early(ExitCode::DeadLink, format!("cannot open the link: {e}")),
+    };
+    let now = Instant::now();
+    let mut link = Link {
+        t,
+        seq: 0,
+        seq_mask: if opts.protocol == Protocol::Slcan || matches!(opts.link, LinkAddr::SocketCan(_)) {
+            0xFF
+        } else {
+            0xFFFF
+        },
+        sent: 0,
+        received: 0,
+        missing: 0,
+        late: 0,
+        rig_fault: None,
+        t0: now,
+        next_heartbeat: now,
+    };
+    let infos = match session(&mut link, p.rate_hz) {
+        Ok(i) => i,
+        Err(mut r) => {
+            r.stats = stats;
+            return r;
+        }
+    };
+
+    let mut logger: Option<(LogProducer, Logger)> = None;
+    if let Some(path) = &opts.log {
+        let dec =
+            if opts.json_decimation > 0 { opts.json_decimation } else { ((p.rate_hz / 1000.0).round() as u32).max(1) };
+        let lc = LoggerConfig { decimation: dec, meta_json: meta_json(opts, &p, &rt), ..LoggerConfig::default() };
+        match Logger::start(path, lc) {
+            Ok(l) => logger = Some(l),
+            Err(e) => return RunReport::early(ExitCode::Internal, format!("cannot start the log: {e}")),
+        }
+    }
+
+    let mut jitter = Histogram::new();
+    let mut rtt = Histogram::new();
+    let mut compute = Histogram::new();
+    let mut err_sq = 0.0;
+    let mut err_n = 0u64;
+    let mut err_max = 0.0f64;
+    let mut last_m = Measurement::default();
+    let mut kseq: u32 = 0;
+    let mut u = safe_v;
+    let mut consecutive_missing = 0u32;
+    let mut stop_requested = false;
+    let mut fault: Option<(Fault, u64)> = None;
+    let mut rig_fault_reported = false;
+    let mut exit: Option<(ExitCode, String)> = None;
+    let t0 = Instant::now();
+    let mut next = t0;
+    let mut k: u64 = 0;
+
+    let push_event = |lg: &mut Option<(LogProducer, Logger)>, k: u64, kind: EventKind| {
+        if let Some((prod, _)) = lg.as_mut() {
+            prod.push_event(Event { period: k as u32, t_s: k as f64 * ts, kind });
+        }
+    };
+
+    while exit.is_none() {
+        sleep_until(next);
+        let start = Instant::now();
+        let jit = (start - next).as_secs_f64() * 1e6;
+        jitter.record(jit);
+        let t_s = k as f64 * ts;
+        let mut flags = 0u8;
+
+        if !stop_requested && fault.is_none() {
+            let sig = stop.load(Ordering::Relaxed);
+            if sig || k >= n_periods {
+                kernel.request_stop();
+                stop_requested = true;
+                push_event(&mut logger, k, EventKind::StopRequested { signal: sig });
+            }
+        }
+        let wire_state = match kernel.state() {
+            State::Faulted(_) => WireState::Fault,
+            State::Stopping | State::Stopped => WireState::SafeState,
+            State::Running => WireState::Running,
+        };
+        let io = link
+            .heartbeat(wire_state, u8::from(fault.is_some()) * FaultCode::INTERNAL.0)
+            .and_then(|()| link.send_command(u, fault.is_some()));
+        let seq = match io {
+            Ok(s) => s,
+            Err(e) => {
+                exit = Some((ExitCode::DeadLink, format!("link failed: {e}")));
+                push_event(&mut logger, k, EventKind::LinkDead { periods: consecutive_missing });
+                break;
+            }
+        };
+        let sent_at = Instant::now();
+        let deadline = start + period.mul_f64(opts.timeout_fraction);
+        let got = link.await_measurement(seq, deadline);
+        let (got, late) = match got {
+            Ok(g) => g,
+            Err(e) => {
+                exit = Some((ExitCode::DeadLink, format!("link failed: {e}")));
+                push_event(&mut logger, k, EventKind::LinkDead { periods: consecutive_missing });
+                break;
+            }
+        };
+        let c0 = Instant::now();
+        if late {
+            flags |= mcaplog::FLAG_LATE_DISCARDED;
+        }
+        let mut rig_status = 0u16;
+        let mut rtt_us = f32::NAN;
+        match got {
+            Got::Fresh(m) => {
+                rtt_us = (c0 - sent_at).as_secs_f64() as f32 * 1e6;
+                rtt.record(f64::from(rtt_us));
+                consecutive_missing = 0;
+                flags |= mcaplog::FLAG_FRESH;
+                kseq = kseq.wrapping_add(1);
+                last_m = to_si(&m, &infos, kseq);
+                rig_status = m.status.0;
+                if m.status.contains(Status::AMP_FAULT) && link.rig_fault.is_none() {
+                    link.rig_fault = Some((FaultCode::AMPLIFIER.0, 0));
+                }
+                if m.status.contains(Status::WATCHDOG) && link.rig_fault.is_none() {
+                    link.rig_fault = Some((FaultCode::WATCHDOG.0, 0));
+                }
+            }
+            Got::Missing => {
+                consecutive_missing += 1;
+                flags |= mcaplog::FLAG_MISSING;
+                push_event(&mut logger, k, EventKind::MissingMeasurement);
+            }
+        }
+        if let (Some((code, reason)), false) = (link.rig_fault, rig_fault_reported) {
+            rig_fault_reported = true;
+            push_event(&mut logger, k, EventKind::RigFault { code, reason });
+            kernel.inject_fault(Fault::External { code: u16::from(code) });
+        }
+        if consecutive_missing > opts.dead_after_periods {
+            push_event(&mut logger, k, EventKind::LinkDead { periods: consecutive_missing });
+            if fault.is_none() {
+                kernel.inject_fault(Fault::External { code: u16::from(FaultCode::LINK_LOST.0) });
+            }
+            exit = Some((ExitCode::DeadLink, format!("dead link: no measurement for {consecutive_missing} periods")));
+        }
+
+        let sp = sc.reference.sample(t_s);
+        let out = kernel.step(&last_m, &sp);
+        u = out.voltage_v;
+        let tel = out.telemetry;
+        if fault.is_none() {
+            if let State::Faulted(f) = out.state {
+                fault = Some((f, k));
+                stats.fault_period = Some(k);
+                stats.command_after_fault_v = Some(u);
+                push_event(&mut logger, k, EventKind::Fault(f));
+                // The safe voltage goes out in this period, not the next.
+                let r = link.send_command(u, true).and_then(|s| {
+                    let d = (Instant::now() + period.mul_f64(opts.timeout_fraction)).min(next + period);
+                    link.await_measurement(s, d)
+                });
+                if let Err(e) = r {
+                    exit.get_or_insert((ExitCode::DeadLink, format!("link failed after fault {}: {e}", f.name())));
+                }
+            }
+        }
+        if out.state == State::Running && flags & mcaplog::FLAG_FRESH != 0 && t_s >= sc.metric_from_s {
+            let e = tel.error.abs();
+            err_sq += e * e;
+            err_n += 1;
+            err_max = err_max.max(e);
+        }
+        let compute_us = (Instant::now() - c0).as_secs_f64() * 1e6;
+        compute.record(compute_us);
+        let end = Instant::now();
+        let next_deadline = next + period;
+        if end > next_deadline {
+            flags |= mcaplog::FLAG_OVERRUN;
+            stats.overruns += 1;
+            push_event(
+                &mut logger,
+                k,
+                EventKind::Overrun { late_us: (end - next_deadline).as_secs_f64() as f32 * 1e6 },
+            );
+        }
+        if let Some((prod, _)) = logger.as_mut() {
+            prod.push_sample(Sample {
+                t_s,
+                reference: sp.value,
+                position_m: last_m.position_m,
+                force_n: last_m.force_n,
+                voltage_v: last_m.voltage_v,
+                command_v: u,
+                x_hat_m: tel.observer.x_hat_m,
+                u_c_v: tel.observer.u_c_v,
+                f_ext_hat_n: tel.f_ext_hat_n,
+                error: tel.error,
+                period: k as u32,
+                rig_status,
+                flags,
+                state: state_code(out.state),
+                fault_code: out.state.fault().map_or(0, |f| f.code()),
+                cmd_seq: seq,
+                jitter_us: jit as f32,
+                rtt_us,
+                compute_us: compute_us as f32,
+            });
+        }
+        k += 1;
+        if exit.is_none() {
+            if out.state == State::Stopped {
+                push_event(&mut logger, k, EventKind::Stopped);
+                exit = Some((ExitCode::Ok, String::new()));
+            } else if let Some((f, at)) = fault {
+                if k >= at + u64::from(opts.hold_periods) {
+                    let why = match f {
+                        Fault::External { code } => {
+                            format!("fault external: rig reported {} (code {code})", FaultCode(code as u8).name())
+                        }
+                        f => format!("fault {}: {f}", f.name()),
+                    };
+                    exit = Some((ExitCode::Fault, why));
+                }
+            }
+        }
+        next += period;
+        // More than a period behind: skip the lost periods instead of bursting.
+        let now = Instant::now();
+        if now > next + period {
+            next = now;
+        }
+    }
+    // Leave the rig disabled at the safe voltage (best effort).
+    let _ = link.send_command(safe_v, true);
+    let _ = link.await_measurement(link.seq, Instant::now() + period);
+
+    stats.periods = k;
+    stats.commands_sent = link.sent;
+    stats.measurements_received = link.received;
+    stats.measurements_missing = link.missing;
+    stats.late_discarded = link.late;
+    stats.jitter_us = jitter.summary();
+    stats.rtt_us = rtt.summary();
+    stats.compute_us = compute.summary();
+    stats.rms_error = if err_n > 0 { (err_sq / err_n as f64).sqrt() } else { f64::NAN };
+    stats.max_error = err_max;
+    let (mut code, mut message) = exit.unwrap_or((ExitCode::Internal, "loop ended without a reason".to_string()));
+    if let Some((prod, lg)) = logger.take() {
+        stats.log_dropped = prod.dropped_samples;
+        drop(prod);
+        match lg.finish() {
+            Ok(s) => stats.logger = Some(s),
+            Err(e) => {
+                if code == ExitCode::Ok {
+                    code = ExitCode::Internal;
+                }
+                message = format!("{message}; log: {e}");
+            }
+        }
+    }
+    RunReport { exit: code, message, stats }
+}
