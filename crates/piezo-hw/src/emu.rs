@@ -505,6 +505,9 @@ impl<S: TimeoutStream> Emulator<S> {
                 s.last_command += s.period;
                 s.free_periods += 1;
                 self.stats.free_periods += 1;
+                if std::env::var_os("PIEZO_EMU_DEBUG").is_some() {
+                    eprintln!("free period {} at {:?} after {:?}", s.free_periods, now, now - s.last_command);
+                }
                 if s.enabled && s.free_periods >= wd {
                     s.watchdog = true;
                     self.stats.watchdog = true;

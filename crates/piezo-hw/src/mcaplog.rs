@@ -236,6 +236,11 @@ pub enum EventKind {
         /// Fault reason field.
         reason: u16,
     },
+    /// The position readings stopped changing while the command moved.
+    SensorStuck {
+        /// Periods of identical readings.
+        periods: u32,
+    },
     /// The link died (timeouts or closed).
     LinkDead {
         /// Consecutive periods without a measurement.
@@ -279,6 +284,9 @@ impl Event {
                 "\"kind\":\"rig_fault\",\"code\":{code},\"name\":\"{}\",\"reason\":{reason}}}",
                 piezo_hw_fault_name(code)
             ),
+            EventKind::SensorStuck { periods } => {
+                write!(out, "\"kind\":\"sensor_stuck\",\"channel\":\"position\",\"periods\":{periods}}}")
+            }
             EventKind::LinkDead { periods } => {
                 write!(out, "\"kind\":\"link_dead\",\"periods\":{periods}}}")
             }

@@ -87,7 +87,19 @@ pub struct RtOptions {
     pub hold_periods: u32,
     /// One `/piezo/sample` JSON message every this many samples (0: ~1 kHz).
     pub json_decimation: u32,
+    /// Periods of identical position counts, while the command moves by
+    /// more than [`STUCK_COMMAND_SPAN_V`], after which the position sensor
+    /// is declared stuck (0: off).
+    pub stuck_after_periods: u32,
 }
+
+/// `Fault::External` code of a stuck position sensor detected by the
+/// loop (the protocol's "sensor implausible", 1, plus 0x100 for "target side").
+pub const STUCK_SENSOR_CODE: u16 = 0x101;
+
+/// Command span that must be seen during a run of identical position
+/// readings before the sensor counts as stuck, V.
+pub const STUCK_COMMAND_SPAN_V: f64 = 5.0;
 
 impl RtOptions {
     /// Defaults for a config text and a link.
@@ -110,6 +122,7 @@ impl RtOptions {
             timeout_fraction: 0.8,
             hold_periods: 50,
             json_decimation: 0,
+            stuck_after_periods: 50,
         }
     }
 }
@@ -599,6 +612,8 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
     let mut stop_requested = false;
     let mut fault: Option<(Fault, u64)> = None;
     let mut rig_fault_reported = false;
+    let mut stuck = (u16::MAX, 0u32, f64::INFINITY, f64::NEG_INFINITY);
+    let mut stuck_reported = false;
     let mut exit: Option<(ExitCode, String)> = None;
     let t0 = Instant::now();
     let mut next = t0;
@@ -668,6 +683,13 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 kseq = kseq.wrapping_add(1);
                 last_m = to_si(&m, &infos, kseq);
                 rig_status = m.status.0;
+                if m.position == stuck.0 {
+                    stuck.1 += 1;
+                    stuck.2 = stuck.2.min(u);
+                    stuck.3 = stuck.3.max(u);
+                } else {
+                    stuck = (m.position, 0, u, u);
+                }
                 if m.status.contains(Status::AMP_FAULT) && link.rig_fault.is_none() {
                     link.rig_fault = Some((FaultCode::AMPLIFIER.0, 0));
                 }
@@ -685,6 +707,15 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             rig_fault_reported = true;
             push_event(&mut logger, k, EventKind::RigFault { code, reason });
             kernel.inject_fault(Fault::External { code: u16::from(code) });
+        }
+        if opts.stuck_after_periods > 0
+            && !stuck_reported
+            && stuck.1 >= opts.stuck_after_periods
+            && stuck.3 - stuck.2 > STUCK_COMMAND_SPAN_V
+        {
+            stuck_reported = true;
+            push_event(&mut logger, k, EventKind::SensorStuck { periods: stuck.1 });
+            kernel.inject_fault(Fault::External { code: STUCK_SENSOR_CODE });
         }
         if consecutive_missing > opts.dead_after_periods {
             push_event(&mut logger, k, EventKind::LinkDead { periods: consecutive_missing });
@@ -764,6 +795,10 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             } else if let Some((f, at)) = fault {
                 if k >= at + u64::from(opts.hold_periods) {
                     let why = match f {
+                        Fault::External { code } if code == STUCK_SENSOR_CODE => format!(
+                            "fault external: position sensor stuck (identical readings for {} periods while the command moved)",
+                            opts.stuck_after_periods
+                        ),
                         Fault::External { code } => {
                             format!("fault external: rig reported {} (code {code})", FaultCode(code as u8).name())
                         }

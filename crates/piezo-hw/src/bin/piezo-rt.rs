@@ -27,6 +27,7 @@ usage: piezo-rt --link LINK [--config FILE] [--scenario NAME] [options]
   --dead-after N       periods without a measurement before the link is dead (default 10)
   --timeout-fraction F measurement deadline as a fraction of the period (default 0.8)
   --hold N             periods the safe voltage is held after a fault (default 50)
+  --stuck-after N      identical position readings while the command moves > 5 V: stuck sensor (default 50, 0 off)
   -h, --help           this text
 
 exit codes:
@@ -80,6 +81,7 @@ fn main() {
             "--dead-after" => o.dead_after_periods = value(&mut args, &a),
             "--timeout-fraction" => o.timeout_fraction = value(&mut args, &a),
             "--hold" => o.hold_periods = value(&mut args, &a),
+            "--stuck-after" => o.stuck_after_periods = value(&mut args, &a),
             other => usage(&format!("unknown argument `{other}`")),
         }
     }

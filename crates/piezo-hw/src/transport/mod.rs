@@ -138,7 +138,9 @@ impl RxBuffer {
             if now >= deadline {
                 return Ok(false);
             }
-            let left = (deadline - now).max(Duration::from_millis(1));
+            // Sub-millisecond timeouts matter to a 1-10 kHz loop; SO_RCVTIMEO and
+            // ppoll take microseconds.
+            let left = (deadline - now).max(Duration::from_micros(20));
             stream.set_read_timeout(Some(left))?;
             match stream.read(&mut self.buf) {
                 Ok(0) => return Err(TransportError::Closed),

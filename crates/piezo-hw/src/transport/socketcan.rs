@@ -63,7 +63,7 @@ impl Transport for SocketCanTransport {
             if now >= deadline {
                 return Err(TransportError::Timeout(timeout));
             }
-            self.socket.set_read_timeout((deadline - now).max(Duration::from_millis(1)))?;
+            self.socket.set_read_timeout((deadline - now).max(Duration::from_micros(20)))?;
             let frame = match self.socket.read_frame() {
                 Ok(f) => f,
                 Err(e)

@@ -1,0 +1,400 @@
+//! End to end: `piezo-rt` in closed loop with `piezo-rig-emu` over loopback
+//! TCP (SLCAN and serial framing) and a pseudo-terminal, with injected
+//! faults, the exit codes, the accounting and the MCAP log read back.
+//!
+//! The loops run at 1 kHz (a config derived from the default one: filters
+//! below Nyquist, simulator sub-steps scaled) and one at a time.
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
+
+use piezo_hw::mcaplog::{read_log, FLAG_FRESH};
+use serde_json::Value;
+use std::io::{BufRead, BufReader, Read};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+const EMU: &str = env!("CARGO_BIN_EXE_piezo-rig-emu");
+const RT: &str = env!("CARGO_BIN_EXE_piezo-rt");
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("piezo-rt-test-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+/// The default config at 1 kHz.
+fn config_1khz() -> PathBuf {
+    config_at(1000.0)
+}
+
+/// The default config at `hz` (<= 2 kHz): filters at 0.3 x rate, RK4 step
+/// kept at 12.5 us, 5 stale periods allowed (a loaded 2-core test machine).
+fn config_at(hz: f64) -> PathBuf {
+    let mut out = String::new();
+    for line in piezo_core::config::DEFAULT_CONFIG_TOML.lines() {
+        let key = line.split('=').next().unwrap_or("").trim();
+        let l = match key {
+            "sample_time_s" => format!("sample_time_s = {:e}", 1.0 / hz),
+            "velocity_cutoff_hz" => format!("velocity_cutoff_hz = {:.1}", 0.3 * hz),
+            "hysteresis_input_cutoff_hz" => format!("hysteresis_input_cutoff_hz = {:.1}", 0.3 * hz),
+            "substeps" => format!("substeps = {}", (80_000.0 / hz) as u32),
+            "stale_after_periods" => "stale_after_periods = 5".to_string(),
+            _ => line.to_string(),
+        };
+        out.push_str(&l);
+        out.push('\n');
+    }
+    let p = tmp(&format!("pst150_{hz}hz.toml"));
+    std::fs::write(&p, out).unwrap();
+    p
+}
+
+struct Emu {
+    child: Child,
+    out: BufReader<std::process::ChildStdout>,
+    addr: String,
+}
+
+fn emu(args: &[&str]) -> Emu {
+    let cfg = config_1khz();
+    let mut child = Command::new(EMU)
+        .args(["--listen", "127.0.0.1:0", "--once", "--config"])
+        .arg(&cfg)
+        .args(args)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let addr = line.trim().strip_prefix("listening ").unwrap().to_string();
+    Emu { child, out, addr }
+}
+
+impl Emu {
+    fn stats(mut self) -> Value {
+        let mut rest = String::new();
+        self.out.read_to_string(&mut rest).unwrap();
+        let _ = self.child.wait();
+        let line = rest.lines().last().unwrap_or("{}");
+        let v: Value = serde_json::from_str(line).unwrap();
+        v.get("stats").cloned().unwrap_or(v)
+    }
+}
+
+struct RtResult {
+    code: i32,
+    stdout: String,
+    stderr: String,
+    summary: Value,
+}
+
+fn wait_output(mut child: Child, limit: Duration) -> RtResult {
+    let t0 = Instant::now();
+    loop {
+        if let Some(_st) = child.try_wait().unwrap() {
+            break;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("piezo-rt did not finish in {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    let summary = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("piezo-rt summary "))
+        .map(|j| serde_json::from_str(j).unwrap())
+        .unwrap_or(Value::Null);
+    RtResult {
+        code: o.status.code().unwrap_or(-1),
+        stdout,
+        stderr: String::from_utf8_lossy(&o.stderr).into_owned(),
+        summary,
+    }
+}
+
+fn rt(link: &str, extra: &[&str]) -> RtResult {
+    let child = Command::new(RT)
+        .arg("--config")
+        .arg(config_1khz())
+        .args(["--link", link])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_output(child, Duration::from_secs(60))
+}
+
+fn u(v: &Value, k: &str) -> u64 {
+    v[k].as_u64().unwrap_or_else(|| panic!("no {k} in {v}"))
+}
+
+fn accounted(s: &Value) {
+    assert_eq!(
+        u(s, "commands_sent"),
+        u(s, "measurements_received") + u(s, "measurements_missing"),
+        "every command is answered or counted missing: {s}"
+    );
+}
+
+#[test]
+fn e3_closed_loop_over_tcp_slcan_with_log() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let e = emu(&[]);
+    let log = tmp("e3.mcap");
+    let r = rt(&format!("tcp://{}", e.addr), &["--duration", "2", "--log", log.to_str().unwrap()]);
+    let es = e.stats();
+    assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
+    let s = &r.summary;
+    accounted(s);
+    assert_eq!(u(&es, "commands"), u(s, "commands_sent"), "{es}");
+    assert_eq!(u(&es, "measurements"), u(s, "measurements_received") + u(s, "measurements_missing") - 0);
+    // Tracking: the 1 kHz simulation of e3 reaches ~0.7 um rms, 2.4 um max.
+    let rms = s["rms_error"].as_f64().unwrap();
+    let max = s["max_error"].as_f64().unwrap();
+    assert!(rms < 1.5e-6 && max < 5e-6, "rms {rms:e} max {max:e}");
+    assert!(u(s, "periods") >= 2000);
+    // The log holds every period, in order.
+    let c = read_log(&log).unwrap();
+    assert!(!c.truncated);
+    assert_eq!(c.samples.len() as u64, u(s, "periods"));
+    for (i, smp) in c.samples.iter().enumerate() {
+        assert_eq!(smp.period as usize, i);
+    }
+    let fresh = c.samples.iter().filter(|s| s.flags & FLAG_FRESH != 0).count() as u64;
+    assert!(fresh + 2 >= u(s, "measurements_received"));
+    assert_eq!(c.meta.len(), 1);
+    let meta: Value = serde_json::from_str(&c.meta[0]).unwrap();
+    assert!(meta["config_toml"].as_str().unwrap().contains("[scenario.e3_closed_loop_compensated]"));
+    assert_eq!(meta["rate_hz"].as_f64(), Some(1000.0));
+    assert!(c.events.iter().any(|e| e.contains("\"stop_requested\"")));
+    assert!(c.events.iter().any(|e| e.contains("\"stopped\"")));
+    let last = c.samples.last().unwrap();
+    assert_eq!(last.command_v, 0.0);
+    assert_eq!(last.state, 2);
+    assert!(c.sample_json.len() >= 1900, "1 kHz JSON channel: {}", c.sample_json.len());
+    let j: Value = serde_json::from_str(&c.sample_json[100]).unwrap();
+    assert!(j["position_m"].is_number());
+}
+
+#[test]
+fn serial_framing_with_dropped_and_corrupted_measurements() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let e = emu(&["--protocol", "serial", "--drop-every", "50", "--corrupt-every", "77"]);
+    let r = rt(&format!("tcp://{}", e.addr), &["--protocol", "serial", "--duration", "1"]);
+    let es = e.stats();
+    assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
+    let s = &r.summary;
+    accounted(s);
+    assert!(u(&es, "dropped") >= 15 && u(&es, "corrupted") >= 10, "{es}");
+    assert!(u(s, "measurements_missing") >= u(&es, "dropped") + u(&es, "corrupted"), "{s} vs {es}");
+}
+
+#[test]
+fn late_measurements_are_discarded_and_counted() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let e = emu(&["--late-every", "40", "--late-us", "1500"]);
+    let r = rt(&format!("tcp://{}", e.addr), &["--duration", "1"]);
+    let es = e.stats();
+    assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
+    let s = &r.summary;
+    accounted(s);
+    assert!(u(&es, "late") >= 20);
+    assert!(u(s, "late_discarded") >= u(&es, "late") - 1, "{s} vs {es}");
+    assert!(u(s, "measurements_missing") >= u(&es, "late"));
+}
+
+/// Run a fault case; returns the result and the log.
+fn fault_case(emu_args: &[&str], expect_code: i32, expect_msg: &str) -> (RtResult, piezo_hw::mcaplog::LogContents) {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let e = emu(emu_args);
+    let name = format!("fault{}.mcap", emu_args.join("_").replace('-', ""));
+    let log = tmp(&name);
+    let r = rt(&format!("tcp://{}", e.addr), &["--duration", "2", "--log", log.to_str().unwrap()]);
+    let _ = e.stats();
+    assert_eq!(r.code, expect_code, "{}\n{}", r.stdout, r.stderr);
+    assert!(r.stderr.contains(expect_msg), "stderr: {}", r.stderr);
+    assert!(!r.stderr.contains("panicked"));
+    accounted(&r.summary);
+    let c = read_log(&log).unwrap();
+    assert!(c.events.iter().any(|e| e.contains("\"kind\":\"fault\"")), "{:?}", c.events);
+    // Within one period: the sample of the fault period already carries the
+    // safe voltage, and so does every later one.
+    let k = r.summary["fault_period"].as_u64().unwrap() as usize;
+    assert_eq!(r.summary["command_after_fault_v"].as_f64(), Some(0.0));
+    let first = c.samples.iter().position(|s| s.state == 3).unwrap();
+    assert_eq!(first, k);
+    assert!(c.samples[k..].iter().all(|s| s.command_v == 0.0 && s.state == 3));
+    (r, c)
+}
+
+#[test]
+fn nan_position_faults_to_safe_state() {
+    let (_, c) = fault_case(&["--nan-position-after", "0.3"], 4, "non_finite_measurement");
+    assert!(c.events.iter().any(|e| e.contains("position measurement is not finite")));
+}
+
+#[test]
+fn amplifier_fault_is_reported_by_name() {
+    let (_, c) = fault_case(&["--amplifier-fault-after", "0.3"], 4, "amplifier fault");
+    assert!(c.events.iter().any(|e| e.contains("rig_fault")));
+}
+
+#[test]
+fn stuck_position_trips_the_following_error() {
+    let (_, c) = fault_case(&["--stuck-position-after", "0.3"], 4, "position sensor stuck");
+    assert!(c.events.iter().any(|e| e.contains("sensor_stuck")));
+}
+
+#[test]
+fn bus_off_is_a_dead_link() {
+    let (r, c) = fault_case(&["--bus-off-after", "0.3"], 5, "dead link");
+    assert!(r.stderr.contains("dead link"));
+    assert!(c.events.iter().any(|e| e.contains("link_dead")));
+}
+
+#[test]
+fn refuses_a_loop_the_link_cannot_carry() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // The default config is a 10 kHz loop: too much for classic CAN at 1 Mbit/s.
+    let child = Command::new(RT)
+        .args(["--link", "tcp://127.0.0.1:9", "--protocol", "slcan"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let r = wait_output(child, Duration::from_secs(10));
+    assert_eq!(r.code, 3, "{}", r.stderr);
+    assert!(r.stderr.contains("bus load") && r.stderr.contains("exceeds the limit"), "{}", r.stderr);
+}
+
+#[test]
+fn bad_config_and_usage_exit_2() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let bad = tmp("bad.toml");
+    std::fs::write(&bad, "[plant]\nmass_kg = -1\n").unwrap();
+    for args in [
+        vec!["--link", "tcp://127.0.0.1:9", "--config", bad.to_str().unwrap()],
+        vec!["--link", "nowhere"],
+        vec!["--link", "tcp://127.0.0.1:9", "--scenario", "nope"],
+        vec!["--bogus"],
+    ] {
+        let child = Command::new(RT).args(&args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        let r = wait_output(child, Duration::from_secs(10));
+        assert_eq!(r.code, 2, "{args:?}: {}", r.stderr);
+    }
+    let h = Command::new(RT).arg("--help").output().unwrap();
+    let h = String::from_utf8_lossy(&h.stdout);
+    for code in ["0  clean stop", "3  bus load", "4  kernel fault", "5  dead link"] {
+        assert!(h.contains(code), "{h}");
+    }
+}
+
+#[test]
+fn no_rig_is_a_dead_link() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    let t = std::thread::spawn(move || {
+        // Accept and say nothing.
+        let s = l.accept().unwrap();
+        std::thread::sleep(Duration::from_secs(3));
+        drop(s);
+    });
+    let r = rt(&format!("tcp://{addr}"), &["--duration", "1"]);
+    assert_eq!(r.code, 5, "{}", r.stderr);
+    assert!(r.stderr.contains("HelloAck"), "{}", r.stderr);
+    t.join().unwrap();
+}
+
+#[test]
+fn sigterm_ramps_to_safe_and_exits_0() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let e = emu(&[]);
+    let log = tmp("sigterm.mcap");
+    let child = Command::new(RT)
+        .arg("--config")
+        .arg(config_1khz())
+        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "30", "--log", log.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(700));
+    // SAFETY: kill on a child we own.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGTERM);
+    }
+    let r = wait_output(child, Duration::from_secs(10));
+    let _ = e.stats();
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    accounted(&r.summary);
+    let c = read_log(&log).unwrap();
+    assert!(c.events.iter().any(|e| e.contains("\"signal\":true")));
+    let last = c.samples.last().unwrap();
+    assert_eq!((last.command_v, last.state), (0.0, 2));
+    // The ramp respects the slew limit (1e4 V/s = 10 V per period at 1 kHz).
+    for w in c.samples.windows(2) {
+        assert!((w[1].command_v - w[0].command_v).abs() <= 10.0 + 1e-9);
+    }
+}
+
+#[test]
+fn sigkill_keeps_the_log_up_to_the_last_chunk() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let e = emu(&[]);
+    let log = tmp("sigkill.mcap");
+    let mut child = Command::new(RT)
+        .arg("--config")
+        .arg(config_1khz())
+        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "30", "--log", log.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    child.kill().unwrap();
+    let _ = child.wait();
+    let _ = e.stats();
+    let c = read_log(&log).unwrap();
+    assert!(c.truncated, "a killed run has no summary");
+    assert_eq!(c.meta.len(), 1);
+    // ~1.5 s at 1 kHz, flushed every 100 ms: at least 1 s of samples survive.
+    assert!(c.samples.len() >= 1000, "{} samples", c.samples.len());
+    for (i, s) in c.samples.iter().enumerate() {
+        assert_eq!(s.period as usize, i);
+    }
+}
+
+#[test]
+fn closed_loop_over_a_pty() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // 500 Hz: a pty adds a tty work-queue hop each way.
+    let cfg = config_at(500.0);
+    let mut child = Command::new(EMU).args(["--pty", "--config"]).arg(&cfg).stdout(Stdio::piped()).spawn().unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let path = line.trim().strip_prefix("pty ").unwrap().to_string();
+    let child_rt = Command::new(RT)
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--link", &format!("pty:{path}"), "--duration", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let r = wait_output(child_rt, Duration::from_secs(30));
+    let _ = child.kill();
+    let _ = child.wait();
+    assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
+    accounted(&r.summary);
+    assert!(r.summary["rms_error"].as_f64().unwrap() < 2e-6);
+}
