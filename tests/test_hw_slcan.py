@@ -1,0 +1,118 @@
+"""Drive piezo-rig-emu through python-can's slcan interface (piezo_smc.hw).
+
+Skips without python-can or without the built emulator binary
+(``cargo build -p piezo-hw``; honours CARGO_TARGET_DIR).
+"""
+
+import importlib.util
+import os
+import pathlib
+import subprocess
+
+import numpy as np
+import pytest
+
+pytest.importorskip("can")
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _module(name):
+    spec = importlib.util.spec_from_file_location(f"_piezo_{name}", ROOT / "python" / "piezo_smc" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+hw = _module("hw")
+
+
+def _binary(name):
+    for d in [os.environ.get("CARGO_TARGET_DIR"), str(ROOT / "target"), "/work/target-hw"]:
+        if d:
+            for profile in ("debug", "release"):
+                p = pathlib.Path(d) / profile / name
+                if p.exists():
+                    return p
+    pytest.skip(f"{name} not built (cargo build -p piezo-hw)")
+
+
+def config_at(hz, tmp_path):
+    """configs/pst150.toml at ``hz``: filters at 0.3 x rate, RK4 step kept at 12.5 us."""
+    out = []
+    for line in (ROOT / "configs" / "pst150.toml").read_text().splitlines():
+        key = line.split("=")[0].strip()
+        repl = {
+            "sample_time_s": f"sample_time_s = {1.0 / hz:e}",
+            "velocity_cutoff_hz": f"velocity_cutoff_hz = {0.3 * hz:.1f}",
+            "hysteresis_input_cutoff_hz": f"hysteresis_input_cutoff_hz = {0.3 * hz:.1f}",
+            "substeps": f"substeps = {int(80_000 / hz)}",
+        }
+        out.append(repl.get(key, line))
+    p = tmp_path / f"cfg_{hz}.toml"
+    p.write_text("\n".join(out) + "\n")
+    return p
+
+
+@pytest.fixture
+def emu(tmp_path):
+    procs = []
+
+    def start(*args):
+        p = subprocess.Popen(
+            [str(_binary("piezo-rig-emu")), "--listen", "127.0.0.1:0", "--once",
+             "--config", str(config_at(1000.0, tmp_path)), *args],
+            stdout=subprocess.PIPE, text=True)
+        procs.append(p)
+        line = p.stdout.readline().strip()
+        assert line.startswith("listening "), line
+        return "socket://" + line.split(" ", 1)[1]
+
+    yield start
+    for p in procs:
+        p.kill()
+        p.wait()
+
+
+def test_hello_status_command_and_trajectory(emu):
+    with hw.Rig(emu(), timeout_s=1.0) as rig:
+        ack = rig.hello(rate_hz=200)
+        assert ack["rate_hz"] == 200 and ack["major"] == 1
+        assert rig.sensors[0][2] == pytest.approx(100e-6)
+        st = rig.status()
+        assert st["state"] in ("idle", "running") and st["fault"] == "none"
+        m = rig.command(0.0)
+        assert "enabled" in m["flags"] and abs(m["position_m"]) < 1e-6
+        v = np.concatenate([np.linspace(0, 100, 60), np.full(40, 100.0)])
+        rec = rig.run_trajectory(v, rate_hz=200)
+        assert not rec["missing"].any()
+        # ~7 V/um static gain (T/k): 100 V gives tens of um, the monitor follows.
+        assert 20e-6 < rec["position_m"][-1] < 80e-6
+        assert rec["voltage_v"][-1] == pytest.approx(100.0, abs=1.0)
+        assert np.all(np.diff(rec["position_m"][:60]) > -5e-9)
+        m = rig.safe()
+        assert "safe_state" in m["flags"]
+
+
+def test_timeouts_raise_instead_of_hanging(emu):
+    with hw.Rig(emu("--bus-off-after", "0.05"), timeout_s=0.3) as rig:
+        rig.hello(rate_hz=200)
+        for _ in range(10):
+            rig.command(5.0)
+        with pytest.raises(hw.RigTimeout):
+            for _ in range(200):
+                rig.command(5.0)
+
+
+def test_amplifier_fault_is_visible(emu):
+    with hw.Rig(emu("--amplifier-fault-after", "0.05"), timeout_s=1.0) as rig:
+        rig.hello(rate_hz=200)
+        rec = rig.run_trajectory(np.full(40, 20.0), rate_hz=200)
+        assert rec["status"][-1] & (1 << 3)  # AMP_FAULT
+        assert rig.status()["fault"] == "amplifier"
+
+
+def test_refused_rate_is_a_clear_error(emu):
+    with hw.Rig(emu(), timeout_s=1.0) as rig:
+        with pytest.raises(hw.RigError, match="refused"):
+            rig.hello(rate_hz=0)
