@@ -27,27 +27,12 @@ fn benches(c: &mut Criterion) {
     c.bench_function("kernel_step_position_compensated", |b| {
         b.iter(|| {
             seq = seq.wrapping_add(1);
-            let m = Measurement {
-                sequence: seq,
-                position_m: black_box(24e-6),
-                force_n: 0.0,
-                voltage_v: 50.0,
-            };
-            black_box(k.step(
-                &m,
-                &Setpoint {
-                    value: 24e-6,
-                    rate: 1e-4,
-                    accel: 0.0,
-                },
-            ))
+            let m = Measurement { sequence: seq, position_m: black_box(24e-6), force_n: 0.0, voltage_v: 50.0 };
+            black_box(k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 }))
         })
     });
 
-    let sc = cfg
-        .scenario("e3_closed_loop_compensated")
-        .expect("exists")
-        .scenario();
+    let sc = cfg.scenario("e3_closed_loop_compensated").expect("exists").scenario();
     let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &sc).expect("valid");
     c.bench_function("simulated_period_e3", |b| {
         b.iter(|| {

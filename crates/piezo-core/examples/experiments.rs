@@ -37,21 +37,47 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if let Some(v) = env("NOM_T") {
         cfg.nominal.transformer_ratio_n_per_v = v;
     }
+    if let Some(v) = env("AMP_MIN") {
+        cfg.amplifier.voltage_min_v = v;
+    }
+    if let Some(v) = env("SUBSTEPS") {
+        cfg.simulator.substeps = v as u32;
+    }
+    if let Some(v) = env("COMP_FC") {
+        cfg.filter.compensation_cutoff_hz = v;
+    }
     if let Some(v) = env("SLEW") {
         cfg.limits.slew_rate_v_per_s = v;
     }
     if let Err(e) = cfg.validate() {
         println!("validate: {e}");
     }
-    let a = cfg.analysis();
+    let mut plant_lin = cfg.plant;
+    if let Some(v) = env("PLANT_K") {
+        plant_lin.stiffness_n_per_m = v;
+    }
+    if let Some(v) = env("PLANT_T") {
+        plant_lin.transformer_ratio_n_per_v = v;
+    }
+    let a = piezo_core::analysis::Analysis::new(&cfg.kernel_params(), &plant_lin);
+    if env("ANALYSIS_ONLY").is_some() {
+        println!(
+            "obs {:.3} pos {:.3} comp-open {:.3} comp-pos {:.3}",
+            a.observer.spectral_radius,
+            a.position.spectral_radius,
+            a.compensated_open_loop.spectral_radius,
+            a.compensated_position.spectral_radius
+        );
+        return Ok(());
+    }
     println!("spectral radius: observer {:.4} position {:.4} comp-open {:.4} comp-pos {:.4}; margins obs mm {:.3} gm {:.3}, pos mm {:.3} gm {:.3}",
         a.observer.spectral_radius, a.position.spectral_radius, a.compensated_open_loop.spectral_radius, a.compensated_position.spectral_radius,
         a.observer.modulus_margin, a.observer.gain_margin, a.position.modulus_margin, a.position.gain_margin);
     for (name, sc) in &cfg.scenario {
         let s = sc.scenario();
         let mut max_obs: f64 = 0.0;
-        let (mut max_nom, mut max_trk, mut ss_trk, mut ss_f, mut n) =
-            (0.0f64, 0.0f64, 0.0, 0.0, 0usize);
+        let (mut ss_hi, mut n_hi, mut sat, mut max_nom_free) = (0.0f64, 0usize, 0usize, 0.0f64);
+        let (mut max_nom, mut max_trk, mut ss_trk, mut ss_f, mut n) = (0.0f64, 0.0f64, 0.0, 0.0, 0usize);
         let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
             if r.time_s >= s.metric_from_s {
                 max_obs = max_obs.max((r.x_m - r.x_hat_m).abs());
@@ -60,11 +86,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 ss_trk += (r.reference - r.x_m).powi(2);
                 ss_f += (r.f_ext_hat_n - r.f_ext_n).powi(2);
                 n += 1;
+                if r.reference > 8e-6 && r.reference < 1.0 {
+                    ss_hi += (r.reference - r.x_m).powi(2);
+                    n_hi += 1;
+                }
+                if r.voltage_command_v <= 1e-9 {
+                    sat += 1;
+                }
             }
         })?;
         let n = n as f64;
-        println!("{name}: fault {:?} | max|x-xhat| {:.2} nm | max|x-xnom| {:.2} nm | trk rms {:.2} nm max {:.2} nm | F rms {:.3} N",
-            summary.first_fault, max_obs * 1e9, max_nom * 1e9, (ss_trk / n).sqrt() * 1e9, max_trk * 1e9, (ss_f / n).sqrt());
+        println!("{name}: sat {sat} max|x-xnom|(unsat) {:.1} nm | trk rms(ref>8um) {:.2} nm | fault {:?} | max|x-xhat| {:.2} nm | max|x-xnom| {:.2} nm | trk rms {:.2} nm max {:.2} nm | F rms {:.3} N",
+            max_nom_free * 1e9, (ss_hi / n_hi.max(1) as f64).sqrt() * 1e9, summary.first_fault, max_obs * 1e9, max_nom * 1e9, (ss_trk / n).sqrt() * 1e9, max_trk * 1e9, (ss_f / n).sqrt());
     }
     Ok(())
 }

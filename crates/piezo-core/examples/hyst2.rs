@@ -9,14 +9,8 @@ fn main() {
         rp.simulator.substeps = 8;
         let mut rig = SimulatedRig::new(rp, ExternalForce::None, 1).unwrap();
         for k in 0..(400 * div) {
-            rig.advance(((k + 1) as f64 * 0.25 / div as f64).min(100.0))
-                .unwrap();
+            rig.advance(((k + 1) as f64 * 0.25 / div as f64).min(100.0)).unwrap();
         }
-        println!(
-            "div {div}: v {:.3} vh {:.4} x {:.4e}",
-            rig.state().voltage_v,
-            rig.state().v_h_v,
-            rig.state().x_m
-        );
+        println!("div {div}: v {:.3} vh {:.4} x {:.4e}", rig.state().voltage_v, rig.state().v_h_v, rig.state().x_m);
     }
 }

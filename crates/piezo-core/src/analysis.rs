@@ -12,10 +12,10 @@
 //! The observer predicts the position from the commands through the nominal
 //! mechanics and the amplifier, `x_hat = P w - G_N u_c` (see [`crate::observer`]).
 //! With `u_c = H (x_hat - x)`, the position law `v_ctr = H_c (x_ref - x)` and the
-//! command `w = v_ctr + u_c`, the closed loop's characteristic equation is
+//! command `w = v_ctr + Q u_c` (`Q` the compensation filter), the closed loop's characteristic equation is
 //!
 //! ```text
-//! (1 + H_c F)(1 + H G_N) - H (P - F) = 0
+//! (1 + H_c F)(1 + H G_N) - Q H (P - F) = 0
 //! ```
 //!
 //! which splits into the two separate loops when the nominal model matches the
@@ -108,10 +108,7 @@ impl Poly {
     }
 
     fn eval(&self, z: Complex<f64>) -> Complex<f64> {
-        self.c
-            .iter()
-            .rev()
-            .fold(Complex::new(0.0, 0.0), |acc, a| acc * z + *a)
+        self.c.iter().rev().fold(Complex::new(0.0, 0.0), |acc, a| acc * z + *a)
     }
 
     /// The roots, by the eigenvalues of the companion matrix.
@@ -167,10 +164,7 @@ struct Tf {
 
 impl Tf {
     fn series(&self, o: &Tf) -> Tf {
-        Tf {
-            num: self.num.mul(&o.num),
-            den: self.den.mul(&o.den),
-        }
+        Tf { num: self.num.mul(&o.num), den: self.den.mul(&o.den) }
     }
 
     fn eval(&self, z: Complex<f64>) -> Complex<f64> {
@@ -182,10 +176,7 @@ impl Tf {
 fn law(g: &SmcGains, ts: f64, filter_gain: f64) -> Tf {
     let k = g.k_u;
     let a = 1.0 - filter_gain;
-    let increment = Tf {
-        num: Poly::from_asc(&[-k, k * (g.d * ts + 1.0)]),
-        den: Poly::from_asc(&[-ts, ts]),
-    };
+    let increment = Tf { num: Poly::from_asc(&[-k, k * (g.d * ts + 1.0)]), den: Poly::from_asc(&[-ts, ts]) };
     let sliding = Tf {
         num: Poly::from_asc(&[-filter_gain - g.c * ts * a, filter_gain + g.c * ts]),
         den: Poly::from_asc(&[-ts * a, ts]),
@@ -195,10 +186,7 @@ fn law(g: &SmcGains, ts: f64, filter_gain: f64) -> Tf {
 
 fn nominal_tf(p: &PlantParams, ts: f64) -> Tf {
     let (num, den) = Mechanics::zoh(p, ts).position_tf();
-    Tf {
-        num: Poly::from_desc(&num),
-        den: Poly::from_desc(&den),
-    }
+    Tf { num: Poly::from_desc(&num), den: Poly::from_desc(&den) }
 }
 
 /// Stability of one loop, or of the whole closed loop.
@@ -255,10 +243,7 @@ fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
             let w = 2.0
                 * core::f64::consts::PI
                 * 0.01
-                * libm::pow(
-                    nyq / (2.0 * core::f64::consts::PI * 0.01),
-                    i as f64 / steps as f64,
-                );
+                * libm::pow(nyq / (2.0 * core::f64::consts::PI * 0.01), i as f64 / steps as f64);
             let z = Complex::new(libm::cos(w * ts), libm::sin(w * ts));
             let lz = l.eval(z);
             let d = modulus(lz + 1.0);
@@ -277,13 +262,7 @@ fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
             prev = Some(lz);
         }
     }
-    LoopReport {
-        poles,
-        pole_count: n,
-        spectral_radius,
-        modulus_margin,
-        gain_margin,
-    }
+    LoopReport { poles, pole_count: n, spectral_radius, modulus_margin, gain_margin }
 }
 
 /// The loop analysis of a kernel configuration on a rig.
@@ -310,10 +289,7 @@ impl Analysis {
         let gn = nominal_tf(&kernel.nominal, ts);
         let am = AmplifiedMechanics::zoh(plant, kernel.amplifier.time_constant_s, ts);
         let (fnum, fden) = am.position_tf();
-        let f = Tf {
-            num: Poly::from_desc(&fnum),
-            den: Poly::from_desc(&fden),
-        };
+        let f = Tf { num: Poly::from_desc(&fnum), den: Poly::from_desc(&fden) };
         // The amplifier: v(k) = e v(k-1) + (1 - e) v_cmd(k-1), A(z) = (1 - e) / (z - e).
         let e = libm::exp(-ts / kernel.amplifier.time_constant_s);
         let (an, ad) = (Poly::from_asc(&[1.0 - e]), Poly::from_asc(&[-e, 1.0]));
@@ -324,26 +300,18 @@ impl Analysis {
         let gamma_cmd = nalgebra::Vector2::new(nom.gamma[0], nom.gamma[1]);
         let nv = Poly::from_desc(&nom.mechanical_numerator(&phi_v));
         let nc = Poly::from_desc(&nom.mechanical_numerator(&gamma_cmd));
-        let p = Tf {
-            num: nv.mul(&an).add(&nc.mul(&ad)),
-            den: gn.den.mul(&ad),
-        };
+        let p = Tf { num: nv.mul(&an).add(&nc.mul(&ad)), den: gn.den.mul(&ad) };
 
         let obs_char = h.den.mul(&gn.den).add(&h.num.mul(&gn.num));
         let pos_char = hc.den.mul(&f.den).add(&hc.num.mul(&f.num));
-        // (dC dF + nC nF)(dH dN + nH nN) dP - nH dC dN (nP dF - nF dP)
-        let coupling = |dc: &Poly| {
-            h.num
-                .mul(dc)
-                .mul(&gn.den)
-                .mul(&p.num.mul(&f.den).sub(&f.num.mul(&p.den)))
-        };
-        let open_char = f
-            .den
-            .mul(&obs_char)
-            .mul(&p.den)
-            .sub(&coupling(&Poly::one()));
-        let comp_char = pos_char.mul(&obs_char).mul(&p.den).sub(&coupling(&hc.den));
+        // The compensation's Q-filter on u_c, Q = g z / (z - (1 - g)).
+        let gq = LowPass::gain_for(kernel.filter.compensation_cutoff_hz, ts);
+        let q = Tf { num: Poly::from_asc(&[0.0, gq]), den: Poly::from_asc(&[gq - 1.0, 1.0]) };
+        // (dC dF + nC nF)(dH dN + nH nN) dP dQ - nQ nH dC dN (nP dF - nF dP)
+        let coupling =
+            |dc: &Poly| q.num.mul(&h.num).mul(dc).mul(&gn.den).mul(&p.num.mul(&f.den).sub(&f.num.mul(&p.den)));
+        let open_char = f.den.mul(&obs_char).mul(&p.den).mul(&q.den).sub(&coupling(&Poly::one()));
+        let comp_char = pos_char.mul(&obs_char).mul(&p.den).mul(&q.den).sub(&coupling(&hc.den));
         let l_obs = h.series(&gn);
         let l_pos = hc.series(&f);
         Self {
@@ -373,10 +341,7 @@ impl Analysis {
             ("compensated position", &self.compensated_position),
         ] {
             if !r.is_stable() {
-                return Err(UnstableLoop {
-                    loop_name: name,
-                    spectral_radius: r.spectral_radius,
-                });
+                return Err(UnstableLoop { loop_name: name, spectral_radius: r.spectral_radius });
             }
         }
         Ok(())
@@ -407,9 +372,7 @@ mod tests {
         let mut mods: [f64; 3] = [modulus(r[0]), modulus(r[1]), modulus(r[2])];
         mods.sort_by(|a, b| a.partial_cmp(b).unwrap_or(core::cmp::Ordering::Equal));
         assert!(
-            (mods[0] - 0.25).abs() < 1e-9
-                && (mods[1] - 0.5).abs() < 1e-9
-                && (mods[2] - 2.0).abs() < 1e-9,
+            (mods[0] - 0.25).abs() < 1e-9 && (mods[1] - 0.5).abs() < 1e-9 && (mods[2] - 2.0).abs() < 1e-9,
             "{mods:?}"
         );
     }

@@ -10,8 +10,8 @@ use serde::Deserialize;
 use crate::analysis::{Analysis, UnstableLoop};
 use crate::kernel::Mode;
 use crate::params::{
-    AmplifierParams, FilterParams, KernelParams, LimitsParams, LoopParams, ParamError, PlantParams,
-    Prefix, RigParams, SensorParams, SimulatorParams, SmcGains,
+    AmplifierParams, FilterParams, KernelParams, LimitsParams, LoopParams, ParamError, PlantParams, Prefix, RigParams,
+    SensorParams, SimulatorParams, SmcGains,
 };
 use crate::plant::ExternalForce;
 use crate::reference::Reference;
@@ -183,12 +183,7 @@ impl Config {
         self.rig_params().validate()?;
         self.kernel_params().validate()?;
         for (name, s) in &self.scenario {
-            s.scenario()
-                .validate()
-                .map_err(|error| ConfigError::Scenario {
-                    name: name.clone(),
-                    error,
-                })?;
+            s.scenario().validate().map_err(|error| ConfigError::Scenario { name: name.clone(), error })?;
         }
         self.analysis().check()?;
         Ok(())
@@ -230,16 +225,9 @@ impl Config {
     /// # Errors
     /// [`ConfigError::UnknownScenario`] listing the names present.
     pub fn scenario(&self, name: &str) -> Result<&ScenarioConfig, ConfigError> {
-        self.scenario
-            .get(name)
-            .ok_or_else(|| ConfigError::UnknownScenario {
-                name: name.to_string(),
-                available: self
-                    .scenario
-                    .keys()
-                    .cloned()
-                    .collect::<alloc::vec::Vec<_>>()
-                    .join(", "),
-            })
+        self.scenario.get(name).ok_or_else(|| ConfigError::UnknownScenario {
+            name: name.to_string(),
+            available: self.scenario.keys().cloned().collect::<alloc::vec::Vec<_>>().join(", "),
+        })
     }
 }

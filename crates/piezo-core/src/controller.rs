@@ -69,6 +69,13 @@ impl PositionController {
         self.velocity.reset();
     }
 
+    /// Back-calculation anti-windup: the limits took `excess_v` off the command,
+    /// so take it off the law's accumulated output too.
+    pub fn unwind(&mut self, excess_v: f64) {
+        let u = self.law.output();
+        self.law.set_output(u - excess_v);
+    }
+
     /// The nominal equivalent control of a reference, evaluated `lead_s` ahead.
     #[inline]
     pub fn feedforward_v(&self, r: &Setpoint) -> f64 {
@@ -76,8 +83,7 @@ impl PositionController {
         let x = r.value + l * r.rate + 0.5 * l * l * r.accel;
         let v = r.rate + l * r.accel;
         let n = &self.nominal;
-        (n.mass_kg * r.accel + n.damping_n_s_per_m * v + n.stiffness_n_per_m * x)
-            / n.transformer_ratio_n_per_v
+        (n.mass_kg * r.accel + n.damping_n_s_per_m * v + n.stiffness_n_per_m * x) / n.transformer_ratio_n_per_v
     }
 
     /// One period: reference `r` (m) and measured position `x_m`.
@@ -86,16 +92,8 @@ impl PositionController {
         let e = r.value - x_m;
         let sigma = self.velocity.update(e) + self.c * e;
         let u = self.law.update(sigma, 1.0);
-        let ff = if self.feedforward {
-            self.feedforward_v(r)
-        } else {
-            0.0
-        };
-        ControllerOutput {
-            v_ctr_v: ff + u,
-            sigma,
-            error: e,
-        }
+        let ff = if self.feedforward { self.feedforward_v(r) } else { 0.0 };
+        ControllerOutput { v_ctr_v: ff + u, sigma, error: e }
     }
 }
 
@@ -111,13 +109,7 @@ pub struct ForceController {
 impl ForceController {
     /// A controller with `gains`, period `sample_time_s`, velocity filter
     /// `velocity_cutoff_hz` and output bounds `[u_min_v, u_max_v]`.
-    pub fn new(
-        gains: SmcGains,
-        sample_time_s: f64,
-        velocity_cutoff_hz: f64,
-        u_min_v: f64,
-        u_max_v: f64,
-    ) -> Self {
+    pub fn new(gains: SmcGains, sample_time_s: f64, velocity_cutoff_hz: f64, u_min_v: f64, u_max_v: f64) -> Self {
         Self {
             law: IncrementalSmc::new(gains, sample_time_s, u_min_v, u_max_v),
             velocity: VelocityEstimator::new(velocity_cutoff_hz, sample_time_s),
@@ -131,16 +123,18 @@ impl ForceController {
         self.velocity.reset();
     }
 
+    /// Back-calculation anti-windup, as [`PositionController::unwind`].
+    pub fn unwind(&mut self, excess_v: f64) {
+        let u = self.law.output();
+        self.law.set_output(u - excess_v);
+    }
+
     /// One period: force reference `r` (N) and force estimate `f_n`.
     #[inline]
     pub fn update(&mut self, r: &Setpoint, f_n: f64) -> ControllerOutput {
         let e = r.value - f_n;
         let sigma = self.velocity.update(e) + self.c * e;
         let u = self.law.update(sigma, 1.0);
-        ControllerOutput {
-            v_ctr_v: u,
-            sigma,
-            error: e,
-        }
+        ControllerOutput { v_ctr_v: u, sigma, error: e }
     }
 }

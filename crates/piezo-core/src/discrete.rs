@@ -18,12 +18,7 @@ pub struct Mechanics {
 impl Mechanics {
     /// Discretises the mechanical part of `p` for a period `ts`.
     pub fn zoh(p: &PlantParams, ts: f64) -> Self {
-        let (m, c, k, t) = (
-            p.mass_kg,
-            p.damping_n_s_per_m,
-            p.stiffness_n_per_m,
-            p.transformer_ratio_n_per_v,
-        );
+        let (m, c, k, t) = (p.mass_kg, p.damping_n_s_per_m, p.stiffness_n_per_m, p.transformer_ratio_n_per_v);
         // Augmented matrix [[A, B], [0, 0]] * Ts, exponentiated.
         #[rustfmt::skip]
         let aug = Matrix3::new(
@@ -62,12 +57,7 @@ pub struct AmplifiedMechanics {
 impl AmplifiedMechanics {
     /// Discretises amplifier and mechanics of `p` for a period `ts`.
     pub fn zoh(p: &PlantParams, tau_s: f64, ts: f64) -> Self {
-        let (m, c, k, t) = (
-            p.mass_kg,
-            p.damping_n_s_per_m,
-            p.stiffness_n_per_m,
-            p.transformer_ratio_n_per_v,
-        );
+        let (m, c, k, t) = (p.mass_kg, p.damping_n_s_per_m, p.stiffness_n_per_m, p.transformer_ratio_n_per_v);
         #[rustfmt::skip]
         let aug = Matrix4::new(
             0.0,    1.0,    0.0,        0.0,
@@ -76,10 +66,7 @@ impl AmplifiedMechanics {
             0.0,    0.0,    0.0,        0.0,
         ) * ts;
         let e = expm(&aug);
-        Self {
-            phi: Matrix3::from_fn(|i, j| e[(i, j)]),
-            gamma: Vector3::new(e[(0, 3)], e[(1, 3)], e[(2, 3)]),
-        }
+        Self { phi: Matrix3::from_fn(|i, j| e[(i, j)]), gamma: Vector3::new(e[(0, 3)], e[(1, 3)], e[(2, 3)]) }
     }
 
     /// Transfer function from command to position (den monic degree 3, num degree 2).
@@ -143,8 +130,7 @@ fn charpoly2(a: &Matrix2<f64>) -> [f64; 3] {
 
 /// Characteristic polynomial `det(zI - a)` of a 3x3 matrix, descending powers.
 fn charpoly3(a: &Matrix3<f64>) -> [f64; 4] {
-    let minors = a[(0, 0)] * a[(1, 1)] - a[(0, 1)] * a[(1, 0)] + a[(0, 0)] * a[(2, 2)]
-        - a[(0, 2)] * a[(2, 0)]
+    let minors = a[(0, 0)] * a[(1, 1)] - a[(0, 1)] * a[(1, 0)] + a[(0, 0)] * a[(2, 2)] - a[(0, 2)] * a[(2, 0)]
         + a[(1, 1)] * a[(2, 2)]
         - a[(1, 2)] * a[(2, 1)];
     [1.0, -a.trace(), minors, -a.determinant()]
@@ -162,11 +148,7 @@ mod tests {
             stiffness_n_per_m: 13.3e6,
             transformer_ratio_n_per_v: 7.0,
             capacitance_f: 4.0e-6,
-            hysteresis: HysteresisParams {
-                alpha_per_v: 0.012,
-                a_f: 5.0e-5,
-                b_f: 6.0e-6,
-            },
+            hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
         }
     }
 
@@ -176,10 +158,7 @@ mod tests {
         let e = expm(&Matrix2::new(0.0, w, -w, 0.0));
         assert!((e[(0, 0)] - w.cos()).abs() < 1e-12 && (e[(0, 1)] - w.sin()).abs() < 1e-12);
         let e = expm(&Matrix2::new(-50.0, 0.0, 0.0, -0.1));
-        assert!(
-            (e[(0, 0)] - (-50.0f64).exp()).abs() < 1e-15
-                && (e[(1, 1)] - (-0.1f64).exp()).abs() < 1e-12
-        );
+        assert!((e[(0, 0)] - (-50.0f64).exp()).abs() < 1e-15 && (e[(1, 1)] - (-0.1f64).exp()).abs() < 1e-12);
     }
 
     #[test]

@@ -91,12 +91,7 @@ impl Duhem {
         let den = self.denominator_f(v_h, q, sign);
         let limit = MIN_DENOMINATOR_FRACTION * (self.params.b_f + self.capacitance_f);
         if den <= limit {
-            return Err(DuhemError::IllPosed {
-                denominator_f: den,
-                limit_f: limit,
-                v_h_v: v_h,
-                q_c: q,
-            });
+            return Err(DuhemError::IllPosed { denominator_f: den, limit_f: limit, v_h_v: v_h, q_c: q });
         }
         Ok(r / den)
     }
@@ -131,13 +126,7 @@ pub struct HysteresisEstimator {
 impl HysteresisEstimator {
     /// A new estimator with `v_h = 0`, started at the first update.
     pub fn new(model: Duhem) -> Self {
-        Self {
-            model,
-            v_h: 0.0,
-            last_v: 0.0,
-            last_x: 0.0,
-            started: false,
-        }
+        Self { model, v_h: 0.0, last_v: 0.0, last_x: 0.0, started: false }
     }
 
     /// Restarts from `v_h = 0`.
@@ -178,8 +167,7 @@ impl HysteresisEstimator {
         }
         let m = &self.model;
         let q = m.charge_c(self.last_v, self.v_h, self.last_x);
-        let dr =
-            m.capacitance_f * (v - self.last_v) + m.transformer_ratio_n_per_v * (x - self.last_x);
+        let dr = m.capacitance_f * (v - self.last_v) + m.transformer_ratio_n_per_v * (x - self.last_x);
         let dv_h = m.increment(dr, self.v_h, q)?;
         self.v_h += dv_h;
         self.last_v = v;
@@ -194,11 +182,7 @@ mod tests {
 
     fn rig() -> Duhem {
         Duhem {
-            params: HysteresisParams {
-                alpha_per_v: 0.012,
-                a_f: 5.0e-5,
-                b_f: 6.0e-6,
-            },
+            params: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
             capacitance_f: 4.0e-6,
             transformer_ratio_n_per_v: 7.0,
         }
@@ -238,11 +222,7 @@ mod tests {
         let mut up_mid = 0.0;
         let mut down_mid = 0.0;
         for i in 0..=2 * n {
-            let v = if i <= n {
-                30.0 * i as f64 / n as f64
-            } else {
-                30.0 * (2 * n - i) as f64 / n as f64
-            };
+            let v = if i <= n { 30.0 * i as f64 / n as f64 } else { 30.0 * (2 * n - i) as f64 / n as f64 };
             let x = 7.0 / 13.3e6 * (v - est.v_h());
             let vh = est.update(v, x).expect("well-posed on the reference sweep");
             assert!(vh.is_finite());
@@ -256,10 +236,7 @@ mod tests {
         assert!(up_mid > 0.5, "v_h grows on the way up: {up_mid}");
         // v_h falls faster than it rose, so x = T (v - v_h) / k on the way down lies
         // above the way up: the familiar loop of a piezo stack.
-        assert!(
-            up_mid > down_mid + 0.5,
-            "v_h lower on the way down: {up_mid} vs {down_mid}"
-        );
+        assert!(up_mid > down_mid + 0.5, "v_h lower on the way down: {up_mid} vs {down_mid}");
     }
 
     #[test]
@@ -270,20 +247,13 @@ mod tests {
         let n = 4000;
         let mut result = Ok(0.0);
         for i in 0..=n + 10 {
-            let v = if i <= n {
-                100.0 * i as f64 / n as f64
-            } else {
-                100.0 - 0.01 * (i - n) as f64
-            };
+            let v = if i <= n { 100.0 * i as f64 / n as f64 } else { 100.0 - 0.01 * (i - n) as f64 };
             let x = 7.0 / 13.3e6 * (v - est.v_h());
             result = est.update(v, x);
             if result.is_err() {
                 break;
             }
         }
-        assert!(
-            matches!(result, Err(DuhemError::IllPosed { .. })),
-            "{result:?}"
-        );
+        assert!(matches!(result, Err(DuhemError::IllPosed { .. })), "{result:?}");
     }
 }

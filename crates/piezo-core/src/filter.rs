@@ -16,11 +16,7 @@ pub struct LowPass {
 impl LowPass {
     /// A low-pass with cut-off `cutoff_hz` sampled every `sample_time_s`.
     pub fn new(cutoff_hz: f64, sample_time_s: f64) -> Self {
-        Self {
-            gain: Self::gain_for(cutoff_hz, sample_time_s),
-            y: 0.0,
-            started: false,
-        }
+        Self { gain: Self::gain_for(cutoff_hz, sample_time_s), y: 0.0, started: false }
     }
 
     /// The smoothing gain `g` for a cut-off and period.
@@ -71,22 +67,13 @@ pub struct VelocityEstimator {
 impl VelocityEstimator {
     /// An estimator with the given cut-off and period.
     pub fn new(cutoff_hz: f64, sample_time_s: f64) -> Self {
-        Self {
-            sample_time_s,
-            lowpass: LowPass::new(cutoff_hz, sample_time_s),
-            last: 0.0,
-            started: false,
-        }
+        Self { sample_time_s, lowpass: LowPass::new(cutoff_hz, sample_time_s), last: 0.0, started: false }
     }
 
     /// Takes one sample, returns the velocity estimate (unit of the signal per s).
     #[inline]
     pub fn update(&mut self, u: f64) -> f64 {
-        let raw = if self.started {
-            (u - self.last) / self.sample_time_s
-        } else {
-            0.0
-        };
+        let raw = if self.started { (u - self.last) / self.sample_time_s } else { 0.0 };
         self.started = true;
         self.last = u;
         if self.lowpass.started {

@@ -23,11 +23,7 @@ use crate::safety::{Channel, Fault};
 
 /// What the kernel controls.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-#[cfg_attr(
-    feature = "serde",
-    derive(Deserialize),
-    serde(rename_all = "snake_case")
-)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(rename_all = "snake_case"))]
 pub enum Mode {
     /// The setpoint is the control voltage `v_ctr` in V.
     #[default]
@@ -130,6 +126,7 @@ pub struct Kernel {
     observer: DisturbanceObserver,
     hysteresis: HysteresisEstimator,
     hysteresis_input: LowPass,
+    compensation_filter: LowPass,
     position: PositionController,
     force: ForceController,
     state: State,
@@ -168,6 +165,7 @@ impl Kernel {
                 transformer_ratio_n_per_v: n.transformer_ratio_n_per_v,
             }),
             hysteresis_input: LowPass::new(params.filter.hysteresis_input_cutoff_hz, ts),
+            compensation_filter: LowPass::new(params.filter.compensation_cutoff_hz, ts),
             position: PositionController::new(
                 params.controller,
                 n,
@@ -229,6 +227,7 @@ impl Kernel {
         self.observer.reset();
         self.hysteresis.reset();
         self.hysteresis_input.reset();
+        self.compensation_filter.reset();
         self.position.reset();
         self.force.reset_to(self.params.limits.safe_voltage_v);
         self.state = State::Running;
@@ -249,44 +248,22 @@ impl Kernel {
         let a = &self.params.amplifier;
         let v_margin = 0.05 * (a.voltage_max_v - a.voltage_min_v);
         let checks = [
-            (
-                Channel::Position,
-                m.position_m,
-                s.position.range_m[0],
-                s.position.range_m[1],
-            ),
-            (
-                Channel::Force,
-                m.force_n,
-                s.force.range_n[0],
-                s.force.range_n[1],
-            ),
-            (
-                Channel::Voltage,
-                m.voltage_v,
-                a.voltage_min_v - v_margin,
-                a.voltage_max_v + v_margin,
-            ),
+            (Channel::Position, m.position_m, s.position.range_m[0], s.position.range_m[1]),
+            (Channel::Force, m.force_n, s.force.range_n[0], s.force.range_n[1]),
+            (Channel::Voltage, m.voltage_v, a.voltage_min_v - v_margin, a.voltage_max_v + v_margin),
         ];
         for (channel, value, min, max) in checks {
             if !value.is_finite() {
                 return Err(Fault::NonFiniteMeasurement { channel });
             }
             if value < min || value > max {
-                return Err(Fault::OutOfRange {
-                    channel,
-                    value,
-                    min,
-                    max,
-                });
+                return Err(Fault::OutOfRange { channel, value, min, max });
             }
         }
         if self.last_sequence == Some(m.sequence) {
             self.stale_periods = self.stale_periods.saturating_add(1);
             if self.stale_periods >= self.params.limits.stale_after_periods {
-                return Err(Fault::StaleMeasurement {
-                    periods: self.stale_periods,
-                });
+                return Err(Fault::StaleMeasurement { periods: self.stale_periods });
             }
         } else {
             self.stale_periods = 0;
@@ -297,11 +274,7 @@ impl Kernel {
 
     fn safe(&mut self, fault: Fault, telemetry: Telemetry) -> Output {
         self.inject_fault(fault);
-        Output {
-            voltage_v: self.last_output_v,
-            state: self.state,
-            telemetry,
-        }
+        Output { voltage_v: self.last_output_v, state: self.state, telemetry }
     }
 
     /// Runs one control period on `measurement` with `setpoint` (V, m or N by
@@ -310,17 +283,12 @@ impl Kernel {
         let limits = self.params.limits;
         let mut telemetry = Telemetry::default();
         if let State::Faulted(_) = self.state {
-            return Output {
-                voltage_v: limits.safe_voltage_v,
-                state: self.state,
-                telemetry,
-            };
+            return Output { voltage_v: limits.safe_voltage_v, state: self.state, telemetry };
         }
         if let Err(f) = self.check(measurement) {
             return self.safe(f, telemetry);
         }
-        if !(setpoint.value.is_finite() && setpoint.rate.is_finite() && setpoint.accel.is_finite())
-        {
+        if !(setpoint.value.is_finite() && setpoint.rate.is_finite() && setpoint.accel.is_finite()) {
             return self.safe(Fault::NonFiniteSetpoint, telemetry);
         }
         let x = measurement.position_m;
@@ -354,20 +322,13 @@ impl Kernel {
             Mode::OpenLoop => {
                 // The amplifier lags by tau: lead the (smooth, known) setpoint by it.
                 let v = setpoint.value + self.params.amplifier.time_constant_s * setpoint.rate;
-                crate::controller::ControllerOutput {
-                    v_ctr_v: v,
-                    sigma: 0.0,
-                    error: 0.0,
-                }
+                crate::controller::ControllerOutput { v_ctr_v: v, sigma: 0.0, error: 0.0 }
             }
             Mode::Position => {
                 let out = self.position.update(setpoint, x);
                 if out.error.abs() > limits.following_error_max_m {
                     return self.safe(
-                        Fault::FollowingError {
-                            error_m: out.error.abs(),
-                            limit_m: limits.following_error_max_m,
-                        },
+                        Fault::FollowingError { error_m: out.error.abs(), limit_m: limits.following_error_max_m },
                         telemetry,
                     );
                 }
@@ -377,10 +338,7 @@ impl Kernel {
                 let out = self.force.update(setpoint, telemetry.f_ext_hat_n);
                 if out.error.abs() > limits.force_error_max_n {
                     return self.safe(
-                        Fault::ForceError {
-                            error_n: out.error.abs(),
-                            limit_n: limits.force_error_max_n,
-                        },
+                        Fault::ForceError { error_n: out.error.abs(), limit_n: limits.force_error_max_n },
                         telemetry,
                     );
                 }
@@ -392,11 +350,8 @@ impl Kernel {
         telemetry.error = ctr.error;
 
         // Compensation (15).
-        let wanted = if self.compensation {
-            ctr.v_ctr_v + obs.u_c_v
-        } else {
-            ctr.v_ctr_v
-        };
+        let u_comp = self.compensation_filter.update(obs.u_c_v);
+        let wanted = if self.compensation { ctr.v_ctr_v + u_comp } else { ctr.v_ctr_v };
         let lead = match self.state {
             State::Stopping | State::Stopped => limits.safe_voltage_v,
             _ => wanted,
@@ -411,16 +366,18 @@ impl Kernel {
         let slewed = lead.clamp(self.last_output_v - max_step, self.last_output_v + max_step);
         let out = slewed.clamp(amp.voltage_min_v, amp.voltage_max_v);
         telemetry.limited = out != lead;
+        if telemetry.limited {
+            // Anti-windup: what the limits removed is removed from the law too.
+            match self.mode {
+                Mode::Position => self.position.unwind(lead - out),
+                Mode::Force => self.force.unwind(lead - out),
+                Mode::OpenLoop => {}
+            }
+        }
         self.last_output_v = out;
-        if self.state == State::Stopping
-            && (out - limits.safe_voltage_v).abs() <= f64::EPSILON * 1e3
-        {
+        if self.state == State::Stopping && (out - limits.safe_voltage_v).abs() <= f64::EPSILON * 1e3 {
             self.state = State::Stopped;
         }
-        Output {
-            voltage_v: out,
-            state: self.state,
-            telemetry,
-        }
+        Output { voltage_v: out, state: self.state, telemetry }
     }
 }

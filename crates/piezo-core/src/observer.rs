@@ -126,10 +126,9 @@ impl DisturbanceObserver {
     #[inline]
     pub fn update(&mut self, x_m: f64, v_v: f64, last_command_v: f64) -> ObserverOutput {
         if self.started {
-            self.state = self.mech.phi * self.state
-                + self.voltage_gain * self.last_v
-                + self.command_gain * last_command_v
-                - self.mech.gamma * self.law.output();
+            self.state =
+                self.mech.phi * self.state + self.voltage_gain * self.last_v + self.command_gain * last_command_v
+                    - self.mech.gamma * self.law.output();
             self.last_v = v_v;
         } else {
             self.last_v = v_v;
@@ -137,8 +136,7 @@ impl DisturbanceObserver {
             // the static disturbance v - k x / T.
             self.started = true;
             self.state = Vector2::new(x_m, 0.0);
-            let u0 =
-                v_v - self.nominal.stiffness_n_per_m / self.nominal.transformer_ratio_n_per_v * x_m;
+            let u0 = v_v - self.nominal.stiffness_n_per_m / self.nominal.transformer_ratio_n_per_v * x_m;
             self.law.reset_to(u0);
         }
         let e = x_m - self.state[0];
@@ -165,11 +163,7 @@ mod tests {
             stiffness_n_per_m: 13.3e6,
             transformer_ratio_n_per_v: 7.0,
             capacitance_f: 4.0e-6,
-            hysteresis: HysteresisParams {
-                alpha_per_v: 0.012,
-                a_f: 5.0e-5,
-                b_f: 6.0e-6,
-            },
+            hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
         }
     }
 
@@ -216,10 +210,7 @@ mod tests {
         let (first, last, u_c) = run(true);
         assert!(first > 0.5e-6, "starts off: {first}");
         assert!(last < 1e-12, "error decays: {last}");
-        assert!(
-            (u_c - 12.0).abs() < 1e-6,
-            "u_c recovers the disturbance: {u_c}"
-        );
+        assert!((u_c - 12.0).abs() < 1e-6, "u_c recovers the disturbance: {u_c}");
         let (_, last_bad, _) = run(false);
         assert!(!(last_bad < 1e-6), "the opposite sign diverges: {last_bad}");
     }

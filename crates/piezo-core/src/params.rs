@@ -24,11 +24,7 @@ pub(crate) fn positive(field: &'static str, value: f64) -> Result<(), ParamError
     if value.is_finite() && value > 0.0 {
         Ok(())
     } else {
-        Err(ParamError {
-            field,
-            reason: "must be finite and > 0",
-            value,
-        })
+        Err(ParamError { field, reason: "must be finite and > 0", value })
     }
 }
 
@@ -36,11 +32,7 @@ pub(crate) fn non_negative(field: &'static str, value: f64) -> Result<(), ParamE
     if value.is_finite() && value >= 0.0 {
         Ok(())
     } else {
-        Err(ParamError {
-            field,
-            reason: "must be finite and >= 0",
-            value,
-        })
+        Err(ParamError { field, reason: "must be finite and >= 0", value })
     }
 }
 
@@ -48,11 +40,7 @@ pub(crate) fn finite(field: &'static str, value: f64) -> Result<(), ParamError> 
     if value.is_finite() {
         Ok(())
     } else {
-        Err(ParamError {
-            field,
-            reason: "must be finite",
-            value,
-        })
+        Err(ParamError { field, reason: "must be finite", value })
     }
 }
 
@@ -62,11 +50,7 @@ fn range(field: &'static str, r: [f64; 2]) -> Result<(), ParamError> {
     if r[1] > r[0] {
         Ok(())
     } else {
-        Err(ParamError {
-            field,
-            reason: "upper bound must exceed lower bound",
-            value: r[1],
-        })
+        Err(ParamError { field, reason: "upper bound must exceed lower bound", value: r[1] })
     }
 }
 
@@ -74,11 +58,7 @@ fn bits(field: &'static str, b: u8) -> Result<(), ParamError> {
     if (1..=32).contains(&b) {
         Ok(())
     } else {
-        Err(ParamError {
-            field,
-            reason: "must be between 1 and 32",
-            value: f64::from(b),
-        })
+        Err(ParamError { field, reason: "must be between 1 and 32", value: f64::from(b) })
     }
 }
 
@@ -98,21 +78,9 @@ pub struct HysteresisParams {
 impl HysteresisParams {
     /// Checks each field; `prefix` is the table the set was read from.
     pub fn validate(&self, prefix: Prefix) -> Result<(), ParamError> {
-        positive(
-            prefix.pick(
-                "plant.hysteresis.alpha_per_v",
-                "nominal.hysteresis.alpha_per_v",
-            ),
-            self.alpha_per_v,
-        )?;
-        positive(
-            prefix.pick("plant.hysteresis.a_f", "nominal.hysteresis.a_f"),
-            self.a_f,
-        )?;
-        positive(
-            prefix.pick("plant.hysteresis.b_f", "nominal.hysteresis.b_f"),
-            self.b_f,
-        )
+        positive(prefix.pick("plant.hysteresis.alpha_per_v", "nominal.hysteresis.alpha_per_v"), self.alpha_per_v)?;
+        positive(prefix.pick("plant.hysteresis.a_f", "nominal.hysteresis.a_f"), self.a_f)?;
+        positive(prefix.pick("plant.hysteresis.b_f", "nominal.hysteresis.b_f"), self.b_f)
     }
 }
 
@@ -159,29 +127,14 @@ pub struct PlantParams {
 impl PlantParams {
     /// Checks each field; `prefix` is the table the set was read from.
     pub fn validate(&self, prefix: Prefix) -> Result<(), ParamError> {
+        positive(prefix.pick("plant.mass_kg", "nominal.mass_kg"), self.mass_kg)?;
+        non_negative(prefix.pick("plant.damping_n_s_per_m", "nominal.damping_n_s_per_m"), self.damping_n_s_per_m)?;
+        positive(prefix.pick("plant.stiffness_n_per_m", "nominal.stiffness_n_per_m"), self.stiffness_n_per_m)?;
         positive(
-            prefix.pick("plant.mass_kg", "nominal.mass_kg"),
-            self.mass_kg,
-        )?;
-        non_negative(
-            prefix.pick("plant.damping_n_s_per_m", "nominal.damping_n_s_per_m"),
-            self.damping_n_s_per_m,
-        )?;
-        positive(
-            prefix.pick("plant.stiffness_n_per_m", "nominal.stiffness_n_per_m"),
-            self.stiffness_n_per_m,
-        )?;
-        positive(
-            prefix.pick(
-                "plant.transformer_ratio_n_per_v",
-                "nominal.transformer_ratio_n_per_v",
-            ),
+            prefix.pick("plant.transformer_ratio_n_per_v", "nominal.transformer_ratio_n_per_v"),
             self.transformer_ratio_n_per_v,
         )?;
-        positive(
-            prefix.pick("plant.capacitance_f", "nominal.capacitance_f"),
-            self.capacitance_f,
-        )?;
+        positive(prefix.pick("plant.capacitance_f", "nominal.capacitance_f"), self.capacitance_f)?;
         self.hysteresis.validate(prefix)
     }
 
@@ -209,10 +162,7 @@ impl AmplifierParams {
     /// Checks each field.
     pub fn validate(&self) -> Result<(), ParamError> {
         positive("amplifier.time_constant_s", self.time_constant_s)?;
-        range(
-            "amplifier.voltage_max_v",
-            [self.voltage_min_v, self.voltage_max_v],
-        )?;
+        range("amplifier.voltage_max_v", [self.voltage_min_v, self.voltage_max_v])?;
         bits("amplifier.dac_bits", self.dac_bits)
     }
 }
@@ -253,10 +203,7 @@ pub struct VoltageSensorParams {
 
 impl Default for VoltageSensorParams {
     fn default() -> Self {
-        Self {
-            noise_rms_v: 0.0,
-            adc_bits: 16,
-        }
+        Self { noise_rms_v: 0.0, adc_bits: 16 }
     }
 }
 
@@ -308,11 +255,7 @@ impl SmcGains {
         let (c, d, k) = match table {
             GainTable::Observer => ("observer.c", "observer.d", "observer.k_u"),
             GainTable::Controller => ("controller.c", "controller.d", "controller.k_u"),
-            GainTable::ForceController => (
-                "force_controller.c",
-                "force_controller.d",
-                "force_controller.k_u",
-            ),
+            GainTable::ForceController => ("force_controller.c", "force_controller.d", "force_controller.k_u"),
         };
         non_negative(c, self.c)?;
         non_negative(d, self.d)?;
@@ -341,22 +284,30 @@ pub struct FilterParams {
     /// Cut-off of the first-order low-pass on the position that drives the
     /// hysteresis estimator, in Hz.
     pub hysteresis_input_cutoff_hz: f64,
+    /// Cut-off of the first-order low-pass on `u_c` before it is added to the
+    /// command (the compensation's Q-filter), in Hz. The observer itself and the
+    /// estimates use the unfiltered `u_c`.
+    pub compensation_cutoff_hz: f64,
 }
 
 impl FilterParams {
     /// Checks each field against the sampling rate.
     pub fn validate(&self, sample_time_s: f64) -> Result<(), ParamError> {
         positive("filter.velocity_cutoff_hz", self.velocity_cutoff_hz)?;
-        positive(
-            "filter.hysteresis_input_cutoff_hz",
-            self.hysteresis_input_cutoff_hz,
-        )?;
+        positive("filter.hysteresis_input_cutoff_hz", self.hysteresis_input_cutoff_hz)?;
         let nyquist = 0.5 / sample_time_s;
         if self.velocity_cutoff_hz >= nyquist {
             return Err(ParamError {
                 field: "filter.velocity_cutoff_hz",
                 reason: "must be below the Nyquist frequency 0.5 / loop.sample_time_s",
                 value: self.velocity_cutoff_hz,
+            });
+        }
+        if self.compensation_cutoff_hz >= nyquist {
+            return Err(ParamError {
+                field: "filter.compensation_cutoff_hz",
+                reason: "must be below the Nyquist frequency 0.5 / loop.sample_time_s",
+                value: self.compensation_cutoff_hz,
             });
         }
         if self.hysteresis_input_cutoff_hz >= nyquist {
@@ -402,11 +353,7 @@ impl LimitsParams {
             });
         }
         if self.stale_after_periods == 0 {
-            return Err(ParamError {
-                field: "limits.stale_after_periods",
-                reason: "must be >= 1",
-                value: 0.0,
-            });
+            return Err(ParamError { field: "limits.stale_after_periods", reason: "must be >= 1", value: 0.0 });
         }
         Ok(())
     }
@@ -434,9 +381,7 @@ pub struct SimulatorParams {
 
 impl Default for SimulatorParams {
     fn default() -> Self {
-        Self {
-            substeps: DEFAULT_SUBSTEPS,
-        }
+        Self { substeps: DEFAULT_SUBSTEPS }
     }
 }
 
@@ -508,10 +453,7 @@ pub struct KernelParams {
 impl KernelParams {
     /// Validates every part.
     pub fn validate(&self) -> Result<(), ParamError> {
-        LoopParams {
-            sample_time_s: self.sample_time_s,
-        }
-        .validate()?;
+        LoopParams { sample_time_s: self.sample_time_s }.validate()?;
         self.nominal.validate(Prefix::Nominal)?;
         self.amplifier.validate()?;
         self.sensors.validate()?;
@@ -541,10 +483,7 @@ pub struct RigParams {
 impl RigParams {
     /// Validates every part.
     pub fn validate(&self) -> Result<(), ParamError> {
-        LoopParams {
-            sample_time_s: self.sample_time_s,
-        }
-        .validate()?;
+        LoopParams { sample_time_s: self.sample_time_s }.validate()?;
         self.plant.validate(Prefix::Plant)?;
         self.amplifier.validate()?;
         self.sensors.validate()?;

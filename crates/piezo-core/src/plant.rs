@@ -32,11 +32,7 @@ use serde::Deserialize;
 
 /// The force the environment applies to the stack (compressive positive).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-#[cfg_attr(
-    feature = "serde",
-    derive(Deserialize),
-    serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)
-)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields))]
 pub enum ExternalForce {
     /// No contact.
     #[default]
@@ -62,10 +58,7 @@ impl ExternalForce {
         match self {
             ExternalForce::None => 0.0,
             ExternalForce::Prescribed { force_n } => force_n.sample(t_s).value,
-            ExternalForce::Contact {
-                stiffness_n_per_m,
-                position_m,
-            } => {
+            ExternalForce::Contact { stiffness_n_per_m, position_m } => {
                 if x_m > *position_m {
                     stiffness_n_per_m * (x_m - position_m)
                 } else {
@@ -79,17 +72,9 @@ impl ExternalForce {
     pub fn validate(&self) -> Result<(), ParamError> {
         match self {
             ExternalForce::None => Ok(()),
-            ExternalForce::Prescribed { force_n } => {
-                force_n.validate("scenario.external_force.force_n")
-            }
-            ExternalForce::Contact {
-                stiffness_n_per_m,
-                position_m,
-            } => {
-                crate::params::positive(
-                    "scenario.external_force.stiffness_n_per_m",
-                    *stiffness_n_per_m,
-                )?;
+            ExternalForce::Prescribed { force_n } => force_n.validate("scenario.external_force.force_n"),
+            ExternalForce::Contact { stiffness_n_per_m, position_m } => {
+                crate::params::positive("scenario.external_force.stiffness_n_per_m", *stiffness_n_per_m)?;
                 crate::params::finite("scenario.external_force.position_m", *position_m)
             }
         }
@@ -157,6 +142,9 @@ pub struct SimulatedRig {
     time_s: f64,
     sequence: u32,
     rng: Xoshiro256PlusPlus,
+    force_override: Option<f64>,
+    inv_tau: f64,
+    inv_mass: f64,
 }
 
 impl SimulatedRig {
@@ -164,19 +152,11 @@ impl SimulatedRig {
     ///
     /// # Errors
     /// The first invalid parameter, by name.
-    pub fn new(
-        params: RigParams,
-        environment: ExternalForce,
-        seed: u64,
-    ) -> Result<Self, ParamError> {
+    pub fn new(params: RigParams, environment: ExternalForce, seed: u64) -> Result<Self, ParamError> {
         params.validate()?;
         environment.validate()?;
         let p = params.plant;
-        let v0 = params
-            .amplifier
-            .voltage_min_v
-            .max(0.0)
-            .min(params.amplifier.voltage_max_v);
+        let v0 = params.amplifier.voltage_min_v.max(0.0).min(params.amplifier.voltage_max_v);
         let mut rig = Self {
             params,
             duhem: Duhem {
@@ -190,10 +170,12 @@ impl SimulatedRig {
             time_s: 0.0,
             sequence: 0,
             rng: Xoshiro256PlusPlus::seed_from_u64(seed),
+            force_override: None,
+            inv_tau: 1.0 / params.amplifier.time_constant_s,
+            inv_mass: 1.0 / p.mass_kg,
         };
         rig.state.voltage_v = v0;
-        rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0))
-            / p.stiffness_n_per_m;
+        rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
         Ok(rig)
     }
 
@@ -219,8 +201,7 @@ impl SimulatedRig {
 
     /// The true charge `q` now, in C.
     pub fn charge_c(&self) -> f64 {
-        self.duhem
-            .charge_c(self.state.voltage_v, self.state.v_h_v, self.state.x_m)
+        self.duhem.charge_c(self.state.voltage_v, self.state.v_h_v, self.state.x_m)
     }
 
     /// The command after the DAC: clamped to the amplifier range and quantised.
@@ -233,22 +214,47 @@ impl SimulatedRig {
     #[inline]
     fn derivative(&self, s: &PlantState, t: f64, command_v: f64) -> Result<PlantState, DuhemError> {
         let p = &self.params.plant;
-        let dv = (command_v - s.voltage_v) / self.params.amplifier.time_constant_s;
+        let dv = (command_v - s.voltage_v) * self.inv_tau;
         let q = self.duhem.charge_c(s.voltage_v, s.v_h_v, s.x_m);
         let r = p.capacitance_f * dv + p.transformer_ratio_n_per_v * s.v_m_per_s;
         let dvh = self.duhem.rate(r, s.v_h_v, q)?;
-        let f_ext = self.environment.force_n(t, s.x_m);
+        let f_ext = match self.force_override {
+            Some(f) => f,
+            None => self.environment.force_n(t, s.x_m),
+        };
         let acc = (p.transformer_ratio_n_per_v * (s.voltage_v - s.v_h_v)
             - f_ext
             - p.damping_n_s_per_m * s.v_m_per_s
             - p.stiffness_n_per_m * s.x_m)
-            / p.mass_kg;
+            * self.inv_mass;
+        Ok(PlantState { x_m: s.v_m_per_s, v_m_per_s: acc, voltage_v: dv, v_h_v: dvh })
+    }
+
+    /// One classical Runge-Kutta step of length `h` from `s` at time `t`.
+    #[inline]
+    fn rk4(&self, s: &PlantState, t: f64, h: f64, u: f64) -> Result<PlantState, DuhemError> {
+        let k1 = self.derivative(s, t, u)?;
+        let k2 = self.derivative(&s.axpy(0.5 * h, &k1), t + 0.5 * h, u)?;
+        let k3 = self.derivative(&s.axpy(0.5 * h, &k2), t + 0.5 * h, u)?;
+        let k4 = self.derivative(&s.axpy(h, &k3), t + h, u)?;
         Ok(PlantState {
-            x_m: s.v_m_per_s,
-            v_m_per_s: acc,
-            voltage_v: dv,
-            v_h_v: dvh,
+            x_m: s.x_m + h / 6.0 * (k1.x_m + 2.0 * k2.x_m + 2.0 * k3.x_m + k4.x_m),
+            v_m_per_s: s.v_m_per_s + h / 6.0 * (k1.v_m_per_s + 2.0 * k2.v_m_per_s + 2.0 * k3.v_m_per_s + k4.v_m_per_s),
+            voltage_v: s.voltage_v + h / 6.0 * (k1.voltage_v + 2.0 * k2.voltage_v + 2.0 * k3.voltage_v + k4.voltage_v),
+            v_h_v: s.v_h_v + h / 6.0 * (k1.v_h_v + 2.0 * k2.v_h_v + 2.0 * k3.v_h_v + k4.v_h_v),
         })
+    }
+
+    /// Advances one period as [`SimulatedRig::advance`], with the external force
+    /// held at `force_n` instead of the environment's (for model-based estimators).
+    ///
+    /// # Errors
+    /// As [`SimulatedRig::advance`].
+    pub fn advance_with_force(&mut self, command_v: f64, force_n: f64) -> Result<(), SimError> {
+        self.force_override = Some(force_n);
+        let r = self.advance(command_v);
+        self.force_override = None;
+        r
     }
 
     /// Advances one control period with `command_v` (before the DAC) held.
@@ -268,20 +274,7 @@ impl SimulatedRig {
         for i in 0..n {
             let t = t0 + h * f64::from(i);
             let s = self.state;
-            let k1 = self.derivative(&s, t, u)?;
-            let k2 = self.derivative(&s.axpy(0.5 * h, &k1), t + 0.5 * h, u)?;
-            let k3 = self.derivative(&s.axpy(0.5 * h, &k2), t + 0.5 * h, u)?;
-            let k4 = self.derivative(&s.axpy(h, &k3), t + h, u)?;
-            let next = PlantState {
-                x_m: s.x_m + h / 6.0 * (k1.x_m + 2.0 * k2.x_m + 2.0 * k3.x_m + k4.x_m),
-                v_m_per_s: s.v_m_per_s
-                    + h / 6.0
-                        * (k1.v_m_per_s + 2.0 * k2.v_m_per_s + 2.0 * k3.v_m_per_s + k4.v_m_per_s),
-                voltage_v: s.voltage_v
-                    + h / 6.0
-                        * (k1.voltage_v + 2.0 * k2.voltage_v + 2.0 * k3.voltage_v + k4.voltage_v),
-                v_h_v: s.v_h_v + h / 6.0 * (k1.v_h_v + 2.0 * k2.v_h_v + 2.0 * k3.v_h_v + k4.v_h_v),
-            };
+            let next = self.rk4(&s, t, h, u)?;
             if !(next.x_m.is_finite()
                 && next.v_m_per_s.is_finite()
                 && next.voltage_v.is_finite()
@@ -314,12 +307,7 @@ impl SimulatedRig {
         let v = self.state.voltage_v + self.noise(s.voltage.noise_rms_v);
         Measurement {
             sequence: self.sequence,
-            position_m: quantise(
-                x,
-                s.position.range_m[0],
-                s.position.range_m[1],
-                s.position.adc_bits,
-            ),
+            position_m: quantise(x, s.position.range_m[0], s.position.range_m[1], s.position.adc_bits),
             force_n: quantise(f, s.force.range_n[0], s.force.range_n[1], s.force.adc_bits),
             voltage_v: quantise(v, a.voltage_min_v, a.voltage_max_v, s.voltage.adc_bits),
         }

@@ -25,11 +25,7 @@ pub struct Setpoint {
 impl Setpoint {
     /// A constant setpoint.
     pub const fn constant(value: f64) -> Self {
-        Self {
-            value,
-            rate: 0.0,
-            accel: 0.0,
-        }
+        Self { value, rate: 0.0, accel: 0.0 }
     }
 }
 
@@ -41,11 +37,7 @@ pub trait Signal {
 
 /// The analytic reference generators.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(
-    feature = "serde",
-    derive(Deserialize),
-    serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)
-)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields))]
 pub enum Reference {
     /// `value` for all time.
     Constant {
@@ -115,24 +107,12 @@ impl Reference {
         use crate::params::{finite, non_negative, positive};
         match *self {
             Reference::Constant { value } => finite(field, value),
-            Reference::Step {
-                initial,
-                final_,
-                time_s,
-            } => {
+            Reference::Step { initial, final_, time_s } => {
                 finite(field, initial)?;
                 finite(field, final_)?;
                 finite(field, time_s)
             }
-            Reference::Trapezoid {
-                low,
-                high,
-                delay_s,
-                rise_s,
-                hold_s,
-                fall_s,
-                period_s,
-            } => {
+            Reference::Trapezoid { low, high, delay_s, rise_s, hold_s, fall_s, period_s } => {
                 finite(field, low)?;
                 finite(field, high)?;
                 non_negative(field, delay_s)?;
@@ -141,32 +121,17 @@ impl Reference {
                 positive(field, fall_s)?;
                 positive(field, period_s)?;
                 if delay_s + rise_s + hold_s + fall_s > period_s * (1.0 + 1e-12) {
-                    return Err(ParamError {
-                        field,
-                        reason: "trapezoid phases exceed period_s",
-                        value: period_s,
-                    });
+                    return Err(ParamError { field, reason: "trapezoid phases exceed period_s", value: period_s });
                 }
                 Ok(())
             }
-            Reference::Sine {
-                offset,
-                amplitude,
-                frequency_hz,
-                phase_rad,
-            } => {
+            Reference::Sine { offset, amplitude, frequency_hz, phase_rad } => {
                 finite(field, offset)?;
                 finite(field, amplitude)?;
                 non_negative(field, frequency_hz)?;
                 finite(field, phase_rad)
             }
-            Reference::Chirp {
-                offset,
-                amplitude,
-                start_hz,
-                end_hz,
-                duration_s,
-            } => {
+            Reference::Chirp { offset, amplitude, start_hz, end_hz, duration_s } => {
                 finite(field, offset)?;
                 finite(field, amplitude)?;
                 non_negative(field, start_hz)?;
@@ -181,20 +146,10 @@ impl Signal for Reference {
     fn sample(&self, t_s: f64) -> Setpoint {
         match *self {
             Reference::Constant { value } => Setpoint::constant(value),
-            Reference::Step {
-                initial,
-                final_,
-                time_s,
-            } => Setpoint::constant(if t_s < time_s { initial } else { final_ }),
-            Reference::Trapezoid {
-                low,
-                high,
-                delay_s,
-                rise_s,
-                hold_s,
-                fall_s,
-                period_s,
-            } => {
+            Reference::Step { initial, final_, time_s } => {
+                Setpoint::constant(if t_s < time_s { initial } else { final_ })
+            }
+            Reference::Trapezoid { low, high, delay_s, rise_s, hold_s, fall_s, period_s } => {
                 let tau = t_s - period_s * libm::floor(t_s / period_s);
                 let span = high - low;
                 let t1 = delay_s;
@@ -204,55 +159,27 @@ impl Signal for Reference {
                 if tau < t1 {
                     Setpoint::constant(low)
                 } else if tau < t2 {
-                    Setpoint {
-                        value: low + span * (tau - t1) / rise_s,
-                        rate: span / rise_s,
-                        accel: 0.0,
-                    }
+                    Setpoint { value: low + span * (tau - t1) / rise_s, rate: span / rise_s, accel: 0.0 }
                 } else if tau < t3 {
                     Setpoint::constant(high)
                 } else if tau < t4 {
-                    Setpoint {
-                        value: high - span * (tau - t3) / fall_s,
-                        rate: -span / fall_s,
-                        accel: 0.0,
-                    }
+                    Setpoint { value: high - span * (tau - t3) / fall_s, rate: -span / fall_s, accel: 0.0 }
                 } else {
                     Setpoint::constant(low)
                 }
             }
-            Reference::Sine {
-                offset,
-                amplitude,
-                frequency_hz,
-                phase_rad,
-            } => {
+            Reference::Sine { offset, amplitude, frequency_hz, phase_rad } => {
                 let w = 2.0 * PI * frequency_hz;
                 let ph = w * t_s + phase_rad;
                 let (s, c) = (libm::sin(ph), libm::cos(ph));
-                Setpoint {
-                    value: offset + amplitude * s,
-                    rate: amplitude * w * c,
-                    accel: -amplitude * w * w * s,
-                }
+                Setpoint { value: offset + amplitude * s, rate: amplitude * w * c, accel: -amplitude * w * w * s }
             }
-            Reference::Chirp {
-                offset,
-                amplitude,
-                start_hz,
-                end_hz,
-                duration_s,
-            } => {
+            Reference::Chirp { offset, amplitude, start_hz, end_hz, duration_s } => {
                 let k = (end_hz - start_hz) / duration_s;
                 let (phase, f, df) = if t_s < duration_s {
-                    (
-                        2.0 * PI * (start_hz * t_s + 0.5 * k * t_s * t_s),
-                        start_hz + k * t_s,
-                        k,
-                    )
+                    (2.0 * PI * (start_hz * t_s + 0.5 * k * t_s * t_s), start_hz + k * t_s, k)
                 } else {
-                    let p_end =
-                        2.0 * PI * (start_hz * duration_s + 0.5 * k * duration_s * duration_s);
+                    let p_end = 2.0 * PI * (start_hz * duration_s + 0.5 * k * duration_s * duration_s);
                     (p_end + 2.0 * PI * end_hz * (t_s - duration_s), end_hz, 0.0)
                 };
                 let w = 2.0 * PI * f;
@@ -284,24 +211,13 @@ impl<'a> SampledReference<'a> {
     /// An empty slice, a non-positive interval or a non-finite sample.
     pub fn new(samples: &'a [f64], interval_s: f64) -> Result<Self, ParamError> {
         if samples.is_empty() {
-            return Err(ParamError {
-                field: "reference.samples",
-                reason: "must not be empty",
-                value: 0.0,
-            });
+            return Err(ParamError { field: "reference.samples", reason: "must not be empty", value: 0.0 });
         }
         crate::params::positive("reference.interval_s", interval_s)?;
         if let Some(bad) = samples.iter().find(|v| !v.is_finite()) {
-            return Err(ParamError {
-                field: "reference.samples",
-                reason: "every sample must be finite",
-                value: *bad,
-            });
+            return Err(ParamError { field: "reference.samples", reason: "every sample must be finite", value: *bad });
         }
-        Ok(Self {
-            samples,
-            interval_s,
-        })
+        Ok(Self { samples, interval_s })
     }
 
     /// Number of samples.
@@ -340,11 +256,7 @@ impl Signal for SampledReference<'_> {
         let b = self.samples[(i + 1).min(n - 1)];
         let slope = self.slope(i);
         let prev = if i > 0 { self.slope(i - 1) } else { slope };
-        Setpoint {
-            value: a + (b - a) * frac,
-            rate: slope,
-            accel: (slope - prev) / self.interval_s,
-        }
+        Setpoint { value: a + (b - a) * frac, rate: slope, accel: (slope - prev) / self.interval_s }
     }
 }
 
@@ -360,34 +272,15 @@ mod tests {
         let rate = (b.value - a.value) / (2.0 * h);
         let accel = (b.rate - a.rate) / (2.0 * h);
         let scale = 1.0 + s.rate.abs();
-        assert!(
-            (rate - s.rate).abs() < 1e-4 * scale,
-            "rate {rate} vs {}",
-            s.rate
-        );
+        assert!((rate - s.rate).abs() < 1e-4 * scale, "rate {rate} vs {}", s.rate);
         let scale = 1.0 + s.accel.abs();
-        assert!(
-            (accel - s.accel).abs() < 1e-3 * scale,
-            "accel {accel} vs {}",
-            s.accel
-        );
+        assert!((accel - s.accel).abs() < 1e-3 * scale, "accel {accel} vs {}", s.accel);
     }
 
     #[test]
     fn sine_and_chirp_derivatives_match_finite_differences() {
-        let sine = Reference::Sine {
-            offset: 24e-6,
-            amplitude: 24e-6,
-            frequency_hz: 5.0,
-            phase_rad: 0.3,
-        };
-        let chirp = Reference::Chirp {
-            offset: 1.0,
-            amplitude: 2.0,
-            start_hz: 1.0,
-            end_hz: 50.0,
-            duration_s: 1.0,
-        };
+        let sine = Reference::Sine { offset: 24e-6, amplitude: 24e-6, frequency_hz: 5.0, phase_rad: 0.3 };
+        let chirp = Reference::Chirp { offset: 1.0, amplitude: 2.0, start_hz: 1.0, end_hz: 50.0, duration_s: 1.0 };
         for t in [0.013, 0.21, 0.5, 0.77, 1.3] {
             derivative_check(&sine, t);
             derivative_check(&chirp, t);
@@ -427,17 +320,10 @@ mod tests {
 
     #[test]
     fn step_and_constant() {
-        let s = Reference::Step {
-            initial: 1.0,
-            final_: 3.0,
-            time_s: 0.5,
-        };
+        let s = Reference::Step { initial: 1.0, final_: 3.0, time_s: 0.5 };
         assert_eq!(s.sample(0.49).value, 1.0);
         assert_eq!(s.sample(0.5).value, 3.0);
-        assert_eq!(
-            Reference::Constant { value: 7.0 }.sample(123.0),
-            Setpoint::constant(7.0)
-        );
+        assert_eq!(Reference::Constant { value: 7.0 }.sample(123.0), Setpoint::constant(7.0));
     }
 
     #[test]

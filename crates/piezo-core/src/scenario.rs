@@ -141,11 +141,7 @@ impl Simulation {
     ///
     /// # Errors
     /// The first invalid parameter.
-    pub fn new(
-        rig: RigParams,
-        kernel: KernelParams,
-        scenario: &Scenario,
-    ) -> Result<Self, ParamError> {
+    pub fn new(rig: RigParams, kernel: KernelParams, scenario: &Scenario) -> Result<Self, ParamError> {
         scenario.validate()?;
         if (rig.sample_time_s - kernel.sample_time_s).abs() > 1e-15 {
             return Err(ParamError {
@@ -206,11 +202,8 @@ impl Simulation {
             f_d_n: t_ratio * s.v_h_v + f_ext,
             fault_code: out.state.fault().map_or(0, |f| f.code()),
         };
-        self.rig
-            .advance(out.voltage_v)
-            .map_err(|error| RunError::Sim { time_s: t, error })?;
-        self.nominal_state =
-            self.nominal.phi * self.nominal_state + self.nominal.gamma * tel.v_ctr_v;
+        self.rig.advance(out.voltage_v).map_err(|error| RunError::Sim { time_s: t, error })?;
+        self.nominal_state = self.nominal.phi * self.nominal_state + self.nominal.gamma * tel.v_ctr_v;
         self.period += 1;
         Ok(rec)
     }

@@ -28,15 +28,7 @@ impl IncrementalSmc {
     /// A law with output bounds `[u_min, u_max]` (anti-windup: the accumulated
     /// output never leaves them).
     pub fn new(gains: SmcGains, sample_time_s: f64, u_min: f64, u_max: f64) -> Self {
-        Self {
-            gains,
-            sample_time_s,
-            u: 0.0,
-            sigma_prev: 0.0,
-            started: false,
-            u_min,
-            u_max,
-        }
+        Self { gains, sample_time_s, u: 0.0, sigma_prev: 0.0, started: false, u_min, u_max }
     }
 
     /// The gains.
@@ -69,6 +61,11 @@ impl IncrementalSmc {
         self.u
     }
 
+    /// Sets the accumulated output (anti-windup), keeping `sigma(k-1)`.
+    pub fn set_output(&mut self, u: f64) {
+        self.u = u.clamp(self.u_min, self.u_max);
+    }
+
     /// Sets the output (for bumpless start) and forgets `sigma(k-1)`.
     pub fn reset_to(&mut self, u: f64) {
         self.u = u.clamp(self.u_min, self.u_max);
@@ -83,11 +80,7 @@ mod tests {
 
     #[test]
     fn increment_follows_eq_14() {
-        let g = SmcGains {
-            c: 100.0,
-            d: 800.0,
-            k_u: 2.0,
-        };
+        let g = SmcGains { c: 100.0, d: 800.0, k_u: 2.0 };
         let mut law = IncrementalSmc::new(g, 1e-4, -1e9, 1e9);
         assert_eq!(law.update(1.0, 1.0), 2.0 * 800.0); // first call: no difference term
         let expected = 1600.0 + 2.0 * (800.0 * 3.0 + (3.0 - 1.0) / 1e-4);
@@ -98,11 +91,7 @@ mod tests {
 
     #[test]
     fn output_is_clamped() {
-        let g = SmcGains {
-            c: 1.0,
-            d: 1.0,
-            k_u: 10.0,
-        };
+        let g = SmcGains { c: 1.0, d: 1.0, k_u: 10.0 };
         let mut law = IncrementalSmc::new(g, 1e-4, -1.0, 1.0);
         for _ in 0..10 {
             law.update(100.0, 1.0);

@@ -45,35 +45,17 @@ fn kernel_step_and_simulated_period_allocate_nothing() {
             sim.step(&sp).expect("runs");
         }
         let after = ALLOCATIONS.load(Ordering::SeqCst);
-        assert_eq!(
-            after - before,
-            0,
-            "{name}: the closed-loop period allocated"
-        );
+        assert_eq!(after - before, 0, "{name}: the closed-loop period allocated");
     }
     // The kernel alone, including the fault path.
     let mut k = Kernel::new(cfg.kernel_params(), Mode::Position, true).expect("valid");
     let before = ALLOCATIONS.load(Ordering::SeqCst);
     for i in 0..1000u32 {
-        let m = Measurement {
-            sequence: i,
-            position_m: 1e-6,
-            force_n: 0.0,
-            voltage_v: 10.0,
-        };
+        let m = Measurement { sequence: i, position_m: 1e-6, force_n: 0.0, voltage_v: 10.0 };
         let _ = k.step(&m, &piezo_core::Setpoint::constant(2e-6));
     }
-    let bad = Measurement {
-        sequence: 5000,
-        position_m: f64::NAN,
-        force_n: 0.0,
-        voltage_v: 10.0,
-    };
+    let bad = Measurement { sequence: 5000, position_m: f64::NAN, force_n: 0.0, voltage_v: 10.0 };
     let out = k.step(&bad, &piezo_core::Setpoint::constant(2e-6));
     assert!(out.state.fault().is_some());
-    assert_eq!(
-        ALLOCATIONS.load(Ordering::SeqCst) - before,
-        0,
-        "Kernel::step allocated"
-    );
+    assert_eq!(ALLOCATIONS.load(Ordering::SeqCst) - before, 0, "Kernel::step allocated");
 }

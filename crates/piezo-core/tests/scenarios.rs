@@ -23,10 +23,7 @@ fn default_config_is_valid_and_has_the_five_experiments() {
 
 #[test]
 fn unknown_key_is_rejected_by_name() {
-    let text = DEFAULT_CONFIG_TOML.replace(
-        "mass_kg = 3.4e-3\ndamping",
-        "mass_kg = 3.4e-3\nmass_g = 3.4\ndamping",
-    );
+    let text = DEFAULT_CONFIG_TOML.replace("mass_kg = 3.4e-3\ndamping", "mass_kg = 3.4e-3\nmass_g = 3.4\ndamping");
     match Config::from_toml_str(&text) {
         Err(ConfigError::Parse(msg)) => assert!(msg.contains("mass_g"), "{msg}"),
         other => panic!("expected a parse error, got {other:?}"),
@@ -38,26 +35,16 @@ fn invalid_value_names_the_field_and_reason() {
     let text = DEFAULT_CONFIG_TOML.replacen("mass_kg = 3.4e-3", "mass_kg = -3.4e-3", 1);
     let err = Config::from_toml_str(&text).expect_err("negative mass");
     let msg = err.to_string();
-    assert!(
-        msg.contains("plant.mass_kg") && msg.contains("> 0"),
-        "{msg}"
-    );
+    assert!(msg.contains("plant.mass_kg") && msg.contains("> 0"), "{msg}");
     let text = DEFAULT_CONFIG_TOML.replace("metric_from_s = 0.02", "metric_from_s = 2.0");
-    let msg = Config::from_toml_str(&text)
-        .expect_err("metric after end")
-        .to_string();
-    assert!(
-        msg.contains("e1_observer_trapezoid") && msg.contains("metric_from_s"),
-        "{msg}"
-    );
+    let msg = Config::from_toml_str(&text).expect_err("metric after end").to_string();
+    assert!(msg.contains("e1_observer_trapezoid") && msg.contains("metric_from_s"), "{msg}");
 }
 
 #[test]
 fn unstable_gains_are_refused() {
     let text = DEFAULT_CONFIG_TOML.replace("k_u = 0.01 ", "k_u = 0.5 ");
-    let msg = Config::from_toml_str(&text)
-        .expect_err("unstable")
-        .to_string();
+    let msg = Config::from_toml_str(&text).expect_err("unstable").to_string();
     assert!(msg.contains("unstable"), "{msg}");
 }
 
@@ -70,17 +57,12 @@ fn every_scenario_runs_to_the_end() {
         let mut all_finite = true;
         let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
             n += 1;
-            all_finite &=
-                r.x_m.is_finite() && r.x_hat_m.is_finite() && r.voltage_command_v.is_finite();
+            all_finite &= r.x_m.is_finite() && r.x_hat_m.is_finite() && r.voltage_command_v.is_finite();
         })
         .unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_eq!(n, s.periods(1e-4), "{name}");
         assert!(all_finite, "{name}");
-        assert!(
-            summary.first_fault.is_none(),
-            "{name}: {:?}",
-            summary.first_fault
-        );
+        assert!(summary.first_fault.is_none(), "{name}: {:?}", summary.first_fault);
     }
 }
 
@@ -88,10 +70,7 @@ fn every_scenario_runs_to_the_end() {
 fn substep_deviation(cfg: &Config, name: &str) -> f64 {
     let s = cfg.scenario(name).expect("exists").scenario();
     let mut coarse = Vec::new();
-    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
-        coarse.push(r.x_m)
-    })
-    .expect("runs");
+    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| coarse.push(r.x_m)).expect("runs");
     let mut fine_rig = cfg.rig_params();
     fine_rig.simulator.substeps *= 16;
     let mut worst: f64 = 0.0;
@@ -120,8 +99,5 @@ fn default_substeps_agree_with_16x_finer() {
         worst = worst.max(d);
     }
     println!("{report}");
-    assert!(
-        worst <= 1.0e-9,
-        "deviation from 16x finer sub-steps above 1 nm:\n{report}"
-    );
+    assert!(worst <= 1.0e-9, "deviation from 16x finer sub-steps above 1 nm:\n{report}");
 }
