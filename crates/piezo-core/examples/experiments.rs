@@ -61,12 +61,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let a = piezo_core::analysis::Analysis::new(&cfg.kernel_params(), &plant_lin);
     if env("ANALYSIS_ONLY").is_some() {
+        let r = |l: &piezo_core::analysis::LoopReport| l.spectral_radius;
         println!(
-            "obs {:.3} pos {:.3} comp-open {:.3} comp-pos {:.3}",
-            a.observer.spectral_radius,
-            a.position.spectral_radius,
-            a.compensated_open_loop.spectral_radius,
-            a.compensated_position.spectral_radius
+            "obs {:.3} pos {:.3} comp-open {:.3} comp-pos {:.3} | small-signal pos {:.3} comp-open {:.3} comp-pos {:.3}",
+            r(&a.observer), r(&a.position), r(&a.compensated_open_loop), r(&a.compensated_position),
+            r(&a.small_signal_position), r(&a.small_signal_compensated_open_loop), r(&a.small_signal_compensated_position)
         );
         return Ok(());
     }
@@ -96,8 +95,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
         })?;
         let n = n as f64;
+        if env("COMPACT").is_some() {
+            let v = match name.as_str() {
+                "e1_observer_trapezoid" => max_obs * 1e9,
+                "e2_compensated_open_loop" => max_nom * 1e9,
+                "e5_force_estimation" => (ss_f / n).sqrt(),
+                _ => (ss_trk / n).sqrt() * 1e9,
+            };
+            print!("{} {:.1}  ", &name[..2], v);
+            continue;
+        }
         println!("{name}: sat {sat} max|x-xnom|(unsat) {:.1} nm | trk rms(ref>8um) {:.2} nm | fault {:?} | max|x-xhat| {:.2} nm | max|x-xnom| {:.2} nm | trk rms {:.2} nm max {:.2} nm | F rms {:.3} N",
             max_nom_free * 1e9, (ss_hi / n_hi.max(1) as f64).sqrt() * 1e9, summary.first_fault, max_obs * 1e9, max_nom * 1e9, (ss_trk / n).sqrt() * 1e9, max_trk * 1e9, (ss_f / n).sqrt());
     }
+    println!();
     Ok(())
 }

@@ -276,12 +276,50 @@ pub struct Analysis {
     pub compensated_open_loop: LoopReport,
     /// The compensated position loop (both laws and the rig coupled).
     pub compensated_position: LoopReport,
+    /// The position loop on the rig's small-signal plant (see [`small_signal_plant`]).
+    pub small_signal_position: LoopReport,
+    /// The compensated open loop on the small-signal plant.
+    pub small_signal_compensated_open_loop: LoopReport,
+    /// The compensated position loop on the small-signal plant.
+    pub small_signal_compensated_position: LoopReport,
+}
+
+/// The stack as small, fast motions see it. For an increment, (*) of
+/// [`crate::duhem`] gives `dv_h = (C dv + T dx) / den`, so the force
+/// `T (dv - dv_h)` is `T (1 - C/den) dv - (T^2/den) dx`: a smaller transformer
+/// ratio and a stiffer spring. Evaluated at `den = b + C` (the coefficient on the
+/// loop's centre line). On the reference rig: `T 7 -> 4.2 N/V`, `k 13.3 -> 18.2 N/um`.
+/// The hysteresis is not only an additive disturbance: the compensated loops
+/// must stay stable on this plant too.
+pub fn small_signal_plant(plant: &PlantParams) -> PlantParams {
+    let den = plant.hysteresis.b_f + plant.capacitance_f;
+    let t = plant.transformer_ratio_n_per_v;
+    PlantParams {
+        transformer_ratio_n_per_v: t * (den - plant.capacitance_f) / den,
+        stiffness_n_per_m: plant.stiffness_n_per_m + t * t / den,
+        ..*plant
+    }
 }
 
 impl Analysis {
     /// Analyses `kernel` (gains, nominal model, filter) on a rig whose true
     /// mechanics are `plant` behind an amplifier of lag `amplifier_tau_s`.
     pub fn new(kernel: &KernelParams, plant: &PlantParams) -> Self {
+        let [observer, position, compensated_open_loop, compensated_position] = Self::loops(kernel, plant);
+        let [_, small_signal_position, small_signal_compensated_open_loop, small_signal_compensated_position] =
+            Self::loops(kernel, &small_signal_plant(plant));
+        Self {
+            observer,
+            position,
+            compensated_open_loop,
+            compensated_position,
+            small_signal_position,
+            small_signal_compensated_open_loop,
+            small_signal_compensated_position,
+        }
+    }
+
+    fn loops(kernel: &KernelParams, plant: &PlantParams) -> [LoopReport; 4] {
         let ts = kernel.sample_time_s;
         let fg = LowPass::gain_for(kernel.filter.velocity_cutoff_hz, ts);
         let h = law(&kernel.observer, ts, fg);
@@ -314,12 +352,12 @@ impl Analysis {
         let comp_char = pos_char.mul(&obs_char).mul(&p.den).mul(&q.den).sub(&coupling(&hc.den));
         let l_obs = h.series(&gn);
         let l_pos = hc.series(&f);
-        Self {
-            observer: report(&obs_char, Some(&l_obs), ts),
-            position: report(&pos_char, Some(&l_pos), ts),
-            compensated_open_loop: report(&open_char, None, ts),
-            compensated_position: report(&comp_char, None, ts),
-        }
+        [
+            report(&obs_char, Some(&l_obs), ts),
+            report(&pos_char, Some(&l_pos), ts),
+            report(&open_char, None, ts),
+            report(&comp_char, None, ts),
+        ]
     }
 
     /// The report that governs a mode: the loop the kernel closes in it.
@@ -339,6 +377,9 @@ impl Analysis {
             ("position", &self.position),
             ("compensated open loop", &self.compensated_open_loop),
             ("compensated position", &self.compensated_position),
+            ("small-signal position", &self.small_signal_position),
+            ("small-signal compensated open loop", &self.small_signal_compensated_open_loop),
+            ("small-signal compensated position", &self.small_signal_compensated_position),
         ] {
             if !r.is_stable() {
                 return Err(UnstableLoop { loop_name: name, spectral_radius: r.spectral_radius });

@@ -6,7 +6,7 @@ use crate::params::{FilterParams, SmcGains};
 /// Disturbance observer gains.
 pub const OBSERVER: SmcGains = SmcGains { c: 10_000.0, d: 30_000.0, k_u: 0.01 };
 /// Position controller gains.
-pub const CONTROLLER: SmcGains = SmcGains { c: 10_000.0, d: 100_000.0, k_u: 0.00126 };
+pub const CONTROLLER: SmcGains = SmcGains { c: 10_000.0, d: 100_000.0, k_u: 0.0006 };
 /// Force controller gains.
 pub const FORCE_CONTROLLER: SmcGains = SmcGains { c: 1_000.0, d: 3_000.0, k_u: 1.0e-4 };
 /// Filters.

@@ -101,3 +101,45 @@ fn default_substeps_agree_with_16x_finer() {
     println!("{report}");
     assert!(worst <= 1.0e-9, "deviation from 16x finer sub-steps above 1 nm:\n{report}");
 }
+
+/// Shows why e2-e4 cannot reach the paper's bounds on the reference rig as
+/// specified (amplifier floor 0 V): on the way down the Duhem state leaves
+/// `v_h < 0` at 0 V, so the stack sits at `x = -T v_h / k > 0` with the command
+/// at the floor while the reference asks for less.
+#[test]
+fn e3_bottom_is_unreachable_with_a_0_v_floor() {
+    let cfg = Config::default_config().expect("valid");
+    let s = cfg.scenario("e3_closed_loop_compensated").expect("exists").scenario();
+    let (t, k) = (cfg.plant.transformer_ratio_n_per_v, cfg.plant.stiffness_n_per_m);
+    let mut worst_gap: f64 = 0.0;
+    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
+        if r.time_s > 0.2 && r.voltage_command_v == cfg.amplifier.voltage_min_v && r.reference < 0.5e-6 {
+            // At the floor, settled: the position is what the hysteresis leaves.
+            let remanent = -t * r.v_h_v / k;
+            assert!((r.x_m - remanent).abs() < 0.2e-6, "x {} vs -T v_h / k {}", r.x_m, remanent);
+            worst_gap = worst_gap.max(r.x_m - r.reference);
+        }
+    })
+    .expect("runs");
+    assert!(worst_gap > 1.0e-6, "the floor leaves the stack above the reference: {worst_gap}");
+    // With a -30 V floor (the semi-bipolar range of such stacks) it is reachable.
+    let mut rig = cfg.rig_params();
+    rig.amplifier.voltage_min_v = -30.0;
+    let mut kernel = cfg.kernel_params();
+    kernel.amplifier.voltage_min_v = -30.0;
+    let (mut ss, mut n) = (0.0, 0usize);
+    run(rig, kernel, &s, |r| {
+        if r.time_s >= s.metric_from_s {
+            ss += (r.reference - r.x_m).powi(2);
+            n += 1;
+        }
+    })
+    .expect("runs");
+    let rms = (ss / n as f64).sqrt();
+    println!(
+        "e3 rms error with a -30 V floor: {:.1} nm, largest gap at the 0 V floor: {:.0} nm",
+        rms * 1e9,
+        worst_gap * 1e9
+    );
+    assert!(rms < 0.1e-6, "{rms}");
+}

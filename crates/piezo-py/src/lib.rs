@@ -150,6 +150,9 @@ impl PyConfig {
         d.set_item("position", loop_dict(py, &a.position)?)?;
         d.set_item("compensated_open_loop", loop_dict(py, &a.compensated_open_loop)?)?;
         d.set_item("compensated_position", loop_dict(py, &a.compensated_position)?)?;
+        d.set_item("small_signal_position", loop_dict(py, &a.small_signal_position)?)?;
+        d.set_item("small_signal_compensated_open_loop", loop_dict(py, &a.small_signal_compensated_open_loop)?)?;
+        d.set_item("small_signal_compensated_position", loop_dict(py, &a.small_signal_compensated_position)?)?;
         Ok(d)
     }
 
