@@ -38,16 +38,17 @@ def _binary(name):
 
 
 def config_at(hz, tmp_path):
-    """configs/pst150.toml at ``hz``: filters at 0.3 x rate, RK4 step kept at 12.5 us."""
+    """configs/pst150.toml at ``hz``: filters at most 0.3 x rate, RK4 step kept at 12.5 us."""
     out = []
     for line in (ROOT / "configs" / "pst150.toml").read_text().splitlines():
         key = line.split("=")[0].strip()
         repl = {
             "sample_time_s": f"sample_time_s = {1.0 / hz:e}",
-            "velocity_cutoff_hz": f"velocity_cutoff_hz = {0.3 * hz:.1f}",
-            "hysteresis_input_cutoff_hz": f"hysteresis_input_cutoff_hz = {0.3 * hz:.1f}",
             "substeps": f"substeps = {int(80_000 / hz)}",
         }
+        if key.endswith("_cutoff_hz"):
+            value = float(line.split("=")[1].split("#")[0])
+            line = f"{key} = {min(value, 0.3 * hz):.1f}"
         out.append(repl.get(key, line))
     p = tmp_path / f"cfg_{hz}.toml"
     p.write_text("\n".join(out) + "\n")

@@ -179,7 +179,7 @@ pub struct Emulator<S: TimeoutStream> {
 fn counts(value: f64, info: &SensorInfo) -> u16 {
     let full = f64::from((1u32 << info.bits) - 1);
     let span = info.max_si() - info.min_si();
-    if !(span > 0.0) || !value.is_finite() {
+    if span.is_nan() || span <= 0.0 || !value.is_finite() {
         return 0;
     }
     ((value - info.min_si()) / span * full).round().clamp(0.0, full) as u16
@@ -225,6 +225,7 @@ impl<S: TimeoutStream> Emulator<S> {
             }
             let wait = wake.saturating_duration_since(now).max(Duration::from_micros(50));
             self.stream.set_read_timeout(Some(wait))?;
+            let mut idle = false;
             match self.stream.read(&mut buf) {
                 Ok(0) => return Ok(self.stats),
                 Ok(n) => {
@@ -236,10 +237,27 @@ impl<S: TimeoutStream> Emulator<S> {
                     if matches!(
                         e.kind(),
                         io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
-                    ) => {}
+                    ) =>
+                {
+                    idle = true;
+                }
                 Err(e) => return Err(TransportError::Io(e)),
             }
-            self.on_timers()?;
+            if idle {
+                // A read that timed out long ago (the process was preempted)
+                // may have commands queued behind it: look once more.
+                self.stream.set_read_timeout(Some(Duration::from_micros(20)))?;
+                if let Ok(n) = self.stream.read(&mut buf) {
+                    if n == 0 {
+                        return Ok(self.stats);
+                    }
+                    idle = false;
+                    for &b in &buf[..n] {
+                        self.on_byte(b)?;
+                    }
+                }
+            }
+            self.on_timers(idle)?;
         }
     }
 
@@ -487,7 +505,10 @@ impl<S: TimeoutStream> Emulator<S> {
         }
     }
 
-    fn on_timers(&mut self) -> Result<(), TransportError> {
+    /// Timers. `idle`: the last read timed out, so no command is waiting
+    /// in the stream (only then may the rig free-run: a rig thread that was
+    /// preempted must first read the commands that queued up meanwhile).
+    fn on_timers(&mut self, idle: bool) -> Result<(), TransportError> {
         let now = Instant::now();
         while self.pending.front().is_some_and(|(due, _)| *due <= now) {
             if let Some((_, b)) = self.pending.pop_front() {
@@ -501,7 +522,7 @@ impl<S: TimeoutStream> Emulator<S> {
         let safe = self.opts.config.limits.safe_voltage_v;
         if let Some(s) = self.session.as_mut() {
             // Free-running: advance on the rig's clock while no command comes.
-            while s.commanded && now >= s.last_command + s.period.mul_f64(1.5) {
+            while idle && s.commanded && now >= s.last_command + s.period.mul_f64(1.5) {
                 s.last_command += s.period;
                 s.free_periods += 1;
                 self.stats.free_periods += 1;

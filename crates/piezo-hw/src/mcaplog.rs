@@ -595,7 +595,6 @@ fn logger_main<W: std::io::Write + std::io::Seek>(
         }
     }
     w.finish()?;
-    drop(write);
     let mut inner = w.into_inner();
     use std::io::SeekFrom;
     stats.bytes = inner.seek(SeekFrom::End(0)).unwrap_or(0);
@@ -610,7 +609,7 @@ fn flush_batch<W, F>(
     w: &mut Writer<W>,
     write: &mut F,
     channel: u16,
-    batch: &mut Vec<u8>,
+    batch: &mut [u8],
     first: &mut Option<(u32, f64)>,
     count: &mut u32,
     time_ns: &dyn Fn(f64) -> u64,

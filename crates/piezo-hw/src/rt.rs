@@ -315,6 +315,7 @@ pub struct Prepared {
 ///
 /// # Errors
 /// A report with exit code 2 (configuration) or 3 (bus load).
+#[allow(clippy::result_large_err)]
 pub fn prepare(opts: &RtOptions) -> Result<Prepared, RunReport> {
     let mut config = Config::from_toml_str(&opts.config_text)
         .map_err(|e| RunReport::early(ExitCode::Usage, format!("bad configuration: {e}")))?;
@@ -418,6 +419,7 @@ impl Link {
     }
 }
 
+#[allow(clippy::result_large_err)]
 fn session(link: &mut Link, rate_hz: f64) -> Result<[SensorInfo; 3], RunReport> {
     let caps = Capabilities(
         Capabilities::VOLTAGE_SETPOINT
