@@ -46,9 +46,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if let Some(v) = env("COMP_FC") {
         cfg.filter.compensation_cutoff_hz = v;
     }
-    if let Some(v) = env("NOM_ALPHA") { cfg.nominal.hysteresis.alpha_per_v = v; }
-    if let Some(v) = env("NOM_A") { cfg.nominal.hysteresis.a_f = v; }
-    if let Some(v) = env("NOM_B") { cfg.nominal.hysteresis.b_f = v; }
+    if let Some(v) = env("NOM_ALPHA") {
+        cfg.nominal.hysteresis.alpha_per_v = v;
+    }
+    if let Some(v) = env("NOM_A") {
+        cfg.nominal.hysteresis.a_f = v;
+    }
+    if let Some(v) = env("NOM_B") {
+        cfg.nominal.hysteresis.b_f = v;
+    }
     if let Some(v) = env("SLEW") {
         cfg.limits.slew_rate_v_per_s = v;
     }

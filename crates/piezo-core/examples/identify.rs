@@ -29,11 +29,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let (mut ss, mut cnt) = (0.0, 0usize);
         for r in &rec {
             let x = lp.update(r.x_measured_m);
-            let (vh, est_held) = match est.update(r.voltage_measured_v, x) { Ok(v) => (v, false), Err(_) => (est.hold(r.voltage_measured_v, x), true) };
+            let (vh, est_held) = match est.update(r.voltage_measured_v, x) {
+                Ok(v) => (v, false),
+                Err(_) => (est.hold(r.voltage_measured_v, x), true),
+            };
             if r.time_s >= 0.2 {
                 let target = if use_uc { r.u_c_v } else { r.v_h_v };
                 ss += (vh - target).powi(2);
-                if print && cnt % 200 == 0 { println!("{:.3} v {:.2} vh_true {:.3} u_c {:.3} est {:.3} held {}", r.time_s, r.voltage_measured_v, r.v_h_v, r.u_c_v, vh, est_held); }
+                if print && cnt % 200 == 0 {
+                    println!(
+                        "{:.3} v {:.2} vh_true {:.3} u_c {:.3} est {:.3} held {}",
+                        r.time_s, r.voltage_measured_v, r.v_h_v, r.u_c_v, vh, est_held
+                    );
+                }
                 cnt += 1;
             }
         }
@@ -43,13 +51,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let h = n.hysteresis;
     println!("nominal parameters: rms {:.3} V", score(h.alpha_per_v, h.a_f, h.b_f, false));
     let mut best = (f64::MAX, 0.0, 0.0, 0.0);
-    for ia in 0..12 { for iaa in 0..12 { for ib in 0..12 {
-        let alpha = h.alpha_per_v * 1.5f64.powi(ia - 8);
-        let a = h.a_f * 1.5f64.powi(iaa - 8);
-        let b = h.b_f * 1.5f64.powi(ib - 6);
-        let sc = score(alpha, a, b, true);
-        if sc < best.0 { best = (sc, alpha, a, b); }
-    }}}
+    for ia in 0..12 {
+        for iaa in 0..12 {
+            for ib in 0..12 {
+                let alpha = h.alpha_per_v * 1.5f64.powi(ia - 8);
+                let a = h.a_f * 1.5f64.powi(iaa - 8);
+                let b = h.b_f * 1.5f64.powi(ib - 6);
+                let sc = score(alpha, a, b, true);
+                if sc < best.0 {
+                    best = (sc, alpha, a, b);
+                }
+            }
+        }
+    }
     // Coordinate descent in log-space with shrinking steps.
     let mut p = [best.1.ln(), best.2.ln(), best.3.ln()];
     let mut f = best.0;
@@ -61,13 +75,26 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let mut q = p;
                 q[i] += dir * step;
                 let sc = score(q[0].exp(), q[1].exp(), q[2].exp(), true);
-                if sc < f { f = sc; p = q; improved = true; }
+                if sc < f {
+                    f = sc;
+                    p = q;
+                    improved = true;
+                }
             }
         }
-        if !improved { step *= 0.5; }
+        if !improved {
+            step *= 0.5;
+        }
     }
     best = (f, p[0].exp(), p[1].exp(), p[2].exp());
-    println!("fit to u_c: rms {:.3} V at alpha {:.4e} a {:.4e} b {:.4e}; against true v_h: {:.3} V", best.0, best.1, best.2, best.3, score(best.1, best.2, best.3, false));
+    println!(
+        "fit to u_c: rms {:.3} V at alpha {:.4e} a {:.4e} b {:.4e}; against true v_h: {:.3} V",
+        best.0,
+        best.1,
+        best.2,
+        best.3,
+        score(best.1, best.2, best.3, false)
+    );
     score_full(best.1, best.2, best.3, false, true);
     Ok(())
 }

@@ -381,3 +381,115 @@ impl Kernel {
         Output { voltage_v: out, state: self.state, telemetry }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+
+    fn kernel(mode: Mode, compensation: bool) -> Kernel {
+        let cfg = Config::default_config().expect("default config");
+        Kernel::new(cfg.kernel_params(), mode, compensation).expect("valid")
+    }
+
+    fn m(sequence: u32, x: f64, v: f64) -> Measurement {
+        Measurement { sequence, position_m: x, force_n: 0.0, voltage_v: v }
+    }
+
+    #[test]
+    fn faults_latch_to_the_safe_voltage_with_their_reason() {
+        let sp = Setpoint::constant(10e-6);
+        let cases: [(Measurement, &str); 4] = [
+            (m(1, f64::NAN, 10.0), "non_finite_measurement"),
+            (m(1, 1.0, 10.0), "out_of_range"),
+            (Measurement { force_n: f64::INFINITY, ..m(1, 1e-6, 10.0) }, "non_finite_measurement"),
+            (m(1, 1e-6, 500.0), "out_of_range"),
+        ];
+        for (bad, name) in cases {
+            let mut k = kernel(Mode::Position, true);
+            let ok = k.step(&m(0, 5e-6, 10.0), &sp);
+            assert!(ok.state.fault().is_none());
+            let out = k.step(&bad, &sp);
+            let fault = out.state.fault().expect("faulted");
+            assert_eq!(fault.name(), name, "{fault}");
+            assert_eq!(out.voltage_v, 0.0, "safe voltage in the same period");
+            // Latched: good data afterwards still gives the safe voltage.
+            let after = k.step(&m(2, 5e-6, 10.0), &sp);
+            assert_eq!(after.voltage_v, 0.0);
+            assert!(after.state.fault().is_some());
+            k.reset();
+            assert!(k.step(&m(3, 5e-6, 10.0), &sp).state.fault().is_none(), "reset clears");
+        }
+    }
+
+    #[test]
+    fn stale_measurements_fault_after_the_limit() {
+        let mut k = kernel(Mode::OpenLoop, false);
+        let sp = Setpoint::constant(20.0);
+        assert!(k.step(&m(7, 0.0, 0.0), &sp).state.fault().is_none());
+        assert!(k.step(&m(7, 0.0, 0.0), &sp).state.fault().is_none());
+        assert!(k.step(&m(7, 0.0, 0.0), &sp).state.fault().is_none());
+        let out = k.step(&m(7, 0.0, 0.0), &sp);
+        assert!(matches!(out.state.fault(), Some(Fault::StaleMeasurement { periods: 3 })), "{:?}", out.state);
+    }
+
+    #[test]
+    fn following_error_and_bad_setpoint_fault() {
+        let mut k = kernel(Mode::Position, false);
+        let out = k.step(&m(0, 0.0, 0.0), &Setpoint::constant(60e-6));
+        assert!(matches!(out.state.fault(), Some(Fault::FollowingError { .. })), "{:?}", out.state);
+        let mut k = kernel(Mode::Position, false);
+        let out = k.step(&m(0, 0.0, 0.0), &Setpoint::constant(f64::NAN));
+        assert_eq!(out.state.fault(), Some(Fault::NonFiniteSetpoint));
+    }
+
+    #[test]
+    fn output_respects_slew_rate_and_range() {
+        let mut k = kernel(Mode::OpenLoop, false);
+        let limits = k.params().limits;
+        let max_step = limits.slew_rate_v_per_s * k.params().sample_time_s;
+        let mut last = 0.0;
+        for i in 0..400u32 {
+            let out = k.step(&m(i, 0.0, last), &Setpoint::constant(500.0));
+            assert!(out.voltage_v - last <= max_step + 1e-12);
+            assert!(out.voltage_v <= k.params().amplifier.voltage_max_v);
+            last = out.voltage_v;
+        }
+        assert_eq!(last, k.params().amplifier.voltage_max_v);
+    }
+
+    #[test]
+    fn stop_ramps_to_the_safe_voltage() {
+        let mut k = kernel(Mode::OpenLoop, false);
+        let mut v = 0.0;
+        for i in 0..300u32 {
+            v = k.step(&m(i, 0.0, v), &Setpoint::constant(100.0)).voltage_v;
+        }
+        assert!(v > 99.0);
+        k.request_stop();
+        let max_step = k.params().limits.slew_rate_v_per_s * k.params().sample_time_s;
+        let mut state = State::Running;
+        for i in 300..600u32 {
+            let out = k.step(&m(i, 0.0, v), &Setpoint::constant(100.0));
+            assert!(v - out.voltage_v <= max_step + 1e-9, "ramped, not dropped");
+            v = out.voltage_v;
+            state = out.state;
+        }
+        assert_eq!(v, 0.0);
+        assert_eq!(state, State::Stopped);
+    }
+
+    #[test]
+    fn step_is_deterministic() {
+        let run = || {
+            let mut k = kernel(Mode::Position, true);
+            let mut acc = 0.0;
+            for i in 0..500u32 {
+                let x = 20e-6 + 1e-9 * f64::from(i % 7);
+                acc += k.step(&m(i, x, 40.0), &Setpoint::constant(20e-6)).voltage_v;
+            }
+            acc
+        };
+        assert_eq!(run().to_bits(), run().to_bits());
+    }
+}

@@ -143,3 +143,28 @@ fn e3_bottom_is_unreachable_with_a_0_v_floor() {
     );
     assert!(rms < 0.1e-6, "{rms}");
 }
+
+/// Force control against a spring contact: the controller holds the force
+/// estimate on the reference; the true force follows within the estimate's error.
+#[test]
+fn force_mode_tracks_the_estimate_on_a_contact() {
+    use piezo_core::plant::ExternalForce;
+    use piezo_core::scenario::Scenario;
+    use piezo_core::{Mode, Reference};
+    let cfg = Config::default_config().expect("valid");
+    let s = Scenario {
+        mode: Mode::Force,
+        compensation: false,
+        feedforward: true,
+        duration_s: 0.6,
+        metric_from_s: 0.3,
+        seed: 3,
+        reference: Reference::Step { initial: 20.0, final_: 80.0, time_s: 0.3 },
+        external_force: ExternalForce::Contact { stiffness_n_per_m: 10.0e6, position_m: 5.0e-6 },
+    };
+    let mut last = piezo_core::Record::default();
+    let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| last = *r).expect("runs");
+    assert!(summary.first_fault.is_none(), "{:?}", summary.first_fault);
+    assert!((last.f_ext_hat_n - 80.0).abs() < 1.0, "estimate held on the reference: {}", last.f_ext_hat_n);
+    assert!(last.f_ext_n > 50.0 && last.f_ext_n < 95.0, "true force near the reference: {}", last.f_ext_n);
+}
