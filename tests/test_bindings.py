@@ -105,7 +105,15 @@ def test_kernel_nan_setpoint_faults(default_config):
 
 def test_analysis(default_config):
     a = default_config.analysis()
-    assert set(a) == {"observer", "position", "compensated_open_loop", "compensated_position"}
+    assert set(a) == {
+        "observer",
+        "position",
+        "compensated_open_loop",
+        "compensated_position",
+        "small_signal_position",
+        "small_signal_compensated_open_loop",
+        "small_signal_compensated_position",
+    }
     for r in a.values():
         assert r["stable"] is True
         assert 0 <= r["spectral_radius"] < 1
