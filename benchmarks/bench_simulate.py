@@ -2,7 +2,8 @@
 
     python benchmarks/bench_simulate.py [--repeats N]
 
-* ``simulate`` of e3 (10 000 periods, the whole run in Rust, GIL released);
+* ``simulate`` of e3 (10 000 periods, the whole run in Rust, GIL released), against
+  the same run driven from Rust (``examples/bench_e3.rs``, built with cargo);
 * the same run as a Python loop of ``Simulation.step()`` (one call per period);
 * the cost of one ``Kernel.step`` call from Python;
 * a pure NumPy/Python loop of a comparable model (mass-spring-damper with Duhem
@@ -82,6 +83,23 @@ def python_loop(periods: int, ts: float = 100e-6, substeps: int = 8) -> float:
     return math.sqrt(err2 / periods)
 
 
+def rust_run_seconds(repeats: int) -> float | None:
+    """Median seconds of e3 run from Rust (`examples/bench_e3.rs`), or None without cargo."""
+    import pathlib
+    import shutil
+    import subprocess
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    if shutil.which("cargo") is None:
+        return None
+    cmd = ["cargo", "run", "-q", "--release", "-p", "piezo-core", "--example", "bench_e3", "--", str(max(repeats, 5))]
+    out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        print(f"(Rust baseline unavailable: {out.stderr.strip()[:200]})")
+        return None
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5)
@@ -112,12 +130,18 @@ def main() -> None:
     py_periods = 2000
     t_py = median_time(lambda: python_loop(py_periods), max(1, args.repeats // 2)) / py_periods * n
 
+    t_rust = rust_run_seconds(args.repeats)
+
     print(f"e3: {n} periods, medians of {args.repeats} repeats")
+    if t_rust is not None:
+        print(f"  same run driven from Rust          {t_rust * 1e3:9.2f} ms  ({t_rust / n * 1e9:8.0f} ns/period)")
     print(f"  simulate (whole run in Rust)      {t_sim * 1e3:9.2f} ms  ({t_sim / n * 1e9:8.0f} ns/period)")
     print(f"  Simulation.step() Python loop      {t_step * 1e3:9.2f} ms  ({t_step / n * 1e9:8.0f} ns/period)")
     print(f"  Kernel.step() call from Python     {t_kernel * 1e9:9.0f} ns/call")
     print(f"  pure NumPy/Python loop (extrap.)   {t_py * 1e3:9.2f} ms  ({t_py / n * 1e9:8.0f} ns/period)")
     print("ratios:")
+    if t_rust is not None:
+        print(f"  simulate / Rust-driven run         {t_sim / t_rust:9.2f}x  (target <= 1.2x)")
     print(f"  Simulation.step loop / simulate    {t_step / t_sim:9.1f}x")
     print(f"  pure Python loop / simulate        {t_py / t_sim:9.1f}x")
     print(f"  Kernel.step call / simulate period {t_kernel / (t_sim / n):9.1f}x")
