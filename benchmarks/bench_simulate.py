@@ -21,7 +21,6 @@ import statistics
 import time
 
 import numpy as np
-
 from piezo_smc import Config, Kernel, Simulation, simulate
 
 E3 = "e3_closed_loop_compensated"
@@ -63,8 +62,9 @@ def python_loop(periods: int, ts: float = 100e-6, substeps: int = 8) -> float:
         sigma_prev = sigma
         v = u
         for _ in range(substeps):  # RK4 on (x, x') with v_h from the Duhem law (Euler)
+
             def f(s):
-                return np.array([s[1], (T * (v - vh) - c * s[1] - k * s[0]) / m])
+                return np.array([s[1], (T * (v - vh) - c * s[1] - k * s[0]) / m])  # noqa: B023 (called in this iteration)
 
             s = np.array([x, xd])
             k1 = f(s)

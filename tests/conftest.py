@@ -1,4 +1,3 @@
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -22,5 +21,6 @@ def default_config():
 
 def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     """`python -m piezo_smc.cli ARGS` in a subprocess."""
-    return subprocess.run([sys.executable, "-m", "piezo_smc.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "piezo_smc.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )

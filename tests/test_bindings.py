@@ -3,9 +3,8 @@ import threading
 import time
 
 import numpy as np
-import pytest
-
 import piezo_smc
+import pytest
 from piezo_smc import Config, ConfigError, Kernel, Simulation, simulate
 
 E3 = "e3_closed_loop_compensated"

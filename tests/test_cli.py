@@ -6,8 +6,13 @@ from conftest import run_cli
 def test_experiments_json_exit_code():
     p = run_cli("experiments", "--json")
     results = json.loads(p.stdout)  # only the JSON object on stdout
-    assert set(results) == {"e1_observer_trapezoid", "e2_compensated_open_loop", "e3_closed_loop_compensated",
-                            "e4_closed_loop_uncompensated", "e5_force_estimation"}
+    assert set(results) == {
+        "e1_observer_trapezoid",
+        "e2_compensated_open_loop",
+        "e3_closed_loop_compensated",
+        "e4_closed_loop_uncompensated",
+        "e5_force_estimation",
+    }
     assert "[1/5]" in p.stderr  # progress on stderr
     from piezo_smc import experiments as ex
 
@@ -44,8 +49,16 @@ def test_simulate(tmp_path, root):
     import numpy as np
 
     out, plot = tmp_path / "e3.npz", tmp_path / "e3.png"
-    p = run_cli("simulate", str(root / "configs" / "pst150.toml"), "--scenario", "e3_closed_loop_compensated",
-                "--out", str(out), "--plot", str(plot))
+    p = run_cli(
+        "simulate",
+        str(root / "configs" / "pst150.toml"),
+        "--scenario",
+        "e3_closed_loop_compensated",
+        "--out",
+        str(out),
+        "--plot",
+        str(plot),
+    )
     assert p.returncode == 0, p.stderr
     data = np.load(out)
     assert data["x_m"].shape == (10000,) and data["fault_code"].dtype == np.uint16

@@ -2,7 +2,6 @@ import re
 from pathlib import Path
 
 import pytest
-
 from piezo_smc import DEFAULT_CONFIG_TOML, Config, ConfigError
 
 try:

@@ -2,7 +2,6 @@ import json
 import math
 
 import pytest
-
 from piezo_smc import experiments as ex
 
 EXPECTED_KEYS = {

@@ -24,21 +24,35 @@ from test_hw_slcan import _binary, config_at  # noqa: E402
 
 def _run(tmp_path, kill_after=None):
     cfg = config_at(1000.0, tmp_path)
-    emu = subprocess.Popen([str(_binary("piezo-rig-emu")), "--listen", "127.0.0.1:0", "--once",
-                            "--config", str(cfg)], stdout=subprocess.PIPE, text=True)
+    emu = subprocess.Popen(
+        [str(_binary("piezo-rig-emu")), "--listen", "127.0.0.1:0", "--once", "--config", str(cfg)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     addr = emu.stdout.readline().strip().split(" ", 1)[1]
     log = tmp_path / "run.mcap"
-    cmd = [str(_binary("piezo-rt")), "--config", str(cfg), "--link", f"tcp://{addr}",
-           "--duration", "1", "--log", str(log)]
+    cmd = [
+        str(_binary("piezo-rt")),
+        "--config",
+        str(cfg),
+        "--link",
+        f"tcp://{addr}",
+        "--duration",
+        "1",
+        "--log",
+        str(log),
+    ]
     try:
         if kill_after is None:
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
             assert r.returncode == 0, r.stderr
             summary = json.loads(r.stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
         else:
-            p = subprocess.Popen(cmd[:-4] + ["--duration", "30", "--log", str(log)],
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            p = subprocess.Popen(
+                cmd[:-4] + ["--duration", "30", "--log", str(log)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+            )
             import time
+
             time.sleep(kill_after)
             p.kill()
             p.wait()

@@ -61,9 +61,18 @@ def emu(tmp_path):
 
     def start(*args):
         p = subprocess.Popen(
-            [str(_binary("piezo-rig-emu")), "--listen", "127.0.0.1:0", "--once",
-             "--config", str(config_at(1000.0, tmp_path)), *args],
-            stdout=subprocess.PIPE, text=True)
+            [
+                str(_binary("piezo-rig-emu")),
+                "--listen",
+                "127.0.0.1:0",
+                "--once",
+                "--config",
+                str(config_at(1000.0, tmp_path)),
+                *args,
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         procs.append(p)
         line = p.stdout.readline().strip()
         assert line.startswith("listening "), line

@@ -8,9 +8,9 @@ The kernel, the simulated rig and the configuration live in Rust
 
 from ._native import (
     DEFAULT_CONFIG_TOML,
+    RECORD_FIELDS,
     Config,
     ConfigError,
-    RECORD_FIELDS,
     Kernel,
     Simulation,
     SimulationError,

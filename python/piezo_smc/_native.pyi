@@ -3,9 +3,6 @@
 from os import PathLike
 from typing import Any, Literal, Optional, TypedDict, Union
 
-import numpy as np
-import numpy.typing as npt
-
 __version__: str
 DEFAULT_CONFIG_TOML: str
 

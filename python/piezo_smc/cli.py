@@ -12,8 +12,8 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
-from ._native import Config, ConfigError, SimulationError, simulate
 from . import experiments as ex
+from ._native import Config, ConfigError, SimulationError, simulate
 
 EXIT_OK, EXIT_BOUND_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -25,8 +25,10 @@ def _load(path: Optional[str]) -> Config:
 def _format_analysis(cfg: Config, poles: bool) -> str:
     lines = [f"{'loop':<24} {'spectral radius':>15} {'modulus margin':>15} {'gain margin':>12}  stable"]
     for name, r in cfg.analysis().items():
-        lines.append(f"{name:<24} {r['spectral_radius']:>15.4f} {r['modulus_margin']:>15.4f} "
-                     f"{r['gain_margin']:>12.4g}  {'yes' if r['stable'] else 'NO'}")
+        lines.append(
+            f"{name:<24} {r['spectral_radius']:>15.4f} {r['modulus_margin']:>15.4f} "
+            f"{r['gain_margin']:>12.4g}  {'yes' if r['stable'] else 'NO'}"
+        )
         if poles:
             lines.append("    poles: " + ", ".join(f"{p.real:.4f}{p.imag:+.4f}j" for p in r["poles"]))
     return "\n".join(lines)
@@ -55,10 +57,12 @@ def cmd_experiments(args: argparse.Namespace) -> int:
                     print(f"  {label}: configuration rejected: {case['error']}")
                     continue
                 r = case["results"]
-                print(f"  {label}: e1 max {r[ex.E1]['max_error_m']:.3g} m, e2 max {r[ex.E2]['max_error_m']:.3g} m, "
-                      f"e3 rms {r[ex.E3]['rms_error_m']:.3g} m, e4 rms {r[ex.E4]['rms_error_m']:.3g} m, "
-                      f"e5 rel {r[ex.E5]['rms_error_relative']:.3g}; bounds met: "
-                      f"{sum(case['bounds'].values())}/{len(case['bounds'])}")
+                print(
+                    f"  {label}: e1 max {r[ex.E1]['max_error_m']:.3g} m, e2 max {r[ex.E2]['max_error_m']:.3g} m, "
+                    f"e3 rms {r[ex.E3]['rms_error_m']:.3g} m, e4 rms {r[ex.E4]['rms_error_m']:.3g} m, "
+                    f"e5 rel {r[ex.E5]['rms_error_relative']:.3g}; bounds met: "
+                    f"{sum(case['bounds'].values())}/{len(case['bounds'])}"
+                )
         if out is not None:
             print(f"\nfigures and JSON in {out}/")
     failed = [r["experiment"] for r in rows if not r["pass"]]
@@ -82,8 +86,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             ex.stderr_progress(f"[{i}/{len(names)}] {name}")
         run = simulate(cfg, name)
         err = run["reference"] - run["x_m"]
-        print(f"{name}: {len(run['time_s'])} periods, first fault: {run['first_fault'] or 'none'}, "
-              f"max |reference - x| = {abs(err).max():.4g}")
+        print(
+            f"{name}: {len(run['time_s'])} periods, first fault: {run['first_fault'] or 'none'}, "
+            f"max |reference - x| = {abs(err).max():.4g}"
+        )
         prefix = "" if len(names) == 1 else f"{name}."
         for k, v in run.items():
             if isinstance(v, np.ndarray):
@@ -107,14 +113,17 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     cfg = _load(args.config)
-    print(f"configuration: {args.config or 'built-in default (configs/pst150.toml)'}; "
-          f"sample time {cfg.sample_time_s:g} s")
+    print(
+        f"configuration: {args.config or 'built-in default (configs/pst150.toml)'}; sample time {cfg.sample_time_s:g} s"
+    )
     print(_format_analysis(cfg, poles=True))
     for name in cfg.scenario_names():
         info = cfg.scenario_info(name)
         paper = info["paper_value"] if info["paper_value"] is not None else info["paper_claim"]
-        print(f"  {name}: mode {info['mode']}, compensation {info['compensation']}, "
-              f"{info['duration_s']} s, paper: {paper}")
+        print(
+            f"  {name}: mode {info['mode']}, compensation {info['compensation']}, "
+            f"{info['duration_s']} s, paper: {paper}"
+        )
     return EXIT_OK
 
 

@@ -109,8 +109,17 @@ def bounds(results: Dict[str, Dict[str, float]]) -> List[Dict[str, Any]]:
         else:
             ok = math.isfinite(value) and value <= bound
             relation = "<="
-        rows.append({"experiment": name, "metric": metric, "value": value, "relation": relation,
-                     "bound": bound, "paper": text, "pass": bool(ok)})
+        rows.append(
+            {
+                "experiment": name,
+                "metric": metric,
+                "value": value,
+                "relation": relation,
+                "bound": bound,
+                "paper": text,
+                "pass": bool(ok),
+            }
+        )
     return rows
 
 
@@ -118,8 +127,10 @@ def format_table(rows: List[Dict[str, Any]]) -> str:
     """The bounds table as text."""
     lines = [f"{'experiment':<30} {'metric':<20} {'value':>12} {'':2} {'bound':>10}  {'':4}  paper"]
     for r in rows:
-        lines.append(f"{r['experiment']:<30} {r['metric']:<20} {r['value']:>12.4g} {r['relation']:>2} "
-                     f"{r['bound']:>10.4g}  {'PASS' if r['pass'] else 'FAIL':4}  {r['paper']}")
+        lines.append(
+            f"{r['experiment']:<30} {r['metric']:<20} {r['value']:>12.4g} {r['relation']:>2} "
+            f"{r['bound']:>10.4g}  {'PASS' if r['pass'] else 'FAIL':4}  {r['paper']}"
+        )
     return "\n".join(lines)
 
 
@@ -132,8 +143,9 @@ MECHANICAL_KEYS = ("mass_kg", "damping_n_s_per_m", "stiffness_n_per_m", "transfo
 HYSTERESIS_KEYS = ("alpha_per_v", "a_f", "b_f")
 
 
-def scale_nominal(text: str, mechanical: float = 1.0, hysteresis: float = 1.0,
-                  factors: Optional[Dict[str, float]] = None) -> str:
+def scale_nominal(
+    text: str, mechanical: float = 1.0, hysteresis: float = 1.0, factors: Optional[Dict[str, float]] = None
+) -> str:
     """The TOML ``text`` with [nominal] m, c, k, T scaled by ``mechanical`` and
     [nominal.hysteresis] alpha, a, b scaled by ``hysteresis`` (comments kept).
     ``factors`` ({"nominal.mass_kg": 1.1, ...}) overrides single keys."""
@@ -224,8 +236,11 @@ def plot_experiment(name: str, run: Dict[str, Any], metric_from_s: float, path: 
         ax1.set_ylabel("position [um]")
         ax2.plot(t, (run["reference"] - run["x_m"]) * nm)
         ax2.set_ylabel("x_ref - x [nm]")
-        title = ("e3: closed loop with compensation (cf. Fig. 8/9b)" if name == E3
-                 else "e4: closed loop without compensation (cf. Fig. 9a)")
+        title = (
+            "e3: closed loop with compensation (cf. Fig. 8/9b)"
+            if name == E3
+            else "e4: closed loop without compensation (cf. Fig. 9a)"
+        )
     elif name == E5:
         ax1.plot(t, run["f_ext_n"], label="F_ext (true)")
         ax1.plot(t, run["f_ext_hat_n"], "--", label="F_ext_hat (estimate)")

@@ -23,14 +23,19 @@ PROTOCOL_MAJOR, PROTOCOL_MINOR = 1, 0
 VOLTAGE_LSB_V = 0.005
 # CAN id bases (id = base + node).
 COMMAND, MEASUREMENT, SENSOR_INFO, HELLO_ACK, HELLO, HB_TARGET, HB_RIG = (
-    0x100, 0x180, 0x500, 0x580, 0x600, 0x680, 0x700)
+    0x100,
+    0x180,
+    0x500,
+    0x580,
+    0x600,
+    0x680,
+    0x700,
+)
 CAP_VOLTAGE_SETPOINT, CAP_FORCE, CAP_VMON, CAP_WATCHDOG = 1 << 1, 1 << 2, 1 << 3, 1 << 5
 FLAG_ENABLE, FLAG_SAFE, FLAG_VOLTAGE = 1, 2, 4
-STATUS_BITS = ["enabled", "safe_state", "sensor_fault", "amp_fault", "overrun", "watchdog",
-               "clipped", "stale_command"]
+STATUS_BITS = ["enabled", "safe_state", "sensor_fault", "amp_fault", "overrun", "watchdog", "clipped", "stale_command"]
 STATES = ["init", "idle", "running", "safe_state", "fault"]
-FAULTS = ["none", "sensor", "amplifier", "overrun", "watchdog", "over_voltage", "version",
-          "link_lost", "internal"]
+FAULTS = ["none", "sensor", "amplifier", "overrun", "watchdog", "over_voltage", "version", "link_lost", "internal"]
 RANGE_UNIT = (1e-9, 1e-2, 1e-3)  # SensorInfo units: position nm, force 10 mN, voltage mV
 
 
@@ -50,14 +55,12 @@ def _i24(b: bytes) -> int:
 class Rig:
     """A rig on a python-can ``slcan`` channel (``socket://HOST:PORT``, a pty or a tty)."""
 
-    def __init__(self, channel: str, node: int = 1, bitrate: int = 1_000_000,
-                 timeout_s: float = 1.0, bus=None):
+    def __init__(self, channel: str, node: int = 1, bitrate: int = 1_000_000, timeout_s: float = 1.0, bus=None):
         import can
 
         self.node = node
         self.timeout_s = timeout_s
-        self.bus = bus or can.Bus(interface="slcan", channel=channel, bitrate=bitrate,
-                                  sleep_after_open=0)
+        self.bus = bus or can.Bus(interface="slcan", channel=channel, bitrate=bitrate, sleep_after_open=0)
         self.seq = 0
         self.sensors: dict[int, tuple[int, float, float]] = {}
         self.rate_hz = 0
@@ -76,8 +79,7 @@ class Rig:
     def _send(self, base: int, data: bytes) -> None:
         import can
 
-        self.bus.send(can.Message(arbitration_id=base + self.node, is_extended_id=False,
-                                  data=data))
+        self.bus.send(can.Message(arbitration_id=base + self.node, is_extended_id=False, data=data))
 
     def _recv(self, bases: set[int], timeout_s: float):
         """Next frame of ours with an id base in ``bases``; heartbeats are kept."""
@@ -101,10 +103,14 @@ class Rig:
     @staticmethod
     def _heartbeat(d: bytes) -> dict:
         state, fault, reason, dropped, crc = struct.unpack("<BBHHH", d[:8])
-        return {"state": STATES[state] if state < len(STATES) else state,
-                "fault": FAULTS[fault] if fault < len(FAULTS) else fault,
-                "fault_code": fault, "fault_reason": reason, "frames_dropped": dropped,
-                "crc_errors": crc}
+        return {
+            "state": STATES[state] if state < len(STATES) else state,
+            "fault": FAULTS[fault] if fault < len(FAULTS) else fault,
+            "fault_code": fault,
+            "fault_reason": reason,
+            "frames_dropped": dropped,
+            "crc_errors": crc,
+        }
 
     # -- session -------------------------------------------------------------
     def hello(self, rate_hz: int = 200) -> dict:
@@ -143,17 +149,21 @@ class Rig:
         self.seq = (self.seq + 1) & 0xFF
         flags = FLAG_VOLTAGE | (FLAG_ENABLE if enable and not safe else 0) | (FLAG_SAFE if safe else 0)
         ts = int(time.monotonic() * 1e6) & 0xFFFFFFFF
-        self._send(COMMAND, struct.pack("<BBhI", self.seq, flags,
-                                        round(voltage_v / VOLTAGE_LSB_V), ts))
+        self._send(COMMAND, struct.pack("<BBhI", self.seq, flags, round(voltage_v / VOLTAGE_LSB_V), ts))
         deadline = time.monotonic() + self.timeout_s
         while True:
             _, d = self._recv({MEASUREMENT}, max(deadline - time.monotonic(), 1e-3))
             pos, force, volt, cmd_seq, status = struct.unpack("<HHHBB", d[:8])
             if cmd_seq == self.seq:
                 break  # older answers (late) are skipped
-        return {"seq": cmd_seq, "position_m": self._to_si(0, pos), "force_n": self._to_si(1, force),
-                "voltage_v": self._to_si(2, volt), "status": status,
-                "flags": [n for i, n in enumerate(STATUS_BITS) if status >> i & 1]}
+        return {
+            "seq": cmd_seq,
+            "position_m": self._to_si(0, pos),
+            "force_n": self._to_si(1, force),
+            "voltage_v": self._to_si(2, volt),
+            "status": status,
+            "flags": [n for i, n in enumerate(STATUS_BITS) if status >> i & 1],
+        }
 
     def run_trajectory(self, voltages, rate_hz: float = 200.0) -> dict[str, np.ndarray]:
         """Open loop: one command per ``1/rate_hz`` s; returns the measurements as arrays.

@@ -3,6 +3,8 @@
 //! nominal 2x2 model) so that results can be quoted as ratios.
 //! `cargo bench -p piezo-core`
 
+#![allow(missing_docs)]
+
 use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion};

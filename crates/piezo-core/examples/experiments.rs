@@ -84,7 +84,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for (name, sc) in &cfg.scenario {
         let s = sc.scenario();
         let mut max_obs: f64 = 0.0;
-        let (mut ss_hi, mut n_hi, mut sat, mut max_nom_free) = (0.0f64, 0usize, 0usize, 0.0f64);
+        let (mut ss_hi, mut n_hi, mut sat) = (0.0f64, 0usize, 0usize);
         let (mut max_nom, mut max_trk, mut ss_trk, mut ss_f, mut n) = (0.0f64, 0.0f64, 0.0, 0.0, 0usize);
         let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
             if r.time_s >= s.metric_from_s {
@@ -114,8 +114,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             print!("{} {:.1}  ", &name[..2], v);
             continue;
         }
-        println!("{name}: sat {sat} max|x-xnom|(unsat) {:.1} nm | trk rms(ref>8um) {:.2} nm | fault {:?} | max|x-xhat| {:.2} nm | max|x-xnom| {:.2} nm | trk rms {:.2} nm max {:.2} nm | F rms {:.3} N",
-            max_nom_free * 1e9, (ss_hi / n_hi.max(1) as f64).sqrt() * 1e9, summary.first_fault, max_obs * 1e9, max_nom * 1e9, (ss_trk / n).sqrt() * 1e9, max_trk * 1e9, (ss_f / n).sqrt());
+        println!("{name}: sat {sat} trk rms(ref>8um) {:.2} nm | fault {:?} | max|x-xhat| {:.2} nm | max|x-xnom| {:.2} nm | trk rms {:.2} nm max {:.2} nm | F rms {:.3} N",
+            (ss_hi / n_hi.max(1) as f64).sqrt() * 1e9, summary.first_fault, max_obs * 1e9, max_nom * 1e9, (ss_trk / n).sqrt() * 1e9, max_trk * 1e9, (ss_f / n).sqrt());
     }
     println!();
     Ok(())

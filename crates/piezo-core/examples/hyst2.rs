@@ -1,4 +1,5 @@
 //! The Duhem ratchet of docs/simulator.md: a 0 -> 100 V ramp with the command updated at 10, 100 and 1000 kHz.
+#![allow(clippy::unwrap_used, missing_docs)]
 use piezo_core::config::Config;
 use piezo_core::plant::{ExternalForce, SimulatedRig};
 fn main() {

@@ -1,4 +1,5 @@
 //! Prints a scenario's signals every N periods: `cargo run --release -p piezo-core --example trace -- NAME N`.
+#![allow(clippy::unwrap_used, missing_docs)]
 use piezo_core::config::Config;
 use piezo_core::reference::Signal;
 use piezo_core::scenario::Simulation;

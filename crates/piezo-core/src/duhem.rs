@@ -177,6 +177,7 @@ impl HysteresisEstimator {
 }
 
 #[cfg(test)]
+#[allow(clippy::panic)]
 mod tests {
     use super::*;
 

@@ -212,6 +212,6 @@ mod tests {
         assert!(last < 1e-12, "error decays: {last}");
         assert!((u_c - 12.0).abs() < 1e-6, "u_c recovers the disturbance: {u_c}");
         let (_, last_bad, _) = run(false);
-        assert!(!(last_bad < 1e-6), "the opposite sign diverges: {last_bad}");
+        assert!(last_bad.is_nan() || last_bad >= 1e-6, "the opposite sign diverges: {last_bad}");
     }
 }

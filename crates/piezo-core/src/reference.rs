@@ -243,7 +243,7 @@ impl Signal for SampledReference<'_> {
         let n = self.samples.len();
         let first = self.samples.first().copied().unwrap_or(0.0);
         let last = self.samples.last().copied().unwrap_or(0.0);
-        if !(t_s > 0.0) {
+        if t_s.is_nan() || t_s <= 0.0 {
             return Setpoint::constant(first);
         }
         let pos = t_s / self.interval_s;

@@ -2,6 +2,8 @@
 //! infinities, extremes) never make the kernel panic or command a non-finite or
 //! out-of-range voltage.
 
+#![allow(clippy::panic, clippy::unwrap_used)]
+
 use piezo_core::config::Config;
 use piezo_core::{Kernel, Measurement, Mode, Setpoint};
 use proptest::prelude::*;

@@ -1,6 +1,8 @@
 //! The default configuration, its scenarios, configuration errors, and the
 //! simulator's accuracy against 16x finer sub-steps.
 
+#![allow(clippy::panic, clippy::unwrap_used)]
+
 use piezo_core::config::{Config, ConfigError, DEFAULT_CONFIG_TOML};
 use piezo_core::scenario::run;
 

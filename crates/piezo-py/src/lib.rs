@@ -41,9 +41,9 @@ fn parse_mode(mode: &str) -> PyResult<Mode> {
         "open_loop" => Ok(Mode::OpenLoop),
         "position" => Ok(Mode::Position),
         "force" => Ok(Mode::Force),
-        other => Err(PyValueError::new_err(format!(
-            "unknown mode `{other}` (expected one of: open_loop, position, force)"
-        ))),
+        other => {
+            Err(PyValueError::new_err(format!("unknown mode `{other}` (expected one of: open_loop, position, force)")))
+        }
     }
 }
 
@@ -96,7 +96,8 @@ impl PyConfig {
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<Self> {
         let text = std::fs::read_to_string(&path)?;
-        let inner = Config::from_toml_str(&text).map_err(|e| ConfigError::new_err(format!("{}: {e}", path.display())))?;
+        let inner =
+            Config::from_toml_str(&text).map_err(|e| ConfigError::new_err(format!("{}: {e}", path.display())))?;
         Ok(Self { inner, text })
     }
 
