@@ -177,14 +177,21 @@ def scale_nominal(
 
 
 #: (label, mechanical factor, hysteresis factor, single-key overrides).
-#: Scaling m, c, k and T by one factor leaves the nominal x/v transfer function
-#: T / (m s^2 + c s + k) unchanged, so those two cases only move the force and
-#: hysteresis estimates; the single-key cases perturb the mechanics themselves.
-ROBUSTNESS_CASES = (
-    ("nominal m,c,k,T x0.9, hysteresis x1.1", 0.9, 1.1, None),
-    ("nominal m,c,k,T x1.1, hysteresis x1.1", 1.1, 1.1, None),
-    ("nominal k x0.9 only", 1.0, 1.0, {"nominal.stiffness_n_per_m": 0.9}),
-    ("nominal T x1.1 only", 1.0, 1.0, {"nominal.transformer_ratio_n_per_v": 1.1}),
+#: Each of m, c, k and T off by -10 % and +10 % on its own (scaling all four by
+#: one factor would leave the nominal transfer function T / (m s^2 + c s + k)
+#: unchanged), then the three hysteresis parameters together off by -10 % and +10 %.
+ROBUSTNESS_CASES = tuple(
+    [
+        (f"nominal {short} x{f}", 1.0, 1.0, {f"nominal.{key}": f})
+        for short, key in (
+            ("m", "mass_kg"),
+            ("c", "damping_n_s_per_m"),
+            ("k", "stiffness_n_per_m"),
+            ("T", "transformer_ratio_n_per_v"),
+        )
+        for f in (0.9, 1.1)
+    ]
+    + [(f"nominal hysteresis x{f}", 1.0, f, None) for f in (0.9, 1.1)]
 )
 
 
