@@ -64,3 +64,13 @@ def test_rig_matches_reference(root):
     for table in ("plant", "amplifier", "sensors", "loop", "nominal"):
         same(ref[table], ours[table], table)
     assert "plant.mass_kg" in compared and "loop.sample_time_s" in compared
+
+
+def test_every_shipped_config_is_valid():
+    """Every file in configs/ loads, validates and has the five experiments."""
+    configs = sorted((Path(__file__).resolve().parent.parent / "configs").glob("*.toml"))
+    assert len(configs) >= 2
+    for path in configs:
+        cfg = Config.load(str(path))
+        assert len(cfg.scenario_names()) == 5, path
+        assert all(r["stable"] for r in cfg.analysis().values()), path
