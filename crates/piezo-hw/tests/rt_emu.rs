@@ -206,10 +206,13 @@ fn serial_framing_with_dropped_and_corrupted_measurements() {
 }
 
 #[test]
-#[ignore = "known issue: with --late-every the emulator intermittently sees no command for ~5 ms and its watchdog fires (exit 4); under investigation"]
 fn late_measurements_are_discarded_and_counted() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let e = emu(&["--late-every", "40", "--late-us", "1500"]);
+    // The rig's command watchdog (default 5 periods = 5 ms at 1 kHz) is not what
+    // this test is about; a late answer (1.5 ms) plus a scheduling stall of the
+    // non-real-time test process (up to ~10 ms seen on a loaded 2-core machine)
+    // could trip it, so it is widened here.
+    let e = emu(&["--late-every", "40", "--late-us", "1500", "--watchdog", "50"]);
     let r = rt(&format!("tcp://{}", e.addr), &["--duration", "1"]);
     let es = e.stats();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
