@@ -13,6 +13,13 @@
 //! ramps the output to the safe voltage at the configured slew limit, sets
 //! `WATCHDOG` and reports fault 4 in its heartbeat until the next `Hello`.
 //!
+//! **A lost peer is a dead link.** When the stream ends (EOF) or is reset
+//! while the output is enabled, [`Emulator::run`] first runs the same
+//! watchdog path on the rig's clock (no sleeping: plant time only) until the
+//! watchdog has fired, the output is at the safe voltage and the amplifier
+//! has settled there, and only then returns; [`EmuStats::peer_lost`],
+//! [`EmuStats::watchdog`], [`EmuStats::output_v`] and the fault code report it.
+//!
 //! The sample rate is the one the target asks for in `Hello` (the plant's
 //! RK4 sub-steps are scaled to keep the configured step length).
 //!
@@ -113,13 +120,23 @@ pub struct EmuStats {
     pub last_command_v: f64,
     /// Whether the last command carried the safe-state request.
     pub last_safe_request: bool,
+    /// Amplifier output voltage of the plant (true state, not the noisy
+    /// monitor reading) when the counters were taken, V.
+    pub output_v: f64,
+    /// Whether the peer closed or reset the stream while the output was
+    /// enabled (handled like a dead link: watchdog path, then exit).
+    pub peer_lost: bool,
+    /// Fault code of the rig's heartbeat when the counters were taken (4: watchdog).
+    pub fault: u8,
+    /// Fault reason of that heartbeat (watchdog: periods without a command).
+    pub fault_reason: u16,
 }
 
 impl EmuStats {
     /// One JSON line.
     pub fn to_json(&self) -> String {
         format!(
-            "{{\"commands\":{},\"measurements\":{},\"dropped\":{},\"late\":{},\"corrupted\":{},\"free_periods\":{},\"bad_frames\":{},\"watchdog\":{},\"plant_time_s\":{},\"last_command_v\":{},\"last_safe_request\":{}}}",
+            "{{\"commands\":{},\"measurements\":{},\"dropped\":{},\"late\":{},\"corrupted\":{},\"free_periods\":{},\"bad_frames\":{},\"watchdog\":{},\"plant_time_s\":{},\"last_command_v\":{},\"last_safe_request\":{},\"output_v\":{},\"peer_lost\":{},\"fault\":{},\"fault_reason\":{}}}",
             self.commands,
             self.measurements,
             self.dropped,
@@ -130,7 +147,11 @@ impl EmuStats {
             self.watchdog,
             self.plant_time_s,
             self.last_command_v,
-            self.last_safe_request
+            self.last_safe_request,
+            self.output_v,
+            self.peer_lost,
+            self.fault,
+            self.fault_reason
         )
     }
 }
@@ -161,6 +182,45 @@ struct Session {
     free_periods: u32,
     commanded: bool,
 }
+
+impl Session {
+    /// One period on the rig's own clock without a command: the last
+    /// command held; after `wd` such periods (while enabled) the watchdog
+    /// fires; after the watchdog or an amplifier fault the output ramps to
+    /// `safe` at `slew` V/s.
+    fn free_period(&mut self, wd: u32, slew: f64, safe: f64) {
+        self.free_periods += 1;
+        if self.enabled && self.free_periods >= wd {
+            self.watchdog = true;
+        }
+        if self.watchdog || self.amp_fault {
+            let step = slew * self.ts;
+            self.held_v = safe.clamp(self.held_v - step, self.held_v + step);
+            if self.held_v == safe {
+                self.enabled = false;
+            }
+        }
+        if self.rig.advance(self.held_v).is_err() {
+            self.internal_fault = true;
+            self.held_v = safe;
+        }
+    }
+}
+
+/// Whether an I/O error means that the peer is gone (reset, aborted, broken pipe).
+fn peer_gone(kind: io::ErrorKind) -> bool {
+    matches!(
+        kind,
+        io::ErrorKind::ConnectionReset
+            | io::ErrorKind::ConnectionAborted
+            | io::ErrorKind::BrokenPipe
+            | io::ErrorKind::NotConnected
+            | io::ErrorKind::UnexpectedEof
+    )
+}
+
+/// Output within this of the safe voltage counts as settled, V.
+const SETTLED_V: f64 = 1e-3;
 
 /// The emulator on one connection.
 pub struct Emulator<S: TimeoutStream> {
@@ -208,11 +268,65 @@ impl<S: TimeoutStream> Emulator<S> {
         self.stats
     }
 
-    /// Serve until the peer closes the stream (`Ok`) or an I/O error.
+    /// Serve until the peer closes or resets the stream (`Ok`) or another
+    /// I/O error. A peer lost while the output is enabled is a dead link: the
+    /// watchdog path runs first (see the module docs).
     ///
     /// # Errors
-    /// An I/O error of the stream other than a timeout.
+    /// An I/O error of the stream other than a timeout or a lost peer.
     pub fn run(&mut self) -> Result<EmuStats, TransportError> {
+        let r = match self.serve() {
+            Ok(()) => Ok(()),
+            Err(TransportError::Io(e)) if peer_gone(e.kind()) => Ok(()),
+            Err(e) => Err(e),
+        };
+        if r.is_ok() {
+            self.on_peer_lost();
+        }
+        self.snapshot();
+        r.map(|()| self.stats)
+    }
+
+    /// The peer is gone: while enabled, run the watchdog path on the rig's
+    /// clock until the output has settled at the safe voltage.
+    fn on_peer_lost(&mut self) {
+        let wd = self.opts.watchdog_periods.max(1);
+        let slew = self.opts.config.limits.slew_rate_v_per_s;
+        let safe = self.opts.config.limits.safe_voltage_v;
+        let Some(s) = self.session.as_mut() else { return };
+        if !(s.commanded && s.enabled) {
+            return;
+        }
+        self.stats.peer_lost = true;
+        let amp = s.rig.params().amplifier;
+        let span = (amp.voltage_max_v - amp.voltage_min_v).abs();
+        let ramp = if slew > 0.0 { (span / (slew * s.ts)).ceil() } else { 0.0 };
+        // Bound: watchdog + ramp + 1 s of settling (a slew of 0 never ramps).
+        let limit = u64::from(wd) + ramp.min(1e7) as u64 + (1.0 / s.ts).ceil().min(1e7) as u64;
+        for _ in 0..limit {
+            let settled = (s.rig.state().voltage_v - safe).abs() <= SETTLED_V;
+            if s.watchdog && s.held_v == safe && settled {
+                break;
+            }
+            s.free_period(wd, slew, safe);
+            self.stats.free_periods += 1;
+        }
+        self.stats.watchdog |= s.watchdog;
+        self.stats.plant_time_s = s.rig.time_s();
+        self.stats.last_command_v = s.held_v;
+    }
+
+    /// Fill in the end-of-connection counters (output voltage, fault).
+    fn snapshot(&mut self) {
+        if let Some(s) = &self.session {
+            self.stats.output_v = s.rig.state().voltage_v;
+        }
+        let hb = self.heartbeat();
+        self.stats.fault = hb.fault.0;
+        self.stats.fault_reason = hb.fault_reason;
+    }
+
+    fn serve(&mut self) -> Result<(), TransportError> {
         let mut buf = [0u8; 512];
         loop {
             let now = Instant::now();
@@ -227,7 +341,7 @@ impl<S: TimeoutStream> Emulator<S> {
             self.stream.set_read_timeout(Some(wait))?;
             let mut idle = false;
             match self.stream.read(&mut buf) {
-                Ok(0) => return Ok(self.stats),
+                Ok(0) => return Ok(()),
                 Ok(n) => {
                     for &b in &buf[..n] {
                         self.on_byte(b)?;
@@ -249,7 +363,7 @@ impl<S: TimeoutStream> Emulator<S> {
                 self.stream.set_read_timeout(Some(Duration::from_micros(20)))?;
                 if let Ok(n) = self.stream.read(&mut buf) {
                     if n == 0 {
-                        return Ok(self.stats);
+                        return Ok(());
                     }
                     idle = false;
                     for &b in &buf[..n] {
@@ -524,26 +638,12 @@ impl<S: TimeoutStream> Emulator<S> {
             // Free-running: advance on the rig's clock while no command comes.
             while idle && s.commanded && now >= s.last_command + s.period.mul_f64(1.5) {
                 s.last_command += s.period;
-                s.free_periods += 1;
+                s.free_period(wd, slew, safe);
                 self.stats.free_periods += 1;
                 if std::env::var_os("PIEZO_EMU_DEBUG").is_some() {
                     eprintln!("free period {} at {:?} after {:?}", s.free_periods, now, now - s.last_command);
                 }
-                if s.enabled && s.free_periods >= wd {
-                    s.watchdog = true;
-                    self.stats.watchdog = true;
-                }
-                if s.watchdog || s.amp_fault {
-                    let step = slew * s.ts;
-                    s.held_v = safe.clamp(s.held_v - step, s.held_v + step);
-                    if s.held_v == safe {
-                        s.enabled = false;
-                    }
-                }
-                if s.rig.advance(s.held_v).is_err() {
-                    s.internal_fault = true;
-                    s.held_v = safe;
-                }
+                self.stats.watchdog |= s.watchdog;
                 self.stats.plant_time_s = s.rig.time_s();
                 self.stats.last_command_v = s.held_v;
             }

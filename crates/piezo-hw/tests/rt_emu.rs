@@ -67,12 +67,17 @@ struct Emu {
 }
 
 fn emu(args: &[&str]) -> Emu {
+    spawn_emu(args, Stdio::inherit())
+}
+
+fn spawn_emu(args: &[&str], stderr: Stdio) -> Emu {
     let cfg = config_1khz();
     let mut child = Command::new(EMU)
         .args(["--listen", "127.0.0.1:0", "--once", "--config"])
         .arg(&cfg)
         .args(args)
         .stdout(Stdio::piped())
+        .stderr(stderr)
         .spawn()
         .unwrap();
     let mut out = BufReader::new(child.stdout.take().unwrap());
@@ -91,6 +96,100 @@ impl Emu {
         let v: Value = serde_json::from_str(line).unwrap();
         v.get("stats").cloned().unwrap_or(v)
     }
+
+    /// The counters line and the emulator's stderr (spawned with a piped
+    /// stderr), waiting at most `limit` for it to exit (killed and reaped
+    /// otherwise, then panics).
+    fn stats_within(self, limit: Duration) -> (Value, String) {
+        let Emu { mut child, mut out, .. } = self;
+        let err = child.stderr.take();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let reader = std::thread::spawn(move || {
+            let mut rest = String::new();
+            let _ = out.read_to_string(&mut rest);
+            let mut e = String::new();
+            if let Some(mut err) = err {
+                let _ = err.read_to_string(&mut e);
+            }
+            let _ = tx.send((rest, e));
+        });
+        let Ok((rest, stderr)) = rx.recv_timeout(limit) else {
+            let _ = child.kill();
+            let _ = child.wait();
+            let _ = reader.join();
+            panic!("piezo-rig-emu did not exit within {limit:?}");
+        };
+        let _ = child.wait();
+        let _ = reader.join();
+        let line = rest.lines().last().unwrap_or("{}");
+        let v: Value = serde_json::from_str(line).unwrap();
+        (v.get("stats").cloned().unwrap_or(v), stderr)
+    }
+}
+
+/// A child process that is killed (SIGKILL, also when stopped) and reaped
+/// when dropped, so that a failing test leaves no process behind.
+struct Reap(Option<Child>);
+
+impl Reap {
+    fn pid(&self) -> i32 {
+        self.0.as_ref().unwrap().id() as i32
+    }
+
+    fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on the PID of a child we own and have not reaped.
+        let r = unsafe { libc::kill(self.pid(), sig) };
+        assert_eq!(r, 0, "kill({}, {sig}): {}", self.pid(), std::io::Error::last_os_error());
+    }
+
+    fn take(mut self) -> Child {
+        self.0.take().unwrap()
+    }
+}
+
+impl Drop for Reap {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Held open-loop voltage of the `hold_100v` scenario, V.
+const HOLD_V: f64 = 100.0;
+
+/// The 1 kHz config plus an open-loop scenario that ramps the output to
+/// [`HOLD_V`] in 40 ms and holds it there (far from the safe voltage, 0 V).
+fn config_hold() -> PathBuf {
+    let mut text = std::fs::read_to_string(config_1khz()).unwrap();
+    text.push_str(
+        "\n[scenario.hold_100v]\nmode = \"open_loop\"\nduration_s = 1.0\nmetric_from_s = 0.02\n\
+         reference = { kind = \"trapezoid\", low = 0.0, high = 100.0, delay_s = 0.01, rise_s = 0.04, \
+         hold_s = 1000.0, fall_s = 0.04, period_s = 2000.0 }\n",
+    );
+    let p = tmp("pst150_hold.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// `piezo-rt` on the emulator at `addr`, open loop at [`HOLD_V`], logging to `log`.
+fn spawn_rt(addr: &str, duration_s: &str, log: &std::path::Path) -> Reap {
+    Reap(Some(
+        Command::new(RT)
+            .arg("--config")
+            .arg(config_hold())
+            .args(["--link", &format!("tcp://{addr}"), "--duration", duration_s, "--log", log.to_str().unwrap()])
+            .args(["--scenario", "hold_100v"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    ))
+}
+
+fn f(v: &Value, k: &str) -> f64 {
+    v[k].as_f64().unwrap_or_else(|| panic!("no {k} in {v}"))
 }
 
 struct RtResult {
@@ -411,4 +510,75 @@ fn closed_loop_over_a_pty() {
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     accounted(&r.summary);
     assert!(r.summary["rms_error"].as_f64().unwrap() < 2e-6);
+}
+
+#[test]
+fn sigstop_of_the_target_trips_the_rig_watchdog() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // Default command watchdog: 5 periods = 5 ms at 1 kHz; the target is
+    // stopped for ~100 ms, 20 times that.
+    let e = spawn_emu(&[], Stdio::piped());
+    let log = tmp("sigstop.mcap");
+    let rt = spawn_rt(&e.addr, "10", &log);
+    std::thread::sleep(Duration::from_millis(800));
+    rt.signal(libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(100));
+    rt.signal(libc::SIGCONT);
+    // Resumed, the target finds the rig's WATCHDOG status and faults.
+    let r = wait_output(rt.take(), Duration::from_secs(60));
+    let (es, emu_err) = e.stats_within(Duration::from_secs(30));
+    eprintln!("emu stats: {es}\nemu stderr: {emu_err}");
+    assert!(es["watchdog"].as_bool().unwrap(), "{es}\n{emu_err}");
+    assert_eq!(u(&es, "fault"), 4, "{es}");
+    // Wall clock: at least the watchdog (5) plus the ramp (100 V at 10 V per
+    // period) ran on the rig's own clock while the target was stopped.
+    assert!(u(&es, "free_periods") >= 5 + 9, "{es}");
+    // It fired during the stop, not when the connection closed: every
+    // command after it was held at the safe voltage, so the output was
+    // already disabled at the close.
+    assert!(!es["peer_lost"].as_bool().unwrap(), "{es}\n{emu_err}");
+    let safe = 0.0;
+    assert!((f(&es, "output_v") - safe).abs() < 0.01, "{es}");
+    assert_eq!(f(&es, "last_command_v"), safe, "{es}");
+    assert_eq!(r.code, 4, "{}\n{}", r.stdout, r.stderr);
+    assert!(r.stderr.contains("watchdog"), "{}", r.stderr);
+    accounted(&r.summary);
+    // The output was held at 100 V up to the stop.
+    let c = read_log(&log).unwrap();
+    let k = r.summary["fault_period"].as_u64().unwrap() as usize;
+    assert!(k > 100, "fault at period {k}");
+    assert_eq!(c.samples[k - 1].command_v, HOLD_V);
+}
+
+#[test]
+fn sigkill_of_the_target_puts_the_rig_in_its_safe_state() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // A 50-period watchdog, so that a scheduling stall of this non-real-time
+    // test process does not trip it before the kill: what is tested is that
+    // the lost peer (EOF / reset) itself runs the watchdog path.
+    let e = spawn_emu(&["--watchdog", "50"], Stdio::piped());
+    let log = tmp("sigkill-safe.mcap");
+    let rt = spawn_rt(&e.addr, "30", &log);
+    std::thread::sleep(Duration::from_millis(800));
+    rt.signal(libc::SIGKILL);
+    let mut child = rt.take();
+    let st = child.wait().unwrap();
+    assert_eq!(std::os::unix::process::ExitStatusExt::signal(&st), Some(libc::SIGKILL));
+    let (es, emu_err) = e.stats_within(Duration::from_secs(30));
+    eprintln!("emu stats: {es}\nemu stderr: {emu_err}");
+    assert!(es["peer_lost"].as_bool().unwrap(), "{es}\n{emu_err}");
+    assert!(es["watchdog"].as_bool().unwrap(), "{es}\n{emu_err}");
+    assert_eq!(u(&es, "fault"), 4, "{es}");
+    assert!(u(&es, "fault_reason") >= 50, "{es}");
+    // The watchdog (50 periods) plus the ramp from 100 V at 10 V per period.
+    assert!(u(&es, "free_periods") >= 50 + 9, "{es}");
+    let safe = 0.0;
+    assert_eq!(f(&es, "last_command_v"), safe, "{es}");
+    assert!((f(&es, "output_v") - safe).abs() < 0.01, "{es}");
+    assert!(emu_err.contains("peer lost") && emu_err.contains("fault 4 watchdog"), "{emu_err}");
+    // The output was held at 100 V when the target died (the log is flushed
+    // every 100 ms: its last sample is from the hold).
+    let c = read_log(&log).unwrap();
+    assert!(c.samples.len() >= 300, "{} samples", c.samples.len());
+    assert_eq!(c.samples.last().unwrap().command_v, HOLD_V);
 }

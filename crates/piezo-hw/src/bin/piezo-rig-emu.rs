@@ -1,8 +1,9 @@
 //! `piezo-rig-emu`: the simulated rig on TCP or a pseudo-terminal. See
 //! `piezo-rig-emu --help` and the `piezo_hw::emu` docs.
 
-use piezo_hw::emu::{EmuOptions, Emulator, FaultPlan};
+use piezo_hw::emu::{EmuOptions, EmuStats, Emulator, FaultPlan};
 use piezo_hw::link::Protocol;
+use piezo_hw::protocol::FaultCode;
 use piezo_hw::sys::FdStream;
 
 const HELP: &str = "\
@@ -28,9 +29,25 @@ usage: piezo-rig-emu (--listen HOST:PORT | --pty) [options]
 
 Timing: one plant period per received command (lockstep); without commands the
 rig free-runs at the loop rate with the last command held, and its watchdog
-ramps to the safe voltage after N periods. Prints `listening HOST:PORT` or
+ramps to the safe voltage after N periods. A peer that closes or resets the
+connection while the output is enabled is a dead link: the watchdog path runs
+(output ramped to the safe voltage, fault 4 printed on stderr) before the
+connection's counters are printed. Prints `listening HOST:PORT` or
 `pty PATH` first, then one JSON line of counters per closed connection.
 ";
+
+/// A peer lost while the output was enabled: say why the rig went to its safe state.
+fn report_peer_lost(s: &EmuStats) {
+    if s.peer_lost {
+        eprintln!(
+            "piezo-rig-emu: peer lost while enabled (dead link): fault {} {} (reason {}), output ramped to {:.3} V",
+            s.fault,
+            FaultCode(s.fault).name(),
+            s.fault_reason,
+            s.output_v
+        );
+    }
+}
 
 fn usage(msg: &str) -> ! {
     eprintln!("piezo-rig-emu: {msg}\n(try --help)");
@@ -105,7 +122,10 @@ fn main() {
         println!("pty {path}");
         let mut emu = Emulator::new(master, opts);
         match emu.run() {
-            Ok(s) => println!("{}", s.to_json()),
+            Ok(s) => {
+                report_peer_lost(&s);
+                println!("{}", s.to_json());
+            }
             Err(e) => {
                 eprintln!("piezo-rig-emu: {e}");
                 std::process::exit(1)
@@ -127,7 +147,10 @@ fn main() {
         let _ = s.set_nodelay(true);
         let mut emu = Emulator::new(s, opts.clone());
         match emu.run() {
-            Ok(st) => println!("{}", st.to_json()),
+            Ok(st) => {
+                report_peer_lost(&st);
+                println!("{}", st.to_json());
+            }
             Err(e) => println!(
                 "{{\"error\":{},\"stats\":{}}}",
                 piezo_hw::mcaplog::json_str(&e.to_string()),
