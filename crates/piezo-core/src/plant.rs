@@ -145,6 +145,7 @@ pub struct SimulatedRig {
     force_override: Option<f64>,
     inv_tau: f64,
     inv_mass: f64,
+    min_denominator_f: f64,
 }
 
 impl SimulatedRig {
@@ -173,6 +174,7 @@ impl SimulatedRig {
             force_override: None,
             inv_tau: 1.0 / params.amplifier.time_constant_s,
             inv_mass: 1.0 / p.mass_kg,
+            min_denominator_f: crate::duhem::MIN_DENOMINATOR_FRACTION * (p.hysteresis.b_f + p.capacitance_f),
         };
         rig.state.voltage_v = v0;
         rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
@@ -211,16 +213,45 @@ impl SimulatedRig {
         quantise(command_v, a.voltage_min_v, a.voltage_max_v, a.dac_bits)
     }
 
+    /// The external force at `t` when it does not depend on the state (none,
+    /// prescribed, or overridden); `None` for a contact.
     #[inline]
-    fn derivative(&self, s: &PlantState, t: f64, command_v: f64) -> Result<PlantState, DuhemError> {
+    fn time_force(&self, t: f64) -> Option<f64> {
+        match (self.force_override, &self.environment) {
+            (Some(f), _) => Some(f),
+            (None, ExternalForce::None) => Some(0.0),
+            (None, ExternalForce::Prescribed { force_n }) => Some(force_n.sample(t).value),
+            (None, ExternalForce::Contact { .. }) => None,
+        }
+    }
+
+    #[inline(always)]
+    fn derivative(&self, s: &PlantState, f_time: Option<f64>, command_v: f64) -> Result<PlantState, DuhemError> {
         let p = &self.params.plant;
         let dv = (command_v - s.voltage_v) * self.inv_tau;
         let q = self.duhem.charge_c(s.voltage_v, s.v_h_v, s.x_m);
         let r = p.capacitance_f * dv + p.transformer_ratio_n_per_v * s.v_m_per_s;
-        let dvh = self.duhem.rate(r, s.v_h_v, q)?;
-        let f_ext = match self.force_override {
+        // Eq. (7) solved for v_h' (see crate::duhem); the state's finiteness is
+        // checked once per sub-step by the caller.
+        let dvh = if r == 0.0 {
+            0.0
+        } else {
+            let sign = if r > 0.0 { 1.0 } else { -1.0 };
+            let h = &p.hysteresis;
+            let den = h.b_f + p.capacitance_f + h.alpha_per_v * sign * (h.a_f * s.v_h_v - q);
+            if den <= self.min_denominator_f {
+                return Err(DuhemError::IllPosed {
+                    denominator_f: den,
+                    limit_f: self.min_denominator_f,
+                    v_h_v: s.v_h_v,
+                    q_c: q,
+                });
+            }
+            r / den
+        };
+        let f_ext = match f_time {
             Some(f) => f,
-            None => self.environment.force_n(t, s.x_m),
+            None => self.environment.force_n(0.0, s.x_m),
         };
         let acc = (p.transformer_ratio_n_per_v * (s.voltage_v - s.v_h_v)
             - f_ext
@@ -231,12 +262,13 @@ impl SimulatedRig {
     }
 
     /// One classical Runge-Kutta step of length `h` from `s` at time `t`.
-    #[inline]
+    #[inline(always)]
     fn rk4(&self, s: &PlantState, t: f64, h: f64, u: f64) -> Result<PlantState, DuhemError> {
-        let k1 = self.derivative(s, t, u)?;
-        let k2 = self.derivative(&s.axpy(0.5 * h, &k1), t + 0.5 * h, u)?;
-        let k3 = self.derivative(&s.axpy(0.5 * h, &k2), t + 0.5 * h, u)?;
-        let k4 = self.derivative(&s.axpy(h, &k3), t + h, u)?;
+        let (f0, f_mid, f1) = (self.time_force(t), self.time_force(t + 0.5 * h), self.time_force(t + h));
+        let k1 = self.derivative(s, f0, u)?;
+        let k2 = self.derivative(&s.axpy(0.5 * h, &k1), f_mid, u)?;
+        let k3 = self.derivative(&s.axpy(0.5 * h, &k2), f_mid, u)?;
+        let k4 = self.derivative(&s.axpy(h, &k3), f1, u)?;
         Ok(PlantState {
             x_m: s.x_m + h / 6.0 * (k1.x_m + 2.0 * k2.x_m + 2.0 * k3.x_m + k4.x_m),
             v_m_per_s: s.v_m_per_s + h / 6.0 * (k1.v_m_per_s + 2.0 * k2.v_m_per_s + 2.0 * k3.v_m_per_s + k4.v_m_per_s),

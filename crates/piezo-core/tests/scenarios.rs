@@ -88,7 +88,8 @@ fn substep_deviation(cfg: &Config, name: &str) -> f64 {
 // Known failure, kept runnable: on the reference rig the 10 kHz staircase drive
 // rings the ~10 kHz mode and the Duhem law ratchets on the intra-period charge
 // reversals; the closed loops then amplify sub-step differences (measured
-// 2026-12-13: e1 72 nm, e2 896 nm, e3 1993 nm, e4 6818 nm, e5 59 nm).
+// 2026-12-13 at the default 16 sub-steps: e1 5.0 nm, e2 31 nm, e3 151 nm, e4 4.5 nm,
+// e5 8.2 nm; docs/simulator.md).
 #[test]
 #[ignore = "known failure on the reference rig, see docs/simulator.md; run with --ignored"]
 fn default_substeps_agree_with_16x_finer() {
