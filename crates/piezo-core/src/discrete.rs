@@ -139,17 +139,9 @@ fn charpoly3(a: &Matrix3<f64>) -> [f64; 4] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::params::HysteresisParams;
 
     fn rig() -> PlantParams {
-        PlantParams {
-            mass_kg: 3.4e-3,
-            damping_n_s_per_m: 21.3,
-            stiffness_n_per_m: 13.3e6,
-            transformer_ratio_n_per_v: 7.0,
-            capacitance_f: 4.0e-6,
-            hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
-        }
+        crate::params::REFERENCE_PLANT
     }
 
     #[test]

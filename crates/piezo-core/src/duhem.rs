@@ -182,10 +182,11 @@ mod tests {
     use super::*;
 
     fn rig() -> Duhem {
+        let p = crate::params::REFERENCE_PLANT;
         Duhem {
-            params: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
-            capacitance_f: 4.0e-6,
-            transformer_ratio_n_per_v: 7.0,
+            params: p.hysteresis,
+            capacitance_f: p.capacitance_f,
+            transformer_ratio_n_per_v: p.transformer_ratio_n_per_v,
         }
     }
 

@@ -490,3 +490,14 @@ impl RigParams {
         self.simulator.validate()
     }
 }
+
+/// The reference rig's stack (configs/pst150.toml `[plant]`), for unit tests.
+#[cfg(test)]
+pub(crate) const REFERENCE_PLANT: PlantParams = PlantParams {
+    mass_kg: 3.4e-3,
+    damping_n_s_per_m: 21.3,
+    stiffness_n_per_m: 13.3e6,
+    transformer_ratio_n_per_v: 7.0,
+    capacitance_f: 4.0e-6,
+    hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
+};
