@@ -1,32 +1,15 @@
 //! `piezo-rig-emu`: the simulated rig on TCP or a pseudo-terminal. See
 //! `piezo-rig-emu --help` and the `piezo_hw::emu` docs.
 
+use clap::error::ErrorKind;
+use clap::{CommandFactory, Parser};
 use piezo_hw::emu::{EmuOptions, EmuStats, Emulator, FaultPlan};
 use piezo_hw::link::Protocol;
 use piezo_hw::protocol::FaultCode;
+use piezo_hw::rt::ExitCode;
 use piezo_hw::sys::FdStream;
 
-const HELP: &str = "\
-piezo-rig-emu: the simulated rig (piezo-core SimulatedRig) speaking the wire protocol
-
-usage: piezo-rig-emu (--listen HOST:PORT | --pty) [options]
-
-  --config FILE               TOML configuration (default: the built-in reference rig)
-  --scenario NAME             take the external force and noise seed of this scenario
-  --listen HOST:PORT          serve TCP connections one after the other (port 0: any; printed)
-  --pty                       serve on a new pseudo-terminal (its slave path is printed)
-  --protocol P                slcan (adapter + rig on node --node) | serial (default slcan)
-  --node N                    CAN node id (default 1)
-  --once                      exit after the first connection closes
-  --watchdog N                command watchdog in periods (default 5)
-  --drop-every N              do not answer every Nth command
-  --late-every N --late-us U  answer every Nth command U us late
-  --corrupt-every N           corrupt every Nth measurement on the wire
-  --stuck-position-after S    freeze the position reading after S s of plant time
-  --nan-position-after S      saturated position code + sensor-fault flag after S s
-  --bus-off-after S           stop answering after S s
-  --amplifier-fault-after S   set the amplifier fault flag after S s
-
+const AFTER_HELP: &str = "\
 Timing: one plant period per received command (lockstep); without commands the
 rig free-runs at the loop rate with the last command held, and its watchdog
 ramps to the safe voltage after N periods. A peer that closes or resets the
@@ -34,7 +17,121 @@ connection while the output is enabled is a dead link: the watchdog path runs
 (output ramped to the safe voltage, fault 4 printed on stderr) before the
 connection's counters are printed. Prints `listening HOST:PORT` or
 `pty PATH` first, then one JSON line of counters per closed connection.
-";
+
+exit codes: 0 done (the pty session ended, or --once), 1 I/O error (listen, openpty,
+the pty session), 2 bad configuration or usage";
+
+/// piezo-rig-emu: the simulated rig (piezo-core SimulatedRig) speaking the wire protocol
+#[derive(Debug, Parser)]
+#[command(
+    name = "piezo-rig-emu",
+    override_usage = "piezo-rig-emu (--listen HOST:PORT | --pty) [options]",
+    after_help = AFTER_HELP,
+    args_override_self = true
+)]
+struct Cli {
+    /// TOML configuration (default: the built-in reference rig)
+    #[arg(long, value_name = "FILE", allow_hyphen_values = true)]
+    config: Option<String>,
+    /// take the external force and noise seed of this scenario
+    #[arg(long, value_name = "NAME", allow_hyphen_values = true)]
+    scenario: Option<String>,
+    /// serve TCP connections one after the other (port 0: any; printed)
+    #[arg(long, value_name = "HOST:PORT", allow_hyphen_values = true)]
+    listen: Option<String>,
+    /// serve on a new pseudo-terminal (its slave path is printed; wins over --listen)
+    #[arg(long)]
+    pty: bool,
+    /// slcan (adapter + rig on node --node) | serial (default slcan)
+    #[arg(long, value_name = "P", allow_hyphen_values = true, value_parser = parse_protocol)]
+    protocol: Option<Protocol>,
+    /// CAN node id (default 1)
+    #[arg(long, value_name = "N", allow_hyphen_values = true)]
+    node: Option<u8>,
+    /// exit after the first connection closes
+    #[arg(long)]
+    once: bool,
+    /// command watchdog in periods (default 5)
+    #[arg(long, value_name = "N", allow_hyphen_values = true)]
+    watchdog: Option<u32>,
+    /// do not answer every Nth command
+    #[arg(long, value_name = "N", allow_hyphen_values = true)]
+    drop_every: Option<u64>,
+    /// answer every Nth command --late-us U late
+    #[arg(long, value_name = "N", allow_hyphen_values = true)]
+    late_every: Option<u64>,
+    /// delay of the late answers, us (with --late-every; default 0)
+    #[arg(long, value_name = "U", allow_hyphen_values = true)]
+    late_us: Option<u64>,
+    /// corrupt every Nth measurement on the wire
+    #[arg(long, value_name = "N", allow_hyphen_values = true)]
+    corrupt_every: Option<u64>,
+    /// freeze the position reading after S s of plant time
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    stuck_position_after: Option<f64>,
+    /// saturated position code + sensor-fault flag after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    nan_position_after: Option<f64>,
+    /// stop answering after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    bus_off_after: Option<f64>,
+    /// set the amplifier fault flag after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    amplifier_fault_after: Option<f64>,
+}
+
+fn parse_protocol(s: &str) -> Result<Protocol, String> {
+    Protocol::parse(s).ok_or_else(|| "--protocol must be slcan or serial".to_string())
+}
+
+/// Print a clap error (or the help text) and exit: 0 for `--help`, else the usage code.
+fn exit_with(e: &clap::Error) -> ! {
+    let _ = e.print();
+    std::process::exit(if e.use_stderr() { ExitCode::Usage as i32 } else { ExitCode::Ok as i32 })
+}
+
+/// A usage error found after parsing (configuration, scenario, missing endpoint): exit 2.
+fn usage_error(kind: ErrorKind, msg: String) -> ! {
+    exit_with(&Cli::command().error(kind, msg))
+}
+
+impl Cli {
+    /// The emulator's options; an unreadable or bad configuration or an unknown scenario is a usage error.
+    fn to_options(&self) -> EmuOptions {
+        let text = match &self.config {
+            Some(p) => std::fs::read_to_string(p)
+                .unwrap_or_else(|e| usage_error(ErrorKind::Io, format!("cannot read {p}: {e}"))),
+            None => piezo_core::config::DEFAULT_CONFIG_TOML.to_string(),
+        };
+        let config = piezo_core::config::Config::from_toml_str(&text)
+            .unwrap_or_else(|e| usage_error(ErrorKind::ValueValidation, format!("bad configuration: {e}")));
+        let mut opts = EmuOptions::new(config);
+        if let Some(name) = &self.scenario {
+            let s = opts
+                .config
+                .scenario(name)
+                .unwrap_or_else(|e| usage_error(ErrorKind::ValueValidation, e.to_string()))
+                .scenario();
+            opts.external_force = s.external_force;
+            opts.seed = s.seed;
+        }
+        let d = FaultPlan::default();
+        opts.faults = FaultPlan {
+            drop_every: self.drop_every,
+            late_every: self.late_every,
+            late_us: self.late_us.unwrap_or(d.late_us),
+            corrupt_every: self.corrupt_every,
+            stuck_position_after_s: self.stuck_position_after,
+            nan_position_after_s: self.nan_position_after,
+            bus_off_after_s: self.bus_off_after,
+            amplifier_fault_after_s: self.amplifier_fault_after,
+        };
+        opts.protocol = self.protocol.unwrap_or(Protocol::Slcan);
+        opts.node = self.node.unwrap_or(1);
+        opts.watchdog_periods = self.watchdog.unwrap_or(piezo_hw::protocol::COMMAND_WATCHDOG_PERIODS);
+        opts
+    }
+}
 
 /// A peer lost while the output was enabled: say why the rig went to its safe state.
 fn report_peer_lost(s: &EmuStats) {
@@ -49,72 +146,11 @@ fn report_peer_lost(s: &EmuStats) {
     }
 }
 
-fn usage(msg: &str) -> ! {
-    eprintln!("piezo-rig-emu: {msg}\n(try --help)");
-    std::process::exit(2)
-}
-
-fn value<T: std::str::FromStr>(args: &mut impl Iterator<Item = String>, name: &str) -> T {
-    let Some(v) = args.next() else { usage(&format!("{name} needs a value")) };
-    v.parse().unwrap_or_else(|_| usage(&format!("bad value `{v}` for {name}")))
-}
-
 fn main() {
-    let mut args = std::env::args().skip(1);
-    let mut config_path: Option<String> = None;
-    let mut scenario: Option<String> = None;
-    let mut listen: Option<String> = None;
-    let mut pty = false;
-    let mut once = false;
-    let mut protocol = Protocol::Slcan;
-    let mut node = 1u8;
-    let mut watchdog = piezo_hw::protocol::COMMAND_WATCHDOG_PERIODS;
-    let mut f = FaultPlan::default();
-    while let Some(a) = args.next() {
-        match a.as_str() {
-            "-h" | "--help" => {
-                print!("{HELP}");
-                return;
-            }
-            "--config" => config_path = Some(value(&mut args, &a)),
-            "--scenario" => scenario = Some(value(&mut args, &a)),
-            "--listen" => listen = Some(value(&mut args, &a)),
-            "--pty" => pty = true,
-            "--once" => once = true,
-            "--protocol" => {
-                let p: String = value(&mut args, &a);
-                protocol = Protocol::parse(&p).unwrap_or_else(|| usage("--protocol must be slcan or serial"));
-            }
-            "--node" => node = value(&mut args, &a),
-            "--watchdog" => watchdog = value(&mut args, &a),
-            "--drop-every" => f.drop_every = Some(value(&mut args, &a)),
-            "--late-every" => f.late_every = Some(value(&mut args, &a)),
-            "--late-us" => f.late_us = value(&mut args, &a),
-            "--corrupt-every" => f.corrupt_every = Some(value(&mut args, &a)),
-            "--stuck-position-after" => f.stuck_position_after_s = Some(value(&mut args, &a)),
-            "--nan-position-after" => f.nan_position_after_s = Some(value(&mut args, &a)),
-            "--bus-off-after" => f.bus_off_after_s = Some(value(&mut args, &a)),
-            "--amplifier-fault-after" => f.amplifier_fault_after_s = Some(value(&mut args, &a)),
-            other => usage(&format!("unknown argument `{other}`")),
-        }
-    }
-    let text = match &config_path {
-        Some(p) => std::fs::read_to_string(p).unwrap_or_else(|e| usage(&format!("cannot read {p}: {e}"))),
-        None => piezo_core::config::DEFAULT_CONFIG_TOML.to_string(),
-    };
-    let config =
-        piezo_core::config::Config::from_toml_str(&text).unwrap_or_else(|e| usage(&format!("bad configuration: {e}")));
-    let mut opts = EmuOptions::new(config);
-    if let Some(name) = &scenario {
-        let s = opts.config.scenario(name).unwrap_or_else(|e| usage(&e.to_string())).scenario();
-        opts.external_force = s.external_force;
-        opts.seed = s.seed;
-    }
-    opts.protocol = protocol;
-    opts.node = node;
-    opts.faults = f;
-    opts.watchdog_periods = watchdog;
-    if pty {
+    let cli = Cli::try_parse().unwrap_or_else(|e| exit_with(&e));
+    let opts = cli.to_options();
+    let once = cli.once;
+    if cli.pty {
         let (master, _slave, path) = FdStream::openpty().unwrap_or_else(|e| {
             eprintln!("piezo-rig-emu: openpty failed: {e}");
             std::process::exit(1)
@@ -133,7 +169,9 @@ fn main() {
         }
         return;
     }
-    let Some(addr) = listen else { usage("--listen HOST:PORT or --pty is required") };
+    let Some(addr) = cli.listen else {
+        usage_error(ErrorKind::MissingRequiredArgument, "--listen HOST:PORT or --pty is required".to_string())
+    };
     let l = std::net::TcpListener::bind(&addr).unwrap_or_else(|e| {
         eprintln!("piezo-rig-emu: cannot listen on {addr}: {e}");
         std::process::exit(1)
