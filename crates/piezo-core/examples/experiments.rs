@@ -55,6 +55,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if let Some(v) = env("NOM_B") {
         cfg.nominal.hysteresis.b_f = v;
     }
+    if let Some(v) = env("POS_MIN") {
+        cfg.sensors.position.range_m[0] = v;
+    }
     if let Some(v) = env("SLEW") {
         cfg.limits.slew_rate_v_per_s = v;
     }

@@ -170,6 +170,14 @@ impl HysteresisEstimator {
         let dr = m.capacitance_f * (v - self.last_v) + m.transformer_ratio_n_per_v * (x - self.last_x);
         let dv_h = m.increment(dr, self.v_h, q)?;
         self.v_h += dv_h;
+        let kappa = m.params.step_relaxation_per_v;
+        if kappa > 0.0 {
+            // Towards the centre line a v_h = q = C (v - v_h) + T x, by a fraction
+            // of the voltage step (at most all the way).
+            let centre = (m.capacitance_f * v + m.transformer_ratio_n_per_v * x) / (m.params.a_f + m.capacitance_f);
+            let w = (kappa * (v - self.last_v).abs()).min(1.0);
+            self.v_h += w * (centre - self.v_h);
+        }
         self.last_v = v;
         self.last_x = x;
         Ok(self.v_h)

@@ -73,11 +73,29 @@ pub struct HysteresisParams {
     pub a_f: f64,
     /// `b` in F: average slope of the loop.
     pub b_f: f64,
+    /// Estimator only (`[nominal.hysteresis]`; must be 0 in `[plant.hysteresis]`):
+    /// relaxation of `v_h` towards the centre line `a v_h = q` per volt of voltage
+    /// step, in 1/V. Each command step rings the stack's mode and the Duhem law
+    /// ratchets on the charge reversals inside the period, which samples cannot
+    /// see; this term stands for it (docs/simulator.md, `examples/identify.rs`).
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub step_relaxation_per_v: f64,
 }
 
 impl HysteresisParams {
     /// Checks each field; `prefix` is the table the set was read from.
     pub fn validate(&self, prefix: Prefix) -> Result<(), ParamError> {
+        match prefix {
+            Prefix::Plant if self.step_relaxation_per_v != 0.0 => {
+                return Err(ParamError {
+                    field: "plant.hysteresis.step_relaxation_per_v",
+                    reason:
+                        "is an estimator parameter: set it in [nominal.hysteresis] (the plant simulates the ratchet)",
+                    value: self.step_relaxation_per_v,
+                });
+            }
+            _ => non_negative("nominal.hysteresis.step_relaxation_per_v", self.step_relaxation_per_v)?,
+        }
         positive(prefix.pick("plant.hysteresis.alpha_per_v", "nominal.hysteresis.alpha_per_v"), self.alpha_per_v)?;
         positive(prefix.pick("plant.hysteresis.a_f", "nominal.hysteresis.a_f"), self.a_f)?;
         positive(prefix.pick("plant.hysteresis.b_f", "nominal.hysteresis.b_f"), self.b_f)
@@ -499,5 +517,5 @@ pub(crate) const REFERENCE_PLANT: PlantParams = PlantParams {
     stiffness_n_per_m: 13.3e6,
     transformer_ratio_n_per_v: 7.0,
     capacitance_f: 4.0e-6,
-    hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6 },
+    hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6, step_relaxation_per_v: 0.0 },
 };
