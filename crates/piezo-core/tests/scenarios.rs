@@ -125,7 +125,7 @@ fn e3_bottom_is_unreachable_with_a_0_v_floor() {
     })
     .expect("runs");
     assert!(worst_gap > 1.0e-6, "the floor leaves the stack above the reference: {worst_gap}");
-    // With a -30 V floor (the semi-bipolar range of such stacks) it is reachable.
+    // With a -30 V floor (a semi-bipolar amplifier) it is reachable.
     let mut rig = cfg.rig_params();
     rig.amplifier.voltage_min_v = -30.0;
     let mut kernel = cfg.kernel_params();
