@@ -28,7 +28,7 @@ hw = _module("hw")
 
 
 def _binary(name):
-    for d in [os.environ.get("CARGO_TARGET_DIR"), str(ROOT / "target"), "/work/target-hw"]:
+    for d in [os.environ.get("CARGO_TARGET_DIR"), str(ROOT / "target")]:
         if d:
             for profile in ("debug", "release"):
                 p = pathlib.Path(d) / profile / name
