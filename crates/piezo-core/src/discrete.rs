@@ -71,13 +71,7 @@ impl AmplifiedMechanics {
 
     /// Transfer function from command to position (den monic degree 3, num degree 2).
     pub fn position_tf(&self) -> ([f64; 3], [f64; 4]) {
-        let den = charpoly3(&self.phi);
-        let mut bc = Matrix3::zeros();
-        for i in 0..3 {
-            bc[(i, 0)] = self.gamma[i];
-        }
-        let d2 = charpoly3(&(self.phi - bc));
-        ([d2[1] - den[1], d2[2] - den[2], d2[3] - den[3]], den)
+        self.state_tf(0)
     }
 
     /// Numerator of `c^T (zI - phi_m)^{-1} b` for the 2x2 mechanical block
@@ -90,10 +84,16 @@ impl AmplifiedMechanics {
 
     /// Transfer function from command to the sampled amplifier voltage.
     pub fn voltage_tf(&self) -> ([f64; 3], [f64; 4]) {
+        self.state_tf(2)
+    }
+
+    /// Transfer function from command to state component `index`:
+    /// num = det(zI - phi + gamma e_index^T) - det(zI - phi).
+    fn state_tf(&self, index: usize) -> ([f64; 3], [f64; 4]) {
         let den = charpoly3(&self.phi);
         let mut bc = Matrix3::zeros();
         for i in 0..3 {
-            bc[(i, 2)] = self.gamma[i];
+            bc[(i, index)] = self.gamma[i];
         }
         let d2 = charpoly3(&(self.phi - bc));
         ([d2[1] - den[1], d2[2] - den[2], d2[3] - den[3]], den)
