@@ -38,7 +38,7 @@ def _binary(name):
 
 
 def config_at(hz, tmp_path):
-    """configs/pst150.toml at ``hz``: filters at most 0.3 x rate, RK4 step kept at 12.5 us."""
+    """configs/pst150.toml at ``hz``: filters at most 0.3 x rate, sub-step kept at 12.5 us."""
     out = []
     for line in (ROOT / "configs" / "pst150.toml").read_text().splitlines():
         key = line.split("=")[0].strip()

@@ -1,6 +1,6 @@
 //! Median wall time of the e3 scenario run entirely in Rust (the baseline that
 //! `benchmarks/bench_simulate.py` compares `piezo_smc.simulate` with).
-//! `cargo run --release -p piezo-core --example bench_e3 -- [repeats]`
+//! `cargo run --release -p piezo-core --example bench_e3 -- [repeats] [substeps]`
 use std::time::Instant;
 
 use piezo_core::config::Config;
@@ -8,7 +8,10 @@ use piezo_core::scenario::run;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let repeats: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(21);
-    let cfg = Config::default_config()?;
+    let mut cfg = Config::default_config()?;
+    if let Some(n) = std::env::args().nth(2) {
+        cfg.simulator.substeps = n.parse()?;
+    }
     let s = cfg.scenario("e3_closed_loop_compensated")?.scenario();
     let mut times = Vec::with_capacity(repeats);
     let mut records: Vec<piezo_core::Record> = Vec::with_capacity(s.periods(cfg.loop_.sample_time_s));

@@ -1,8 +1,9 @@
-//! Simulator convergence: the largest position difference between `n` and `16 n`
-//! sub-steps per period on each scenario (the kernel in the loop).
+//! Simulator convergence on every scenario of the default configuration: the
+//! commands of each closed-loop run are replayed open-loop with `n` and `16 n`
+//! sub-steps, and the largest position difference is printed (docs/simulator.md).
 //! `cargo run --release -p piezo-core --example convergence -- [n ...]`
 use piezo_core::config::Config;
-use piezo_core::scenario::run;
+use piezo_core::scenario::{replay, run};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = Config::default_config()?;
@@ -12,15 +13,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let s = sc.scenario();
             let mut rig = cfg.rig_params();
             rig.simulator.substeps = n;
+            let mut commands = Vec::new();
+            run(rig, cfg.kernel_params(), &s, |r| commands.push(r.voltage_command_v))?;
             let mut coarse = Vec::new();
-            run(rig, cfg.kernel_params(), &s, |r| coarse.push(r.x_m))?;
+            replay(rig, s.external_force, &commands, |st| coarse.push(st.x_m))?;
             rig.simulator.substeps = 16 * n;
             let (mut worst, mut i) = (0.0f64, 0usize);
-            run(rig, cfg.kernel_params(), &s, |r| {
-                worst = worst.max((r.x_m - coarse[i]).abs());
+            replay(rig, s.external_force, &commands, |st| {
+                worst = worst.max((st.x_m - coarse[i]).abs());
                 i += 1;
             })?;
-            println!("substeps {n:4} vs {:5}: {name:32} {:10.3} nm", 16 * n, worst * 1e9);
+            println!("substeps {n:4} vs {:5}: {name:32} {:10.4} nm", 16 * n, worst * 1e9);
         }
     }
     Ok(())

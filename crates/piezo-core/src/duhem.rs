@@ -112,6 +112,176 @@ impl Duhem {
     }
 }
 
+/// One branch of the Duhem law (7): the motion from `(w0, v_h0)` in one
+/// direction, in the charge-drive variable `w = C v + T x` (so `q = w - C v_h`).
+///
+/// The law is rate-independent, so along a motion of one sign `s` the
+/// hysteresis voltage is a function of `w` alone:
+///
+/// ```text
+/// dw/dv_h = D(v_h, w) = b + C + alpha s ((a + C) v_h - w)        (the coefficient of (*))
+/// ```
+///
+/// which is linear in `w(v_h)`: with `z = v_h - v_h0`, `beta = a + C`, `mu = alpha s`,
+/// `w - w0 = beta z + (beta - D0) / mu (exp(-mu z) - 1)`, `D0 = D(v_h0, w0)`.
+/// [`Branch::v_h`] inverts that relation to rounding (Newton's method from the
+/// series [`Branch::v_h_series`]). The simulator uses this to
+/// evaluate `v_h` from `w` inside a sub-step, so no time-integration error enters
+/// the hysteresis memory between reversals.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Branch {
+    w0: f64,
+    v_h0: f64,
+    d0: f64,
+    inv_d0: f64,
+    mu: f64,
+    beta: f64,
+    // Series of the inverse, z = u + c2 u^2 + ... + c5 u^5 with u = (w - w0) / D0.
+    c2: f64,
+    c3: f64,
+    c4: f64,
+    c5: f64,
+}
+
+impl Branch {
+    /// The coefficient `D0` of (*) at the start of the branch, in F. Along the
+    /// branch the coefficient moves from `D0` towards `a + C` (it is
+    /// `a + C - (a + C - D0) exp(-alpha s z)` with `alpha s z >= 0`), so a branch
+    /// that starts well-posed stays well-posed.
+    pub fn denominator_f(&self) -> f64 {
+        self.d0
+    }
+
+    /// The branch to second order, `v_h = v_h0 + u + c2 u^2` with
+    /// `u = (w - w0) / D0`, as `(w0, v_h0, 1 / D0, c2)`: for callers that fold
+    /// the linear part into their own arithmetic (the simulator's stages).
+    /// Relative error about `2 (c2 u)^2` of the increment.
+    #[inline]
+    pub fn quadratic(&self) -> (f64, f64, f64, f64) {
+        (self.w0, self.v_h0, self.inv_d0, self.c2)
+    }
+
+    /// The direction of the branch, +1 (drive rising) or -1.
+    pub fn sign(&self) -> f64 {
+        if self.mu < 0.0 {
+            -1.0
+        } else {
+            1.0
+        }
+    }
+
+    /// Whether `w` is close enough to the start of the branch for the series
+    /// of [`Branch::v_h`] (`|c2 u| < 2e-3`): a sub-step that starts there keeps
+    /// its stages inside the range of [`Branch::v_h_series`].
+    #[inline]
+    pub fn near(&self, w: f64) -> bool {
+        (self.c2 * (w - self.w0) * self.inv_d0).abs() < 2.0e-3
+    }
+
+    /// `v_h` in V where the drive has reached `w` (in C) along this branch,
+    /// to about 1e-10 of the increment: the series of the inverse to fifth
+    /// order while `|c2 u| < 5e-3` (`u = (w - w0) / D0`), else Newton's method
+    /// on the exact relation.
+    #[inline(always)]
+    pub fn v_h(&self, w: f64) -> f64 {
+        let y = w - self.w0;
+        let u = y * self.inv_d0;
+        if (self.c2 * u).abs() < 5.0e-3 {
+            // Next term about 42 (c2 u)^5 u.
+            return self.v_h0 + u * (1.0 + u * (self.c2 + u * (self.c3 + u * (self.c4 + u * self.c5))));
+        }
+        self.v_h0 + self.solve(y, u * (1.0 + u * (self.c2 + u * self.c3)))
+    }
+
+    /// Newton's method on the exact relation for the increment `y`, from `z`.
+    #[cold]
+    #[inline(never)]
+    fn solve(&self, y: f64, mut z: f64) -> f64 {
+        for _ in 0..32 {
+            let (f, df) = self.residual_c(z, y);
+            if df.is_nan() || df <= 0.0 {
+                break;
+            }
+            let step = f / df;
+            z -= step;
+            if step.abs() <= 1e-15 * (1.0 + z.abs()) {
+                break;
+            }
+        }
+        z
+    }
+
+    /// The residual of `w - w0 = beta z + (beta - D0)/mu (exp(-mu z) - 1)` at
+    /// `z` for `y = w - w0`, in C, and its slope `dw/dv_h` in F.
+    #[inline(always)]
+    fn residual_c(&self, z: f64, y: f64) -> (f64, f64) {
+        let p = self.mu * z;
+        // (exp(-p) - 1) / p without cancellation, finite as p -> 0.
+        let em1_over_p = if p.abs() < 0.05 {
+            const C3: f64 = 1.0 / 3.0;
+            const C5: f64 = 1.0 / 5.0;
+            const C6: f64 = 1.0 / 6.0;
+            -(1.0 - 0.5 * p * (1.0 - C3 * p * (1.0 - 0.25 * p * (1.0 - C5 * p * (1.0 - C6 * p)))))
+        } else {
+            libm::expm1(-p) / p
+        };
+        let spread = self.beta - self.d0;
+        // (beta - D0) / mu (exp(-p) - 1) = (beta - D0) z (exp(-p) - 1) / p.
+        (self.beta * z + spread * z * em1_over_p - y, self.beta - spread * (1.0 + p * em1_over_p))
+    }
+
+    /// `v_h` in V at drive `w` by the series of the inverse to third order:
+    /// relative error about `5 (c2 u)^3` of the increment, `c2 = -alpha s (a + C - D0) / (2 D0)`
+    /// (about 0.03 per V on the reference rig). Cheap, for the stages inside a
+    /// sub-step; [`Branch::v_h`] for the state.
+    #[inline]
+    pub fn v_h_series(&self, w: f64) -> f64 {
+        let u = (w - self.w0) * self.inv_d0;
+        self.v_h0 + u * (1.0 + u * (self.c2 + u * self.c3))
+    }
+}
+
+impl Duhem {
+    /// The branch from `v_h` at drive `w = C v + T x` (in C) in direction `sign`
+    /// (+1: `w` rising, -1: falling).
+    ///
+    /// # Errors
+    /// [`DuhemError::IllPosed`] where the coefficient of (*) in that direction is
+    /// below [`MIN_DENOMINATOR_FRACTION`] of `b + C`.
+    #[inline]
+    pub fn branch(&self, v_h: f64, w: f64, sign: f64) -> Result<Branch, DuhemError> {
+        let p = &self.params;
+        let beta = p.a_f + self.capacitance_f;
+        let mu = p.alpha_per_v * sign;
+        let q = w - self.capacitance_f * v_h;
+        let d0 = p.b_f + self.capacitance_f + mu * (p.a_f * v_h - q);
+        let limit = MIN_DENOMINATOR_FRACTION * (p.b_f + self.capacitance_f);
+        if d0.is_nan() || d0 <= limit {
+            return Err(DuhemError::IllPosed { denominator_f: d0, limit_f: limit, v_h_v: v_h, q_c: q });
+        }
+        let inv_d0 = 1.0 / d0;
+        // w - w0 = D0 z (1 + r2 z + r3 z^2 + ...), r_n = (beta - D0)/D0 (-mu)^(n-1) / n!,
+        // inverted by the series reversion (Abramowitz & Stegun 3.6.25).
+        let g = (beta - d0) * inv_d0;
+        let r2 = g * mu * 0.5;
+        let r3 = -g * mu * mu / 6.0;
+        let r4 = g * mu * mu * mu / 24.0;
+        let r5 = -g * mu * mu * mu * mu / 120.0;
+        Ok(Branch {
+            w0: w,
+            v_h0: v_h,
+            d0,
+            inv_d0,
+            mu,
+            beta,
+            c2: -r2,
+            c3: 2.0 * r2 * r2 - r3,
+            c4: 5.0 * r2 * r3 - r4 - 5.0 * r2 * r2 * r2,
+            c5: 6.0 * r2 * r4 + 3.0 * r3 * r3 + 14.0 * r2 * r2 * r2 * r2 - r5 - 21.0 * r2 * r2 * r3,
+        })
+    }
+}
+
 /// The estimator of `v_h` driven by measured voltage and position, for
 /// `F_hys = T_N v_h` in the external-force estimate (16).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -247,6 +417,48 @@ mod tests {
         // v_h falls faster than it rose, so x = T (v - v_h) / k on the way down lies
         // above the way up: the familiar loop of a piezo stack.
         assert!(up_mid > down_mid + 0.5, "v_h lower on the way down: {up_mid} vs {down_mid}");
+    }
+
+    #[test]
+    fn branch_matches_the_law_by_fine_integration() {
+        // Along one direction, v_h(w) from the branch equals (*) integrated in w
+        // with many small steps, for small and large increments, both ways.
+        let m = rig();
+        for &(v_h0, q0, sign, dw) in &[
+            (2.0, 1.2e-4, 1.0, 2.0e-6),
+            (10.0, 4.0e-4, 1.0, 3.0e-4),
+            (20.0, 9.0e-4, -1.0, -1.5e-4),
+            (5.0, 2.0e-4, -1.0, -4.0e-6),
+        ] {
+            let w0 = q0 + m.capacitance_f * v_h0;
+            let b = m.branch(v_h0, w0, sign).expect("well-posed");
+            let n = 200_000;
+            let (mut v_h, mut w) = (v_h0, w0);
+            let step = dw / f64::from(n);
+            for _ in 0..n {
+                // midpoint in w
+                let d = m.denominator_f(v_h, w - m.capacitance_f * v_h, sign);
+                let mid = v_h + 0.5 * step / d;
+                let wm = w + 0.5 * step;
+                v_h += step / m.denominator_f(mid, wm - m.capacitance_f * mid, sign);
+                w += step;
+            }
+            let got = b.v_h(w0 + dw);
+            assert!((got - v_h).abs() < 1e-9 * (v_h - v_h0).abs(), "{got} vs {v_h} (from {v_h0}, dw {dw})");
+            // The series is close for a sub-step's increment (well under a volt).
+            if dw.abs() < 1e-5 {
+                let series = b.v_h_series(w0 + dw);
+                let rel = ((series - v_h) / (v_h - v_h0)).abs();
+                assert!(rel < 1e-5, "series {series} vs {v_h}: {rel:e}");
+            }
+        }
+    }
+
+    #[test]
+    fn branch_refuses_an_ill_posed_start() {
+        let m = rig();
+        assert!(matches!(m.branch(0.0, 1.0, 1.0), Err(DuhemError::IllPosed { .. })));
+        assert!(m.branch(0.0, 0.0, -1.0).is_ok());
     }
 
     #[test]

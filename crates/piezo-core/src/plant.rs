@@ -6,23 +6,29 @@
 //! # Integration scheme
 //!
 //! The state `[x, x', v, v_h]` (position, velocity, amplifier output, hysteresis
-//! voltage; the charge follows from `q = C (v - v_h) + T x`) is integrated with the
-//! classical fourth-order Runge-Kutta method over `simulator.substeps` equal
-//! sub-steps of each control period, the command held over the period (zero-order
-//! hold). The Duhem law (7) is solved for `v_h'` as in [`crate::duhem`]. At a
-//! reversal the drive `r = C v' + T x'` changes sign: `v_h'` stays continuous
-//! (zero from both sides) but its slope jumps, so the sub-step that contains the
-//! reversal is only second-order accurate. Reversals are few (two per cycle of
-//! the input), so the global error stays dominated by the smooth parts; the test
-//! `default_substeps_agree_with_16x_finer` checks the default against 16x finer
-//! sub-steps on every scenario of the reference file (within 1 nm). See
-//! `docs/simulator.md`.
+//! voltage; the charge follows from `q = C (v - v_h) + T x`) is advanced over
+//! `simulator.substeps` equal sub-steps of each control period, the command held
+//! over the period (zero-order hold):
+//!
+//! * the amplifier `v' = (u - v) / tau` is solved exactly;
+//! * the hysteresis is not integrated in time: (7) is rate-independent, so along
+//!   a motion of one direction `v_h` is a function of the charge drive
+//!   `w = C v + T x` alone, which [`crate::duhem::Branch`] evaluates to rounding;
+//! * the mechanics take one step of Butcher's seven-stage sixth-order
+//!   Runge-Kutta method per sub-step, with `v_h(w)` inside;
+//! * a reversal (the drive `r = w'` changes sign) is located inside the sub-step
+//!   by linear interpolation of `r`, and the rest of the sub-step restarts on a
+//!   new branch the other way, so no step straddles the discontinuity of (7).
+//!
+//! The test `default_substeps_agree_with_16x_finer` checks the default against
+//! 16x finer sub-steps on every scenario of the reference file (within 1 nm;
+//! measured 0.19-0.37 nm). See `docs/simulator.md`.
 
 use rand_core::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use crate::duhem::{Duhem, DuhemError};
+use crate::duhem::{Branch, Duhem, DuhemError};
 use crate::kernel::Measurement;
 use crate::params::{ParamError, RigParams};
 use crate::reference::{Reference, Signal};
@@ -111,17 +117,6 @@ pub struct PlantState {
     pub v_h_v: f64,
 }
 
-impl PlantState {
-    fn axpy(&self, h: f64, d: &PlantState) -> PlantState {
-        PlantState {
-            x_m: self.x_m + h * d.x_m,
-            v_m_per_s: self.v_m_per_s + h * d.v_m_per_s,
-            voltage_v: self.voltage_v + h * d.voltage_v,
-            v_h_v: self.v_h_v + h * d.v_h_v,
-        }
-    }
-}
-
 /// Quantises `value` to `bits` over `[min, max]`, saturating at the ends.
 #[inline]
 pub fn quantise(value: f64, min: f64, max: f64, bits: u8) -> f64 {
@@ -145,7 +140,9 @@ pub struct SimulatedRig {
     force_override: Option<f64>,
     inv_tau: f64,
     inv_mass: f64,
-    min_denominator_f: f64,
+    substep_s: f64,
+    r6: f64,
+    branch: Option<Branch>,
 }
 
 impl SimulatedRig {
@@ -158,6 +155,7 @@ impl SimulatedRig {
         environment.validate()?;
         let p = params.plant;
         let v0 = params.amplifier.voltage_min_v.max(0.0).min(params.amplifier.voltage_max_v);
+        let substep_s = params.sample_time_s / f64::from(params.simulator.substeps);
         let mut rig = Self {
             params,
             duhem: Duhem {
@@ -174,7 +172,9 @@ impl SimulatedRig {
             force_override: None,
             inv_tau: 1.0 / params.amplifier.time_constant_s,
             inv_mass: 1.0 / p.mass_kg,
-            min_denominator_f: crate::duhem::MIN_DENOMINATOR_FRACTION * (p.hysteresis.b_f + p.capacitance_f),
+            substep_s,
+            r6: libm::exp(-substep_s / (6.0 * params.amplifier.time_constant_s)),
+            branch: None,
         };
         rig.state.voltage_v = v0;
         rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
@@ -213,68 +213,143 @@ impl SimulatedRig {
         quantise(command_v, a.voltage_min_v, a.voltage_max_v, a.dac_bits)
     }
 
-    /// The external force at `t` when it does not depend on the state (none,
-    /// prescribed, or overridden); `None` for a contact.
-    #[inline]
-    fn time_force(&self, t: f64) -> Option<f64> {
-        match (self.force_override, &self.environment) {
-            (Some(f), _) => Some(f),
-            (None, ExternalForce::None) => Some(0.0),
-            (None, ExternalForce::Prescribed { force_n }) => Some(force_n.sample(t).value),
-            (None, ExternalForce::Contact { .. }) => None,
+    /// The charge drive `r = w' = C v' + T x'` (in A) under command `u`.
+    #[inline(always)]
+    fn drive(&self, s: &PlantState, u: f64) -> f64 {
+        let p = &self.params.plant;
+        p.capacitance_f * (u - s.voltage_v) * self.inv_tau + p.transformer_ratio_n_per_v * s.v_m_per_s
+    }
+
+    /// The hysteresis branch for a sub-step from `s` in direction `sign`: the
+    /// current one while it runs that way and the drive is near its start,
+    /// else a new one from `s`.
+    #[inline(always)]
+    fn branch_for(&self, s: &PlantState, sign: f64) -> Result<Branch, DuhemError> {
+        let p = &self.params.plant;
+        let w = p.capacitance_f * s.voltage_v + p.transformer_ratio_n_per_v * s.x_m;
+        match self.branch {
+            Some(b) if b.sign() == sign && b.near(w) => Ok(b),
+            _ => self.duhem.branch(s.v_h_v, w, sign),
         }
     }
 
+    /// One sub-step of length `h` from `s` at time `t` under command `u`, with
+    /// the hysteresis on `branch`; `r6 = exp(-h / (6 tau))`. With `watch = Some(r0)`
+    /// (the drive at the start), a drive of the other sign at the node 2/3 ends
+    /// the step early with `Err(theta)`, the fraction of the step where the
+    /// drive, interpolated linearly, crosses zero. (A check at the node 1/3,
+    /// where the stage is only first-order, was measured to locate worse.)
+    ///
+    /// The amplifier `v' = (u - v) / tau` is solved exactly; `v_h` is the branch's
+    /// function of `w = C v + T x` ([`crate::duhem::Branch`]); the mechanics
+    /// `m x'' + c x' + k x = T (v - v_h) - F_ext` take one step of Butcher's
+    /// seven-stage sixth-order Runge-Kutta method (Butcher 1964; nodes
+    /// 0, 1/3, 2/3, 1/3, 1/2, 1/2, 1).
     #[inline(always)]
-    fn derivative(&self, s: &PlantState, f_time: Option<f64>, command_v: f64) -> Result<PlantState, DuhemError> {
+    #[allow(clippy::too_many_arguments)]
+    fn substep(
+        &self,
+        s: &PlantState,
+        branch: &Branch,
+        t: f64,
+        h: f64,
+        r6: f64,
+        u: f64,
+        watch: Option<f64>,
+    ) -> Result<PlantState, f64> {
         let p = &self.params.plant;
-        let dv = (command_v - s.voltage_v) * self.inv_tau;
-        let q = self.duhem.charge_c(s.voltage_v, s.v_h_v, s.x_m);
-        let r = p.capacitance_f * dv + p.transformer_ratio_n_per_v * s.v_m_per_s;
-        // Eq. (7) solved for v_h' (see crate::duhem); the state's finiteness is
-        // checked once per sub-step by the caller.
-        let dvh = if r == 0.0 {
-            0.0
-        } else {
-            let sign = if r > 0.0 { 1.0 } else { -1.0 };
-            let h = &p.hysteresis;
-            let den = h.b_f + p.capacitance_f + h.alpha_per_v * sign * (h.a_f * s.v_h_v - q);
-            if den <= self.min_denominator_f {
-                return Err(DuhemError::IllPosed {
-                    denominator_f: den,
-                    limit_f: self.min_denominator_f,
-                    v_h_v: s.v_h_v,
-                    q_c: q,
-                });
+        let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
+        let inv_m = self.inv_mass;
+        let (c_m, k_m, t_m) = (p.damping_n_s_per_m * inv_m, p.stiffness_n_per_m * inv_m, tr * inv_m);
+        // Amplifier output at the nodes 0, 1/3, 1/2, 2/3, 1: u + (v0 - u) exp(-c h / tau).
+        let dv = s.voltage_v - u;
+        let r3 = r6 * r6;
+        let r2 = r3 * r6;
+        let (v0, v13, v12, v23, v1) = (s.voltage_v, u + dv * r3, u + dv * r2, u + dv * r3 * r3, u + dv * r3 * r3 * r3);
+        // Butcher's tableau, as products (a division by a constant is not folded).
+        const THIRD: f64 = 1.0 / 3.0;
+        const TWO_THIRDS: f64 = 2.0 / 3.0;
+        const A4: [f64; 3] = [1.0 / 12.0, 1.0 / 3.0, -1.0 / 12.0];
+        const A5: [f64; 4] = [-1.0 / 16.0, 9.0 / 8.0, -3.0 / 16.0, -3.0 / 8.0];
+        const A6: [f64; 4] = [9.0 / 8.0, -3.0 / 8.0, -3.0 / 4.0, 0.5];
+        const A7: [f64; 5] = [9.0 / 44.0, -9.0 / 11.0, 63.0 / 44.0, 18.0 / 11.0, -16.0 / 11.0];
+        const B: [f64; 3] = [11.0 / 120.0, 27.0 / 40.0, -4.0 / 15.0];
+        // The stages' acceleration. With the branch to second order,
+        // v_h = v_h0 + u + c2 u^2, u = ub(v) + bx x, the mechanics read
+        // x'' = K(v, F) - kx x - c_m x' - t_m c2 u^2: the constant and linear parts
+        // are folded per node, which keeps the dependency chain of a stage short.
+        let (w0, v_h0, inv_d0, c2) = branch.quadratic();
+        let bx = tr * inv_d0;
+        let kx = k_m + t_m * bx;
+        let pc2 = t_m * c2;
+        // The external force at the nodes: held, prescribed, or (contact) from
+        // the stage's position.
+        let (forces, contact) = match (self.force_override, &self.environment) {
+            (Some(f), _) => ([f; 5], false),
+            (None, ExternalForce::None) => ([0.0; 5], false),
+            (None, ExternalForce::Prescribed { force_n }) => (
+                [
+                    force_n.sample(t).value,
+                    force_n.sample(t + THIRD * h).value,
+                    force_n.sample(t + 0.5 * h).value,
+                    force_n.sample(t + TWO_THIRDS * h).value,
+                    force_n.sample(t + h).value,
+                ],
+                false,
+            ),
+            (None, ExternalForce::Contact { .. }) => ([0.0; 5], true),
+        };
+        let node = |v: f64, f: f64| -> (f64, f64) {
+            let ub = (cap * v - w0) * inv_d0;
+            (ub, t_m * (v - v_h0 - ub) - f * inv_m)
+        };
+        let n0 = node(v0, forces[0]);
+        let n13 = node(v13, forces[1]);
+        let n12 = node(v12, forces[2]);
+        let n23 = node(v23, forces[3]);
+        let n1 = node(v1, forces[4]);
+        let accel = |x: f64, xd: f64, n: (f64, f64)| -> f64 {
+            let u = n.0 + bx * x;
+            let mut a = n.1 - kx * x - c_m * xd - pc2 * (u * u);
+            if contact {
+                a -= self.environment.force_n(0.0, x) * inv_m;
             }
-            r / den
+            a
         };
-        let f_ext = match f_time {
-            Some(f) => f,
-            None => self.environment.force_n(0.0, s.x_m),
-        };
-        let acc = (p.transformer_ratio_n_per_v * (s.voltage_v - s.v_h_v)
-            - f_ext
-            - p.damping_n_s_per_m * s.v_m_per_s
-            - p.stiffness_n_per_m * s.x_m)
-            * self.inv_mass;
-        Ok(PlantState { x_m: s.v_m_per_s, v_m_per_s: acc, voltage_v: dv, v_h_v: dvh })
-    }
-
-    /// One classical Runge-Kutta step of length `h` from `s` at time `t`.
-    #[inline(always)]
-    fn rk4(&self, s: &PlantState, t: f64, h: f64, u: f64) -> Result<PlantState, DuhemError> {
-        let (f0, f_mid, f1) = (self.time_force(t), self.time_force(t + 0.5 * h), self.time_force(t + h));
-        let k1 = self.derivative(s, f0, u)?;
-        let k2 = self.derivative(&s.axpy(0.5 * h, &k1), f_mid, u)?;
-        let k3 = self.derivative(&s.axpy(0.5 * h, &k2), f_mid, u)?;
-        let k4 = self.derivative(&s.axpy(h, &k3), f1, u)?;
-        Ok(PlantState {
-            x_m: s.x_m + h / 6.0 * (k1.x_m + 2.0 * k2.x_m + 2.0 * k3.x_m + k4.x_m),
-            v_m_per_s: s.v_m_per_s + h / 6.0 * (k1.v_m_per_s + 2.0 * k2.v_m_per_s + 2.0 * k3.v_m_per_s + k4.v_m_per_s),
-            voltage_v: s.voltage_v + h / 6.0 * (k1.voltage_v + 2.0 * k2.voltage_v + 2.0 * k3.voltage_v + k4.voltage_v),
-            v_h_v: s.v_h_v + h / 6.0 * (k1.v_h_v + 2.0 * k2.v_h_v + 2.0 * k3.v_h_v + k4.v_h_v),
-        })
+        let (x, xd) = (s.x_m, s.v_m_per_s);
+        let (h13, h23) = (THIRD * h, TWO_THIRDS * h);
+        let ha4 = [h * A4[0], h * A4[1], h * A4[2]];
+        let ha5 = [h * A5[0], h * A5[1], h * A5[2], h * A5[3]];
+        let ha6 = [h * A6[0], h * A6[1], h * A6[2], h * A6[3]];
+        let ha7 = [h * A7[0], h * A7[1], h * A7[2], h * A7[3], h * A7[4]];
+        // Stage i: position from the stage velocities, velocity from the stage
+        // accelerations; the newest term is added last (shortest chain).
+        let a1 = accel(x, xd, n0);
+        let (x2, xd2) = (x + h13 * xd, xd + h13 * a1);
+        let a2 = accel(x2, xd2, n13);
+        let (x3, xd3) = (x + h23 * xd2, xd + h23 * a2);
+        let a3 = accel(x3, xd3, n23);
+        if let Some(r0) = watch {
+            let r23 = cap * (u - v23) * self.inv_tau + tr * xd3;
+            if r23 * r0 < 0.0 {
+                return Err(TWO_THIRDS * r0 / (r0 - r23));
+            }
+        }
+        let x4 = (x + ha4[0] * xd + ha4[1] * xd2) + ha4[2] * xd3;
+        let xd4 = (xd + ha4[0] * a1 + ha4[1] * a2) + ha4[2] * a3;
+        let a4 = accel(x4, xd4, n13);
+        let x5 = (x + ha5[0] * xd + ha5[1] * xd2 + ha5[2] * xd3) + ha5[3] * xd4;
+        let xd5 = (xd + ha5[0] * a1 + ha5[1] * a2 + ha5[2] * a3) + ha5[3] * a4;
+        let a5 = accel(x5, xd5, n12);
+        let x6 = (x + ha6[0] * xd2 + ha6[1] * xd3 + ha6[2] * xd4) + ha6[3] * xd5;
+        let xd6 = (xd + ha6[0] * a2 + ha6[1] * a3 + ha6[2] * a4) + ha6[3] * a5;
+        let a6 = accel(x6, xd6, n12);
+        let x7 = (x + ha7[0] * xd + ha7[1] * xd2 + ha7[2] * xd3 + ha7[3] * xd4) + ha7[4] * xd6;
+        let xd7 = (xd + ha7[0] * a1 + ha7[1] * a2 + ha7[2] * a3 + ha7[3] * a4) + ha7[4] * a6;
+        let a7 = accel(x7, xd7, n1);
+        let x_end = x + h * (B[0] * (xd + xd7) + B[1] * (xd3 + xd4) + B[2] * (xd5 + xd6));
+        let xd_end = xd + h * (B[0] * (a1 + a7) + B[1] * (a3 + a4) + B[2] * (a5 + a6));
+        Ok(PlantState { x_m: x_end, v_m_per_s: xd_end, voltage_v: v1, v_h_v: branch.v_h(cap * v1 + tr * x_end) })
     }
 
     /// Advances one period as [`SimulatedRig::advance`], with the external force
@@ -301,12 +376,49 @@ impl SimulatedRig {
         let u = self.dac(command_v);
         self.command_v = u;
         let n = self.params.simulator.substeps;
-        let h = self.params.sample_time_s / f64::from(n);
+        let h = self.substep_s;
         let t0 = self.time_s;
         for i in 0..n {
             let t = t0 + h * f64::from(i);
             let s = self.state;
-            let next = self.rk4(&s, t, h, u)?;
+            // The direction of the hysteresis branch: the sign of the drive, or
+            // the last one while the drive is exactly zero (at rest).
+            let r0 = self.drive(&s, u);
+            let sign = if r0 > 0.0 {
+                1.0
+            } else if r0 < 0.0 {
+                -1.0
+            } else {
+                self.branch.map_or(1.0, |b| b.sign())
+            };
+            let mut branch = self.branch_for(&s, sign)?;
+            let trial = match self.substep(&s, &branch, t, h, self.r6, u, (r0 != 0.0).then_some(r0)) {
+                Ok(next) => {
+                    let r1 = self.drive(&next, u);
+                    if r1 * sign < 0.0 {
+                        Err(r0 / (r0 - r1))
+                    } else {
+                        Ok(next)
+                    }
+                }
+                Err(theta) => Err(theta),
+            };
+            let next = match trial {
+                Ok(next) => next,
+                Err(theta) => {
+                    // A reversal inside the sub-step: step to where the drive,
+                    // interpolated linearly, crosses zero, and restart the rest
+                    // on a new branch the other way (docs/simulator.md).
+                    let h1 = theta.clamp(0.0, 1.0) * h;
+                    let r6_1 = libm::exp(-h1 * self.inv_tau / 6.0);
+                    let mid = self.substep(&s, &branch, t, h1, r6_1, u, None).unwrap_or(s);
+                    let p = &self.params.plant;
+                    let w_mid = p.capacitance_f * mid.voltage_v + p.transformer_ratio_n_per_v * mid.x_m;
+                    branch = self.duhem.branch(mid.v_h_v, w_mid, -sign)?;
+                    self.substep(&mid, &branch, t + h1, h - h1, self.r6 / r6_1, u, None).unwrap_or(mid)
+                }
+            };
+            self.branch = Some(branch);
             if !(next.x_m.is_finite()
                 && next.v_m_per_s.is_finite()
                 && next.voltage_v.is_finite()

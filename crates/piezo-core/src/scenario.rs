@@ -248,3 +248,26 @@ pub fn run<F: FnMut(&Record)>(
     let n = scenario.periods(kernel.sample_time_s);
     sim.run(&scenario.reference, n, sink)
 }
+
+/// Drives the simulated rig open-loop with a recorded command sequence (one
+/// command per period, before the DAC), handing the true state at the start of
+/// each period to `sink`. With the commands of a closed-loop run this measures
+/// the simulator alone: the loop is not closed again, so an ADC code that flips
+/// between two runs cannot change the commands (docs/simulator.md).
+///
+/// # Errors
+/// Invalid parameters or a simulator failure.
+pub fn replay<F: FnMut(&crate::plant::PlantState)>(
+    rig: RigParams,
+    environment: ExternalForce,
+    commands: &[f64],
+    mut sink: F,
+) -> Result<(), RunError> {
+    let mut sim = SimulatedRig::new(rig, environment, 0)?;
+    for &u in commands {
+        sink(sim.state());
+        let time_s = sim.time_s();
+        sim.advance(u).map_err(|error| RunError::Sim { time_s, error })?;
+    }
+    Ok(())
+}

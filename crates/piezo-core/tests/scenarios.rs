@@ -4,7 +4,9 @@
 #![allow(clippy::panic, clippy::unwrap_used)]
 
 use piezo_core::config::{Config, ConfigError, DEFAULT_CONFIG_TOML};
-use piezo_core::scenario::run;
+use piezo_core::reference::Signal;
+use piezo_core::scenario::{replay, run};
+use piezo_core::{Kernel, SimulatedRig};
 
 #[test]
 fn default_config_is_valid_and_has_the_five_experiments() {
@@ -68,30 +70,32 @@ fn every_scenario_runs_to_the_end() {
     }
 }
 
-/// Largest |x_default - x_fine| over a scenario, in m.
+/// Largest |x_default - x_fine| over a scenario, in m: the commands of the
+/// closed-loop run at the default sub-steps, replayed open-loop at the default
+/// and at 16x finer sub-steps (the simulator alone; see
+/// `closed_loop_amplifies_a_sub_nanometre_kick` for why not two closed loops).
 fn substep_deviation(cfg: &Config, name: &str) -> f64 {
     let s = cfg.scenario(name).expect("exists").scenario();
+    let mut commands = Vec::new();
+    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| commands.push(r.voltage_command_v)).expect("runs");
     let mut coarse = Vec::new();
-    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| coarse.push(r.x_m)).expect("runs");
+    replay(cfg.rig_params(), s.external_force, &commands, |st| coarse.push(st.x_m)).expect("replays");
     let mut fine_rig = cfg.rig_params();
     fine_rig.simulator.substeps *= 16;
     let mut worst: f64 = 0.0;
     let mut i = 0;
-    run(fine_rig, cfg.kernel_params(), &s, |r| {
-        worst = worst.max((r.x_m - coarse[i]).abs());
+    replay(fine_rig, s.external_force, &commands, |st| {
+        worst = worst.max((st.x_m - coarse[i]).abs());
         i += 1;
     })
-    .expect("runs");
+    .expect("replays");
+    assert_eq!(i, coarse.len());
     worst
 }
 
-// Known failure, kept runnable: on the reference rig the 10 kHz staircase drive
-// rings the ~10 kHz mode and the Duhem law ratchets on the intra-period charge
-// reversals; the closed loops then amplify sub-step differences (measured
-// 2026-12-13 at the default 16 sub-steps: e1 5.0 nm, e2 31 nm, e3 151 nm, e4 4.5 nm,
-// e5 8.2 nm; docs/simulator.md).
+// Measured 2026-12-13 at the default 14 sub-steps: e1 0.27 nm, e2 0.25 nm,
+// e3 0.19 nm, e4 0.27 nm, e5 0.37 nm (docs/simulator.md).
 #[test]
-#[ignore = "known failure on the reference rig, see docs/simulator.md; run with --ignored"]
 fn default_substeps_agree_with_16x_finer() {
     let cfg = Config::default_config().expect("valid");
     let mut report = String::new();
@@ -103,6 +107,40 @@ fn default_substeps_agree_with_16x_finer() {
     }
     println!("{report}");
     assert!(worst <= 1.0e-9, "deviation from 16x finer sub-steps above 1 nm:\n{report}");
+}
+
+/// Why the accuracy is measured on replayed commands: closing the loop again
+/// turns a 0.1 nm difference of the plant into tens of nanometres (the
+/// measurement's 1.5 nm ADC code flips once, the loop answers, the hysteresis
+/// keeps the difference), whatever the integrator.
+#[test]
+fn closed_loop_amplifies_a_sub_nanometre_kick() {
+    let cfg = Config::default_config().expect("valid");
+    let s = cfg.scenario("e3_closed_loop_compensated").expect("exists").scenario();
+    let run_with_kick = |kick_n: f64| -> Vec<f64> {
+        let mut rig = SimulatedRig::new(cfg.rig_params(), s.external_force, s.seed).expect("valid");
+        let mut kernel = Kernel::new(cfg.kernel_params(), s.mode, s.compensation).expect("valid");
+        kernel.set_feedforward(s.feedforward);
+        let mut xs = Vec::new();
+        for i in 0..s.periods(cfg.loop_.sample_time_s) {
+            let sp = s.reference.sample(i as f64 * cfg.loop_.sample_time_s);
+            let m = rig.measure();
+            let out = kernel.step(&m, &sp);
+            xs.push(rig.state().x_m);
+            if i == 3000 {
+                // 1 mN for one period (no external force in e3): a ~0.1 nm kick.
+                rig.advance_with_force(out.voltage_v, kick_n).expect("runs");
+            } else {
+                rig.advance(out.voltage_v).expect("runs");
+            }
+        }
+        xs
+    };
+    let (a, b) = (run_with_kick(0.0), run_with_kick(1.0e-3));
+    let kick = (a[3001] - b[3001]).abs();
+    let later = a.iter().zip(&b).skip(3001).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+    assert!(kick < 0.2e-9, "the kick itself is sub-nanometre: {kick:e}");
+    assert!(later > 10.0e-9, "and grows in closed loop: {later:e} m");
 }
 
 /// Shows why e2-e4 cannot reach the paper's bounds on the reference rig as

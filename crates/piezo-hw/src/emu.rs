@@ -21,7 +21,7 @@
 //! [`EmuStats::watchdog`], [`EmuStats::output_v`] and the fault code report it.
 //!
 //! The sample rate is the one the target asks for in `Hello` (the plant's
-//! RK4 sub-steps are scaled to keep the configured step length).
+//! sub-steps are scaled to keep the configured sub-step length).
 //!
 //! Fault injection ([`FaultPlan`]): "every N" counts received commands;
 //! "after S" is plant time since the session started.

@@ -30,7 +30,7 @@ fn config_1khz() -> PathBuf {
     config_at(1000.0)
 }
 
-/// The default config at `hz` (<= 2 kHz): filters at most 0.3 x rate, RK4 step
+/// The default config at `hz` (<= 2 kHz): filters at most 0.3 x rate, sub-step
 /// kept at 12.5 us, 5 stale periods allowed (a loaded 2-core test machine).
 fn config_at(hz: f64) -> PathBuf {
     let mut out = String::new();
