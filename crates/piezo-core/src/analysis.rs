@@ -12,7 +12,8 @@
 //! The observer predicts the position from the commands through the nominal
 //! mechanics and the amplifier, `x_hat = P w - G_N u_c` (see [`crate::observer`]).
 //! With `u_c = H (x_hat - x)`, the position law `v_ctr = H_c (x_ref - x)` and the
-//! command `w = v_ctr + Q u_c` (`Q` the compensation filter), the closed loop's characteristic equation is
+//! command `w = v_ctr + Q u_c` (`Q` the compensation path: the Q-filter of the
+//! mode and the lead on its slope), the closed loop's characteristic equation is
 //!
 //! ```text
 //! (1 + H_c F)(1 + H G_N) - Q H (P - F) = 0
@@ -26,7 +27,7 @@ use nalgebra::{Complex, SMatrix};
 use crate::discrete::{AmplifiedMechanics, Mechanics};
 use crate::filter::LowPass;
 use crate::kernel::Mode;
-use crate::params::{KernelParams, PlantParams, SmcGains};
+use crate::params::{FilterParams, KernelParams, PlantParams, SmcGains};
 
 /// `|z|`.
 fn modulus(z: Complex<f64>) -> f64 {
@@ -182,6 +183,23 @@ fn law(g: &SmcGains, ts: f64, filter_gain: f64) -> Tf {
         den: Poly::from_asc(&[-ts * a, ts]),
     };
     increment.series(&sliding)
+}
+
+/// The compensation path from `u_c` to the command: the Q-filter
+/// `Q = g z / (z - (1 - g))` at `cutoff_hz`, followed by the lead
+/// `1 + lead V_l(z)`, `V_l` the slope estimator at `compensation_lead_cutoff_hz`
+/// (as [`crate::filter::VelocityEstimator`]).
+fn compensation_tf(cutoff_hz: f64, filter: &FilterParams, ts: f64) -> Tf {
+    let gq = LowPass::gain_for(cutoff_hz, ts);
+    let q = Tf { num: Poly::from_asc(&[0.0, gq]), den: Poly::from_asc(&[gq - 1.0, 1.0]) };
+    let gl = LowPass::gain_for(filter.compensation_lead_cutoff_hz, ts);
+    let l = filter.compensation_lead_s;
+    // 1 + l gl (z - 1) / (Ts (z - (1 - gl))) = (Ts (z - (1 - gl)) + l gl (z - 1)) / (Ts (z - (1 - gl)))
+    let lead = Tf {
+        num: Poly::from_asc(&[-ts * (1.0 - gl) - l * gl, ts + l * gl]),
+        den: Poly::from_asc(&[-ts * (1.0 - gl), ts]),
+    };
+    q.series(&lead)
 }
 
 fn nominal_tf(p: &PlantParams, ts: f64) -> Tf {
@@ -342,14 +360,14 @@ impl Analysis {
 
         let obs_char = h.den.mul(&gn.den).add(&h.num.mul(&gn.num));
         let pos_char = hc.den.mul(&f.den).add(&hc.num.mul(&f.num));
-        // The compensation's Q-filter on u_c, Q = g z / (z - (1 - g)).
-        let gq = LowPass::gain_for(kernel.filter.compensation_cutoff_hz, ts);
-        let q = Tf { num: Poly::from_asc(&[0.0, gq]), den: Poly::from_asc(&[gq - 1.0, 1.0]) };
+        // The compensation's Q-filter on u_c, one cut-off per mode, with its lead.
+        let q_open = compensation_tf(kernel.filter.compensation_cutoff_hz, &kernel.filter, ts);
+        let q_pos = compensation_tf(kernel.filter.position_compensation_cutoff_hz, &kernel.filter, ts);
         // (dC dF + nC nF)(dH dN + nH nN) dP dQ - nQ nH dC dN (nP dF - nF dP)
         let coupling =
-            |dc: &Poly| q.num.mul(&h.num).mul(dc).mul(&gn.den).mul(&p.num.mul(&f.den).sub(&f.num.mul(&p.den)));
-        let open_char = f.den.mul(&obs_char).mul(&p.den).mul(&q.den).sub(&coupling(&Poly::one()));
-        let comp_char = pos_char.mul(&obs_char).mul(&p.den).mul(&q.den).sub(&coupling(&hc.den));
+            |dc: &Poly, q: &Tf| q.num.mul(&h.num).mul(dc).mul(&gn.den).mul(&p.num.mul(&f.den).sub(&f.num.mul(&p.den)));
+        let open_char = f.den.mul(&obs_char).mul(&p.den).mul(&q_open.den).sub(&coupling(&Poly::one(), &q_open));
+        let comp_char = pos_char.mul(&obs_char).mul(&p.den).mul(&q_pos.den).sub(&coupling(&hc.den, &q_pos));
         let l_obs = h.series(&gn);
         let l_pos = hc.series(&f);
         [

@@ -4,11 +4,17 @@
 use crate::params::{FilterParams, SmcGains};
 
 /// Disturbance observer gains.
-pub const OBSERVER: SmcGains = SmcGains { c: 10_000.0, d: 30_000.0, k_u: 0.01 };
+pub const OBSERVER: SmcGains = SmcGains { c: 11_200.0, d: 29_000.0, k_u: 0.01 };
 /// Position controller gains.
-pub const CONTROLLER: SmcGains = SmcGains { c: 10_000.0, d: 100_000.0, k_u: 0.0006 };
+pub const CONTROLLER: SmcGains = SmcGains { c: 33_900.0, d: 66_600.0, k_u: 0.0003 };
 /// Force controller gains.
 pub const FORCE_CONTROLLER: SmcGains = SmcGains { c: 10_000.0, d: 10_000.0, k_u: 1.0e-10 };
 /// Filters.
-pub const FILTER: FilterParams =
-    FilterParams { velocity_cutoff_hz: 1000.0, hysteresis_input_cutoff_hz: 1000.0, compensation_cutoff_hz: 500.0 };
+pub const FILTER: FilterParams = FilterParams {
+    velocity_cutoff_hz: 2000.0,
+    hysteresis_input_cutoff_hz: 1000.0,
+    compensation_cutoff_hz: 470.0,
+    position_compensation_cutoff_hz: 230.0,
+    compensation_lead_s: 1.1e-4,
+    compensation_lead_cutoff_hz: 260.0,
+};

@@ -44,6 +44,22 @@ impl Mechanics {
     }
 }
 
+/// The low-frequency group delay in s of a sampled transfer function
+/// `num(z) / den(z)` (descending powers of z): `H(e^{jwTs}) ~ H(1) e^{-jw delay}`
+/// for small `w`, i.e. `delay = Ts (den'(1) / den(1) - num'(1) / num(1))`.
+/// Sampling a ~10 kHz mode at 10 kHz makes it large: the nominal mechanics'
+/// staircase response lags by about 3.7 periods (its ringing, seen at the
+/// sampling instants, aliases to a slow approach).
+pub fn dc_group_delay_s(num: &[f64], den: &[f64], ts: f64) -> f64 {
+    let at_one = |p: &[f64]| {
+        let n = p.len().saturating_sub(1);
+        let value: f64 = p.iter().sum();
+        let slope: f64 = p.iter().enumerate().map(|(i, c)| c * (n - i) as f64).sum();
+        slope / value
+    };
+    ts * (at_one(den) - at_one(num))
+}
+
 /// The amplifier (first-order lag `tau`) in series with the mechanics, sampled
 /// with a held command: state `[x, x', v]`.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -14,8 +14,9 @@
 use serde::Deserialize;
 
 use crate::controller::{ForceController, PositionController};
+use crate::discrete::{dc_group_delay_s, AmplifiedMechanics, Mechanics};
 use crate::duhem::{Duhem, HysteresisEstimator};
-use crate::filter::LowPass;
+use crate::filter::{LowPass, VelocityEstimator};
 use crate::observer::{DisturbanceObserver, ObserverOutput};
 use crate::params::{KernelParams, ParamError};
 use crate::reference::Setpoint;
@@ -127,6 +128,9 @@ pub struct Kernel {
     hysteresis: HysteresisEstimator,
     hysteresis_input: LowPass,
     compensation_filter: LowPass,
+    compensation_slope: VelocityEstimator,
+    compensation_lead_s: f64,
+    model_matching_lag_s: f64,
     position: PositionController,
     force: ForceController,
     state: State,
@@ -148,6 +152,20 @@ impl Kernel {
         let amp = params.amplifier;
         let span = amp.voltage_max_v - amp.voltage_min_v;
         let n = params.nominal;
+        let filter = params.filter;
+        let q_cutoff_hz =
+            if mode == Mode::Position { filter.position_compensation_cutoff_hz } else { filter.compensation_cutoff_hz };
+        // Model matching (15): the compensated rig should answer v_ctr as the
+        // nominal model does, but its command goes through the amplifier, whose
+        // smoothing of the staircase leaves less of the ~10 kHz ringing at the
+        // sampling instants. Sampled, the nominal mechanics lag the amplified ones
+        // by the difference of their low-frequency group delays (189 us on the
+        // reference rig), which the observer (it models the amplifier) does not
+        // put into u_c. See `docs/gains.md`.
+        let (gn_num, gn_den) = Mechanics::zoh(&n, ts).position_tf();
+        let (p_num, p_den) = AmplifiedMechanics::zoh(&n, amp.time_constant_s, ts).position_tf();
+        let lag = dc_group_delay_s(&gn_num, &gn_den, ts) - dc_group_delay_s(&p_num, &p_den, ts);
+        let model_matching_lag_s = if lag.is_finite() { lag } else { 0.0 };
         Ok(Self {
             params,
             mode,
@@ -165,7 +183,10 @@ impl Kernel {
                 transformer_ratio_n_per_v: n.transformer_ratio_n_per_v,
             }),
             hysteresis_input: LowPass::new(params.filter.hysteresis_input_cutoff_hz, ts),
-            compensation_filter: LowPass::new(params.filter.compensation_cutoff_hz, ts),
+            compensation_filter: LowPass::new(q_cutoff_hz, ts),
+            compensation_slope: VelocityEstimator::new(filter.compensation_lead_cutoff_hz, ts),
+            compensation_lead_s: filter.compensation_lead_s,
+            model_matching_lag_s,
             position: PositionController::new(
                 params.controller,
                 n,
@@ -228,6 +249,7 @@ impl Kernel {
         self.hysteresis.reset();
         self.hysteresis_input.reset();
         self.compensation_filter.reset();
+        self.compensation_slope.reset();
         self.position.reset();
         self.force.reset_to(self.params.limits.safe_voltage_v);
         self.state = State::Running;
@@ -349,9 +371,12 @@ impl Kernel {
         telemetry.sigma_ctr = ctr.sigma;
         telemetry.error = ctr.error;
 
-        // Compensation (15).
-        let u_comp = self.compensation_filter.update(obs.u_c_v);
-        let wanted = if self.compensation { ctr.v_ctr_v + u_comp } else { ctr.v_ctr_v };
+        // Compensation (15): Q-filtered u_c with a lead on its slope and, in open
+        // loop, the model matching of the setpoint's path (see `Kernel::new`).
+        let q_u_c = self.compensation_filter.update(obs.u_c_v);
+        let u_comp = q_u_c + self.compensation_lead_s * self.compensation_slope.update(q_u_c);
+        let matching = if self.mode == Mode::OpenLoop { -self.model_matching_lag_s * setpoint.rate } else { 0.0 };
+        let wanted = if self.compensation { ctr.v_ctr_v + u_comp + matching } else { ctr.v_ctr_v };
         let lead = match self.state {
             State::Stopping | State::Stopped => limits.safe_voltage_v,
             _ => wanted,

@@ -304,8 +304,19 @@ pub struct FilterParams {
     pub hysteresis_input_cutoff_hz: f64,
     /// Cut-off of the first-order low-pass on `u_c` before it is added to the
     /// command (the compensation's Q-filter), in Hz. The observer itself and the
-    /// estimates use the unfiltered `u_c`.
+    /// estimates use the unfiltered `u_c`. In open loop and force mode.
     pub compensation_cutoff_hz: f64,
+    /// Cut-off of the Q-filter in position mode, in Hz: there the compensation
+    /// loop is coupled with the position loop, and a lower cut-off keeps that
+    /// loop damped on the hysteretic (small-signal) plant (`docs/gains.md`).
+    pub position_compensation_cutoff_hz: f64,
+    /// Lead added to the Q-filtered `u_c`, in s: the compensation is
+    /// `Q u_c + lead * slope(Q u_c)`, cancelling part of the Q-filter's and the
+    /// observer's lag (0: no lead). Part of the loop analysis.
+    pub compensation_lead_s: f64,
+    /// Cut-off of the first-order low-pass on the slope in the compensation
+    /// lead, in Hz (the slope is the backward difference of `Q u_c`, low-passed).
+    pub compensation_lead_cutoff_hz: f64,
 }
 
 impl FilterParams {
@@ -313,6 +324,16 @@ impl FilterParams {
     pub fn validate(&self, sample_time_s: f64) -> Result<(), ParamError> {
         positive("filter.velocity_cutoff_hz", self.velocity_cutoff_hz)?;
         positive("filter.hysteresis_input_cutoff_hz", self.hysteresis_input_cutoff_hz)?;
+        positive("filter.position_compensation_cutoff_hz", self.position_compensation_cutoff_hz)?;
+        positive("filter.compensation_lead_cutoff_hz", self.compensation_lead_cutoff_hz)?;
+        non_negative("filter.compensation_lead_s", self.compensation_lead_s)?;
+        if self.compensation_lead_s > sample_time_s * 100.0 {
+            return Err(ParamError {
+                field: "filter.compensation_lead_s",
+                reason: "must be at most 100 x loop.sample_time_s",
+                value: self.compensation_lead_s,
+            });
+        }
         let nyquist = 0.5 / sample_time_s;
         if self.velocity_cutoff_hz >= nyquist {
             return Err(ParamError {
@@ -327,6 +348,18 @@ impl FilterParams {
                 reason: "must be below the Nyquist frequency 0.5 / loop.sample_time_s",
                 value: self.compensation_cutoff_hz,
             });
+        }
+        for (field, value) in [
+            ("filter.position_compensation_cutoff_hz", self.position_compensation_cutoff_hz),
+            ("filter.compensation_lead_cutoff_hz", self.compensation_lead_cutoff_hz),
+        ] {
+            if value >= nyquist {
+                return Err(ParamError {
+                    field,
+                    reason: "must be below the Nyquist frequency 0.5 / loop.sample_time_s",
+                    value,
+                });
+            }
         }
         if self.hysteresis_input_cutoff_hz >= nyquist {
             return Err(ParamError {
@@ -519,3 +552,26 @@ pub(crate) const REFERENCE_PLANT: PlantParams = PlantParams {
     capacitance_f: 4.0e-6,
     hysteresis: HysteresisParams { alpha_per_v: 0.012, a_f: 5.0e-5, b_f: 6.0e-6, step_relaxation_per_v: 0.0 },
 };
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn invalid_compensation_filter_fields_are_named() {
+        let ts = 1e-4;
+        let ok = crate::defaults::FILTER;
+        assert!(ok.validate(ts).is_ok());
+        let cases: [(FilterParams, &str); 5] = [
+            (FilterParams { position_compensation_cutoff_hz: 0.0, ..ok }, "filter.position_compensation_cutoff_hz"),
+            (FilterParams { position_compensation_cutoff_hz: 6000.0, ..ok }, "filter.position_compensation_cutoff_hz"),
+            (FilterParams { compensation_lead_s: -1e-4, ..ok }, "filter.compensation_lead_s"),
+            (FilterParams { compensation_lead_s: f64::NAN, ..ok }, "filter.compensation_lead_s"),
+            (FilterParams { compensation_lead_cutoff_hz: 5000.0, ..ok }, "filter.compensation_lead_cutoff_hz"),
+        ];
+        for (f, field) in cases {
+            let e = f.validate(ts).expect_err(field);
+            assert_eq!(e.field, field);
+        }
+    }
+}
