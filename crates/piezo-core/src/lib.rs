@@ -10,7 +10,7 @@
 //! * [`controller`]: sliding-mode position (14)/(17) and force controllers;
 //! * [`kernel`]: one `step` per control period: checks, filters, observer,
 //!   force estimate (16), controller, compensation (15), limits;
-//! * [`reference`]: allocation-free reference generators;
+//! * [`mod@reference`]: allocation-free reference generators;
 //! * [`analysis`]: discrete-time closed-loop poles and margins;
 //! * [`scenario`]: kernel and rig in closed loop;
 //! * `config` (feature `std`): the TOML configuration.
