@@ -185,6 +185,44 @@ fn e3_bottom_is_unreachable_with_a_0_v_floor() {
     assert!(rms < 0.1e-6, "{rms}");
 }
 
+/// Shows why e5 cannot reach the paper's bound on the reference rig as
+/// specified (position gauge 0..100 um): its 200 N load pushes the stack below
+/// the gauge's range for a large part of the run, where the measurement sits at
+/// the range's end and the observer cannot see the motion the force causes.
+#[test]
+fn e5_load_pushes_the_stack_below_the_gauge_range() {
+    let cfg = Config::default_config().expect("valid");
+    let s = cfg.scenario("e5_force_estimation").expect("exists").scenario();
+    let floor = cfg.sensors.position.range_m[0];
+    let (mut below, mut n, mut lowest) = (0usize, 0usize, f64::INFINITY);
+    let (mut sq_below, mut sq_inside) = (0.0, 0.0);
+    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
+        if r.time_s >= s.metric_from_s {
+            n += 1;
+            lowest = lowest.min(r.x_m);
+            let e2 = (r.f_ext_hat_n - r.f_ext_n).powi(2);
+            if r.x_m < floor - 10e-9 {
+                below += 1;
+                sq_below += e2;
+                assert_eq!(r.x_measured_m, floor, "the gauge saturates at its range");
+            } else {
+                sq_inside += e2;
+            }
+        }
+    })
+    .expect("runs");
+    let fraction = below as f64 / n as f64;
+    let share = sq_below / (sq_below + sq_inside);
+    println!(
+        "e5: {:.0} % of the metric window below the gauge (lowest x {:.2} um), {:.0} % of the squared force error there",
+        100.0 * fraction,
+        lowest * 1e6,
+        100.0 * share
+    );
+    assert!(fraction > 0.1 && lowest < -5e-6, "{fraction} {lowest}");
+    assert!(share > 0.5, "most of the error is where the gauge is blind: {share}");
+}
+
 /// Force control against a spring contact: the controller holds the force
 /// estimate on the reference; the true force follows within the estimate's error.
 #[test]
