@@ -12,7 +12,14 @@ EXPECTED_KEYS = {
     "e5_force_estimation": {"rms_error_n", "rms_error_relative"},
 }
 
-NOT_YET = "the physics does not meet this paper bound yet (piezo-core work in progress)"
+FLOOR = (
+    "unreachable on the reference rig: its 0 V amplifier floor leaves the stack up to ~3 um above "
+    "references that go to 0 (piezo-core test e3_bottom_is_unreachable_with_a_0_v_floor)"
+)
+GAUGE = (
+    "unreachable on the reference rig: its 0..100 um gauge is blind for 19 % of e5, where 97 % of the "
+    "squared error lies (piezo-core test e5_load_pushes_the_stack_below_the_gauge_range)"
+)
 
 
 @pytest.fixture(scope="module")
@@ -36,17 +43,17 @@ def test_e4_worse_than_e3(results):
     assert results["e4_closed_loop_uncompensated"]["rms_error_m"] > results["e3_closed_loop_compensated"]["rms_error_m"]
 
 
-@pytest.mark.xfail(strict=False, reason=NOT_YET)
+@pytest.mark.xfail(strict=False, reason=FLOOR)
 def test_e2_bound(results):
     assert results["e2_compensated_open_loop"]["max_error_m"] <= 50e-9
 
 
-@pytest.mark.xfail(strict=False, reason=NOT_YET)
+@pytest.mark.xfail(strict=False, reason=FLOOR)
 def test_e3_bound(results):
     assert results["e3_closed_loop_compensated"]["rms_error_m"] <= 10e-9
 
 
-@pytest.mark.xfail(strict=False, reason=NOT_YET)
+@pytest.mark.xfail(strict=False, reason=GAUGE)
 def test_e5_bound(results):
     assert results["e5_force_estimation"]["rms_error_relative"] <= 0.05
 
