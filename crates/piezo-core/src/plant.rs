@@ -224,10 +224,10 @@ impl SimulatedRig {
     /// current one while it runs that way and the drive is near its start,
     /// else a new one from `s`.
     #[inline(always)]
-    fn branch_for(&self, s: &PlantState, sign: f64) -> Result<Branch, DuhemError> {
+    fn branch_for(&self, current: Option<Branch>, s: &PlantState, sign: f64) -> Result<Branch, DuhemError> {
         let p = &self.params.plant;
         let w = p.capacitance_f * s.voltage_v + p.transformer_ratio_n_per_v * s.x_m;
-        match self.branch {
+        match current {
             Some(b) if b.sign() == sign && b.near(w) => Ok(b),
             _ => self.duhem.branch(s.v_h_v, w, sign),
         }
@@ -368,7 +368,7 @@ impl SimulatedRig {
     ///
     /// # Errors
     /// A non-finite command, an ill-posed hysteresis state, or a non-finite state;
-    /// the rig's state is left as it was before the failing sub-step.
+    /// the rig is then left as it was before the period (state and time).
     pub fn advance(&mut self, command_v: f64) -> Result<(), SimError> {
         if !command_v.is_finite() {
             return Err(SimError::NonFiniteCommand);
@@ -378,9 +378,12 @@ impl SimulatedRig {
         let n = self.params.simulator.substeps;
         let h = self.substep_s;
         let t0 = self.time_s;
+        // Work on copies: a period either completes or leaves the rig as it was.
+        let mut state = self.state;
+        let mut current = self.branch;
         for i in 0..n {
             let t = t0 + h * f64::from(i);
-            let s = self.state;
+            let s = state;
             // The direction of the hysteresis branch: the sign of the drive, or
             // the last one while the drive is exactly zero (at rest).
             let r0 = self.drive(&s, u);
@@ -389,9 +392,9 @@ impl SimulatedRig {
             } else if r0 < 0.0 {
                 -1.0
             } else {
-                self.branch.map_or(1.0, |b| b.sign())
+                current.map_or(1.0, |b| b.sign())
             };
-            let mut branch = self.branch_for(&s, sign)?;
+            let mut branch = self.branch_for(current, &s, sign)?;
             let trial = match self.substep(&s, &branch, t, h, self.r6, u, (r0 != 0.0).then_some(r0)) {
                 Ok(next) => {
                     let r1 = self.drive(&next, u);
@@ -418,7 +421,7 @@ impl SimulatedRig {
                     self.substep(&mid, &branch, t + h1, h - h1, self.r6 / r6_1, u, None).unwrap_or(mid)
                 }
             };
-            self.branch = Some(branch);
+            current = Some(branch);
             if !(next.x_m.is_finite()
                 && next.v_m_per_s.is_finite()
                 && next.voltage_v.is_finite()
@@ -426,8 +429,10 @@ impl SimulatedRig {
             {
                 return Err(SimError::NonFiniteState { time_s: t + h });
             }
-            self.state = next;
+            state = next;
         }
+        self.state = state;
+        self.branch = current;
         self.time_s = t0 + self.params.sample_time_s;
         self.sequence = self.sequence.wrapping_add(1);
         Ok(())

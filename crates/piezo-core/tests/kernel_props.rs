@@ -52,3 +52,46 @@ proptest! {
         }
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(128))]
+
+    /// The simulator under random plant and hysteresis parameters within bounds
+    /// and random commands (NaN, infinities, extremes, steps across the whole
+    /// range): never a panic, and either a finite state or an error that says why
+    /// (an ill-posed hysteresis state, a non-finite command), after which the
+    /// state is still finite.
+    #[test]
+    fn simulator_never_panics_and_stays_finite(
+        scale_m in 0.5..2.0f64, scale_k in 0.5..2.0f64, scale_t in 0.5..2.0f64,
+        scale_alpha in 0.0..3.0f64, scale_a in 0.5..2.0f64, scale_b in 0.5..2.0f64,
+        substeps in 1u32..40,
+        commands in proptest::collection::vec(any_value(), 1..300),
+    ) {
+        use piezo_core::plant::{ExternalForce, SimError};
+        let cfg = Config::default_config().expect("default");
+        let mut rig = cfg.rig_params();
+        rig.plant.mass_kg *= scale_m;
+        rig.plant.stiffness_n_per_m *= scale_k;
+        rig.plant.transformer_ratio_n_per_v *= scale_t;
+        rig.plant.hysteresis.alpha_per_v *= scale_alpha;
+        rig.plant.hysteresis.a_f *= scale_a;
+        rig.plant.hysteresis.b_f *= scale_b;
+        rig.simulator.substeps = substeps;
+        let mut sim = match piezo_core::SimulatedRig::new(rig, ExternalForce::None, 7) {
+            Ok(sim) => sim,
+            Err(_) => return Ok(()), // a combination the validation refuses, by name
+        };
+        for u in commands {
+            let before = *sim.state();
+            match sim.advance(u) {
+                Ok(()) => {}
+                Err(SimError::NonFiniteCommand) => prop_assert!(!u.is_finite()),
+                Err(SimError::Model(_)) => prop_assert_eq!(*sim.state(), before),
+                Err(e) => prop_assert!(false, "unexpected {e}"),
+            }
+            let s = sim.state();
+            prop_assert!(s.x_m.is_finite() && s.v_m_per_s.is_finite() && s.voltage_v.is_finite() && s.v_h_v.is_finite());
+        }
+    }
+}
