@@ -247,7 +247,7 @@ impl SimulatedRig {
     /// 0, 1/3, 2/3, 1/3, 1/2, 1/2, 1).
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn substep(
+    fn substep<const CONTACT: bool>(
         &self,
         s: &PlantState,
         branch: &Branch,
@@ -284,20 +284,16 @@ impl SimulatedRig {
         let pc2 = t_m * c2;
         // The external force at the nodes: held, prescribed, or (contact) from
         // the stage's position.
-        let (forces, contact) = match (self.force_override, &self.environment) {
-            (Some(f), _) => ([f; 5], false),
-            (None, ExternalForce::None) => ([0.0; 5], false),
-            (None, ExternalForce::Prescribed { force_n }) => (
-                [
-                    force_n.sample(t).value,
-                    force_n.sample(t + THIRD * h).value,
-                    force_n.sample(t + 0.5 * h).value,
-                    force_n.sample(t + TWO_THIRDS * h).value,
-                    force_n.sample(t + h).value,
-                ],
-                false,
-            ),
-            (None, ExternalForce::Contact { .. }) => ([0.0; 5], true),
+        let forces = match (self.force_override, &self.environment) {
+            (Some(f), _) => [f; 5],
+            (None, ExternalForce::Prescribed { force_n }) => [
+                force_n.sample(t).value,
+                force_n.sample(t + THIRD * h).value,
+                force_n.sample(t + 0.5 * h).value,
+                force_n.sample(t + TWO_THIRDS * h).value,
+                force_n.sample(t + h).value,
+            ],
+            (None, ExternalForce::None | ExternalForce::Contact { .. }) => [0.0; 5],
         };
         let node = |v: f64, f: f64| -> (f64, f64) {
             let ub = (cap * v - w0) * inv_d0;
@@ -311,7 +307,7 @@ impl SimulatedRig {
         let accel = |x: f64, xd: f64, n: (f64, f64)| -> f64 {
             let u = n.0 + bx * x;
             let mut a = n.1 - kx * x - c_m * xd - pc2 * (u * u);
-            if contact {
+            if CONTACT {
                 a -= self.environment.force_n(0.0, x) * inv_m;
             }
             a
@@ -352,6 +348,27 @@ impl SimulatedRig {
         Ok(PlantState { x_m: x_end, v_m_per_s: xd_end, voltage_v: v1, v_h_v: branch.v_h(cap * v1 + tr * x_end) })
     }
 
+    /// [`SimulatedRig::substep`] with or without a contact force depending on the state.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn substep_any(
+        &self,
+        contact: bool,
+        s: &PlantState,
+        branch: &Branch,
+        t: f64,
+        h: f64,
+        r6: f64,
+        u: f64,
+        watch: Option<f64>,
+    ) -> Result<PlantState, f64> {
+        if contact {
+            self.substep::<true>(s, branch, t, h, r6, u, watch)
+        } else {
+            self.substep::<false>(s, branch, t, h, r6, u, watch)
+        }
+    }
+
     /// Advances one period as [`SimulatedRig::advance`], with the external force
     /// held at `force_n` instead of the environment's (for model-based estimators).
     ///
@@ -378,6 +395,7 @@ impl SimulatedRig {
         let n = self.params.simulator.substeps;
         let h = self.substep_s;
         let t0 = self.time_s;
+        let contact = self.force_override.is_none() && matches!(self.environment, ExternalForce::Contact { .. });
         // Work on copies: a period either completes or leaves the rig as it was.
         let mut state = self.state;
         let mut current = self.branch;
@@ -395,7 +413,7 @@ impl SimulatedRig {
                 current.map_or(1.0, |b| b.sign())
             };
             let mut branch = self.branch_for(current, &s, sign)?;
-            let trial = match self.substep(&s, &branch, t, h, self.r6, u, (r0 != 0.0).then_some(r0)) {
+            let trial = match self.substep_any(contact, &s, &branch, t, h, self.r6, u, (r0 != 0.0).then_some(r0)) {
                 Ok(next) => {
                     let r1 = self.drive(&next, u);
                     if r1 * sign < 0.0 {
@@ -414,11 +432,11 @@ impl SimulatedRig {
                     // on a new branch the other way (docs/simulator.md).
                     let h1 = theta.clamp(0.0, 1.0) * h;
                     let r6_1 = libm::exp(-h1 * self.inv_tau / 6.0);
-                    let mid = self.substep(&s, &branch, t, h1, r6_1, u, None).unwrap_or(s);
+                    let mid = self.substep_any(contact, &s, &branch, t, h1, r6_1, u, None).unwrap_or(s);
                     let p = &self.params.plant;
                     let w_mid = p.capacitance_f * mid.voltage_v + p.transformer_ratio_n_per_v * mid.x_m;
                     branch = self.duhem.branch(mid.v_h_v, w_mid, -sign)?;
-                    self.substep(&mid, &branch, t + h1, h - h1, self.r6 / r6_1, u, None).unwrap_or(mid)
+                    self.substep_any(contact, &mid, &branch, t + h1, h - h1, self.r6 / r6_1, u, None).unwrap_or(mid)
                 }
             };
             current = Some(branch);
