@@ -34,6 +34,19 @@ fn benches(c: &mut Criterion) {
         })
     });
 
+    // The same with a moving measurement: the cost must not depend on the input
+    // (a still one once made filter states subnormal, at 2.6x the cost).
+    let mut k = Kernel::new(cfg.kernel_params(), Mode::Position, true).expect("valid");
+    let mut i = 0u32;
+    c.bench_function("kernel_step_position_compensated_moving", |b| {
+        b.iter(|| {
+            i = i.wrapping_add(1);
+            let x = 24e-6 + 1e-6 * libm::sin(f64::from(i % 10_000) * 6.283e-4);
+            let m = Measurement { sequence: i, position_m: black_box(x), force_n: 0.0, voltage_v: 50.0 };
+            black_box(k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 }))
+        })
+    });
+
     let sc = cfg.scenario("e3_closed_loop_compensated").expect("exists").scenario();
     let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &sc).expect("valid");
     c.bench_function("simulated_period_e3", |b| {

@@ -4,6 +4,10 @@
 
 use core::f64::consts::PI;
 
+/// Magnitudes below this are flushed to zero in filter states (far below any
+/// physical signal, far above the subnormal range, where arithmetic is slow).
+pub const TINY: f64 = 1.0e-200;
+
 /// A first-order low-pass, discretised exactly for a held input:
 /// `y(k) = y(k-1) + g (u(k) - y(k-1))` with `g = 1 - exp(-2 pi f_c Ts)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -34,6 +38,11 @@ impl LowPass {
     pub fn update(&mut self, u: f64) -> f64 {
         if self.started {
             self.y += self.gain * (u - self.y);
+            // A state decaying to zero (the velocity of a still stage) would reach
+            // subnormal numbers, on which arithmetic is many times slower: flush.
+            if self.y.abs() < TINY {
+                self.y = 0.0;
+            }
         } else {
             self.y = u;
             self.started = true;
@@ -135,5 +144,21 @@ mod tests {
             est = v.update(3.0e-3 * k as f64 * 1e-4);
         }
         assert!((est - 3.0e-3).abs() < 1e-9, "{est}");
+    }
+
+    #[test]
+    fn a_decaying_state_is_flushed_to_zero_not_subnormal() {
+        // Subnormal numbers make arithmetic many times slower (a still stage's
+        // velocity estimate decays towards zero): the state must skip them.
+        let mut v = VelocityEstimator::new(1000.0, 1e-4);
+        v.update(0.0);
+        v.update(1e-6);
+        let mut reached_zero = false;
+        for _ in 0..100_000 {
+            let y = v.update(1e-6);
+            assert!(y == 0.0 || y.is_normal(), "subnormal state {y:e}");
+            reached_zero |= y == 0.0;
+        }
+        assert!(reached_zero);
     }
 }

@@ -449,6 +449,11 @@ impl SimulatedRig {
             }
             state = next;
         }
+        // At rest the ringing decays towards zero velocity: skip the subnormal
+        // numbers, on which arithmetic is many times slower.
+        if state.v_m_per_s.abs() < crate::filter::TINY {
+            state.v_m_per_s = 0.0;
+        }
         self.state = state;
         self.branch = current;
         self.time_s = t0 + self.params.sample_time_s;
