@@ -61,6 +61,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if let Some(v) = env("SLEW") {
         cfg.limits.slew_rate_v_per_s = v;
     }
+    if let Some(v) = env("POS_COMP_FC") {
+        cfg.filter.position_compensation_cutoff_hz = v;
+    }
+    if let Some(v) = env("LEAD_S") {
+        cfg.filter.compensation_lead_s = v;
+    }
+    if let Some(v) = env("LEAD_FC") {
+        cfg.filter.compensation_lead_cutoff_hz = v;
+    }
+    if let Some(v) = env("SEED") {
+        for sc in cfg.scenario.values_mut() {
+            sc.seed = v as u64;
+        }
+    }
     if let Err(e) = cfg.validate() {
         println!("validate: {e}");
     }
