@@ -437,7 +437,7 @@ impl Default for SimulatorParams {
 }
 
 /// The simulator's default sub-steps per control period (see `docs/simulator.md`).
-pub const DEFAULT_SUBSTEPS: u32 = 14;
+pub const DEFAULT_SUBSTEPS: u32 = 13;
 
 impl SimulatorParams {
     /// Checks each field.

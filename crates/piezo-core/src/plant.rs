@@ -17,12 +17,13 @@
 //! * the mechanics take one step of Butcher's seven-stage sixth-order
 //!   Runge-Kutta method per sub-step, with `v_h(w)` inside;
 //! * a reversal (the drive `r = w'` changes sign) is located inside the sub-step
-//!   by linear interpolation of `r`, and the rest of the sub-step restarts on a
-//!   new branch the other way, so no step straddles the discontinuity of (7).
+//!   (the root of the cubic through `r` and `r'` at both ends), and the rest of
+//!   the sub-step restarts on a new branch the other way, so no step straddles
+//!   the discontinuity of (7).
 //!
 //! The test `default_substeps_agree_with_16x_finer` checks the default against
 //! 16x finer sub-steps on every scenario of the reference file (within 1 nm;
-//! measured 0.19-0.37 nm). See `docs/simulator.md`.
+//! measured 0.25-0.46 nm at the default 13). See `docs/simulator.md`.
 
 use rand_core::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -124,6 +125,30 @@ pub fn quantise(value: f64, min: f64, max: f64, bits: u8) -> f64 {
     let lsb = (max - min) / levels;
     let clamped = value.clamp(min, max);
     min + libm::round((clamped - min) / lsb) * lsb
+}
+
+/// Where `r` crosses zero between `(0, r0)` and `(len, r1)`, as a fraction of
+/// `len`, from the cubic through both values and slopes `d0`, `d1` (Newton's
+/// method from the linear interpolation; the linear one if the cubic fails).
+#[inline]
+fn crossing(r0: f64, d0: f64, r1: f64, d1: f64, len: f64) -> f64 {
+    let linear = (r0 / (r0 - r1)).clamp(0.0, 1.0);
+    let (m0, m1) = (d0 * len, d1 * len);
+    let mut th = linear;
+    for _ in 0..4 {
+        let (t2, t3) = (th * th, th * th * th);
+        let f =
+            (2.0 * t3 - 3.0 * t2 + 1.0) * r0 + (t3 - 2.0 * t2 + th) * m0 + (3.0 * t2 - 2.0 * t3) * r1 + (t3 - t2) * m1;
+        let df = (6.0 * t2 - 6.0 * th) * (r0 - r1) + (3.0 * t2 - 4.0 * th + 1.0) * m0 + (3.0 * t2 - 2.0 * th) * m1;
+        if df == 0.0 || !df.is_finite() {
+            return linear;
+        }
+        th -= f / df;
+        if !(0.0..=1.0).contains(&th) {
+            return linear;
+        }
+    }
+    th
 }
 
 /// The simulated rig.
@@ -325,10 +350,14 @@ impl SimulatedRig {
         let a2 = accel(x2, xd2, n13);
         let (x3, xd3) = (x + h23 * xd2, xd + h23 * a2);
         let a3 = accel(x3, xd3, n23);
+        // The drive r = C v' + T x' and its slope r' = -C v' / tau + T x''.
+        let inv_tau = self.inv_tau;
+        let drive = |v: f64, xd: f64| cap * (u - v) * inv_tau + tr * xd;
+        let slope = |v: f64, a: f64| -cap * (u - v) * inv_tau * inv_tau + tr * a;
         if let Some(r0) = watch {
-            let r23 = cap * (u - v23) * self.inv_tau + tr * xd3;
+            let r23 = drive(v23, xd3);
             if r23 * r0 < 0.0 {
-                return Err(TWO_THIRDS * r0 / (r0 - r23));
+                return Err(TWO_THIRDS * crossing(r0, slope(v0, a1), r23, slope(v23, a3), h23));
             }
         }
         let x4 = (x + ha4[0] * xd + ha4[1] * xd2) + ha4[2] * xd3;
@@ -345,6 +374,12 @@ impl SimulatedRig {
         let a7 = accel(x7, xd7, n1);
         let x_end = x + h * (B[0] * (xd + xd7) + B[1] * (xd3 + xd4) + B[2] * (xd5 + xd6));
         let xd_end = xd + h * (B[0] * (a1 + a7) + B[1] * (a3 + a4) + B[2] * (a5 + a6));
+        if let Some(r0) = watch {
+            let r1 = drive(v1, xd_end);
+            if r1 * r0 < 0.0 {
+                return Err(crossing(r0, slope(v0, a1), r1, slope(v1, a7), h));
+            }
+        }
         Ok(PlantState { x_m: x_end, v_m_per_s: xd_end, voltage_v: v1, v_h_v: branch.v_h(cap * v1 + tr * x_end) })
     }
 
@@ -413,23 +448,13 @@ impl SimulatedRig {
                 current.map_or(1.0, |b| b.sign())
             };
             let mut branch = self.branch_for(current, &s, sign)?;
-            let trial = match self.substep_any(contact, &s, &branch, t, h, self.r6, u, (r0 != 0.0).then_some(r0)) {
-                Ok(next) => {
-                    let r1 = self.drive(&next, u);
-                    if r1 * sign < 0.0 {
-                        Err(r0 / (r0 - r1))
-                    } else {
-                        Ok(next)
-                    }
-                }
-                Err(theta) => Err(theta),
-            };
+            let trial = self.substep_any(contact, &s, &branch, t, h, self.r6, u, (r0 != 0.0).then_some(r0));
             let next = match trial {
                 Ok(next) => next,
                 Err(theta) => {
-                    // A reversal inside the sub-step: step to where the drive,
-                    // interpolated linearly, crosses zero, and restart the rest
-                    // on a new branch the other way (docs/simulator.md).
+                    // A reversal inside the sub-step: step to where the drive
+                    // crosses zero, and restart the rest on a new branch the
+                    // other way (docs/simulator.md).
                     let h1 = theta.clamp(0.0, 1.0) * h;
                     let r6_1 = libm::exp(-h1 * self.inv_tau / 6.0);
                     let mid = self.substep_any(contact, &s, &branch, t, h1, r6_1, u, None).unwrap_or(s);

@@ -93,8 +93,8 @@ fn substep_deviation(cfg: &Config, name: &str) -> f64 {
     worst
 }
 
-// Measured 2026-12-13 at the default 14 sub-steps: e1 0.27 nm, e2 0.25 nm,
-// e3 0.19 nm, e4 0.27 nm, e5 0.37 nm (docs/simulator.md).
+// Measured 2026-12-13 at the default 13 sub-steps: e1 0.29 nm, e2 0.25 nm,
+// e3 0.30 nm, e4 0.33 nm, e5 0.46 nm (docs/simulator.md).
 #[test]
 fn default_substeps_agree_with_16x_finer() {
     let cfg = Config::default_config().expect("valid");
