@@ -260,10 +260,10 @@ impl SimulatedRig {
 
     /// One sub-step of length `h` from `s` at time `t` under command `u`, with
     /// the hysteresis on `branch`; `r6 = exp(-h / (6 tau))`. With `watch = Some(r0)`
-    /// (the drive at the start), a drive of the other sign at the node 2/3 ends
-    /// the step early with `Err(theta)`, the fraction of the step where the
-    /// drive, interpolated linearly, crosses zero. (A check at the node 1/3,
-    /// where the stage is only first-order, was measured to locate worse.)
+    /// (the drive at the start), a drive of the other sign at the node 2/3 or at
+    /// the end ends the step with `Err(theta)`, the fraction of the step where
+    /// the drive crosses zero ([`crossing`]). (A check at the node 1/3, where
+    /// the stage is only first-order, was measured to locate worse.)
     ///
     /// The amplifier `v' = (u - v) / tau` is solved exactly; `v_h` is the branch's
     /// function of `w = C v + T x` ([`crate::duhem::Branch`]); the mechanics
