@@ -301,7 +301,10 @@ fn serial_framing_with_dropped_and_corrupted_measurements() {
     let s = &r.summary;
     accounted(s);
     assert!(u(&es, "dropped") >= 15 && u(&es, "corrupted") >= 10, "{es}");
-    assert!(u(s, "measurements_missing") >= u(&es, "dropped") + u(&es, "corrupted"), "{s} vs {es}");
+    // Every dropped or corrupted answer is a missing measurement, except for
+    // answers to commands sent after the last counted period (the stop).
+    let after_last = u(s, "commands_sent").saturating_sub(u(s, "periods"));
+    assert!(u(s, "measurements_missing") + after_last >= u(&es, "dropped") + u(&es, "corrupted"), "{s} vs {es}");
 }
 
 #[test]
