@@ -151,6 +151,15 @@ fn crossing(r0: f64, d0: f64, r1: f64, d1: f64, len: f64) -> f64 {
     th
 }
 
+/// A stretch of a control period: start `t` (s), length `h` (s), and
+/// `r6 = exp(-h / (6 tau))` for the amplifier's exact solution at the nodes.
+#[derive(Debug, Clone, Copy)]
+struct Span {
+    t: f64,
+    h: f64,
+    r6: f64,
+}
+
 /// The simulated rig.
 #[derive(Debug, Clone)]
 pub struct SimulatedRig {
@@ -258,8 +267,8 @@ impl SimulatedRig {
         }
     }
 
-    /// One sub-step of length `h` from `s` at time `t` under command `u`, with
-    /// the hysteresis on `branch`; `r6 = exp(-h / (6 tau))`. With `watch = Some(r0)`
+    /// One sub-step over `span` from `s` under command `u`, with the hysteresis
+    /// on `branch`. With `watch = Some(r0)`
     /// (the drive at the start), a drive of the other sign at the node 2/3 or at
     /// the end ends the step with `Err(theta)`, the fraction of the step where
     /// the drive crosses zero ([`crossing`]). (A check at the node 1/3, where
@@ -271,17 +280,15 @@ impl SimulatedRig {
     /// seven-stage sixth-order Runge-Kutta method (Butcher 1964; nodes
     /// 0, 1/3, 2/3, 1/3, 1/2, 1/2, 1).
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     fn substep<const CONTACT: bool>(
         &self,
         s: &PlantState,
         branch: &Branch,
-        t: f64,
-        h: f64,
-        r6: f64,
+        span: Span,
         u: f64,
         watch: Option<f64>,
     ) -> Result<PlantState, f64> {
+        let Span { t, h, r6 } = span;
         let p = &self.params.plant;
         let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
         let inv_m = self.inv_mass;
@@ -385,22 +392,19 @@ impl SimulatedRig {
 
     /// [`SimulatedRig::substep`] with or without a contact force depending on the state.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     fn substep_any(
         &self,
         contact: bool,
         s: &PlantState,
         branch: &Branch,
-        t: f64,
-        h: f64,
-        r6: f64,
+        span: Span,
         u: f64,
         watch: Option<f64>,
     ) -> Result<PlantState, f64> {
         if contact {
-            self.substep::<true>(s, branch, t, h, r6, u, watch)
+            self.substep::<true>(s, branch, span, u, watch)
         } else {
-            self.substep::<false>(s, branch, t, h, r6, u, watch)
+            self.substep::<false>(s, branch, span, u, watch)
         }
     }
 
@@ -448,7 +452,8 @@ impl SimulatedRig {
                 current.map_or(1.0, |b| b.sign())
             };
             let mut branch = self.branch_for(current, &s, sign)?;
-            let trial = self.substep_any(contact, &s, &branch, t, h, self.r6, u, (r0 != 0.0).then_some(r0));
+            let span = Span { t, h, r6: self.r6 };
+            let trial = self.substep_any(contact, &s, &branch, span, u, (r0 != 0.0).then_some(r0));
             let next = match trial {
                 Ok(next) => next,
                 Err(theta) => {
@@ -457,11 +462,13 @@ impl SimulatedRig {
                     // other way (docs/simulator.md).
                     let h1 = theta.clamp(0.0, 1.0) * h;
                     let r6_1 = libm::exp(-h1 * self.inv_tau / 6.0);
-                    let mid = self.substep_any(contact, &s, &branch, t, h1, r6_1, u, None).unwrap_or(s);
+                    let first = Span { t, h: h1, r6: r6_1 };
+                    let mid = self.substep_any(contact, &s, &branch, first, u, None).unwrap_or(s);
                     let p = &self.params.plant;
                     let w_mid = p.capacitance_f * mid.voltage_v + p.transformer_ratio_n_per_v * mid.x_m;
                     branch = self.duhem.branch(mid.v_h_v, w_mid, -sign)?;
-                    self.substep_any(contact, &mid, &branch, t + h1, h - h1, self.r6 / r6_1, u, None).unwrap_or(mid)
+                    let rest = Span { t: t + h1, h: h - h1, r6: self.r6 / r6_1 };
+                    self.substep_any(contact, &mid, &branch, rest, u, None).unwrap_or(mid)
                 }
             };
             current = Some(branch);
