@@ -125,7 +125,7 @@ impl Duhem {
 /// which is linear in `w(v_h)`: with `z = v_h - v_h0`, `beta = a + C`, `mu = alpha s`,
 /// `w - w0 = beta z + (beta - D0) / mu (exp(-mu z) - 1)`, `D0 = D(v_h0, w0)`.
 /// [`Branch::v_h`] inverts that relation to rounding (Newton's method from the
-/// series [`Branch::v_h_series`]). The simulator uses this to
+/// series of the inverse). The simulator uses this to
 /// evaluate `v_h` from `w` inside a sub-step, so no time-integration error enters
 /// the hysteresis memory between reversals.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -172,7 +172,7 @@ impl Branch {
 
     /// Whether `w` is close enough to the start of the branch for the series
     /// of [`Branch::v_h`] (`|c2 u| < 2e-3`): a sub-step that starts there keeps
-    /// its stages inside the range of [`Branch::v_h_series`].
+    /// its stages inside the range of [`Branch::quadratic`].
     #[inline]
     pub fn near(&self, w: f64) -> bool {
         (self.c2 * (w - self.w0) * self.inv_d0).abs() < 2.0e-3
@@ -228,16 +228,6 @@ impl Branch {
         let spread = self.beta - self.d0;
         // (beta - D0) / mu (exp(-p) - 1) = (beta - D0) z (exp(-p) - 1) / p.
         (self.beta * z + spread * z * em1_over_p - y, self.beta - spread * (1.0 + p * em1_over_p))
-    }
-
-    /// `v_h` in V at drive `w` by the series of the inverse to third order:
-    /// relative error about `5 (c2 u)^3` of the increment, `c2 = -alpha s (a + C - D0) / (2 D0)`
-    /// (about 0.03 per V on the reference rig). Cheap, for the stages inside a
-    /// sub-step; [`Branch::v_h`] for the state.
-    #[inline]
-    pub fn v_h_series(&self, w: f64) -> f64 {
-        let u = (w - self.w0) * self.inv_d0;
-        self.v_h0 + u * (1.0 + u * (self.c2 + u * self.c3))
     }
 }
 
@@ -445,11 +435,15 @@ mod tests {
             }
             let got = b.v_h(w0 + dw);
             assert!((got - v_h).abs() < 1e-9 * (v_h - v_h0).abs(), "{got} vs {v_h} (from {v_h0}, dw {dw})");
-            // The series is close for a sub-step's increment (well under a volt).
+            // The quadratic the simulator's stages use is close for a sub-step's
+            // increment (well under a volt).
             if dw.abs() < 1e-5 {
-                let series = b.v_h_series(w0 + dw);
-                let rel = ((series - v_h) / (v_h - v_h0)).abs();
-                assert!(rel < 1e-5, "series {series} vs {v_h}: {rel:e}");
+                let (bw0, bv0, inv_d0, c2) = b.quadratic();
+                let u = (w0 + dw - bw0) * inv_d0;
+                let quadratic = bv0 + u + c2 * u * u;
+                let rel = ((quadratic - v_h) / (v_h - v_h0)).abs();
+                // As documented on `quadratic`: about 2 (c2 u)^2.
+                assert!(rel < 3.0 * (c2 * u).powi(2), "quadratic {quadratic} vs {v_h}: {rel:e}");
             }
         }
     }

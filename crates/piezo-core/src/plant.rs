@@ -247,11 +247,12 @@ impl SimulatedRig {
         quantise(command_v, a.voltage_min_v, a.voltage_max_v, a.dac_bits)
     }
 
-    /// The charge drive `r = w' = C v' + T x'` (in A) under command `u`.
+    /// The charge drive `r = w' = C v' + T x'` (in A) at amplifier output `v`
+    /// and velocity `xd` under command `u`.
     #[inline(always)]
-    fn drive(&self, s: &PlantState, u: f64) -> f64 {
+    fn drive(&self, v: f64, xd: f64, u: f64) -> f64 {
         let p = &self.params.plant;
-        p.capacitance_f * (u - s.voltage_v) * self.inv_tau + p.transformer_ratio_n_per_v * s.v_m_per_s
+        p.capacitance_f * (u - v) * self.inv_tau + p.transformer_ratio_n_per_v * xd
     }
 
     /// The hysteresis branch for a sub-step from `s` in direction `sign`: the
@@ -359,7 +360,7 @@ impl SimulatedRig {
         let a3 = accel(x3, xd3, n23);
         // The drive r = C v' + T x' and its slope r' = -C v' / tau + T x''.
         let inv_tau = self.inv_tau;
-        let drive = |v: f64, xd: f64| cap * (u - v) * inv_tau + tr * xd;
+        let drive = |v: f64, xd: f64| self.drive(v, xd, u);
         let slope = |v: f64, a: f64| -cap * (u - v) * inv_tau * inv_tau + tr * a;
         if let Some(r0) = watch {
             let r23 = drive(v23, xd3);
@@ -443,7 +444,7 @@ impl SimulatedRig {
             let s = state;
             // The direction of the hysteresis branch: the sign of the drive, or
             // the last one while the drive is exactly zero (at rest).
-            let r0 = self.drive(&s, u);
+            let r0 = self.drive(s.voltage_v, s.v_m_per_s, u);
             let sign = if r0 > 0.0 {
                 1.0
             } else if r0 < 0.0 {
