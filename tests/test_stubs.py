@@ -39,5 +39,7 @@ def test_stub_class_members_match():
 
 
 def test_package_reexports_everything():
-    assert set(piezo_smc.__all__) == _runtime_names()
+    # every native name, plus the Python-level API (tuning)
+    assert _runtime_names() <= set(piezo_smc.__all__)
+    assert all(hasattr(piezo_smc, n) for n in piezo_smc.__all__)
     assert (Path(piezo_smc.__file__).parent / "py.typed").exists()

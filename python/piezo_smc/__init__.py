@@ -17,15 +17,20 @@ from ._native import (
     __version__,
     simulate,
 )
+from .tuning import Margins, TuneError, tune, tune_toml
 
 __all__ = [
     "DEFAULT_CONFIG_TOML",
     "Config",
     "ConfigError",
     "Kernel",
+    "Margins",
     "RECORD_FIELDS",
     "Simulation",
     "SimulationError",
+    "TuneError",
     "__version__",
     "simulate",
+    "tune",
+    "tune_toml",
 ]

@@ -1,7 +1,7 @@
 """The ``piezo`` command line.
 
 Exit codes: 0 success (for ``experiments``: every paper bound met), 1 some
-paper bound not met, 2 usage or configuration error.
+paper bound not met (for ``tune``: no gains within the margins), 2 usage or configuration error.
 """
 
 from __future__ import annotations
@@ -127,6 +127,32 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    from . import tuning as tn
+
+    text = Path(args.config).read_text()
+    if args.scale_experiments:
+        text = tn.scale_experiments(text)
+    margins = tn.Margins(modulus_margin=args.modulus_margin, slowest_time_constant_s=args.slowest_time_constant_s)
+    if args.max_evaluations < 1:
+        raise ValueError(f"--max-evaluations must be >= 1 (got {args.max_evaluations})")
+    try:
+        tuned, report = tn.tune_toml(
+            text,
+            margins=margins,
+            simulation=not args.no_simulation,
+            max_evaluations=args.max_evaluations,
+            progress=ex.stderr_progress,
+        )
+    except tn.TuneError as e:
+        print(f"error: cannot tune {args.config}: {e}", file=sys.stderr)
+        return EXIT_BOUND_FAILED
+    Path(args.out).write_text(tuned)
+    print(report.summary())
+    print(f"wrote {args.out}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="piezo", description="piezo-smc: sliding-mode control of piezo stacks")
     sub = p.add_subparsers(dest="command", required=True)
@@ -148,6 +174,30 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check-config", help="validate a configuration and print its loop analysis")
     c.add_argument("config", metavar="CONFIG")
     c.set_defaults(func=cmd_check_config)
+
+    t = sub.add_parser("tune", help="choose every loop's gains and filters for a configuration's stack")
+    t.add_argument("config", metavar="CONFIG", help="configuration file (its gains may be unstable)")
+    t.add_argument("--out", metavar="TUNED.toml", required=True, help="write the tuned configuration here")
+    t.add_argument(
+        "--scale-experiments",
+        action="store_true",
+        help="replace e1..e5 by the paper's experiments scaled to the stack's stroke and force range",
+    )
+    t.add_argument("--no-simulation", action="store_true", help="loop analysis only (skip the scenario search)")
+    t.add_argument(
+        "--max-evaluations",
+        type=int,
+        default=60,
+        help="simulated scenario sets in the search at most (default 60)",
+    )
+    t.add_argument("--modulus-margin", type=float, default=0.5, help="smallest |1 + L| of every loop (default 0.5)")
+    t.add_argument(
+        "--slowest-time-constant-s",
+        type=float,
+        default=1e-3,
+        help="slowest closed-loop mode allowed, s (default 1e-3; see docs/tuning.md)",
+    )
+    t.set_defaults(func=cmd_tune)
 
     a = sub.add_parser("analyze", help="loop analysis (poles, margins) of a configuration")
     a.add_argument("config", metavar="CONFIG", nargs="?")

@@ -6,7 +6,8 @@ TRUE plant state recorded by the simulator:
 * e1: max / rms ``|x - x_hat|`` (observer tracking, open loop);
 * e2: max / rms ``|x - x_nominal|`` (compensated open loop follows the nominal model);
 * e3, e4: rms / max ``|x_ref - x|`` (closed loop with / without compensation);
-* e5: rms ``|F_ext_hat - F_ext|`` in N and relative to the 100 N amplitude.
+* e5: rms ``|F_ext_hat - F_ext|`` in N and relative to the force's amplitude
+  (half its peak-to-peak in the window: 100 N on the reference rig).
 """
 
 from __future__ import annotations
@@ -27,9 +28,6 @@ E3 = "e3_closed_loop_compensated"
 E4 = "e4_closed_loop_uncompensated"
 E5 = "e5_force_estimation"
 EXPERIMENTS = (E1, E2, E3, E4, E5)
-
-#: Amplitude of the e5 external force, N (the relative error's denominator).
-E5_FORCE_AMPLITUDE_N = 100.0
 
 Progress = Callable[[str], None]
 
@@ -62,7 +60,10 @@ def metrics(name: str, run: Dict[str, Any], metric_from_s: float) -> Dict[str, f
     if name == E5:
         e = run["f_ext_hat_n"][sel] - run["f_ext_n"][sel]
         rms = _rms(e)
-        return {"rms_error_n": rms, "rms_error_relative": rms / E5_FORCE_AMPLITUDE_N}
+        f = run["f_ext_n"][sel]
+        amplitude = 0.5 * float(np.max(f) - np.min(f))
+        relative = rms / amplitude if amplitude > 0.0 else math.inf
+        return {"rms_error_n": rms, "rms_error_relative": relative}
     raise ValueError(f"unknown experiment `{name}` (expected one of: {', '.join(EXPERIMENTS)})")
 
 
@@ -93,7 +94,7 @@ PAPER_BOUNDS = (
     (E2, "max_error_m", 50e-9, "max |x - x_nominal| <= 50 nm (Fig. 7d)"),
     (E3, "rms_error_m", 10e-9, "rms |x_ref - x| <= 10 nm (Fig. 9b)"),
     (E4, "rms_error_m", None, "rms |x_ref - x| worse than e3 (Fig. 9a)"),
-    (E5, "rms_error_relative", 0.05, "rms |F_ext_hat - F_ext| <= 5 % of 100 N (Fig. 10)"),
+    (E5, "rms_error_relative", 0.05, "rms |F_ext_hat - F_ext| <= 5 % of the force amplitude, 100 N (Fig. 10)"),
 )
 
 

@@ -1,0 +1,822 @@
+"""Automatic tuning of every loop of a configuration (``piezo tune``).
+
+:func:`tune` chooses the observer, position and force controller gains and the
+filters (velocity estimate, the compensation's Q-filters and lead, the
+hysteresis estimator's input filter) from what the configuration says about the
+stack: the nominal model ``[nominal]`` (mechanics and hysteresis), the
+amplifier's lag, the sample time and, through the Rust loop analysis, every
+block the kernel runs. The ``[plant]`` table (the simulated rig) is only used
+to check the result and to run the scenarios. It works in two stages:
+
+1. **Discrete-time analysis** (``Config.analysis``, in Rust) on the nominal plant
+   and on its small-signal plant, with the margins of :class:`Margins`: for each
+   sliding-mode law the largest integral gain ``K_u C D`` whose loop keeps the
+   modulus margin and the pole radius, then the highest Q-filter cut-offs whose
+   coupled (compensated) loops keep the pole radius.
+2. **Simulation** of the configuration's scenarios (``simulate``, in Rust),
+   shortened to their metric window: a deterministic coordinate search, in log
+   steps, on the scenarios' errors, every step re-checked with the analysis.
+
+The result is the input configuration's text with the tuned keys replaced
+(comments and scenarios kept), validated by ``Config.from_toml`` (what
+``piezo check-config`` runs). Deterministic: no randomness, no wall-clock
+budget; the work is a fixed number of analyses and simulations.
+
+:func:`scale_experiments` writes the paper's five experiments (e1..e5) scaled
+to a stack's stroke and force range, so that they compare across stacks.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
+
+import numpy as np
+
+from . import experiments as ex
+from ._native import Config, ConfigError, SimulationError, simulate
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python < 3.11 only
+    import tomli as tomllib
+
+Progress = Callable[[str], None]
+Value = Union[float, int, bool, str]
+
+
+class TuneError(ValueError):
+    """The configuration cannot be tuned (the message says why)."""
+
+
+@dataclass(frozen=True)
+class Margins:
+    """The stability margins every tuned loop keeps, on the nominal plant and on
+    its small-signal plant (``piezo_core::analysis::small_signal_plant``).
+
+    * ``modulus_margin``: smallest distance ``min |1 + L|`` of the observer's and
+      the position controller's open loop ``L`` from -1. It bounds the other
+      classical margins: phase margin >= ``2 asin(Mm / 2)`` and gain margin
+      >= ``1 / (1 - Mm)`` (:attr:`phase_margin_deg`, :attr:`gain_margin`).
+    * ``slowest_time_constant_s`` (``tau``): every closed-loop pole, of the
+      separate and of the coupled (compensated) loops, has
+      ``|z| <= max(exp(-Ts / tau), rho_N^(1/4))``, ``rho_N`` the pole radius of the
+      nominal mechanics sampled at ``Ts`` (:meth:`pole_radius`). No loop mode is
+      slower than ``tau``, except on a stack whose own mode rings longer (a
+      lightly damped mode below the Nyquist frequency, e.g. a flexure stage):
+      there the loops must decay at least at a quarter of the stack's own rate
+      (in log radius), since no gain of these laws damps the mode with the modulus margin.
+    """
+
+    modulus_margin: float = 0.5
+    slowest_time_constant_s: float = 1.0e-3
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.modulus_margin < 1.0):
+            raise ValueError(f"modulus_margin must be in (0, 1) (got {self.modulus_margin})")
+        if not (self.slowest_time_constant_s > 0.0 and math.isfinite(self.slowest_time_constant_s)):
+            raise ValueError(f"slowest_time_constant_s must be finite and > 0 (got {self.slowest_time_constant_s})")
+
+    @property
+    def phase_margin_deg(self) -> float:
+        """The phase margin the modulus margin guarantees, in degrees."""
+        return math.degrees(2.0 * math.asin(self.modulus_margin / 2.0))
+
+    @property
+    def gain_margin(self) -> float:
+        """The gain margin (a factor) the modulus margin guarantees."""
+        return 1.0 / (1.0 - self.modulus_margin)
+
+    def pole_radius(self, sample_time_s: float, nominal_radius: float = 0.0) -> float:
+        """The largest closed-loop pole modulus allowed at this sample time, for
+        nominal mechanics whose sampled poles have modulus ``nominal_radius``."""
+        return max(math.exp(-sample_time_s / self.slowest_time_constant_s), max(nominal_radius, 0.0) ** 0.25)
+
+
+# --- TOML text editing (comments and layout kept) ----------------------------
+
+_HEADER = re.compile(r"\s*\[\s*([A-Za-z0-9_.\"-]+)\s*\]")
+_KEY = re.compile(r"(\s*)([A-Za-z0-9_]+)(\s*=\s*)")
+
+
+def _toml_value(v: Value) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        if not math.isfinite(v):
+            raise ValueError(f"cannot write a non-finite value ({v})")
+        return repr(float(v))
+    return str(v)  # already TOML (an inline table, an array)
+
+
+def set_values(text: str, values: Mapping[str, Value], note: str = "") -> str:
+    """``text`` with each dotted key (``"observer.k_u"``) set to its value.
+
+    A key present in its table has its line replaced (``note`` becomes the
+    line's comment); a missing key is added under its table's header, and a
+    missing table is appended. Strings are written as given (TOML fragments such
+    as inline tables). Other lines, comments included, are kept."""
+    by_table: Dict[str, Dict[str, Value]] = {}
+    for key, v in values.items():
+        table, _, k = key.rpartition(".")
+        if not table or not k:
+            raise ValueError(f"`{key}` is not a dotted key of a table")
+        by_table.setdefault(table, {})[k] = v
+    comment = f"  # {note}" if note else ""
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines[-1] += "\n"
+    table = ""
+    out: List[str] = []
+    done = set()
+    header_at: Dict[str, int] = {}
+    for line in lines:
+        m = _HEADER.match(line)
+        if m and not line.lstrip().startswith("[["):
+            table = m.group(1).replace(" ", "").replace('"', "")
+            out.append(line)
+            header_at[table] = len(out)
+            continue
+        m = _KEY.match(line)
+        if m and m.group(2) in by_table.get(table, {}):
+            k = m.group(2)
+            out.append(f"{m.group(1)}{k}{m.group(3)}{_toml_value(by_table[table][k])}{comment}\n")
+            done.add((table, k))
+            continue
+        out.append(line)
+    inserts: List[Tuple[int, List[str]]] = []
+    for t, kv in by_table.items():
+        body = [f"{k} = {_toml_value(v)}{comment}\n" for k, v in kv.items() if (t, k) not in done]
+        if not body:
+            continue
+        if t in header_at:
+            inserts.append((header_at[t], body))
+        else:
+            inserts.append((len(out), ["\n", f"[{t}]\n", *body]))
+    for at, body in sorted(inserts, key=lambda x: -x[0]):
+        out[at:at] = body
+    return "".join(out)
+
+
+# --- the stack as the tuner sees it --------------------------------------------
+
+
+@dataclass(frozen=True)
+class Stack:
+    """What the tuner takes from a configuration (SI units)."""
+
+    sample_time_s: float
+    mass_kg: float
+    damping_n_s_per_m: float
+    stiffness_n_per_m: float
+    transformer_ratio_n_per_v: float
+    capacitance_f: float
+    hysteresis: Dict[str, float]
+    voltage_min_v: float
+    voltage_max_v: float
+
+    @classmethod
+    def of(cls, data: Mapping[str, Any]) -> "Stack":
+        """From the parsed TOML of a configuration."""
+        n = data["nominal"]
+        return cls(
+            sample_time_s=float(data["loop"]["sample_time_s"]),
+            mass_kg=float(n["mass_kg"]),
+            damping_n_s_per_m=float(n["damping_n_s_per_m"]),
+            stiffness_n_per_m=float(n["stiffness_n_per_m"]),
+            transformer_ratio_n_per_v=float(n["transformer_ratio_n_per_v"]),
+            capacitance_f=float(n["capacitance_f"]),
+            hysteresis={k: float(v) for k, v in n["hysteresis"].items()},
+            voltage_min_v=float(data["amplifier"]["voltage_min_v"]),
+            voltage_max_v=float(data["amplifier"]["voltage_max_v"]),
+        )
+
+    @property
+    def position_gain_unit(self) -> float:
+        """``k_N Ts^2 / T_N``: the position laws' ``k_u`` at unit loop gain (V s^2/m)."""
+        return self.stiffness_n_per_m * self.sample_time_s**2 / self.transformer_ratio_n_per_v
+
+    @property
+    def first_mode_hz(self) -> float:
+        """The nominal mechanics' undamped natural frequency."""
+        return math.sqrt(self.stiffness_n_per_m / self.mass_kg) / (2.0 * math.pi)
+
+    @property
+    def pole_radius(self) -> float:
+        """Modulus of the nominal mechanics' poles sampled at ``Ts`` (zero-order hold)."""
+        m, c, k = self.mass_kg, self.damping_n_s_per_m, self.stiffness_n_per_m
+        poles = np.roots([m, c, k])
+        return float(np.max(np.abs(np.exp(poles * self.sample_time_s))))
+
+    @property
+    def nyquist_hz(self) -> float:
+        """Half the sample rate."""
+        return 0.5 / self.sample_time_s
+
+    @property
+    def stroke_m(self) -> float:
+        """The nominal free stroke over the amplifier range, ``T/k (v_max - v_min)``."""
+        return self.transformer_ratio_n_per_v / self.stiffness_n_per_m * (self.voltage_max_v - self.voltage_min_v)
+
+    @property
+    def blocked_force_n(self) -> float:
+        """The nominal blocked force over the amplifier range, ``T (v_max - v_min)``."""
+        return self.transformer_ratio_n_per_v * (self.voltage_max_v - self.voltage_min_v)
+
+
+# --- the design: gains and filters in normalised coordinates -------------------
+
+#: The tuned keys, in the order of the coordinate search.
+SEARCH_KEYS = (
+    "observer.k_u",
+    "observer.c",
+    "observer.d",
+    "controller.k_u",
+    "controller.c",
+    "controller.d",
+    "filter.velocity_cutoff_hz",
+    "filter.compensation_cutoff_hz",
+    "filter.position_compensation_cutoff_hz",
+    "filter.compensation_lead_s",
+    "filter.compensation_lead_cutoff_hz",
+)
+
+
+def _clip_below_nyquist(stack: Stack, f_hz: float) -> float:
+    return float(min(f_hz, 0.45 / stack.sample_time_s))
+
+
+def _force_gains(stack: Stack) -> Dict[str, float]:
+    """The force law on ``F_ext_hat``: mostly integral action, ``K_u C D`` a fixed
+    fraction (0.07 per period) of the stiffest possible contact's force gain ``T_N``."""
+    ts = stack.sample_time_s
+    return {
+        "force_controller.c": 1.0 / ts,
+        "force_controller.d": 1.0 / ts,
+        "force_controller.k_u": 0.07 * ts * ts / stack.transformer_ratio_n_per_v,
+    }
+
+
+class _Evaluator:
+    """Counts and caches the Rust analyses of candidate designs."""
+
+    def __init__(self, text: str, stack: Stack, margins: Margins, check_texts: List[str]) -> None:
+        self.text = text
+        self.stack = stack
+        self.margins = margins
+        self.radius = margins.pole_radius(stack.sample_time_s, stack.pole_radius)
+        self.check_texts = check_texts
+        self.analyses = 0
+        self._cache: Dict[Tuple[Tuple[str, float], ...], Optional[Dict[str, Dict[str, Any]]]] = {}
+
+    def analysis(self, values: Mapping[str, Value]) -> Optional[Dict[str, Dict[str, Any]]]:
+        """The loop analysis on the nominal plant, or None if a loop is unstable."""
+        key = tuple(sorted((k, float(v)) for k, v in values.items()))  # type: ignore[arg-type]
+        if key not in self._cache:
+            self.analyses += 1
+            try:
+                self._cache[key] = Config.from_toml(set_values(self.text, values)).analysis()
+            except ConfigError:
+                self._cache[key] = None
+        return self._cache[key]
+
+    def meets(self, a: Optional[Dict[str, Dict[str, Any]]], loops: Tuple[str, ...], modulus: Tuple[str, ...]) -> bool:
+        if a is None:
+            return False
+        if any(a[name]["spectral_radius"] > self.radius for name in loops):
+            return False
+        return all(a[name]["modulus_margin"] >= self.margins.modulus_margin for name in modulus)
+
+    def feasible(self, values: Mapping[str, Value]) -> bool:
+        """Every loop within the margins on the nominal plant, and the checked
+        configurations (the user's, with its own [plant]) accepted."""
+        if not self.meets(self.analysis(values), ALL_LOOPS, MODULUS_LOOPS):
+            return False
+        for text in self.check_texts:
+            try:
+                Config.from_toml(set_values(text, values))
+            except ConfigError:
+                return False
+        return True
+
+
+ALL_LOOPS = (
+    "observer",
+    "position",
+    "compensated_open_loop",
+    "compensated_position",
+    "small_signal_position",
+    "small_signal_compensated_open_loop",
+    "small_signal_compensated_position",
+)
+MODULUS_LOOPS = ("observer", "position", "small_signal_position")
+
+
+def _law(prefix: str, stack: Stack, kappa: float, c_n: float, d_n: float) -> Dict[str, float]:
+    ts = stack.sample_time_s
+    return {f"{prefix}.k_u": kappa * stack.position_gain_unit, f"{prefix}.c": c_n / ts, f"{prefix}.d": d_n / ts}
+
+
+def _largest_gain(feasible: Callable[[float], bool], lo: float = 1e-3, hi: float = 1e2, steps: int = 3) -> float:
+    """The largest ``kappa`` in ``[lo, hi]`` with ``feasible(kappa)``, 0 if none
+    is found: a descending scan in factors of 10^(1/4) (too little gain leaves a
+    slow pole, too much breaks a margin, so the feasible set is an interval),
+    then a log bisection towards the next scan point."""
+    ratio = 10.0**0.25
+    k = hi
+    while k >= lo * 0.999:
+        if feasible(k):
+            a, b = math.log(k), math.log(min(k * ratio, hi)) if k < hi else math.log(k)
+            for _ in range(steps if b > a else 0):
+                m = 0.5 * (a + b)
+                if feasible(math.exp(m)):
+                    a = m
+                else:
+                    b = m
+            return math.exp(a)
+        k /= ratio
+    return 0.0
+
+
+#: The grid of the manifold slope ``C Ts`` and the reaching rate ``D Ts``.
+_SHAPE_GRID = tuple(float(x) for x in np.geomspace(0.03, 10.0, 6))
+#: Velocity filter cut-offs tried, as fractions of the Nyquist frequency.
+_VELOCITY_FRACTIONS = (0.4,)
+#: Q-filter cut-offs tried, as fractions of the Nyquist frequency (descending).
+_Q_FRACTIONS = tuple(float(x) for x in np.geomspace(0.3, 0.003, 21))
+
+
+def _design_law(
+    ev: _Evaluator,
+    base: Dict[str, Value],
+    prefix: str,
+    loops: Tuple[str, ...],
+    modulus: Tuple[str, ...],
+) -> Tuple[Dict[str, float], float]:
+    """For each (C, D) of the grid the largest ``kappa`` within the margins on
+    ``loops``; returns the law with the largest integral gain ``kappa C D``."""
+    best: Tuple[float, Dict[str, float]] = (0.0, {})
+    for c_n in _SHAPE_GRID:
+        for d_n in _SHAPE_GRID:
+
+            def ok(kappa: float, c_n: float = c_n, d_n: float = d_n) -> bool:
+                v = dict(base)
+                v.update(_law(prefix, ev.stack, kappa, c_n, d_n))
+                return ev.meets(ev.analysis(v), loops, modulus)
+
+            kappa = _largest_gain(ok)
+            if kappa > 0.0 and kappa * c_n * d_n > best[0]:
+                best = (kappa * c_n * d_n, _law(prefix, ev.stack, kappa, c_n, d_n))
+    return best[1], best[0]
+
+
+def design_by_analysis(ev: _Evaluator, progress: Optional[Progress] = None) -> Dict[str, Value]:
+    """Stage 1: the gains and filters from the loop analysis alone."""
+    stack = ev.stack
+    nyq = stack.nyquist_hz
+    # While one law is designed the others sit at a slow, safely stable setting.
+    q_slow = 1.0 / (2.0 * math.pi * ev.margins.slowest_time_constant_s)
+    slow: Dict[str, Value] = {}
+    slow.update(_law("observer", stack, 1e-3, 1.0, 1.0))
+    slow.update(_law("controller", stack, 1e-3, 1.0, 1.0))
+    slow.update(
+        {
+            "filter.compensation_cutoff_hz": q_slow,
+            "filter.position_compensation_cutoff_hz": q_slow,
+            "filter.compensation_lead_s": 0.0,
+            "filter.compensation_lead_cutoff_hz": 0.1 * nyq,
+            "filter.hysteresis_input_cutoff_hz": 0.2 * nyq,
+        }
+    )
+    slow.update(_force_gains(stack))
+    best: Tuple[float, Dict[str, Value]] = (-1.0, {})
+    for frac in _VELOCITY_FRACTIONS:
+        v = dict(slow)
+        v["filter.velocity_cutoff_hz"] = frac * nyq
+        obs, obs_gain = _design_law(ev, v, "observer", ("observer",), ("observer",))
+        if not obs:
+            continue
+        v.update(obs)
+        ctl, ctl_gain = _design_law(
+            ev, v, "controller", ("position", "small_signal_position"), ("position", "small_signal_position")
+        )
+        if not ctl:
+            continue
+        v.update(ctl)
+        score = math.log(obs_gain) + math.log(ctl_gain)
+        if progress:
+            progress(
+                f"  velocity filter {frac * nyq:.0f} Hz: observer K_u C D Ts^2 T/k = {obs_gain:.3g}, "
+                f"controller {ctl_gain:.3g}"
+            )
+        if score > best[0] or best[0] < 0:
+            best = (score, v)
+    if best[0] < 0 and not best[1]:
+        raise TuneError("no gains keep the observer and the position loop within the margins on the nominal model")
+    designed = dict(best[1])
+    # The Q-filters: the highest cut-offs whose coupled loops keep the margins;
+    # where there is none, both laws back off together.
+    q_loops = (
+        ("filter.compensation_cutoff_hz", ("compensated_open_loop", "small_signal_compensated_open_loop")),
+        ("filter.position_compensation_cutoff_hz", ("compensated_position", "small_signal_compensated_position")),
+    )
+    q_grid = [f for f in (frac * nyq for frac in _Q_FRACTIONS) if f > 1.05 * q_slow]
+    for backoff in _BACKOFF:
+        v = dict(designed)
+        for key in ("observer.k_u", "controller.k_u"):
+            v[key] = float(designed[key]) * backoff
+        found = 0
+        for key, loops in q_loops:
+            for f in q_grid:
+                trial = dict(v)
+                trial[key] = f
+                if ev.meets(ev.analysis(trial), loops, ()):
+                    v = trial
+                    found += 1
+                    break
+        if found == len(q_loops) and ev.feasible(v):
+            if progress and backoff < 1.0:
+                progress(f"  both laws' K_u x {backoff:g} for the coupled loops")
+            return v
+    raise TuneError(
+        "the analysis found no Q-filter cut-offs that keep the coupled (compensated) loops within the margins"
+    )
+
+
+#: Factors on both laws' gains tried when no Q-filter keeps the coupled loops within the margins.
+_BACKOFF = (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12)
+
+
+def _design_text(text: str, data: Mapping[str, Any]) -> str:
+    """The configuration with its [plant] replaced by the nominal model (the
+    analysis then runs on the nominal and its small-signal plant)."""
+    n = data["nominal"]
+    values: Dict[str, Value] = {f"plant.{k}": float(n[k]) for k in ex.MECHANICAL_KEYS + ("capacitance_f",)}
+    values.update({f"plant.hysteresis.{k}": float(n["hysteresis"][k]) for k in ex.HYSTERESIS_KEYS})
+    return set_values(text, values)
+
+
+# --- stage 2: the scenarios in simulation --------------------------------------
+
+
+def scenario_error(cfg: Config, name: str, run: Mapping[str, Any]) -> float:
+    """The error the search minimises for one scenario run: the experiment's own
+    metric for e1..e5 (``experiments.metrics``: e1 max ``|x - x_hat|``, e2 max
+    ``|x - x_nominal|``, e3/e4 rms ``|x_ref - x|``, e5 rms ``|F_ext_hat - F_ext|``),
+    otherwise by mode: position rms ``|x_ref - x|``, force rms ``|F_ref - F_ext|``,
+    compensated open loop max ``|x - x_nominal|``, open loop under a load rms
+    ``|F_ext_hat - F_ext|``, open loop max ``|x - x_hat|``; on ``t >= metric_from_s``."""
+    info = cfg.scenario_info(name)
+    if name in ex.EXPERIMENTS:
+        return float(next(iter(ex.metrics(name, dict(run), info["metric_from_s"]).values())))
+    sel = run["time_s"] >= info["metric_from_s"]
+    if info["mode"] == "position":
+        e = run["reference"][sel] - run["x_m"][sel]
+        return float(np.sqrt(np.mean(e * e)))
+    if info["mode"] == "force":
+        e = run["reference"][sel] - run["f_ext_n"][sel]
+        return float(np.sqrt(np.mean(e * e)))
+    if info["compensation"]:
+        return float(np.max(np.abs(run["x_m"][sel] - run["x_nominal_m"][sel])))
+    if np.any(run["f_ext_n"][sel] != 0.0):
+        e = run["f_ext_hat_n"][sel] - run["f_ext_n"][sel]
+        return float(np.sqrt(np.mean(e * e)))
+    return float(np.max(np.abs(run["x_m"][sel] - run["x_hat_m"][sel])))
+
+
+@dataclass
+class ScenarioResult:
+    """One scenario's run in the search."""
+
+    error: float
+    fault: Optional[str]
+
+
+def _shortened(text: str, data: Mapping[str, Any], window_s: float) -> str:
+    """The scenarios cut to at most ``window_s`` after their metric start."""
+    values: Dict[str, Value] = {}
+    for name, sc in data.get("scenario", {}).items():
+        start = float(sc.get("metric_from_s", 0.0))
+        if float(sc["duration_s"]) > start + window_s:
+            values[f"scenario.{name}.duration_s"] = start + window_s
+    return set_values(text, values) if values else text
+
+
+def run_scenarios(cfg: Config, names: Optional[List[str]] = None) -> Dict[str, ScenarioResult]:
+    """Runs scenarios of ``cfg`` (default: all) and returns each one's error and first fault."""
+    out: Dict[str, ScenarioResult] = {}
+    for name in names if names is not None else cfg.scenario_names():
+        try:
+            run = simulate(cfg, name)
+        except SimulationError as e:
+            out[name] = ScenarioResult(math.inf, f"simulation failed: {e}")
+            continue
+        err = scenario_error(cfg, name, run)
+        fault = run["first_fault"]
+        out[name] = ScenarioResult(err if math.isfinite(err) else math.inf, fault)
+    return out
+
+
+def _search_moves(key: str, value: float, step: float, stack: Stack) -> List[float]:
+    if key == "filter.compensation_lead_s":
+        if value <= 0.0:
+            return [stack.sample_time_s]
+        return [value * step, value / step, 0.0]
+    moves = [value * step, value / step]
+    if key.startswith("filter.") and key.endswith("_hz"):
+        moves = [_clip_below_nyquist(stack, f) for f in moves]
+    return moves
+
+
+def design_by_simulation(
+    ev: _Evaluator,
+    start: Dict[str, Value],
+    sim_text: str,
+    max_evaluations: int,
+    progress: Optional[Progress] = None,
+) -> Tuple[Dict[str, Value], Dict[str, ScenarioResult], Dict[str, ScenarioResult], int]:
+    """Stage 2: a coordinate search on the scenarios' errors (sum of log ratios to
+    the stage-1 design), each candidate within the margins and fault-free."""
+
+    def evaluate(values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
+        try:
+            cfg = Config.from_toml(set_values(sim_text, values))
+        except ConfigError:
+            return None
+        return run_scenarios(cfg)
+
+    first = evaluate(start)
+    if first is None:
+        raise TuneError("the stage-1 design is rejected by the configuration's own [plant]")
+    faults = {n: r.fault for n, r in first.items() if r.fault is not None}
+    if faults:
+        raise TuneError(
+            "with the gains from the analysis, scenarios fault: "
+            + "; ".join(f"{n}: {f}" for n, f in sorted(faults.items()))
+        )
+    base = {n: max(r.error, 1e-300) for n, r in first.items()}
+
+    def cost(res: Mapping[str, ScenarioResult]) -> float:
+        if any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
+            return math.inf
+        return float(sum(math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()))
+
+    best, best_res, best_cost = dict(start), first, 0.0
+    evaluations = 1
+    if not base:
+        return best, first, best_res, evaluations
+    for step in (2.0, 1.4, 1.15):
+        improved = True
+        while improved and evaluations < max_evaluations:
+            improved = False
+            for key in SEARCH_KEYS:
+                for value in _search_moves(key, float(best[key]), step, ev.stack):
+                    if evaluations >= max_evaluations:
+                        break
+                    trial = dict(best)
+                    trial[key] = value
+                    if not ev.feasible(trial):
+                        continue
+                    res = evaluate(trial)
+                    evaluations += 1
+                    c = cost(res) if res is not None else math.inf
+                    if c < best_cost - 1e-3:
+                        best, best_res, best_cost = trial, res, c  # type: ignore[assignment]
+                        improved = True
+                        if progress:
+                            progress(f"  {key} = {value:.4g}: errors x {math.exp(c / len(base)):.3f} (geometric mean)")
+                        break
+    return best, first, best_res, evaluations
+
+
+# --- the public entry points ---------------------------------------------------
+
+
+@dataclass
+class TuneReport:
+    """What :func:`tune_toml` did and measured."""
+
+    margins: Margins
+    #: The largest pole modulus allowed (``Margins.pole_radius`` for this stack).
+    pole_radius: float
+    #: The tuned keys and values.
+    values: Dict[str, float]
+    #: The loop analysis of the result on the nominal plant.
+    analysis: Dict[str, Dict[str, Any]]
+    #: Scenario errors after stage 1 (analysis only) and after stage 2, on the shortened runs.
+    stage1_errors: Dict[str, float] = field(default_factory=dict)
+    stage2_errors: Dict[str, float] = field(default_factory=dict)
+    analyses: int = 0
+    simulations: int = 0
+
+    def summary(self) -> str:
+        """A few lines for the terminal."""
+        m = self.margins
+        lines = [
+            f"margins: modulus >= {m.modulus_margin:g} (phase >= {m.phase_margin_deg:.1f} deg, gain >= "
+            f"{m.gain_margin:.2f}), every closed-loop pole |z| <= {self.pole_radius:.4f}",
+            f"{'loop':<36} {'spectral radius':>15} {'modulus margin':>15}",
+        ]
+        for name, r in self.analysis.items():
+            lines.append(f"{name:<36} {r['spectral_radius']:>15.4f} {r['modulus_margin']:>15.4f}")
+        if self.stage2_errors:
+            lines.append(f"{'scenario (shortened runs)':<36} {'analysis only':>15} {'tuned':>15}")
+            for name, e in self.stage2_errors.items():
+                lines.append(f"{name:<36} {self.stage1_errors[name]:>15.4g} {e:>15.4g}")
+        lines.append(f"{self.analyses} analyses, {self.simulations} simulated scenario sets")
+        return "\n".join(lines)
+
+
+#: Tuned runs simulate each scenario up to this long after its metric start (s).
+SEARCH_WINDOW_S = 0.4
+#: Simulated scenario sets in stage 2 at most.
+MAX_EVALUATIONS = 60
+
+
+def tune_toml(
+    text: str,
+    margins: Optional[Margins] = None,
+    simulation: bool = True,
+    max_evaluations: int = MAX_EVALUATIONS,
+    progress: Optional[Progress] = None,
+) -> Tuple[str, TuneReport]:
+    """Tunes the configuration ``text`` (which may be rejected as it is, e.g. for
+    unstable gains); returns the tuned TOML text and the report.
+
+    Raises :class:`TuneError` when no design within the margins exists, or
+    ``ConfigError`` when the configuration is invalid for a reason other than its
+    gains and filters."""
+    margins = margins if margins is not None else Margins()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"not valid TOML: {e}") from None
+    try:
+        stack = Stack.of(data)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"missing or invalid key needed for tuning: {e}") from None
+    ev = _Evaluator(_design_text(text, data), stack, margins, [text])
+    if progress:
+        progress(
+            f"stage 1: loop analysis on the nominal model (first mode {stack.first_mode_hz:.0f} Hz, "
+            f"sampled at {1.0 / stack.sample_time_s:.0f} Hz)"
+        )
+    values = design_by_analysis(ev, progress)
+    report = TuneReport(margins, ev.radius, {}, {})
+    if simulation and data.get("scenario"):
+        if progress:
+            progress(f"stage 2: simulation of {len(data['scenario'])} scenarios (up to {max_evaluations} runs)")
+        sim_text = _shortened(text, data, SEARCH_WINDOW_S)
+        values, first, last, n = design_by_simulation(ev, values, sim_text, max_evaluations, progress)
+        report.stage1_errors = {k: r.error for k, r in first.items()}
+        report.stage2_errors = {k: r.error for k, r in last.items()}
+        report.simulations = n
+    note = "piezo tune"
+    tuned = set_values(text, values, note=note)
+    header = (
+        f"# Gains and filters marked `{note}` were chosen by `piezo tune` from [nominal], the amplifier and\n"
+        f"# the sample time: modulus margin >= {margins.modulus_margin:g}, every closed-loop pole "
+        f"|z| <= {ev.radius:.4f} (docs/tuning.md).\n"
+    )
+    tuned = header + tuned
+    cfg = Config.from_toml(tuned)  # the result must pass check-config
+    report.values = {k: float(v) for k, v in values.items()}  # type: ignore[arg-type]
+    report.analysis = Config.from_toml(set_values(ev.text, values)).analysis()
+    report.analyses = ev.analyses
+    del cfg
+    return tuned, report
+
+
+def tune(
+    config: Config,
+    margins: Optional[Margins] = None,
+    simulation: bool = True,
+    progress: Optional[Progress] = None,
+) -> Config:
+    """The configuration with every loop's gains and filters tuned (see the module
+    docstring). For a configuration that does not validate as it is (unstable
+    gains), pass its text to :func:`tune_toml`."""
+    text, _ = tune_toml(config.text, margins=margins, simulation=simulation, progress=progress)
+    return Config.from_toml(text)
+
+
+# --- the paper's experiments scaled to a stack ---------------------------------
+
+#: The reference rig's e3/e4 offset and amplitude (24 um) as a fraction of its
+#: nominal stroke over the voltage span (T/k 150 V = 78.9 um).
+POSITION_FRACTION = 24.0e-6 / (7.0 / 13.3e6 * 150.0)
+#: The reference rig's e5 force offset and amplitude (100 N) as a fraction of its
+#: nominal blocked force over the voltage span (T 150 V = 1050 N).
+FORCE_FRACTION = 100.0 / (7.0 * 150.0)
+#: The reference rig's following-error limit (40 um) and force-error limit (300 N), same fractions.
+FOLLOWING_FRACTION = 40.0e-6 / (7.0 / 13.3e6 * 150.0)
+FORCE_ERROR_FRACTION = 300.0 / (7.0 * 150.0)
+
+
+def _inline(d: Mapping[str, Any]) -> str:
+    parts = []
+    for k, v in d.items():
+        parts.append(
+            f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {_inline(v) if isinstance(v, dict) else _toml_value(v)}"
+        )
+    return "{ " + ", ".join(parts) + " }"
+
+
+def scaled_experiments(text: str) -> Tuple[Dict[str, Value], Dict[str, float]]:
+    """The values that make e1..e5 of ``text`` the paper's experiments scaled to the
+    stack (``[nominal]``, amplifier, sensor ranges), and the scale used.
+
+    Voltages span the amplifier's range from ``max(v_min, 0)`` as 0..100 V spans
+    0..150 V; positions are the same fraction of the nominal stroke ``T/k`` times
+    that span as the reference rig's 24 um (e3, e4), forces the same fraction of
+    the blocked force ``T`` times the span as its 100 N (e5), each reduced to fit
+    90 % of the sensor's range. The following- and force-error limits scale alike."""
+    data = tomllib.loads(text)
+    stack = Stack.of(data)
+    v0 = max(stack.voltage_min_v, 0.0) if stack.voltage_min_v <= 0.0 < stack.voltage_max_v else stack.voltage_min_v
+    span = stack.voltage_max_v - v0
+    gain = stack.transformer_ratio_n_per_v / stack.stiffness_n_per_m
+    x_amp = POSITION_FRACTION * gain * span
+    x_max = float(data["sensors"]["position"]["range_m"][1])
+    x_amp = min(x_amp, 0.45 * x_max)
+    f_amp = FORCE_FRACTION * stack.transformer_ratio_n_per_v * span
+    f_max = float(data["sensors"]["force"]["range_n"][1])
+    f_amp = min(f_amp, 0.45 * f_max)
+    v_high = v0 + span * (100.0 / 150.0)
+    v_mid = v0 + span * (50.0 / 150.0)
+    half_pi = -math.pi / 2.0
+    s = "scenario."
+    values: Dict[str, Value] = {
+        f"{s}{ex.E1}.mode": '"open_loop"',
+        f"{s}{ex.E1}.duration_s": 0.4,
+        f"{s}{ex.E1}.metric_from_s": 0.02,
+        f"{s}{ex.E1}.reference": _inline(
+            {
+                "kind": "trapezoid",
+                "low": v0,
+                "high": v_high,
+                "delay_s": 0.01,
+                "rise_s": 0.04,
+                "hold_s": 0.05,
+                "fall_s": 0.04,
+                "period_s": 0.2,
+            }
+        ),
+        f"{s}{ex.E2}.mode": '"open_loop"',
+        f"{s}{ex.E2}.compensation": True,
+        f"{s}{ex.E2}.duration_s": 0.6,
+        f"{s}{ex.E2}.metric_from_s": 0.2,
+        f"{s}{ex.E2}.reference": _inline(
+            {"kind": "sine", "offset": v_mid, "amplitude": v_mid - v0, "frequency_hz": 5.0, "phase_rad": half_pi}
+        ),
+        f"{s}{ex.E5}.mode": '"open_loop"',
+        f"{s}{ex.E5}.duration_s": 1.0,
+        f"{s}{ex.E5}.metric_from_s": 0.2,
+        f"{s}{ex.E5}.reference": _inline(
+            {"kind": "sine", "offset": v_mid, "amplitude": v_mid - v0, "frequency_hz": 3.0, "phase_rad": half_pi}
+        ),
+        f"{s}{ex.E5}.external_force": _inline(
+            {
+                "kind": "prescribed",
+                "force_n": {
+                    "kind": "sine",
+                    "offset": f_amp,
+                    "amplitude": f_amp,
+                    "frequency_hz": 5.0,
+                    "phase_rad": half_pi,
+                },
+            }
+        ),
+        "limits.following_error_max_m": FOLLOWING_FRACTION * gain * span,
+        "limits.force_error_max_n": FORCE_ERROR_FRACTION * stack.transformer_ratio_n_per_v * span,
+    }
+    for name, comp in ((ex.E3, True), (ex.E4, False)):
+        values.update(
+            {
+                f"{s}{name}.mode": '"position"',
+                f"{s}{name}.compensation": comp,
+                f"{s}{name}.duration_s": 1.0,
+                f"{s}{name}.metric_from_s": 0.2,
+                f"{s}{name}.reference": _inline(
+                    {"kind": "sine", "offset": x_amp, "amplitude": x_amp, "frequency_hz": 5.0}
+                ),
+            }
+        )
+    return values, {
+        "voltage_low_v": v0,
+        "voltage_span_v": span,
+        "position_amplitude_m": x_amp,
+        "force_amplitude_n": f_amp,
+    }
+
+
+def scale_experiments(text: str) -> str:
+    """``text`` with e1..e5 replaced (or added) as the paper's experiments scaled to
+    the stack (:func:`scaled_experiments`); other scenarios are kept."""
+    values, scale = scaled_experiments(text)
+    return set_values(text, values)
