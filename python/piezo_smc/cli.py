@@ -134,7 +134,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.scale_experiments:
         text = tn.scale_experiments(text)
     margins = tn.Margins(modulus_margin=args.modulus_margin, slowest_time_constant_s=args.slowest_time_constant_s)
-    if args.max_evaluations < 1:
+    if args.max_evaluations is not None and args.max_evaluations < 1:
         raise ValueError(f"--max-evaluations must be >= 1 (got {args.max_evaluations})")
     try:
         tuned, report = tn.tune_toml(
@@ -187,8 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--max-evaluations",
         type=int,
-        default=60,
-        help="simulated scenario sets in the search at most (default 60)",
+        help="simulated scenario sets in the search at most (default: from a budget of simulated periods, "
+        "about 200 at 10 kHz)",
     )
     t.add_argument("--modulus-margin", type=float, default=0.5, help="smallest |1 + L| of every loop (default 0.5)")
     t.add_argument(

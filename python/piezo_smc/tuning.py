@@ -522,14 +522,25 @@ def run_scenarios(cfg: Config, names: Optional[List[str]] = None) -> Dict[str, S
     return out
 
 
-def _search_moves(key: str, value: float, step: float, stack: Stack) -> List[float]:
-    if key == "filter.compensation_lead_s":
-        if value <= 0.0:
-            return [stack.sample_time_s]
-        return [value * step, value / step, 0.0]
-    moves = [value * step, value / step]
-    if key.startswith("filter.") and key.endswith("_hz"):
-        moves = [_clip_below_nyquist(stack, f) for f in moves]
+def _search_moves(best: Mapping[str, Value], step: float, stack: Stack) -> List[Dict[str, float]]:
+    """The candidate moves from ``best`` at one step size: each key up and down
+    (the lead also to and from 0), and for each law the moves that trade ``K_u``
+    against ``C`` or ``D`` at a constant integral gain ``K_u C D``."""
+    moves: List[Dict[str, float]] = []
+    for key in SEARCH_KEYS:
+        value = float(best[key])  # type: ignore[arg-type]
+        if key == "filter.compensation_lead_s":
+            values = [stack.sample_time_s] if value <= 0.0 else [value * step, value / step, 0.0]
+        else:
+            values = [value * step, value / step]
+            if key.startswith("filter.") and key.endswith("_hz"):
+                values = [_clip_below_nyquist(stack, f) for f in values]
+        moves.extend({key: v} for v in values)
+        if key.endswith(".k_u"):
+            law = key[: -len(".k_u")]
+            for other in ("c", "d"):
+                o = float(best[f"{law}.{other}"])  # type: ignore[arg-type]
+                moves.extend({key: value * f, f"{law}.{other}": o / f} for f in (step, 1.0 / step))
     return moves
 
 
@@ -564,7 +575,8 @@ def design_by_simulation(
     def cost(res: Mapping[str, ScenarioResult]) -> float:
         if any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
             return math.inf
-        return float(sum(math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()))
+        logs = [math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()]
+        return float(sum(logs) + WORSENING_WEIGHT * sum(max(0.0, x) for x in logs))
 
     best, best_res, best_cost = dict(start), first, 0.0
     evaluations = 1
@@ -574,23 +586,23 @@ def design_by_simulation(
         improved = True
         while improved and evaluations < max_evaluations:
             improved = False
-            for key in SEARCH_KEYS:
-                for value in _search_moves(key, float(best[key]), step, ev.stack):
-                    if evaluations >= max_evaluations:
-                        break
-                    trial = dict(best)
-                    trial[key] = value
-                    if not ev.feasible(trial):
-                        continue
-                    res = evaluate(trial)
-                    evaluations += 1
-                    c = cost(res) if res is not None else math.inf
-                    if c < best_cost - 1e-3:
-                        best, best_res, best_cost = trial, res, c  # type: ignore[assignment]
-                        improved = True
-                        if progress:
-                            progress(f"  {key} = {value:.4g}: errors x {math.exp(c / len(base)):.3f} (geometric mean)")
-                        break
+            for change in _search_moves(best, step, ev.stack):
+                if evaluations >= max_evaluations:
+                    break
+                trial = dict(best)
+                trial.update(change)
+                if not ev.feasible(trial):
+                    continue
+                res = evaluate(trial)
+                evaluations += 1
+                c = cost(res) if res is not None else math.inf
+                if c < best_cost - 1e-3:
+                    best, best_res, best_cost = trial, res, c  # type: ignore[assignment]
+                    improved = True
+                    if progress:
+                        shown = ", ".join(f"{k} = {v:.4g}" for k, v in change.items())
+                        progress(f"  {shown}: weighted errors x {math.exp(c / len(base)):.3f} (geometric mean)")
+                    break
     return best, first, best_res, evaluations
 
 
@@ -634,15 +646,35 @@ class TuneReport:
 
 #: Tuned runs simulate each scenario up to this long after its metric start (s).
 SEARCH_WINDOW_S = 0.4
-#: Simulated scenario sets in stage 2 at most.
-MAX_EVALUATIONS = 60
+#: Extra weight on a scenario's error above its stage-1 value: the search trades
+#: one scenario against the others only reluctantly.
+WORSENING_WEIGHT = 3.0
+#: Stage 2's budget in simulated control periods (all scenario sets together):
+#: about 200 sets at 10 kHz, 40 at 50 kHz (this sets the time, see docs/tuning.md).
+SIMULATED_PERIODS = 6_000_000
+#: Bounds on the number of simulated scenario sets from that budget.
+EVALUATIONS_MIN, EVALUATIONS_MAX = 10, 200
+
+
+def default_evaluations(text: str) -> int:
+    """Stage 2's number of simulated scenario sets for a configuration: the
+    period budget over the periods of one shortened set, within the bounds."""
+    data = tomllib.loads(text)
+    ts = float(data["loop"]["sample_time_s"])
+    periods = 0.0
+    for sc in data.get("scenario", {}).values():
+        start = float(sc.get("metric_from_s", 0.0))
+        periods += min(float(sc["duration_s"]), start + SEARCH_WINDOW_S) / ts
+    if periods <= 0.0:
+        return EVALUATIONS_MIN
+    return int(min(EVALUATIONS_MAX, max(EVALUATIONS_MIN, SIMULATED_PERIODS // periods)))
 
 
 def tune_toml(
     text: str,
     margins: Optional[Margins] = None,
     simulation: bool = True,
-    max_evaluations: int = MAX_EVALUATIONS,
+    max_evaluations: Optional[int] = None,
     progress: Optional[Progress] = None,
 ) -> Tuple[str, TuneReport]:
     """Tunes the configuration ``text`` (which may be rejected as it is, e.g. for
@@ -669,6 +701,8 @@ def tune_toml(
     values = design_by_analysis(ev, progress)
     report = TuneReport(margins, ev.radius, {}, {})
     if simulation and data.get("scenario"):
+        if max_evaluations is None:
+            max_evaluations = default_evaluations(text)
         if progress:
             progress(f"stage 2: simulation of {len(data['scenario'])} scenarios (up to {max_evaluations} runs)")
         sim_text = _shortened(text, data, SEARCH_WINDOW_S)

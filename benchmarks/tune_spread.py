@@ -1,0 +1,116 @@
+"""`piezo tune` on a spread of generated stacks (docs/tuning.md, "Other stacks").
+
+    python benchmarks/tune_spread.py [--quick] [--out DIR]
+
+For each stack: a configuration built from the bipolar reference rig with the stack's
+mechanics as both [plant] and [nominal], e1..e5 scaled to it (`--scale-experiments`),
+tuned with the default margins, validated (what check-config runs), every scenario
+simulated at full length; prints the margins reached, the first fault (must be none)
+and the scaled e1..e5. `--quick`: analysis only and short scenarios (no search).
+Exit status 1 if a stack cannot be tuned, violates a margin or faults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import piezo_smc as ps
+from piezo_smc import experiments as ex
+from piezo_smc import tuning
+
+#: (name, mass kg, stiffness N/m, stroke m over 0..150 V, capacitance F, sample time s, damping ratio)
+STACKS = (
+    ("flexure-712Hz", 0.1, 2e6, None, 10e-6, 1e-4, 0.05),  # the issue's stage: T = 1.33 N/V
+    ("heavy-503Hz", 0.2, 2e6, 100e-6, 12e-6, 1e-4, 0.05),
+    ("slow-503Hz-50kHz", 0.1, 1e6, 120e-6, 8e-6, 2e-5, 0.05),
+    ("soft-5kHz", 1e-3, 1e6, 120e-6, 2e-6, 1e-4, 0.05),
+    ("mid-3.6kHz-25kHz", 0.02, 10e6, 60e-6, 4e-6, 4e-5, 0.05),
+    ("stiff-16kHz-20kHz", 0.01, 100e6, 15e-6, 6e-6, 5e-5, 0.05),
+    ("fast-39kHz-50kHz", 1e-3, 60e6, 40e-6, 3e-6, 2e-5, 0.05),
+    ("fast-40kHz-10kHz", 1.6e-3, 100e6, 30e-6, 5e-6, 1e-4, 0.02),
+)
+
+
+def stack_config(base: str, mass_kg, stiffness, stroke_m, capacitance_f, sample_time_s, zeta) -> str:
+    """The base configuration with this stack as rig and nominal model."""
+    t = 1.33 if stroke_m is None else stroke_m * stiffness / 150.0
+    c = 2.0 * zeta * math.sqrt(stiffness * mass_kg)
+    stroke = t / stiffness * 150.0
+    f_mode = math.sqrt(stiffness / mass_kg) / (2 * math.pi)
+    v = {}
+    for table in ("plant", "nominal"):
+        v.update(
+            {
+                f"{table}.mass_kg": mass_kg,
+                f"{table}.damping_n_s_per_m": c,
+                f"{table}.stiffness_n_per_m": stiffness,
+                f"{table}.transformer_ratio_n_per_v": t,
+                f"{table}.capacitance_f": capacitance_f,
+                f"{table}.hysteresis.a_f": 3.0 * capacitance_f,
+                f"{table}.hysteresis.b_f": 1.2 * capacitance_f,
+                f"{table}.hysteresis.alpha_per_v": 0.012,
+            }
+        )
+    v["nominal.hysteresis.step_relaxation_per_v"] = 0.0
+    v["loop.sample_time_s"] = sample_time_s
+    v["sensors.position.range_m"] = f"[{-0.3 * stroke!r}, {1.3 * stroke!r}]"
+    v["sensors.position.noise_rms_m"] = 3e-9 * stroke / 60e-6
+    blocked = t * 180.0
+    v["sensors.force.range_n"] = f"[{-1.5 * blocked!r}, {1.5 * blocked!r}]"
+    v["simulator.substeps"] = max(13, math.ceil(20.0 * f_mode * sample_time_s))
+    return tuning.set_values(base, v)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", metavar="DIR")
+    args = p.parse_args()
+    base = (Path(__file__).resolve().parent.parent / "configs" / "pst150-bipolar.toml").read_text()
+    failed = []
+    for name, m, k, stroke, cap, ts, zeta in STACKS:
+        text = tuning.scale_experiments(stack_config(base, m, k, stroke, cap, ts, zeta))
+        t0 = time.time()
+        try:
+            tuned, rep = tuning.tune_toml(text, simulation=not args.quick)
+        except tuning.TuneError as e:
+            print(f"{name}: cannot tune: {e}")
+            failed.append(name)
+            continue
+        dt = time.time() - t0
+        if args.out:
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+            (Path(args.out) / f"{name}.toml").write_text(tuned)
+        cfg = ps.Config.from_toml(tuned)
+        mm = min(rep.analysis[n]["modulus_margin"] for n in tuning.MODULUS_LOOPS)
+        radius = max(r["spectral_radius"] for r in rep.analysis.values())
+        ok = mm >= rep.margins.modulus_margin and radius <= rep.pole_radius
+        faults, metrics = [], {}
+        for sc in cfg.scenario_names():
+            run = ps.simulate(cfg, sc)
+            if run["first_fault"] is not None:
+                faults.append(f"{sc}: {run['first_fault']}")
+            elif sc in ex.EXPERIMENTS:
+                metrics[sc[:2]] = next(iter(ex.metrics(sc, run, cfg.scenario_info(sc)["metric_from_s"]).values()))
+        st = tuning.Stack.of(tuning.tomllib.loads(tuned))
+        print(
+            f"{name}: mode {st.first_mode_hz:.0f} Hz at {1 / ts:.0f} Hz, stroke {st.stroke_m * 1e6:.0f} um; "
+            f"tuned in {dt:.0f} s; modulus margin {mm:.3f} (>= {rep.margins.modulus_margin}), radius {radius:.4f} "
+            f"(<= {rep.pole_radius:.4f}); faults: {'; '.join(faults) or 'none'}; "
+            + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()),
+            flush=True,
+        )
+        if faults or not ok:
+            failed.append(name)
+    if failed:
+        print(f"failed: {', '.join(failed)}")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
