@@ -67,10 +67,11 @@ def test_rig_matches_reference(root):
 
 
 def test_every_shipped_config_is_valid():
-    """Every file in configs/ loads, validates and has the five experiments."""
+    """Every file in configs/ loads, validates and has the five experiments and the identification."""
     configs = sorted((Path(__file__).resolve().parent.parent / "configs").glob("*.toml"))
     assert len(configs) >= 2
     for path in configs:
         cfg = Config.load(str(path))
-        assert len(cfg.scenario_names()) == 5, path
+        expected = {f"e{i}" for i in range(1, 6)} | {"identification"}
+        assert {n.split("_")[0] for n in cfg.scenario_names()} == expected, path
         assert all(r["stable"] for r in cfg.analysis().values()), path

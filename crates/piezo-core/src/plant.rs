@@ -38,6 +38,8 @@ use crate::reference::{Reference, Signal};
 use serde::Deserialize;
 
 /// The force the environment applies to the stack (compressive positive).
+/// (`Copy` and stored in place, as [`Reference`].)
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 #[cfg_attr(feature = "serde", derive(Deserialize), serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields))]
 pub enum ExternalForce {

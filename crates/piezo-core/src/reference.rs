@@ -36,6 +36,11 @@ pub trait Signal {
 }
 
 /// The analytic reference generators.
+///
+/// `Copy` and stored in place: a [`Reference::Sequence`] makes the type about
+/// 1 kB, the price of no allocation (it is copied when a scenario is built,
+/// never in the loop).
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(feature = "serde", derive(Deserialize), serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields))]
 pub enum Reference {
@@ -99,6 +104,222 @@ pub enum Reference {
         /// Sweep time in s.
         duration_s: f64,
     },
+    /// Segments one after the other, each in its own time (from 0 at its
+    /// start) for its `duration_s`; after the last one, the value the last
+    /// segment ends with (rate and acceleration zero). At most
+    /// [`MAX_SEGMENTS`]; finding the segment costs at most that many
+    /// comparisons.
+    Sequence {
+        /// The segments, in order.
+        segments: Segments,
+    },
+}
+
+/// Most segments a [`Reference::Sequence`] holds.
+pub const MAX_SEGMENTS: usize = 24;
+
+/// One segment of a [`Reference::Sequence`]: a signal of its own time `t`
+/// (0 at the segment's start) for `duration_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields))]
+pub enum Segment {
+    /// `value` throughout.
+    Constant {
+        /// Length in s.
+        duration_s: f64,
+        /// The value.
+        value: f64,
+    },
+    /// A straight line from `from` to `to` over the segment.
+    Ramp {
+        /// Length in s.
+        duration_s: f64,
+        /// Value at the start.
+        from: f64,
+        /// Value at the end.
+        to: f64,
+    },
+    /// `offset + amplitude sin(2 pi frequency_hz t + phase_rad)`.
+    Sine {
+        /// Length in s.
+        duration_s: f64,
+        /// Mean value.
+        offset: f64,
+        /// Amplitude.
+        amplitude: f64,
+        /// Frequency in Hz.
+        frequency_hz: f64,
+        /// Phase in rad (`-pi/2`: `-cos`, which starts at `offset - amplitude`).
+        #[cfg_attr(feature = "serde", serde(default))]
+        phase_rad: f64,
+    },
+    /// A linear chirp from `start_hz` to `end_hz` over the segment:
+    /// `offset + amplitude sin(phi(t))`, `phi(0) = 0`.
+    Chirp {
+        /// Length in s.
+        duration_s: f64,
+        /// Mean value.
+        offset: f64,
+        /// Amplitude.
+        amplitude: f64,
+        /// Frequency at the start, in Hz.
+        start_hz: f64,
+        /// Frequency at the end, in Hz.
+        end_hz: f64,
+    },
+}
+
+impl Segment {
+    /// Length of the segment in s.
+    pub fn duration_s(&self) -> f64 {
+        match *self {
+            Segment::Constant { duration_s, .. }
+            | Segment::Ramp { duration_s, .. }
+            | Segment::Sine { duration_s, .. }
+            | Segment::Chirp { duration_s, .. } => duration_s,
+        }
+    }
+
+    fn validate(&self, field: &'static str) -> Result<(), ParamError> {
+        use crate::params::{finite, non_negative, positive};
+        positive(field, self.duration_s())?;
+        match *self {
+            Segment::Constant { value, .. } => finite(field, value),
+            Segment::Ramp { from, to, .. } => {
+                finite(field, from)?;
+                finite(field, to)
+            }
+            Segment::Sine { offset, amplitude, frequency_hz, phase_rad, .. } => {
+                finite(field, offset)?;
+                finite(field, amplitude)?;
+                non_negative(field, frequency_hz)?;
+                finite(field, phase_rad)
+            }
+            Segment::Chirp { offset, amplitude, start_hz, end_hz, .. } => {
+                finite(field, offset)?;
+                finite(field, amplitude)?;
+                non_negative(field, start_hz)?;
+                non_negative(field, end_hz)
+            }
+        }
+    }
+
+    /// The setpoint at `t_s` from the segment's start (any `t_s`; the formula
+    /// is not clamped to the segment).
+    pub fn sample(&self, t_s: f64) -> Setpoint {
+        match *self {
+            Segment::Constant { value, .. } => Setpoint::constant(value),
+            Segment::Ramp { duration_s, from, to } => {
+                let rate = (to - from) / duration_s;
+                Setpoint { value: from + rate * t_s, rate, accel: 0.0 }
+            }
+            Segment::Sine { offset, amplitude, frequency_hz, phase_rad, .. } => {
+                sine(offset, amplitude, frequency_hz, phase_rad, t_s)
+            }
+            Segment::Chirp { duration_s, offset, amplitude, start_hz, end_hz } => {
+                chirp(offset, amplitude, start_hz, end_hz, duration_s, t_s)
+            }
+        }
+    }
+}
+
+/// The segments of a [`Reference::Sequence`]: 1 to [`MAX_SEGMENTS`], stored
+/// in place (no allocation; `Copy`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(try_from = "alloc::vec::Vec<Segment>"))]
+pub struct Segments {
+    items: [Segment; MAX_SEGMENTS],
+    len: usize,
+}
+
+/// Why a list of segments was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SegmentsError {
+    /// No segment.
+    Empty,
+    /// More than [`MAX_SEGMENTS`] (the count).
+    TooMany(usize),
+}
+
+impl core::fmt::Display for SegmentsError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            SegmentsError::Empty => write!(f, "a sequence needs at least one segment"),
+            SegmentsError::TooMany(n) => write!(f, "a sequence holds at most {MAX_SEGMENTS} segments (got {n})"),
+        }
+    }
+}
+
+impl Segments {
+    /// The segments of `list`, in order.
+    ///
+    /// # Errors
+    /// An empty list or more than [`MAX_SEGMENTS`].
+    pub fn new(list: &[Segment]) -> Result<Self, SegmentsError> {
+        if list.is_empty() {
+            return Err(SegmentsError::Empty);
+        }
+        if list.len() > MAX_SEGMENTS {
+            return Err(SegmentsError::TooMany(list.len()));
+        }
+        let mut items = [Segment::Constant { duration_s: 1.0, value: 0.0 }; MAX_SEGMENTS];
+        items[..list.len()].copy_from_slice(list);
+        Ok(Self { items, len: list.len() })
+    }
+
+    /// The segments, in order.
+    pub fn as_slice(&self) -> &[Segment] {
+        &self.items[..self.len.min(MAX_SEGMENTS)]
+    }
+
+    /// Total length in s.
+    pub fn duration_s(&self) -> f64 {
+        self.as_slice().iter().map(Segment::duration_s).sum()
+    }
+
+    /// The setpoint at `t_s` from the sequence's start.
+    pub fn sample(&self, t_s: f64) -> Setpoint {
+        let segs = self.as_slice();
+        let mut start = 0.0;
+        for seg in segs {
+            let end = start + seg.duration_s();
+            if t_s < end {
+                return seg.sample((t_s - start).max(0.0));
+            }
+            start = end;
+        }
+        // After the end (or no segment): hold the value the last one ends with.
+        segs.last().map_or(Setpoint::constant(0.0), |seg| Setpoint::constant(seg.sample(seg.duration_s()).value))
+    }
+}
+
+#[cfg(feature = "serde")]
+impl TryFrom<alloc::vec::Vec<Segment>> for Segments {
+    type Error = SegmentsError;
+    fn try_from(list: alloc::vec::Vec<Segment>) -> Result<Self, Self::Error> {
+        Segments::new(&list)
+    }
+}
+
+fn sine(offset: f64, amplitude: f64, frequency_hz: f64, phase_rad: f64, t_s: f64) -> Setpoint {
+    let w = 2.0 * PI * frequency_hz;
+    let ph = w * t_s + phase_rad;
+    let (s, c) = (libm::sin(ph), libm::cos(ph));
+    Setpoint { value: offset + amplitude * s, rate: amplitude * w * c, accel: -amplitude * w * w * s }
+}
+
+fn chirp(offset: f64, amplitude: f64, start_hz: f64, end_hz: f64, duration_s: f64, t_s: f64) -> Setpoint {
+    let k = (end_hz - start_hz) / duration_s;
+    let (phase, f, df) = if t_s < duration_s {
+        (2.0 * PI * (start_hz * t_s + 0.5 * k * t_s * t_s), start_hz + k * t_s, k)
+    } else {
+        let p_end = 2.0 * PI * (start_hz * duration_s + 0.5 * k * duration_s * duration_s);
+        (p_end + 2.0 * PI * end_hz * (t_s - duration_s), end_hz, 0.0)
+    };
+    let w = 2.0 * PI * f;
+    let dw = 2.0 * PI * df;
+    let (s, c) = (libm::sin(phase), libm::cos(phase));
+    Setpoint { value: offset + amplitude * s, rate: amplitude * w * c, accel: amplitude * (dw * c - w * w * s) }
 }
 
 impl Reference {
@@ -138,6 +359,12 @@ impl Reference {
                 non_negative(field, end_hz)?;
                 positive(field, duration_s)
             }
+            Reference::Sequence { ref segments } => {
+                if segments.as_slice().is_empty() {
+                    return Err(ParamError { field, reason: "a sequence needs at least one segment", value: 0.0 });
+                }
+                segments.as_slice().iter().try_for_each(|s| s.validate(field))
+            }
         }
     }
 }
@@ -169,28 +396,12 @@ impl Signal for Reference {
                 }
             }
             Reference::Sine { offset, amplitude, frequency_hz, phase_rad } => {
-                let w = 2.0 * PI * frequency_hz;
-                let ph = w * t_s + phase_rad;
-                let (s, c) = (libm::sin(ph), libm::cos(ph));
-                Setpoint { value: offset + amplitude * s, rate: amplitude * w * c, accel: -amplitude * w * w * s }
+                sine(offset, amplitude, frequency_hz, phase_rad, t_s)
             }
             Reference::Chirp { offset, amplitude, start_hz, end_hz, duration_s } => {
-                let k = (end_hz - start_hz) / duration_s;
-                let (phase, f, df) = if t_s < duration_s {
-                    (2.0 * PI * (start_hz * t_s + 0.5 * k * t_s * t_s), start_hz + k * t_s, k)
-                } else {
-                    let p_end = 2.0 * PI * (start_hz * duration_s + 0.5 * k * duration_s * duration_s);
-                    (p_end + 2.0 * PI * end_hz * (t_s - duration_s), end_hz, 0.0)
-                };
-                let w = 2.0 * PI * f;
-                let dw = 2.0 * PI * df;
-                let (s, c) = (libm::sin(phase), libm::cos(phase));
-                Setpoint {
-                    value: offset + amplitude * s,
-                    rate: amplitude * w * c,
-                    accel: amplitude * (dw * c - w * w * s),
-                }
+                chirp(offset, amplitude, start_hz, end_hz, duration_s, t_s)
             }
+            Reference::Sequence { ref segments } => segments.sample(t_s),
         }
     }
 }
@@ -316,6 +527,50 @@ mod tests {
             period_s: 0.2,
         };
         assert!(bad.validate("r").is_err());
+    }
+
+    #[test]
+    fn sequence_runs_its_segments_in_their_own_time_then_holds() {
+        let segs = [
+            Segment::Constant { duration_s: 0.1, value: 2.0 },
+            Segment::Ramp { duration_s: 0.2, from: 2.0, to: 6.0 },
+            Segment::Sine { duration_s: 0.5, offset: 6.0, amplitude: 1.0, frequency_hz: 2.0, phase_rad: 0.0 },
+            Segment::Chirp { duration_s: 0.4, offset: 6.0, amplitude: 0.5, start_hz: 1.0, end_hz: 20.0 },
+        ];
+        let r = Reference::Sequence { segments: Segments::new(&segs).expect("valid") };
+        assert!(r.validate("r").is_ok());
+        assert_eq!(r.sample(-1.0), Setpoint::constant(2.0));
+        assert_eq!(r.sample(0.05), Setpoint::constant(2.0));
+        let ramp = r.sample(0.2);
+        assert!((ramp.value - 4.0).abs() < 1e-12 && (ramp.rate - 20.0).abs() < 1e-12);
+        // The sine starts at its own t = 0: offset, rising.
+        let s0 = r.sample(0.3);
+        assert!((s0.value - 6.0).abs() < 1e-9 && s0.rate > 0.0);
+        assert!((r.sample(0.3 + 0.125).value - 7.0).abs() < 1e-9, "quarter period of 2 Hz");
+        // Derivatives of the segments are the segments' own.
+        derivative_check(&r, 0.55);
+        derivative_check(&r, 0.97);
+        // After the end: the chirp's last value, still.
+        let end = segs[3].sample(0.4).value;
+        assert_eq!(r.sample(1.25), Setpoint::constant(end));
+        assert_eq!(r.sample(100.0), Setpoint::constant(end));
+        if let Reference::Sequence { segments } = r {
+            assert!((segments.duration_s() - 1.2).abs() < 1e-12);
+            assert_eq!(segments.as_slice().len(), 4);
+        }
+    }
+
+    #[test]
+    fn sequence_limits_and_bad_segments() {
+        assert_eq!(Segments::new(&[]), Err(SegmentsError::Empty));
+        let many = [Segment::Constant { duration_s: 0.1, value: 0.0 }; MAX_SEGMENTS + 1];
+        assert_eq!(Segments::new(&many), Err(SegmentsError::TooMany(MAX_SEGMENTS + 1)));
+        assert!(Segments::new(&many[..MAX_SEGMENTS]).is_ok());
+        let zero = Segments::new(&[Segment::Ramp { duration_s: 0.0, from: 0.0, to: 1.0 }]).expect("stored");
+        let e = Reference::Sequence { segments: zero }.validate("scenario.reference").expect_err("zero length");
+        assert_eq!(e.field, "scenario.reference");
+        let nan = Segments::new(&[Segment::Constant { duration_s: 1.0, value: f64::NAN }]).expect("stored");
+        assert!(Reference::Sequence { segments: nan }.validate("r").is_err());
     }
 
     #[test]

@@ -9,7 +9,7 @@ use piezo_core::scenario::{replay, run};
 use piezo_core::{Kernel, SimulatedRig};
 
 #[test]
-fn default_config_is_valid_and_has_the_five_experiments() {
+fn default_config_is_valid_and_has_the_five_experiments_and_the_identification() {
     let cfg = Config::default_config().expect("valid");
     let names: Vec<&str> = cfg.scenario.keys().map(String::as_str).collect();
     assert_eq!(
@@ -19,7 +19,8 @@ fn default_config_is_valid_and_has_the_five_experiments() {
             "e2_compensated_open_loop",
             "e3_closed_loop_compensated",
             "e4_closed_loop_uncompensated",
-            "e5_force_estimation"
+            "e5_force_estimation",
+            "identification"
         ]
     );
     assert!(cfg.analysis().check().is_ok());
