@@ -37,6 +37,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 import numpy as np
 
 from . import experiments as ex
+from . import identification
 from ._native import Config, ConfigError, SimulationError, simulate
 
 if sys.version_info >= (3, 11):
@@ -851,6 +852,11 @@ def scaled_experiments(text: str) -> Tuple[Dict[str, Value], Dict[str, float]]:
 
 def scale_experiments(text: str) -> str:
     """``text`` with e1..e5 replaced (or added) as the paper's experiments scaled to
-    the stack (:func:`scaled_experiments`); other scenarios are kept."""
+    the stack (:func:`scaled_experiments`), and the scenario ``identification``, if
+    present, scaled too (:func:`piezo_smc.identification.with_excitation`); other
+    scenarios are kept."""
     values, scale = scaled_experiments(text)
-    return set_values(text, values)
+    text = set_values(text, values)
+    if identification.SCENARIO in tomllib.loads(text).get("scenario", {}):
+        text = identification.with_excitation(text)
+    return text
