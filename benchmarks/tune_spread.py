@@ -26,7 +26,7 @@ from piezo_smc import tuning
 STACKS = (
     ("flexure-712Hz", 0.1, 2e6, None, 10e-6, 1e-4, 0.05),  # the stage: T = 1.33 N/V
     ("heavy-503Hz", 0.2, 2e6, 100e-6, 12e-6, 1e-4, 0.05),
-    ("slow-503Hz-50kHz", 0.1, 1e6, 120e-6, 8e-6, 2e-5, 0.05),
+    ("slow-1kHz", 0.025, 1e6, 120e-6, 8e-6, 1e-4, 0.05),
     ("soft-5kHz", 1e-3, 1e6, 120e-6, 2e-6, 1e-4, 0.05),
     ("mid-3.6kHz-25kHz", 0.02, 10e6, 60e-6, 4e-6, 4e-5, 0.05),
     ("stiff-16kHz-20kHz", 0.01, 100e6, 15e-6, 6e-6, 5e-5, 0.05),
@@ -40,6 +40,8 @@ def stack_config(base: str, mass_kg, stiffness, stroke_m, capacitance_f, sample_
     t = 1.33 if stroke_m is None else stroke_m * stiffness / 150.0
     c = 2.0 * zeta * math.sqrt(stiffness * mass_kg)
     stroke = t / stiffness * 150.0
+    # hysteresis: v_h / v = 0.13 on the loop's centre line as on the reference rig; well-posed (a < 2 b + C)
+    a = 6.5 * (capacitance_f + t * t / stiffness)
     f_mode = math.sqrt(stiffness / mass_kg) / (2 * math.pi)
     v = {}
     for table in ("plant", "nominal"):
@@ -50,8 +52,8 @@ def stack_config(base: str, mass_kg, stiffness, stroke_m, capacitance_f, sample_
                 f"{table}.stiffness_n_per_m": stiffness,
                 f"{table}.transformer_ratio_n_per_v": t,
                 f"{table}.capacitance_f": capacitance_f,
-                f"{table}.hysteresis.a_f": 3.0 * capacitance_f,
-                f"{table}.hysteresis.b_f": 1.2 * capacitance_f,
+                f"{table}.hysteresis.a_f": a,
+                f"{table}.hysteresis.b_f": 0.6 * a,
                 f"{table}.hysteresis.alpha_per_v": 0.012,
             }
         )

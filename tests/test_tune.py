@@ -10,8 +10,10 @@ from piezo_smc import tuning
 
 def stack(base: str, mass_kg, stiffness_n_per_m, t_n_per_v, capacitance_f, sample_time_s=None, zeta=0.05):
     """A stack of the given mechanics in the base configuration, true plant = nominal,
-    damping `zeta` of critical, a well-posed hysteresis (a < 2 b + C)."""
+    damping `zeta` of critical, a well-posed hysteresis (a < 2 b + C) that takes 13 % of a
+    slow voltage change on its centre line, as on the reference rig."""
     c = 2.0 * zeta * math.sqrt(stiffness_n_per_m * mass_kg)
+    a = 6.5 * (capacitance_f + t_n_per_v**2 / stiffness_n_per_m)  # v_h / v = 0.13 on the centre line
     v = {}
     for table in ("plant", "nominal"):
         v.update(
@@ -21,8 +23,8 @@ def stack(base: str, mass_kg, stiffness_n_per_m, t_n_per_v, capacitance_f, sampl
                 f"{table}.stiffness_n_per_m": stiffness_n_per_m,
                 f"{table}.transformer_ratio_n_per_v": t_n_per_v,
                 f"{table}.capacitance_f": capacitance_f,
-                f"{table}.hysteresis.a_f": 3.0 * capacitance_f,
-                f"{table}.hysteresis.b_f": 1.2 * capacitance_f,
+                f"{table}.hysteresis.a_f": a,
+                f"{table}.hysteresis.b_f": 0.6 * a,
             }
         )
     if sample_time_s is not None:

@@ -220,9 +220,20 @@ class Stack:
         return 0.5 / self.sample_time_s
 
     @property
+    def centre_line_gain(self) -> float:
+        """The fraction of a slow voltage change that moves the stack on the
+        hysteresis loop's centre line ``q = a v_h``: ``1 - dv_h/dv = a / (a + C + T^2/k)``
+        (no load; 0.87 on the reference rig)."""
+        t, k = self.transformer_ratio_n_per_v, self.stiffness_n_per_m
+        a = self.hysteresis["a_f"]
+        return a / (a + self.capacitance_f + t * t / k)
+
+    @property
     def stroke_m(self) -> float:
-        """The nominal free stroke over the amplifier range, ``T/k (v_max - v_min)``."""
-        return self.transformer_ratio_n_per_v / self.stiffness_n_per_m * (self.voltage_max_v - self.voltage_min_v)
+        """The nominal free stroke over the amplifier range on the hysteresis
+        loop's centre line, ``T/k (v_max - v_min)`` times :attr:`centre_line_gain`."""
+        span = self.voltage_max_v - self.voltage_min_v
+        return self.transformer_ratio_n_per_v / self.stiffness_n_per_m * span * self.centre_line_gain
 
     @property
     def blocked_force_n(self) -> float:
@@ -323,7 +334,7 @@ def _law(prefix: str, stack: Stack, kappa: float, c_n: float, d_n: float) -> Dic
     return {f"{prefix}.k_u": kappa * stack.position_gain_unit, f"{prefix}.c": c_n / ts, f"{prefix}.d": d_n / ts}
 
 
-def _largest_gain(feasible: Callable[[float], bool], lo: float = 1e-3, hi: float = 1e2, steps: int = 3) -> float:
+def _largest_gain(feasible: Callable[[float], bool], lo: float = 1e-5, hi: float = 30.0, steps: int = 3) -> float:
     """The largest ``kappa`` in ``[lo, hi]`` with ``feasible(kappa)``, 0 if none
     is found: a descending scan in factors of 10^(1/4) (too little gain leaves a
     slow pole, too much breaks a margin, so the feasible set is an interval),
@@ -345,9 +356,11 @@ def _largest_gain(feasible: Callable[[float], bool], lo: float = 1e-3, hi: float
 
 
 #: The grid of the manifold slope ``C Ts`` and the reaching rate ``D Ts``.
-_SHAPE_GRID = tuple(float(x) for x in np.geomspace(0.03, 10.0, 6))
-#: Velocity filter cut-offs tried, as fractions of the Nyquist frequency.
-_VELOCITY_FRACTIONS = (0.4,)
+_SHAPE_GRID = tuple(float(x) for x in np.geomspace(0.003, 30.0, 5))
+#: The pattern search's factors on C Ts and D Ts after the grid.
+_SHAPE_STEPS = (10.0**0.5, 10.0**0.25)
+#: The velocity filter's cut-off in stage 1, as a fraction of the Nyquist frequency.
+_VELOCITY_FRACTION = 0.4
 #: Q-filter cut-offs tried, as fractions of the Nyquist frequency (descending).
 _Q_FRACTIONS = tuple(float(x) for x in np.geomspace(0.3, 0.003, 21))
 
@@ -359,21 +372,38 @@ def _design_law(
     loops: Tuple[str, ...],
     modulus: Tuple[str, ...],
 ) -> Tuple[Dict[str, float], float]:
-    """For each (C, D) of the grid the largest ``kappa`` within the margins on
-    ``loops``; returns the law with the largest integral gain ``kappa C D``."""
-    best: Tuple[float, Dict[str, float]] = (0.0, {})
-    for c_n in _SHAPE_GRID:
-        for d_n in _SHAPE_GRID:
+    """For each (C Ts, D Ts) the largest ``kappa`` within the margins on ``loops``;
+    returns the law with the largest integral gain ``kappa C D Ts^2``. The shapes:
+    a coarse log grid, then a pattern search around the best one."""
+    found: Dict[Tuple[float, float], float] = {}
 
-            def ok(kappa: float, c_n: float = c_n, d_n: float = d_n) -> bool:
+    def gain(c_n: float, d_n: float) -> float:
+        key = (round(math.log10(c_n), 6), round(math.log10(d_n), 6))
+        if key not in found:
+
+            def ok(kappa: float) -> bool:
                 v = dict(base)
                 v.update(_law(prefix, ev.stack, kappa, c_n, d_n))
                 return ev.meets(ev.analysis(v), loops, modulus)
 
-            kappa = _largest_gain(ok)
-            if kappa > 0.0 and kappa * c_n * d_n > best[0]:
-                best = (kappa * c_n * d_n, _law(prefix, ev.stack, kappa, c_n, d_n))
-    return best[1], best[0]
+            found[key] = _largest_gain(ok) * c_n * d_n
+        return found[key]
+
+    best = max(((gain(c, d), c, d) for c in _SHAPE_GRID for d in _SHAPE_GRID), key=lambda x: x[0])
+    for factor in _SHAPE_STEPS:
+        moved = True
+        while moved and best[0] > 0.0:
+            moved = False
+            _, c0, d0 = best
+            for c, d in ((c0 * factor, d0), (c0 / factor, d0), (c0, d0 * factor), (c0, d0 / factor)):
+                g = gain(c, d)
+                if g > best[0] * (1.0 + 1e-6):
+                    best, moved = (g, c, d), True
+                    break
+    g, c, d = best
+    if g <= 0.0:
+        return {}, 0.0
+    return _law(prefix, ev.stack, g / (c * d), c, d), g
 
 
 def design_by_analysis(ev: _Evaluator, progress: Optional[Progress] = None) -> Dict[str, Value]:
@@ -395,33 +425,47 @@ def design_by_analysis(ev: _Evaluator, progress: Optional[Progress] = None) -> D
         }
     )
     slow.update(_force_gains(stack))
-    best: Tuple[float, Dict[str, Value]] = (-1.0, {})
-    for frac in _VELOCITY_FRACTIONS:
+    # First each law on its own loops; if no Q-filter then keeps the coupled
+    # loops within the margins, each law again with the coupled loops included
+    # (the Q-filters at 0.1 Nyquist while the laws are designed).
+    coupled_q = {"filter.compensation_cutoff_hz": 0.1 * nyq, "filter.position_compensation_cutoff_hz": 0.1 * nyq}
+    obs_loops = (("observer",), ("observer", "compensated_open_loop", "small_signal_compensated_open_loop"))
+    ctl_loops = (
+        ("position", "small_signal_position"),
+        ("position", "small_signal_position", "compensated_position", "small_signal_compensated_position"),
+    )
+    for attempt in range(2):
         v = dict(slow)
-        v["filter.velocity_cutoff_hz"] = frac * nyq
-        obs, obs_gain = _design_law(ev, v, "observer", ("observer",), ("observer",))
+        if attempt:
+            v.update(coupled_q)
+            if progress:
+                progress("  again with the coupled loops in each law's design")
+        v["filter.velocity_cutoff_hz"] = _VELOCITY_FRACTION * nyq
+        obs, obs_gain = _design_law(ev, v, "observer", obs_loops[attempt], ("observer",))
         if not obs:
             continue
         v.update(obs)
-        ctl, ctl_gain = _design_law(
-            ev, v, "controller", ("position", "small_signal_position"), ("position", "small_signal_position")
-        )
+        ctl, ctl_gain = _design_law(ev, v, "controller", ctl_loops[attempt], ("position", "small_signal_position"))
         if not ctl:
             continue
         v.update(ctl)
-        score = math.log(obs_gain) + math.log(ctl_gain)
         if progress:
-            progress(
-                f"  velocity filter {frac * nyq:.0f} Hz: observer K_u C D Ts^2 T/k = {obs_gain:.3g}, "
-                f"controller {ctl_gain:.3g}"
-            )
-        if score > best[0] or best[0] < 0:
-            best = (score, v)
-    if best[0] < 0 and not best[1]:
-        raise TuneError("no gains keep the observer and the position loop within the margins on the nominal model")
-    designed = dict(best[1])
-    # The Q-filters: the highest cut-offs whose coupled loops keep the margins;
-    # where there is none, both laws back off together.
+            progress(f"  integral gain K_u C D Ts^2 T/k: observer {obs_gain:.3g}, controller {ctl_gain:.3g}")
+        tuned = _q_filters(ev, v, q_slow, progress)
+        if tuned is not None:
+            return tuned
+    raise TuneError(
+        "no gains and Q-filters keep the observer, the position loop and the coupled (compensated) loops "
+        "within the margins on the nominal model"
+    )
+
+
+def _q_filters(
+    ev: _Evaluator, designed: Dict[str, Value], q_slow: float, progress: Optional[Progress]
+) -> Optional[Dict[str, Value]]:
+    """The highest Q-filter cut-offs whose coupled loops keep the margins; where
+    there is none, both laws back off together. None if nothing works."""
+    nyq = ev.stack.nyquist_hz
     q_loops = (
         ("filter.compensation_cutoff_hz", ("compensated_open_loop", "small_signal_compensated_open_loop")),
         ("filter.position_compensation_cutoff_hz", ("compensated_position", "small_signal_compensated_position")),
@@ -430,7 +474,7 @@ def design_by_analysis(ev: _Evaluator, progress: Optional[Progress] = None) -> D
     for backoff in _BACKOFF:
         v = dict(designed)
         for key in ("observer.k_u", "controller.k_u"):
-            v[key] = float(designed[key]) * backoff
+            v[key] = float(designed[key]) * backoff  # type: ignore[arg-type]
         found = 0
         for key, loops in q_loops:
             for f in q_grid:
@@ -444,9 +488,7 @@ def design_by_analysis(ev: _Evaluator, progress: Optional[Progress] = None) -> D
             if progress and backoff < 1.0:
                 progress(f"  both laws' K_u x {backoff:g} for the coupled loops")
             return v
-    raise TuneError(
-        "the analysis found no Q-filter cut-offs that keep the coupled (compensated) loops within the margins"
-    )
+    return None
 
 
 #: Factors on both laws' gains tried when no Q-filter keeps the coupled loops within the margins.
@@ -632,7 +674,8 @@ class TuneReport:
         m = self.margins
         lines = [
             f"margins: modulus >= {m.modulus_margin:g} (phase >= {m.phase_margin_deg:.1f} deg, gain >= "
-            f"{m.gain_margin:.2f}), every closed-loop pole |z| <= {self.pole_radius:.4f}",
+            f"{m.gain_margin:.2f}), every closed-loop pole |z| <= {self.pole_radius:.4f} "
+            f"(slowest loop mode {m.slowest_time_constant_s:g} s)",
             f"{'loop':<36} {'spectral radius':>15} {'modulus margin':>15}",
         ]
         for name, r in self.analysis.items():
@@ -645,6 +688,10 @@ class TuneReport:
         return "\n".join(lines)
 
 
+#: Factors on ``Margins.slowest_time_constant_s`` tried in turn when the stack
+#: admits no design within it (a mode near the Nyquist frequency, whose
+#: small-signal coupled loops cannot be as fast).
+RELAXATION = (1.0, 3.0, 10.0)
 #: Tuned runs simulate each scenario up to this long after its metric start (s).
 SEARCH_WINDOW_S = 0.4
 #: Extra weight on a scenario's error above its stage-1 value: the search trades
@@ -693,13 +740,30 @@ def tune_toml(
         stack = Stack.of(data)
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"missing or invalid key needed for tuning: {e}") from None
-    ev = _Evaluator(_design_text(text, data), stack, margins, [text])
     if progress:
         progress(
             f"stage 1: loop analysis on the nominal model (first mode {stack.first_mode_hz:.0f} Hz, "
             f"sampled at {1.0 / stack.sample_time_s:.0f} Hz)"
         )
-    values = design_by_analysis(ev, progress)
+    design_text = _design_text(text, data)
+    # The pole-radius bound relaxes (3 tau, 10 tau) only where the stack allows no
+    # design within it; the report and the output state the bound met.
+    for i, factor in enumerate(RELAXATION):
+        tau = margins.slowest_time_constant_s * factor
+        trial_margins = Margins(margins.modulus_margin, tau)
+        ev = _Evaluator(design_text, stack, trial_margins, [text])
+        try:
+            values = design_by_analysis(ev, progress)
+            break
+        except TuneError:
+            if i + 1 == len(RELAXATION):
+                raise
+            if progress:
+                progress(
+                    f"  no design with every loop mode faster than {tau:g} s; relaxing the bound to "
+                    f"{margins.slowest_time_constant_s * RELAXATION[i + 1]:g} s"
+                )
+    margins = trial_margins
     report = TuneReport(margins, ev.radius, {}, {})
     if simulation and data.get("scenario"):
         if max_evaluations is None:
@@ -716,7 +780,7 @@ def tune_toml(
     header = (
         f"# Gains and filters marked `{note}` were chosen by `piezo tune` from [nominal], the amplifier and\n"
         f"# the sample time: modulus margin >= {margins.modulus_margin:g}, every closed-loop pole "
-        f"|z| <= {ev.radius:.4f} (docs/tuning.md).\n"
+        f"|z| <= {ev.radius:.4f} (slowest loop mode {margins.slowest_time_constant_s:g} s; docs/tuning.md).\n"
     )
     tuned = header + tuned
     cfg = Config.from_toml(tuned)  # the result must pass check-config
@@ -742,14 +806,16 @@ def tune(
 
 # --- the paper's experiments scaled to a stack ---------------------------------
 
+#: The reference rig's centre-line gain ``a / (a + C + T^2/k)`` (Stack.centre_line_gain).
+_REFERENCE_CENTRE_LINE = 5.0e-5 / (5.0e-5 + 4.0e-6 + 49.0 / 13.3e6)
 #: The reference rig's e3/e4 offset and amplitude (24 um) as a fraction of its
-#: nominal stroke over the voltage span (T/k 150 V = 78.9 um).
-POSITION_FRACTION = 24.0e-6 / (7.0 / 13.3e6 * 150.0)
+#: nominal stroke on the centre line over the voltage span (T/k 150 V 0.867 = 68.4 um).
+POSITION_FRACTION = 24.0e-6 / (7.0 / 13.3e6 * 150.0 * _REFERENCE_CENTRE_LINE)
 #: The reference rig's e5 force offset and amplitude (100 N) as a fraction of its
 #: nominal blocked force over the voltage span (T 150 V = 1050 N).
 FORCE_FRACTION = 100.0 / (7.0 * 150.0)
 #: The reference rig's following-error limit (40 um) and force-error limit (300 N), same fractions.
-FOLLOWING_FRACTION = 40.0e-6 / (7.0 / 13.3e6 * 150.0)
+FOLLOWING_FRACTION = 40.0e-6 / (7.0 / 13.3e6 * 150.0 * _REFERENCE_CENTRE_LINE)
 FORCE_ERROR_FRACTION = 300.0 / (7.0 * 150.0)
 
 
@@ -767,7 +833,8 @@ def scaled_experiments(text: str) -> Tuple[Dict[str, Value], Dict[str, float]]:
     stack (``[nominal]``, amplifier, sensor ranges), and the scale used.
 
     Voltages span the amplifier's range from ``max(v_min, 0)`` as 0..100 V spans
-    0..150 V; positions are the same fraction of the nominal stroke ``T/k`` times
+    0..150 V; positions are the same fraction of the nominal stroke on the
+    hysteresis loop's centre line (``T/k`` times ``Stack.centre_line_gain``) times
     that span as the reference rig's 24 um (e3, e4), forces the same fraction of
     the blocked force ``T`` times the span as its 100 N (e5), each reduced to fit
     90 % of the sensor's range. The following- and force-error limits scale alike."""
@@ -775,7 +842,7 @@ def scaled_experiments(text: str) -> Tuple[Dict[str, Value], Dict[str, float]]:
     stack = Stack.of(data)
     v0 = max(stack.voltage_min_v, 0.0) if stack.voltage_min_v <= 0.0 < stack.voltage_max_v else stack.voltage_min_v
     span = stack.voltage_max_v - v0
-    gain = stack.transformer_ratio_n_per_v / stack.stiffness_n_per_m
+    gain = stack.transformer_ratio_n_per_v / stack.stiffness_n_per_m * stack.centre_line_gain
     x_amp = POSITION_FRACTION * gain * span
     x_max = float(data["sensors"]["position"]["range_m"][1])
     x_amp = min(x_amp, 0.45 * x_max)
