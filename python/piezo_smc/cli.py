@@ -150,6 +150,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     Path(args.out).write_text(tuned)
     print(report.summary())
     print(f"wrote {args.out}")
+    if report.faults:
+        print(f"error: scenarios fault with the tuned gains: {', '.join(report.faults)}", file=sys.stderr)
+        return EXIT_BOUND_FAILED
     return EXIT_OK
 
 

@@ -602,7 +602,7 @@ def design_by_simulation(
             cfg = Config.from_toml(set_values(sim_text, values))
         except ConfigError:
             return None
-        return run_scenarios(cfg)
+        return run_scenarios(cfg, [n for n in cfg.scenario_names() if n not in NOT_SEARCHED])
 
     first = evaluate(start)
     if first is None:
@@ -667,6 +667,8 @@ class TuneReport:
     stage1_errors: Dict[str, float] = field(default_factory=dict)
     stage2_errors: Dict[str, float] = field(default_factory=dict)
     analyses: int = 0
+    #: First fault of each scenario of the result at full length (none expected).
+    faults: Dict[str, str] = field(default_factory=dict)
     simulations: int = 0
 
     def summary(self) -> str:
@@ -685,6 +687,8 @@ class TuneReport:
             for name, e in self.stage2_errors.items():
                 lines.append(f"{name:<36} {self.stage1_errors[name]:>15.4g} {e:>15.4g}")
         lines.append(f"{self.analyses} analyses, {self.simulations} simulated scenario sets")
+        if self.faults:
+            lines.append("FAULTS at full length: " + "; ".join(f"{n}: {f}" for n, f in self.faults.items()))
         return "\n".join(lines)
 
 
@@ -692,6 +696,8 @@ class TuneReport:
 #: admits no design within it (a mode near the Nyquist frequency, whose
 #: small-signal coupled loops cannot be as fast).
 RELAXATION = (1.0, 3.0, 10.0)
+#: Scenarios the search leaves out (they are still run at full length at the end).
+NOT_SEARCHED = (identification.SCENARIO,)
 #: Tuned runs simulate each scenario up to this long after its metric start (s).
 SEARCH_WINDOW_S = 0.4
 #: Extra weight on a scenario's error above its stage-1 value: the search trades
@@ -710,7 +716,9 @@ def default_evaluations(text: str) -> int:
     data = tomllib.loads(text)
     ts = float(data["loop"]["sample_time_s"])
     periods = 0.0
-    for sc in data.get("scenario", {}).values():
+    for name, sc in data.get("scenario", {}).items():
+        if name in NOT_SEARCHED:
+            continue
         start = float(sc.get("metric_from_s", 0.0))
         periods += min(float(sc["duration_s"]), start + SEARCH_WINDOW_S) / ts
     if periods <= 0.0:
@@ -769,7 +777,8 @@ def tune_toml(
         if max_evaluations is None:
             max_evaluations = default_evaluations(text)
         if progress:
-            progress(f"stage 2: simulation of {len(data['scenario'])} scenarios (up to {max_evaluations} runs)")
+            searched = [n for n in data["scenario"] if n not in NOT_SEARCHED]
+            progress(f"stage 2: simulation of {len(searched)} scenarios (up to {max_evaluations} runs)")
         sim_text = _shortened(text, data, SEARCH_WINDOW_S)
         values, first, last, n = design_by_simulation(ev, values, sim_text, max_evaluations, progress)
         report.stage1_errors = {k: r.error for k, r in first.items()}
@@ -787,7 +796,8 @@ def tune_toml(
     report.values = {k: float(v) for k, v in values.items()}  # type: ignore[arg-type]
     report.analysis = Config.from_toml(set_values(ev.text, values)).analysis()
     report.analyses = ev.analyses
-    del cfg
+    if simulation:
+        report.faults = {n: r.fault for n, r in run_scenarios(cfg).items() if r.fault is not None}
     return tuned, report
 
 
