@@ -20,7 +20,9 @@ def test_simulate_arrays(default_config):
         assert a.shape == (n,), name
         assert a.dtype == (np.uint16 if name == "fault_code" else np.float64), name
         assert np.all(np.isfinite(a)), name
-    assert set(run) == set(piezo_smc.RECORD_FIELDS) | {"first_fault", "first_fault_time_s"}
+    settings = {"scenario", "mode", "compensation", "feedforward", "seed", "sample_time_s"}
+    assert set(run) == set(piezo_smc.RECORD_FIELDS) | {"first_fault", "first_fault_time_s"} | settings
+    assert run["scenario"] == E3 and run["sample_time_s"] == default_config.sample_time_s
     assert run["first_fault"] is None and run["first_fault_time_s"] is None
     assert np.allclose(np.diff(run["time_s"]), default_config.sample_time_s)
 

@@ -2,7 +2,8 @@
 
 The kernel, the simulated rig and the configuration live in Rust
 (``piezo_core``); this package re-exports the bindings from the compiled
-``piezo_smc._native`` module and adds the paper's experiments and the
+``piezo_smc._native`` module and adds run files (``save_run``, ``load_run``,
+``load_samples``: docs/run-files.md), the paper's experiments and the
 ``piezo`` command line.
 """
 
@@ -17,6 +18,7 @@ from ._native import (
     __version__,
     simulate,
 )
+from .runs import load_run, load_samples, save_run
 from .tuning import Margins, TuneError, tune, tune_toml
 
 __all__ = [
@@ -30,6 +32,9 @@ __all__ = [
     "SimulationError",
     "TuneError",
     "__version__",
+    "load_run",
+    "load_samples",
+    "save_run",
     "simulate",
     "tune",
     "tune_toml",

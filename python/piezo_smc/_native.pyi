@@ -1,7 +1,10 @@
 """Type stubs of the compiled module ``piezo_smc._native`` (crates/piezo-py)."""
 
 from os import PathLike
-from typing import Any, Literal, Optional, TypedDict, Union
+from typing import Any, Iterator, Literal, Optional, TypedDict, Union
+
+import numpy as np
+import numpy.typing as npt
 
 __version__: str
 DEFAULT_CONFIG_TOML: str
@@ -35,8 +38,11 @@ class _ScenarioInfo(TypedDict):
     paper_value: Optional[float]
     paper_claim: Optional[str]
 
+_Samples = Union[npt.ArrayLike, np.ndarray]
+
 class Config:
-    """A parsed and validated configuration (immutable)."""
+    """A parsed and validated configuration (immutable; equality compares the
+    parsed values; pickles as its text)."""
 
     @staticmethod
     def from_toml(text: str) -> Config: ...
@@ -51,12 +57,39 @@ class Config:
     def scenario_names(self) -> list[str]: ...
     def scenario_info(self, name: str) -> _ScenarioInfo: ...
     def analysis(self) -> dict[str, _LoopInfo]: ...
+    def replace(self, changes: dict[str, Any]) -> Config:
+        """A new, validated Config: ``{"plant.mass_kg": 3.0e-3, ...}``; ``None`` removes a key."""
+    def to_dict(self) -> dict[str, Any]:
+        """The TOML tables as nested dicts (keys not in the text take their defaults)."""
+    @staticmethod
+    def from_dict(tables: dict[str, Any]) -> Config: ...
+    def __eq__(self, other: object) -> bool: ...
+    def __ne__(self, other: object) -> bool: ...
+    def __reduce__(self) -> tuple[Any, tuple[str]]: ...
 
-def simulate(config: Config, scenario_name: str) -> dict[str, Any]:
-    """Runs a whole scenario in Rust with the GIL released.
+def simulate(
+    config: Config,
+    scenario: Optional[str] = None,
+    *,
+    reference: Optional[_Samples] = None,
+    external_force: Optional[_Samples] = None,
+    mode: Optional[_Mode] = None,
+    compensation: Optional[bool] = None,
+    feedforward: Optional[bool] = None,
+    seed: Optional[int] = None,
+) -> dict[str, Any]:
+    """Runs a scenario in Rust with the GIL released.
+
+    ``reference`` and ``external_force`` (N) are 1-D real arrays, one sample per
+    control period (``t = k Ts``), replacing the scenario's reference and
+    environment; the run has as many periods as they have samples. Without a
+    scenario a reference is required and the run is in position mode with
+    compensation and feed-forward on, seed 1 (unless the keywords say otherwise).
 
     Returns one numpy array per record field (float64; ``fault_code`` uint16)
-    plus ``first_fault`` (str or None) and ``first_fault_time_s`` (float or None).
+    plus ``first_fault`` (str or None), ``first_fault_time_s`` (float or None),
+    ``scenario``, ``mode``, ``compensation``, ``feedforward``, ``seed`` and
+    ``sample_time_s``.
     """
 
 class Kernel:
@@ -85,15 +118,48 @@ class Kernel:
     def reset(self) -> None: ...
 
 class Simulation:
-    """Kernel and simulated rig in closed loop, one period per ``step()``."""
+    """Kernel and simulated rig in closed loop, one period per ``step()``: on a
+    scenario's reference (iterate it to its end), or on your own setpoints."""
 
-    def __init__(self, config: Config, scenario_name: str) -> None: ...
-    def step(self) -> dict[str, float]: ...
+    def __init__(
+        self,
+        config: Config,
+        scenario: Optional[str] = None,
+        *,
+        mode: Optional[_Mode] = None,
+        compensation: Optional[bool] = None,
+        feedforward: Optional[bool] = None,
+        seed: Optional[int] = None,
+    ) -> None: ...
+    def step(
+        self,
+        setpoint: Optional[float] = None,
+        *,
+        rate: Optional[float] = None,
+        accel: Optional[float] = None,
+        external_force_n: Optional[float] = None,
+    ) -> dict[str, float]:
+        """One period. Without ``setpoint`` the scenario's reference (RuntimeError
+        once it has ended); ``external_force_n`` is held over the period."""
+    def __iter__(self) -> Iterator[dict[str, float]]: ...
+    def __next__(self) -> dict[str, float]: ...
     @property
     def time_s(self) -> float: ...
     @property
-    def periods(self) -> int: ...
+    def period(self) -> int: ...
+    @property
+    def periods(self) -> Optional[int]: ...
+    @property
+    def ended(self) -> bool: ...
+    @property
+    def scenario(self) -> Optional[str]: ...
+    @property
+    def mode(self) -> _Mode: ...
+    @property
+    def compensation(self) -> bool: ...
     @property
     def state(self) -> _StateName: ...
+    @property
+    def fault(self) -> Optional[str]: ...
 
 RECORD_FIELDS: tuple[str, ...]

@@ -10,12 +10,19 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import List, Optional
 
 from . import experiments as ex
 from ._native import Config, ConfigError, SimulationError, simulate
 
 EXIT_OK, EXIT_BOUND_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def _seed(text: str) -> int:
+    k = int(text)
+    if not 0 <= k < 2**64:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**64), got {k}")
+    return k
 
 
 def _load(path: Optional[str]) -> Config:
@@ -72,35 +79,45 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _run_path(out: Path, name: Optional[str], several: bool) -> Path:
+    """The run file for scenario ``name``: ``out`` itself, or ``out_<name>.npz`` when several run."""
+    if not several or name is None:
+        return out
+    return out.with_name(f"{out.stem}_{name}{out.suffix or '.npz'}")
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
-    import numpy as np
+    from .runs import load_samples, save_run
 
     cfg = Config.load(args.config)
-    names: List[str] = [args.scenario] if args.scenario else cfg.scenario_names()
-    if not names:
-        print("error: the configuration has no scenarios", file=sys.stderr)
-        return EXIT_USAGE
-    arrays: Dict[str, Any] = {}
+    reference = force = None
+    if args.reference:
+        reference, force = load_samples(args.reference, cfg.sample_time_s)
+        names: List[Optional[str]] = [args.scenario]
+    else:
+        names = [args.scenario] if args.scenario else list(cfg.scenario_names())
+        if not names:
+            print("error: the configuration has no scenarios (give --scenario or --reference)", file=sys.stderr)
+            return EXIT_USAGE
+    several = len(names) > 1
+    options = {"mode": args.mode, "compensation": args.compensation, "seed": args.seed}
     for i, name in enumerate(names, 1):
-        if len(names) > 1:
+        if several:
             ex.stderr_progress(f"[{i}/{len(names)}] {name}")
-        run = simulate(cfg, name)
+        run = simulate(cfg, name, reference=reference, external_force=force, **options)
+        label = name or f"{args.reference} ({run['mode']}, compensation {'on' if run['compensation'] else 'off'})"
         err = run["reference"] - run["x_m"]
         print(
-            f"{name}: {len(run['time_s'])} periods, first fault: {run['first_fault'] or 'none'}, "
+            f"{label}: {len(run['time_s'])} periods, first fault: {run['first_fault'] or 'none'}, "
             f"max |reference - x| = {abs(err).max():.4g}"
         )
-        prefix = "" if len(names) == 1 else f"{name}."
-        for k, v in run.items():
-            if isinstance(v, np.ndarray):
-                arrays[prefix + k] = v
+        if args.out:
+            save_run(_run_path(Path(args.out), name, several), run, cfg)
         if args.plot:
             plot = Path(args.plot)
-            if len(names) > 1:
+            if several:
                 plot = plot.with_name(f"{plot.stem}_{name}{plot.suffix or '.png'}")
-            ex.plot_run(run, plot, title=name)
-    if args.out:
-        np.savez_compressed(args.out, **arrays)
+            ex.plot_run(run, plot, title=name or str(args.reference))
     return EXIT_OK
 
 
@@ -167,10 +184,34 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--robustness", action="store_true", help="also run with a mismatched nominal model")
     e.set_defaults(func=cmd_experiments)
 
-    s = sub.add_parser("simulate", help="run a scenario of a configuration")
+    s = sub.add_parser(
+        "simulate",
+        help="run a scenario of a configuration, or a reference of your own",
+        description="Runs scenarios of CONFIG on the simulated rig, or a reference sampled at the control "
+        "period from FILE (--reference; docs/run-files.md). With several scenarios, --out FILE.npz and "
+        "--plot FILE.png write FILE_<scenario>.npz / .png.",
+    )
     s.add_argument("config", metavar="CONFIG")
-    s.add_argument("--scenario", metavar="NAME", help="scenario to run (default: all)")
-    s.add_argument("--out", metavar="FILE.npz", help="save every recorded signal")
+    s.add_argument("--scenario", metavar="NAME", help="scenario to run (default: all; with --reference: its settings)")
+    s.add_argument(
+        "--reference",
+        metavar="FILE",
+        help="a .csv or .npz with a `reference` column (and optionally `external_force_n`, `time_s`) "
+        "sampled at the control period",
+    )
+    s.add_argument(
+        "--mode",
+        choices=["open_loop", "position", "force"],
+        help="control mode (default: the scenario's, else position)",
+    )
+    s.add_argument(
+        "--compensation",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="disturbance compensation (default: the scenario's, else on)",
+    )
+    s.add_argument("--seed", type=_seed, help="noise seed (default: the scenario's, else 1)")
+    s.add_argument("--out", metavar="FILE.npz", help="save the run with its configuration and metadata")
     s.add_argument("--plot", metavar="FILE.png", help="save a figure")
     s.set_defaults(func=cmd_simulate)
 

@@ -99,6 +99,9 @@ pub enum SimError {
     /// The command was NaN or infinite.
     #[error("command is not finite")]
     NonFiniteCommand,
+    /// A force given by the caller was NaN or infinite.
+    #[error("external force is not finite")]
+    NonFiniteForce,
     /// The state left the finite numbers (a parameter set far outside its bounds).
     #[error("plant state is not finite at t = {time_s} s")]
     NonFiniteState {
@@ -162,6 +165,22 @@ struct Span {
     r6: f64,
 }
 
+/// An external force given by the caller for one period instead of the
+/// environment's: `force_n + slope_n_per_s (t - time_s)`.
+#[derive(Debug, Clone, Copy)]
+struct ForceRamp {
+    time_s: f64,
+    force_n: f64,
+    slope_n_per_s: f64,
+}
+
+impl ForceRamp {
+    #[inline(always)]
+    fn at(&self, t_s: f64) -> f64 {
+        self.force_n + self.slope_n_per_s * (t_s - self.time_s)
+    }
+}
+
 /// The simulated rig.
 #[derive(Debug, Clone)]
 pub struct SimulatedRig {
@@ -173,7 +192,7 @@ pub struct SimulatedRig {
     time_s: f64,
     sequence: u32,
     rng: Xoshiro256PlusPlus,
-    force_override: Option<f64>,
+    force_override: Option<ForceRamp>,
     inv_tau: f64,
     inv_mass: f64,
     substep_s: f64,
@@ -320,7 +339,7 @@ impl SimulatedRig {
         // The external force at the nodes: held, prescribed, or (contact) from
         // the stage's position.
         let forces = match (self.force_override, &self.environment) {
-            (Some(f), _) => [f; 5],
+            (Some(f), _) => [f.at(t), f.at(t + THIRD * h), f.at(t + 0.5 * h), f.at(t + TWO_THIRDS * h), f.at(t + h)],
             (None, ExternalForce::Prescribed { force_n }) => [
                 force_n.sample(t).value,
                 force_n.sample(t + THIRD * h).value,
@@ -417,7 +436,21 @@ impl SimulatedRig {
     /// # Errors
     /// As [`SimulatedRig::advance`].
     pub fn advance_with_force(&mut self, command_v: f64, force_n: f64) -> Result<(), SimError> {
-        self.force_override = Some(force_n);
+        self.advance_with_force_ramp(command_v, force_n, force_n)
+    }
+
+    /// Advances one period as [`SimulatedRig::advance`], with the external force
+    /// linear from `start_n` at the start of the period to `end_n` at its end,
+    /// instead of the environment's (a force sampled once per period).
+    ///
+    /// # Errors
+    /// A non-finite force ([`SimError::NonFiniteForce`]), else as [`SimulatedRig::advance`].
+    pub fn advance_with_force_ramp(&mut self, command_v: f64, start_n: f64, end_n: f64) -> Result<(), SimError> {
+        if !(start_n.is_finite() && end_n.is_finite()) {
+            return Err(SimError::NonFiniteForce);
+        }
+        let slope_n_per_s = (end_n - start_n) / self.params.sample_time_s;
+        self.force_override = Some(ForceRamp { time_s: self.time_s, force_n: start_n, slope_n_per_s });
         let r = self.advance(command_v);
         self.force_override = None;
         r
@@ -507,10 +540,18 @@ impl SimulatedRig {
 
     /// Samples the sensors now (noise, saturation, quantisation).
     pub fn measure(&mut self) -> Measurement {
+        let f = self.external_force_n();
+        self.measure_with_force(f)
+    }
+
+    /// Samples the sensors now as [`SimulatedRig::measure`], the load cell
+    /// reading `force_n` (the true external force when the caller gives it,
+    /// see [`SimulatedRig::advance_with_force_ramp`]) instead of the environment's.
+    pub fn measure_with_force(&mut self, force_n: f64) -> Measurement {
         let s = self.params.sensors;
         let a = self.params.amplifier;
         let x = self.state.x_m + self.noise(s.position.noise_rms_m);
-        let f = self.external_force_n() + self.noise(s.force.noise_rms_n);
+        let f = force_n + self.noise(s.force.noise_rms_n);
         let v = self.state.voltage_v + self.noise(s.voltage.noise_rms_v);
         Measurement {
             sequence: self.sequence,

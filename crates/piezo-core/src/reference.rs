@@ -441,6 +441,21 @@ impl<'a> SampledReference<'a> {
         self.samples.is_empty()
     }
 
+    /// The setpoint at sample `i` exactly (`t = i interval_s`): the sample, the
+    /// slope of the segment that starts there and the change of slope; from the
+    /// last sample on, the last sample held. The same as [`Signal::sample`] at
+    /// that time, without rounding the time to an index.
+    pub fn at(&self, i: usize) -> Setpoint {
+        match (self.samples.get(i), self.samples.get(i + 1)) {
+            (Some(&value), Some(_)) => {
+                let slope = self.slope(i);
+                let prev = if i > 0 { self.slope(i - 1) } else { slope };
+                Setpoint { value, rate: slope, accel: (slope - prev) / self.interval_s }
+            }
+            _ => Setpoint::constant(self.samples.last().copied().unwrap_or(0.0)),
+        }
+    }
+
     fn slope(&self, i: usize) -> f64 {
         match (self.samples.get(i), self.samples.get(i + 1)) {
             (Some(a), Some(b)) => (b - a) / self.interval_s,
@@ -454,7 +469,7 @@ impl Signal for SampledReference<'_> {
         let n = self.samples.len();
         let first = self.samples.first().copied().unwrap_or(0.0);
         let last = self.samples.last().copied().unwrap_or(0.0);
-        if t_s.is_nan() || t_s <= 0.0 {
+        if t_s.is_nan() || t_s < 0.0 {
             return Setpoint::constant(first);
         }
         let pos = t_s / self.interval_s;
@@ -594,5 +609,11 @@ mod tests {
         assert!(SampledReference::new(&[], 0.1).is_err());
         assert!(SampledReference::new(&[1.0, f64::NAN], 0.1).is_err());
         assert!(SampledReference::new(&[1.0], 0.0).is_err());
+        for i in 0..3 {
+            let t = i as f64 * 0.5;
+            assert_eq!(r.at(i), r.sample(t), "sample {i}");
+        }
+        assert_eq!(r.at(1), Setpoint { value: 1.0, rate: 6.0, accel: 8.0 });
+        assert_eq!(r.at(7), Setpoint::constant(4.0));
     }
 }

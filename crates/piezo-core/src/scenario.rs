@@ -7,7 +7,7 @@ use crate::discrete::Mechanics;
 use crate::kernel::{Kernel, Measurement, Mode, Output, State};
 use crate::params::{KernelParams, ParamError, RigParams};
 use crate::plant::{ExternalForce, SimError, SimulatedRig};
-use crate::reference::{Reference, Setpoint, Signal};
+use crate::reference::{Reference, SampledReference, Setpoint, Signal};
 use crate::safety::Fault;
 use nalgebra::Vector2;
 
@@ -174,11 +174,37 @@ impl Simulation {
     /// # Errors
     /// A simulator failure (the kernel's faults are recorded, not errors).
     pub fn step(&mut self, sp: &Setpoint) -> Result<Record, RunError> {
+        self.step_in(sp, None)
+    }
+
+    /// One control period as [`Simulation::step`], with the external force
+    /// given instead of the scenario's environment: linear from `start_n` at
+    /// the start of the period to `end_n` at its end (equal values hold it).
+    /// The load cell measures it and the record carries it as `f_ext_n`.
+    ///
+    /// # Errors
+    /// A non-finite force or a simulator failure.
+    pub fn step_with_force(&mut self, sp: &Setpoint, start_n: f64, end_n: f64) -> Result<Record, RunError> {
+        self.step_in(sp, Some((start_n, end_n)))
+    }
+
+    fn step_in(&mut self, sp: &Setpoint, force: Option<(f64, f64)>) -> Result<Record, RunError> {
         let t = self.time_s();
-        let m: Measurement = self.rig.measure();
+        if let Some((a, b)) = force {
+            if !(a.is_finite() && b.is_finite()) {
+                return Err(RunError::Sim { time_s: t, error: SimError::NonFiniteForce });
+            }
+        }
+        let m: Measurement = match force {
+            Some((f, _)) => self.rig.measure_with_force(f),
+            None => self.rig.measure(),
+        };
         let out: Output = self.kernel.step(&m, sp);
         let s = *self.rig.state();
-        let f_ext = self.rig.external_force_n();
+        let f_ext = match force {
+            Some((f, _)) => f,
+            None => self.rig.external_force_n(),
+        };
         let t_ratio = self.rig.params().plant.transformer_ratio_n_per_v;
         let tel = out.telemetry;
         let rec = Record {
@@ -202,7 +228,11 @@ impl Simulation {
             f_d_n: t_ratio * s.v_h_v + f_ext,
             fault_code: out.state.fault().map_or(0, |f| f.code()),
         };
-        self.rig.advance(out.voltage_v).map_err(|error| RunError::Sim { time_s: t, error })?;
+        match force {
+            Some((a, b)) => self.rig.advance_with_force_ramp(out.voltage_v, a, b),
+            None => self.rig.advance(out.voltage_v),
+        }
+        .map_err(|error| RunError::Sim { time_s: t, error })?;
         self.nominal_state = self.nominal.phi * self.nominal_state + self.nominal.gamma * tel.v_ctr_v;
         self.period += 1;
         Ok(rec)
@@ -222,16 +252,85 @@ impl Simulation {
         for _ in 0..periods {
             let sp = reference.sample(self.time_s());
             let rec = self.step(&sp)?;
-            if summary.first_fault.is_none() {
-                if let State::Faulted(f) = self.kernel.state() {
-                    summary.first_fault = Some((rec.time_s, f));
-                }
-            }
-            summary.periods += 1;
+            summary.note(self.kernel.state(), &rec);
             sink(&rec);
         }
         Ok(summary)
     }
+}
+
+impl Summary {
+    /// Counts one period and keeps the first fault.
+    fn note(&mut self, state: State, rec: &Record) {
+        if self.first_fault.is_none() {
+            if let State::Faulted(f) = state {
+                self.first_fault = Some((rec.time_s, f));
+            }
+        }
+        self.periods += 1;
+    }
+}
+
+/// Runs `scenario` (its mode, compensation, feed-forward, seed and
+/// environment) on samples given by the caller, one per control period
+/// (`t = k Ts`): `reference` instead of the scenario's reference and
+/// `external_force_n` (N, linear between samples) instead of its environment.
+/// The run has as many periods as the arrays given (which must agree), or the
+/// scenario's own length when neither is given. After its last sample a
+/// reference or force is held.
+///
+/// # Errors
+/// Empty, non-finite or mismatched samples (named `reference` or
+/// `external_force_n`), invalid parameters, or a simulator failure.
+pub fn run_samples<F: FnMut(&Record)>(
+    rig: RigParams,
+    kernel: KernelParams,
+    scenario: &Scenario,
+    reference: Option<&[f64]>,
+    external_force_n: Option<&[f64]>,
+    mut sink: F,
+) -> Result<Summary, RunError> {
+    let ts = kernel.sample_time_s;
+    let reference = match reference {
+        Some(r) => Some(SampledReference::new(r, ts).map_err(|e| rename(e, "reference"))?),
+        None => None,
+    };
+    let force = match external_force_n {
+        Some(f) => Some(SampledReference::new(f, ts).map_err(|e| rename(e, "external_force_n"))?),
+        None => None,
+    };
+    let periods = match (&reference, &force) {
+        (Some(r), Some(f)) if r.len() != f.len() => {
+            return Err(RunError::Param(ParamError {
+                field: "external_force_n",
+                reason: "must have as many samples as the reference",
+                value: f.len() as f64,
+            }))
+        }
+        (Some(r), _) => r.len(),
+        (None, Some(f)) => f.len(),
+        (None, None) => scenario.periods(ts),
+    };
+    let mut sim = Simulation::new(rig, kernel, scenario)?;
+    let mut summary = Summary::default();
+    for k in 0..periods {
+        let sp = match &reference {
+            Some(r) => r.at(k),
+            None => scenario.reference.sample(sim.time_s()),
+        };
+        let rec = match &force {
+            Some(f) => sim.step_with_force(&sp, f.at(k).value, f.at(k + 1).value)?,
+            None => sim.step(&sp)?,
+        };
+        summary.note(sim.kernel.state(), &rec);
+        sink(&rec);
+    }
+    Ok(summary)
+}
+
+/// A sample array's error under the caller's name for it.
+fn rename(e: ParamError, field: &'static str) -> ParamError {
+    ParamError { field, ..e }
 }
 
 /// Runs a whole scenario on its own reference.

@@ -248,3 +248,47 @@ fn force_mode_tracks_the_estimate_on_a_contact() {
     assert!((last.f_ext_hat_n - 80.0).abs() < 1.0, "estimate held on the reference: {}", last.f_ext_hat_n);
     assert!(last.f_ext_n > 50.0 && last.f_ext_n < 95.0, "true force near the reference: {}", last.f_ext_n);
 }
+
+#[test]
+fn sampled_reference_and_force_reproduce_the_scenario() {
+    use piezo_core::plant::ExternalForce;
+    use piezo_core::scenario::{run_samples, RunError};
+    let cfg = Config::default_config().expect("valid");
+    let mut sc = cfg.scenario("e5_force_estimation").expect("e5").scenario();
+    let ts = cfg.loop_.sample_time_s;
+    sc.duration_s = 300.0 * ts;
+    sc.metric_from_s = 0.0;
+    let n = sc.periods(ts);
+    let ExternalForce::Prescribed { force_n } = sc.external_force else { panic!("e5 has a prescribed force") };
+    let reference: Vec<f64> = (0..n).map(|k| sc.reference.sample(k as f64 * ts).value).collect();
+    // A staircase of loads: the load cell and the record carry each sample.
+    let force: Vec<f64> = (0..n).map(|k| 10.0 * (k / 50) as f64).collect();
+    let mut own = Vec::new();
+    run_samples(cfg.rig_params(), cfg.kernel_params(), &sc, Some(&reference), Some(&force), |r| own.push(*r))
+        .expect("runs");
+    assert_eq!(own.len(), n);
+    for (k, r) in own.iter().enumerate() {
+        assert_eq!(r.reference, reference[k]);
+        assert_eq!(r.f_ext_n, force[k]);
+    }
+    // The scenario's own force through the arrays agrees with the environment
+    // within the difference of a ramp between samples and the exact signal.
+    let sampled: Vec<f64> = (0..n).map(|k| force_n.sample(k as f64 * ts).value).collect();
+    let mut env = Vec::new();
+    run(cfg.rig_params(), cfg.kernel_params(), &sc, |r| env.push(*r)).expect("runs");
+    let mut arr = Vec::new();
+    run_samples(cfg.rig_params(), cfg.kernel_params(), &sc, None, Some(&sampled), |r| arr.push(*r)).expect("runs");
+    let dx = env.iter().zip(&arr).map(|(a, b)| (a.x_m - b.x_m).abs()).fold(0.0, f64::max);
+    assert!(dx < 5e-9, "{dx}");
+    // Mismatched, empty and non-finite samples are refused by name.
+    let err = run_samples(cfg.rig_params(), cfg.kernel_params(), &sc, Some(&reference), Some(&force[1..]), |_| ());
+    assert!(matches!(err, Err(RunError::Param(e)) if e.field == "external_force_n"));
+    let err = run_samples(cfg.rig_params(), cfg.kernel_params(), &sc, Some(&[]), None, |_| ());
+    assert!(matches!(err, Err(RunError::Param(e)) if e.field == "reference"));
+    let err = run_samples(cfg.rig_params(), cfg.kernel_params(), &sc, Some(&[0.0, f64::NAN]), None, |_| ());
+    assert!(matches!(err, Err(RunError::Param(e)) if e.field == "reference"));
+    // With no arrays: the scenario itself.
+    let mut same = Vec::new();
+    run_samples(cfg.rig_params(), cfg.kernel_params(), &sc, None, None, |r| same.push(*r)).expect("runs");
+    assert_eq!(same, env);
+}

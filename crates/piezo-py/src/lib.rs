@@ -5,15 +5,19 @@
 //! released), the kernel step by step, and the closed-loop simulation step by
 //! step. Every error is a Python exception; nothing here panics on bad input.
 
-use numpy::IntoPyArray;
+use numpy::{IntoPyArray, PyReadonlyArray1};
+use pyo3::basic::CompareOp;
 use pyo3::create_exception;
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyComplex, PyDict, PyList};
+use pyo3::types::{PyComplex, PyDict, PyList, PyTuple};
+
+mod toml_py;
 
 use piezo_core::analysis::LoopReport;
 use piezo_core::config::{Config, DEFAULT_CONFIG_TOML};
-use piezo_core::reference::{Setpoint, Signal};
+use piezo_core::plant::ExternalForce;
+use piezo_core::reference::{Reference, Setpoint, Signal};
 use piezo_core::scenario::{Record, RunError, Simulation};
 use piezo_core::{Kernel, Measurement, Mode, Output, Scenario, State};
 
@@ -157,6 +161,47 @@ impl PyConfig {
         Ok(d)
     }
 
+    /// A new, validated Config with `changes` applied: {"plant.mass_kg": 3.0e-3, ...}.
+    /// Keys are dotted paths of the TOML file (docs/config.md); `None` removes a
+    /// key (it takes its default). The text keeps its comments. Raises ConfigError
+    /// (naming the key) if the result is not a valid configuration.
+    fn replace(&self, changes: &Bound<'_, PyDict>) -> PyResult<Self> {
+        let text = toml_py::replace(&self.text, changes)?;
+        let inner = Config::from_toml_str(&text).map_err(config_err)?;
+        Ok(Self { inner, text })
+    }
+
+    /// The configuration's TOML tables as nested dicts (keys the text leaves out
+    /// take their defaults, docs/config.md).
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        toml_py::document_to_py(py, &self.text)
+    }
+
+    /// Parses and validates nested dicts of the TOML layout (as `to_dict` returns). Raises ConfigError.
+    #[staticmethod]
+    fn from_dict(tables: &Bound<'_, PyDict>) -> PyResult<Self> {
+        Self::from_toml(&toml_py::document_from_py(tables)?)
+    }
+
+    fn __richcmp__(&self, other: &Bound<'_, PyAny>, op: CompareOp) -> PyResult<Py<PyAny>> {
+        let py = other.py();
+        let Ok(other) = other.cast::<PyConfig>() else {
+            return Ok(py.NotImplemented());
+        };
+        let equal = self.inner == other.get().inner;
+        Ok(match op {
+            CompareOp::Eq => equal.into_pyobject(py)?.to_owned().into_any().unbind(),
+            CompareOp::Ne => (!equal).into_pyobject(py)?.to_owned().into_any().unbind(),
+            _ => py.NotImplemented(),
+        })
+    }
+
+    /// Pickles as its text (for multiprocessing).
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
+        let from_toml = slf.get_type().getattr("from_toml")?;
+        PyTuple::new(slf.py(), [from_toml, PyTuple::new(slf.py(), [slf.get().text.as_str()])?.into_any()])
+    }
+
     fn __repr__(&self) -> String {
         format!("Config(scenarios={:?}, sample_time_s={})", self.scenario_names(), self.inner.loop_.sample_time_s)
     }
@@ -221,18 +266,135 @@ macro_rules! columns_struct {
 }
 record_columns!(columns_struct);
 
-/// Runs scenario `scenario_name` of `config` to its end in Rust, with the GIL
-/// released, and returns {field: numpy array} for every record field plus
-/// `first_fault` (str or None) and `first_fault_time_s` (float or None).
+/// One sample array from Python: 1-D, real (float or integer dtype), not
+/// empty, every sample finite; `name` names it in errors.
+fn samples(py: Python<'_>, name: &str, obj: &Bound<'_, PyAny>, sample_time_s: f64) -> PyResult<Vec<f64>> {
+    let np = py.import("numpy")?;
+    let arr = np
+        .call_method1("asarray", (obj,))
+        .map_err(|e| PyTypeError::new_err(format!("{name}: not convertible to an array ({})", e.value(py))))?;
+    let shape: Vec<usize> = arr.getattr("shape")?.extract()?;
+    let dtype = arr.getattr("dtype")?;
+    let kind: String = dtype.getattr("kind")?.extract()?;
+    if shape.len() != 1 {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be a 1-D array, one sample per control period (every {sample_time_s} s); got shape {shape:?}"
+        )));
+    }
+    if !matches!(kind.as_str(), "f" | "i" | "u") {
+        return Err(PyTypeError::new_err(format!(
+            "{name} must hold real numbers (a float or integer dtype); got dtype {}",
+            dtype.str()?
+        )));
+    }
+    if shape[0] == 0 {
+        return Err(PyValueError::new_err(format!("{name} must not be empty")));
+    }
+    let arr = arr.call_method1("astype", ("float64",))?;
+    let ro: PyReadonlyArray1<'_, f64> = arr.extract()?;
+    let v = ro.as_array().to_vec();
+    if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        return Err(PyValueError::new_err(format!("{name}[{i}] is {x}: every sample must be finite")));
+    }
+    Ok(v)
+}
+
+/// Run settings given from Python; `None` takes the scenario's value, or the
+/// ad-hoc default without a scenario.
+struct RunOptions {
+    mode: Option<Mode>,
+    compensation: Option<bool>,
+    feedforward: Option<bool>,
+    seed: Option<u64>,
+}
+
+impl PyConfig {
+    /// The named scenario with `opts` applied, or (no name) an ad-hoc one of
+    /// `periods` periods: position mode, compensation and feed-forward on,
+    /// seed 1, no external force.
+    fn run_scenario(&self, name: Option<&str>, opts: &RunOptions, periods: usize) -> PyResult<Scenario> {
+        let mut sc = match name {
+            Some(n) => self.scenario_of(n)?,
+            None => Scenario {
+                mode: Mode::Position,
+                compensation: true,
+                feedforward: true,
+                duration_s: periods.max(1) as f64 * self.inner.loop_.sample_time_s,
+                metric_from_s: 0.0,
+                seed: 1,
+                reference: Reference::Constant { value: 0.0 },
+                external_force: ExternalForce::None,
+            },
+        };
+        if let Some(m) = opts.mode {
+            sc.mode = m;
+        }
+        if let Some(c) = opts.compensation {
+            sc.compensation = c;
+        }
+        if let Some(f) = opts.feedforward {
+            sc.feedforward = f;
+        }
+        if let Some(s) = opts.seed {
+            sc.seed = s;
+        }
+        Ok(sc)
+    }
+}
+
+/// Runs a scenario of `config` in Rust, with the GIL released, and returns
+/// {field: numpy array} for every record field plus `first_fault` (str or
+/// None), `first_fault_time_s` (float or None) and the run's settings
+/// (`scenario`, `mode`, `compensation`, `feedforward`, `seed`, `sample_time_s`).
+///
+/// `reference` and `external_force` (N) are sample arrays, one per control
+/// period (`t = k Ts`), replacing the scenario's; the run has as many periods
+/// as they have samples. Without a scenario a reference is required, and the
+/// run is in position mode with compensation and feed-forward on, seed 1,
+/// unless `mode`, `compensation`, `feedforward` or `seed` say otherwise.
 #[pyfunction]
-fn simulate<'py>(py: Python<'py>, config: PyRef<'py, PyConfig>, scenario_name: &str) -> PyResult<Bound<'py, PyDict>> {
-    let scenario = config.scenario_of(scenario_name)?;
+#[pyo3(signature = (config, scenario = None, *, reference = None, external_force = None, mode = None,
+    compensation = None, feedforward = None, seed = None))]
+#[allow(clippy::too_many_arguments)]
+fn simulate<'py>(
+    py: Python<'py>,
+    config: PyRef<'py, PyConfig>,
+    scenario: Option<&str>,
+    reference: Option<&Bound<'py, PyAny>>,
+    external_force: Option<&Bound<'py, PyAny>>,
+    mode: Option<&str>,
+    compensation: Option<bool>,
+    feedforward: Option<bool>,
+    seed: Option<u64>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let ts = config.inner.loop_.sample_time_s;
+    let opts = RunOptions { mode: mode.map(parse_mode).transpose()?, compensation, feedforward, seed };
+    if scenario.is_none() && reference.is_none() {
+        return Err(PyValueError::new_err(
+            "simulate needs a scenario name or a reference array (one sample per control period)",
+        ));
+    }
+    let reference = reference.map(|r| samples(py, "reference", r, ts)).transpose()?;
+    let force = external_force.map(|f| samples(py, "external_force", f, ts)).transpose()?;
+    if let (Some(r), Some(f)) = (&reference, &force) {
+        if r.len() != f.len() {
+            return Err(PyValueError::new_err(format!(
+                "reference and external_force must have one sample per period each; got {} and {}",
+                r.len(),
+                f.len()
+            )));
+        }
+    }
+    let periods = reference.as_ref().or(force.as_ref()).map(Vec::len);
+    let sc = config.run_scenario(scenario, &opts, periods.unwrap_or(0))?;
+    let periods = periods.unwrap_or_else(|| sc.periods(ts));
     let rig = config.inner.rig_params();
     let kp = config.inner.kernel_params();
     drop(config);
     let result = py.detach(move || {
-        let mut cols = Columns::with_capacity(scenario.periods(kp.sample_time_s));
-        let summary = piezo_core::scenario::run(rig, kp, &scenario, |r| cols.push(r));
+        let mut cols = Columns::with_capacity(periods);
+        let summary =
+            piezo_core::scenario::run_samples(rig, kp, &sc, reference.as_deref(), force.as_deref(), |r| cols.push(r));
         summary.map(|s| (cols, s))
     });
     let (cols, summary) = result.map_err(|e| run_err(&e))?;
@@ -248,6 +410,12 @@ fn simulate<'py>(py: Python<'py>, config: PyRef<'py, PyConfig>, scenario_name: &
             d.set_item("first_fault_time_s", py.None())?;
         }
     }
+    d.set_item("scenario", scenario)?;
+    d.set_item("mode", sc.mode.name())?;
+    d.set_item("compensation", sc.compensation)?;
+    d.set_item("feedforward", sc.feedforward)?;
+    d.set_item("seed", sc.seed)?;
+    d.set_item("sample_time_s", ts)?;
     Ok(d)
 }
 
@@ -357,31 +525,98 @@ impl PyKernel {
     }
 }
 
-/// The kernel and the simulated rig in closed loop, one period per `step()`,
-/// on the scenario's own reference.
+/// The kernel and the simulated rig in closed loop, one period per `step()`:
+/// on a scenario's reference, or on setpoints given one at a time.
 #[pyclass(name = "Simulation", module = "piezo_smc._native")]
 struct PySimulation {
     inner: Simulation,
     scenario: Scenario,
-    periods: usize,
+    name: Option<String>,
+    periods: Option<usize>,
+    period: usize,
 }
 
 #[pymethods]
 impl PySimulation {
+    /// `Simulation(config, scenario=None, *, mode=None, compensation=None,
+    /// feedforward=None, seed=None)`: a scenario's settings (overridden by the
+    /// keywords), or without one position mode, compensation and feed-forward
+    /// on, seed 1, no external force.
     #[new]
-    fn new(config: PyRef<'_, PyConfig>, scenario_name: &str) -> PyResult<Self> {
-        let scenario = config.scenario_of(scenario_name)?;
+    #[pyo3(signature = (config, scenario = None, *, mode = None, compensation = None, feedforward = None, seed = None))]
+    fn new(
+        config: PyRef<'_, PyConfig>,
+        scenario: Option<&str>,
+        mode: Option<&str>,
+        compensation: Option<bool>,
+        feedforward: Option<bool>,
+        seed: Option<u64>,
+    ) -> PyResult<Self> {
+        let opts = RunOptions { mode: mode.map(parse_mode).transpose()?, compensation, feedforward, seed };
+        let sc = config.run_scenario(scenario, &opts, 1)?;
         let inner =
-            Simulation::new(config.inner.rig_params(), config.inner.kernel_params(), &scenario).map_err(config_err)?;
-        let periods = scenario.periods(config.inner.loop_.sample_time_s);
-        Ok(Self { inner, scenario, periods })
+            Simulation::new(config.inner.rig_params(), config.inner.kernel_params(), &sc).map_err(config_err)?;
+        let periods = scenario.map(|_| sc.periods(config.inner.loop_.sample_time_s));
+        Ok(Self { inner, scenario: sc, name: scenario.map(str::to_owned), periods, period: 0 })
     }
 
-    /// One period: returns the record (dict of floats, fault_code int).
-    fn step<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let sp = self.scenario.reference.sample(self.inner.time_s());
-        let rec = self.inner.step(&sp).map_err(|e| run_err(&e))?;
+    /// One period; returns the record (dict of floats, fault_code int).
+    ///
+    /// Without `setpoint`, the scenario's reference (an error without a
+    /// scenario, or once it has ended: see `ended`). With one (V, m or N by
+    /// mode), `rate` and `accel` are its derivatives (default 0; the
+    /// feed-forward uses them). `external_force_n` replaces the scenario's
+    /// environment for this period (held over it; the load cell reads it).
+    #[pyo3(signature = (setpoint = None, *, rate = None, accel = None, external_force_n = None))]
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        setpoint: Option<f64>,
+        rate: Option<f64>,
+        accel: Option<f64>,
+        external_force_n: Option<f64>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let sp = match setpoint {
+            Some(value) => Setpoint { value, rate: rate.unwrap_or(0.0), accel: accel.unwrap_or(0.0) },
+            None => {
+                if rate.is_some() || accel.is_some() {
+                    return Err(PyValueError::new_err("rate and accel need a setpoint"));
+                }
+                match (&self.name, self.periods) {
+                    (None, _) => {
+                        return Err(PyValueError::new_err("no scenario: pass a setpoint, e.g. step(1e-6)"));
+                    }
+                    (Some(name), Some(n)) if self.period >= n => {
+                        return Err(PyRuntimeError::new_err(format!(
+                            "scenario `{name}` ended after {n} periods; step(setpoint) goes on with your own setpoints"
+                        )));
+                    }
+                    _ => self.scenario.reference.sample(self.inner.time_s()),
+                }
+            }
+        };
+        let rec = match external_force_n {
+            Some(f) => self.inner.step_with_force(&sp, f, f),
+            None => self.inner.step(&sp),
+        }
+        .map_err(|e| run_err(&e))?;
+        self.period += 1;
         record_dict(py, &rec)
+    }
+
+    fn __iter__(slf: PyRef<'_, Self>) -> PyResult<PyRef<'_, Self>> {
+        if slf.name.is_none() {
+            return Err(PyTypeError::new_err("a Simulation without a scenario is not iterable: call step(setpoint)"));
+        }
+        Ok(slf)
+    }
+
+    /// The next record of the scenario; stops when it has ended.
+    fn __next__<'py>(&mut self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        if self.ended() {
+            return Ok(None);
+        }
+        self.step(py, None, None, None, None).map(Some)
     }
 
     /// Time of the next period in s.
@@ -390,16 +625,52 @@ impl PySimulation {
         self.inner.time_s()
     }
 
-    /// Periods in the whole scenario.
+    /// Periods run so far (the index of the next one).
     #[getter]
-    fn periods(&self) -> usize {
+    fn period(&self) -> usize {
+        self.period
+    }
+
+    /// Periods in the whole scenario (None without a scenario).
+    #[getter]
+    fn periods(&self) -> Option<usize> {
         self.periods
+    }
+
+    /// Whether the scenario has ended (all its periods run); always False without a scenario.
+    #[getter]
+    fn ended(&self) -> bool {
+        self.periods.is_some_and(|n| self.period >= n)
+    }
+
+    /// The scenario's name (None without a scenario).
+    #[getter]
+    fn scenario(&self) -> Option<&str> {
+        self.name.as_deref()
+    }
+
+    /// The mode name.
+    #[getter]
+    fn mode(&self) -> &'static str {
+        self.scenario.mode.name()
+    }
+
+    /// Whether disturbance compensation is on.
+    #[getter]
+    fn compensation(&self) -> bool {
+        self.scenario.compensation
     }
 
     /// The kernel's state name.
     #[getter]
     fn state(&self) -> &'static str {
         state_name(self.inner.kernel.state())
+    }
+
+    /// The kernel's latched fault ("name: message") or None.
+    #[getter]
+    fn fault(&self) -> Option<String> {
+        self.inner.kernel.state().fault().map(|f| format!("{}: {f}", f.name()))
     }
 }
 
