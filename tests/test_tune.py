@@ -122,6 +122,12 @@ def test_cli_tunes_the_flexure_stage(tmp_path):
 def test_tune_errors(tmp_path):
     with pytest.raises(ps.ConfigError):
         tuning.tune_toml("[plant]\nmass_kg = 1.0\n")
+    bad = ps.DEFAULT_CONFIG_TOML.replace("[plant]", "[plant]\nbogus = 1", 1)
+    with pytest.raises(ps.ConfigError, match="bogus"):
+        tuning.tune_toml(bad)
+    bad = tuning.set_values(ps.DEFAULT_CONFIG_TOML, {"plant.mass_kg": -1.0})
+    with pytest.raises(ps.ConfigError, match="plant.mass_kg"):
+        tuning.tune_toml(bad)
     p = run_cli("tune", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "x.toml"))
     assert p.returncode == 2
     p = run_cli("tune", "configs/pst150.toml")

@@ -748,6 +748,12 @@ def tune_toml(
         stack = Stack.of(data)
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"missing or invalid key needed for tuning: {e}") from None
+    try:
+        Config.from_toml(text)
+    except ConfigError as e:
+        # Unstable gains are what tuning is for; anything else is the user's to fix.
+        if "is unstable with these gains" not in str(e):
+            raise
     if progress:
         progress(
             f"stage 1: loop analysis on the nominal model (first mode {stack.first_mode_hz:.0f} Hz, "
