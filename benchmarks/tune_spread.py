@@ -2,7 +2,7 @@
 
     python benchmarks/tune_spread.py [--quick] [--out DIR]
 
-For each stack: a configuration built from the bipolar reference rig with the stack's
+For each stack: a configuration built from the reference rig with the stack's
 mechanics as both [plant] and [nominal], e1..e5 scaled to it (`--scale-experiments`),
 tuned with the default margins, validated (what check-config runs), every scenario
 simulated at full length; prints the margins reached, the first fault (must be none)
@@ -72,7 +72,7 @@ def main() -> int:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", metavar="DIR")
     args = p.parse_args()
-    base = (Path(__file__).resolve().parent.parent / "configs" / "pst150-bipolar.toml").read_text()
+    base = (Path(__file__).resolve().parent.parent / "configs" / "pst150.toml").read_text()
     failed = []
     for name, m, k, stroke, cap, ts, zeta in STACKS:
         text = tuning.scale_experiments(stack_config(base, m, k, stroke, cap, ts, zeta))

@@ -12,13 +12,9 @@ EXPECTED_KEYS = {
     "e5_force_estimation": {"rms_error_n", "rms_error_relative"},
 }
 
-FLOOR = (
-    "unreachable on the reference rig: its 0 V amplifier floor leaves the stack up to ~3 um above "
-    "references that go to 0 (piezo-core test e3_bottom_is_unreachable_with_a_0_v_floor)"
-)
-GAUGE = (
-    "unreachable on the reference rig: its 0..100 um gauge is blind for 19 % of e5, where 97 % of the "
-    "squared error lies (piezo-core test e5_load_pushes_the_stack_below_the_gauge_range)"
+LIMIT_CYCLE = (
+    "not yet met on the reference rig: a ~2 kHz limit cycle through the compensation while the "
+    "reference moves fast, and the transient after each hysteresis reversal (docs/gains.md)"
 )
 
 
@@ -43,17 +39,16 @@ def test_e4_worse_than_e3(results):
     assert results["e4_closed_loop_uncompensated"]["rms_error_m"] > results["e3_closed_loop_compensated"]["rms_error_m"]
 
 
-@pytest.mark.xfail(strict=False, reason=FLOOR)
+@pytest.mark.xfail(strict=True, reason=LIMIT_CYCLE)
 def test_e2_bound(results):
     assert results["e2_compensated_open_loop"]["max_error_m"] <= 50e-9
 
 
-@pytest.mark.xfail(strict=False, reason=FLOOR)
+@pytest.mark.xfail(strict=True, reason=LIMIT_CYCLE)
 def test_e3_bound(results):
     assert results["e3_closed_loop_compensated"]["rms_error_m"] <= 10e-9
 
 
-@pytest.mark.xfail(strict=False, reason=GAUGE)
 def test_e5_bound(results):
     assert results["e5_force_estimation"]["rms_error_relative"] <= 0.05
 

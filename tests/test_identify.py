@@ -47,7 +47,7 @@ def stack_text(mass_kg, stiffness_n_per_m, t_n_per_v, capacitance_f, zeta=0.05, 
 
 
 def test_shipped_excitation_is_the_generated_one():
-    for name in ("pst150.toml", "pst150-1khz.toml", "pst150-bipolar.toml"):
+    for name in ("pst150.toml", "pst150-1khz.toml"):
         text = (ROOT / "configs" / name).read_text()
         shipped = idn.tomllib.loads(text)["scenario"]["identification"]
         assert idn.tomllib.loads(idn.excitation(text))["scenario"]["identification"] == shipped, name

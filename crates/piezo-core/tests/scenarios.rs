@@ -144,18 +144,32 @@ fn closed_loop_amplifies_a_sub_nanometre_kick() {
     assert!(later > 10.0e-9, "and grows in closed loop: {later:e} m");
 }
 
-/// Shows why e2-e4 cannot reach the paper's bounds on the reference rig as
-/// specified (amplifier floor 0 V): on the way down the Duhem state leaves
+/// The default configuration with the reference rig's first revision: a 0 V
+/// amplifier floor and a position gauge that reads 0..100 um (the reference rig
+/// before 2026-12-16, README "Status"). Built here, not shipped: it is kept only
+/// to show, in the two tests below, why the rig was corrected.
+fn first_revision_rig(cfg: &Config) -> Config {
+    let mut old = cfg.clone();
+    old.amplifier.voltage_min_v = 0.0;
+    old.sensors.position.range_m = [0.0, 100.0e-6];
+    old.validate().expect("the first revision is a valid configuration");
+    old
+}
+
+/// Shows why e2-e4 could not reach the paper's bounds on the first revision of
+/// the reference rig (amplifier floor 0 V): on the way down the Duhem state leaves
 /// `v_h < 0` at 0 V, so the stack sits at `x = -T v_h / k > 0` with the command
-/// at the floor while the reference asks for less.
+/// at the floor while the reference asks for less. The default rig's -30 V floor
+/// reaches it.
 #[test]
 fn e3_bottom_is_unreachable_with_a_0_v_floor() {
     let cfg = Config::default_config().expect("valid");
-    let s = cfg.scenario("e3_closed_loop_compensated").expect("exists").scenario();
-    let (t, k) = (cfg.plant.transformer_ratio_n_per_v, cfg.plant.stiffness_n_per_m);
+    let old = first_revision_rig(&cfg);
+    let s = old.scenario("e3_closed_loop_compensated").expect("exists").scenario();
+    let (t, k) = (old.plant.transformer_ratio_n_per_v, old.plant.stiffness_n_per_m);
     let mut worst_gap: f64 = 0.0;
-    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
-        if r.time_s > 0.2 && r.voltage_command_v == cfg.amplifier.voltage_min_v && r.reference < 0.5e-6 {
+    run(old.rig_params(), old.kernel_params(), &s, |r| {
+        if r.time_s > 0.2 && r.voltage_command_v == old.amplifier.voltage_min_v && r.reference < 0.5e-6 {
             // At the floor, settled: the position is what the hysteresis leaves.
             let remanent = -t * r.v_h_v / k;
             assert!((r.x_m - remanent).abs() < 0.2e-6, "x {} vs -T v_h / k {}", r.x_m, remanent);
@@ -164,13 +178,10 @@ fn e3_bottom_is_unreachable_with_a_0_v_floor() {
     })
     .expect("runs");
     assert!(worst_gap > 1.0e-6, "the floor leaves the stack above the reference: {worst_gap}");
-    // With a -30 V floor (a semi-bipolar amplifier) it is reachable.
-    let mut rig = cfg.rig_params();
-    rig.amplifier.voltage_min_v = -30.0;
-    let mut kernel = cfg.kernel_params();
-    kernel.amplifier.voltage_min_v = -30.0;
+    // With the default rig's -30 V floor (a semi-bipolar amplifier) it is reachable.
+    assert!(cfg.amplifier.voltage_min_v <= -30.0);
     let (mut ss, mut n) = (0.0, 0usize);
-    run(rig, kernel, &s, |r| {
+    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
         if r.time_s >= s.metric_from_s {
             ss += (r.reference - r.x_m).powi(2);
             n += 1;
@@ -179,25 +190,27 @@ fn e3_bottom_is_unreachable_with_a_0_v_floor() {
     .expect("runs");
     let rms = (ss / n as f64).sqrt();
     println!(
-        "e3 rms error with a -30 V floor: {:.1} nm, largest gap at the 0 V floor: {:.0} nm",
+        "e3 rms error with a -30 V floor: {:.1} nm, largest gap at a 0 V floor: {:.0} nm",
         rms * 1e9,
         worst_gap * 1e9
     );
     assert!(rms < 0.1e-6, "{rms}");
 }
 
-/// Shows why e5 cannot reach the paper's bound on the reference rig as
-/// specified (position gauge 0..100 um): its 200 N load pushes the stack below
+/// Shows why e5 could not reach the paper's bound on the first revision of the
+/// reference rig (position gauge 0..100 um): its 200 N load pushes the stack below
 /// the gauge's range for a large part of the run, where the measurement sits at
-/// the range's end and the observer cannot see the motion the force causes.
+/// the range's end and the observer cannot see the motion the force causes. The
+/// default rig's gauge reads to -20 um and sees it all.
 #[test]
 fn e5_load_pushes_the_stack_below_the_gauge_range() {
     let cfg = Config::default_config().expect("valid");
-    let s = cfg.scenario("e5_force_estimation").expect("exists").scenario();
-    let floor = cfg.sensors.position.range_m[0];
+    let old = first_revision_rig(&cfg);
+    let s = old.scenario("e5_force_estimation").expect("exists").scenario();
+    let floor = old.sensors.position.range_m[0];
     let (mut below, mut n, mut lowest) = (0usize, 0usize, f64::INFINITY);
     let (mut sq_below, mut sq_inside) = (0.0, 0.0);
-    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
+    run(old.rig_params(), old.kernel_params(), &s, |r| {
         if r.time_s >= s.metric_from_s {
             n += 1;
             lowest = lowest.min(r.x_m);
@@ -215,13 +228,20 @@ fn e5_load_pushes_the_stack_below_the_gauge_range() {
     let fraction = below as f64 / n as f64;
     let share = sq_below / (sq_below + sq_inside);
     println!(
-        "e5: {:.0} % of the metric window below the gauge (lowest x {:.2} um), {:.0} % of the squared force error there",
+        "e5 with a 0..100 um gauge: {:.0} % of the metric window below the gauge (lowest x {:.2} um), {:.0} % of the squared force error there",
         100.0 * fraction,
         lowest * 1e6,
         100.0 * share
     );
     assert!(fraction > 0.1 && lowest < -5e-6, "{fraction} {lowest}");
     assert!(share > 0.5, "most of the error is where the gauge is blind: {share}");
+    // The default gauge covers the whole motion.
+    let mut inside = true;
+    run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
+        inside &= r.x_m > cfg.sensors.position.range_m[0] && r.x_m < cfg.sensors.position.range_m[1];
+    })
+    .expect("runs");
+    assert!(inside, "the default gauge reads e5's whole motion");
 }
 
 /// Force control against a spring contact: the controller holds the force
