@@ -811,12 +811,15 @@ def tune(
     config: Config,
     margins: Optional[Margins] = None,
     simulation: bool = True,
+    max_evaluations: Optional[int] = None,
     progress: Optional[Progress] = None,
 ) -> Config:
     """The configuration with every loop's gains and filters tuned (see the module
     docstring). For a configuration that does not validate as it is (unstable
     gains), pass its text to :func:`tune_toml`."""
-    text, _ = tune_toml(config.text, margins=margins, simulation=simulation, progress=progress)
+    text, _ = tune_toml(
+        config.text, margins=margins, simulation=simulation, max_evaluations=max_evaluations, progress=progress
+    )
     return Config.from_toml(text)
 
 
