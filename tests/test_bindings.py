@@ -114,6 +114,8 @@ def test_analysis(default_config):
         "small_signal_position",
         "small_signal_compensated_open_loop",
         "small_signal_compensated_position",
+        "pid_position",
+        "small_signal_pid_position",
     }
     for r in a.values():
         assert r["stable"] is True

@@ -10,7 +10,10 @@ EXPECTED_KEYS = {
     "e3_closed_loop_compensated": {"rms_error_m", "max_error_m"},
     "e4_closed_loop_uncompensated": {"rms_error_m", "max_error_m"},
     "e5_force_estimation": {"rms_error_n", "rms_error_relative"},
+    "e3_learned": {"rms_error_m", "max_error_m", "learning_cycles"},
+    "e3_pid_baseline": {"rms_error_m", "max_error_m"},
 }
+PAPER_KEYS = list(EXPECTED_KEYS)[:5]
 
 LIMIT_CYCLE = (
     "not yet met on the reference rig: a ~2 kHz limit cycle through the compensation while the "
@@ -26,9 +29,19 @@ def results():
 def test_structure_and_finite(results):
     assert {k: set(v) for k, v in results.items()} == EXPECTED_KEYS
     json.loads(json.dumps(results, allow_nan=False))
-    for metrics in results.values():
-        for v in metrics.values():
-            assert isinstance(v, float) and math.isfinite(v) and v >= 0
+    for name, metrics in results.items():
+        for key, v in metrics.items():
+            if key == "learning_cycles":
+                assert isinstance(v, int) and v > 0
+                continue
+            assert isinstance(v, float) and math.isfinite(v) and v >= 0, (name, key)
+
+
+@pytest.mark.xfail(strict=False, reason=FLOOR)
+def test_learned_feedforward_bound(results, default_config):
+    info = default_config.scenario_info("e3_learned")
+    assert results["e3_learned"]["learning_cycles"] == info["learning_cycles"] > 0
+    assert results["e3_learned"]["rms_error_m"] <= 3e-9
 
 
 def test_e1_observer_bound(results):
@@ -55,7 +68,7 @@ def test_e5_bound(results):
 
 def test_bounds_table_consistent(results):
     rows = ex.bounds(results)
-    assert [r["experiment"] for r in rows] == list(EXPECTED_KEYS)
+    assert [r["experiment"] for r in rows] == PAPER_KEYS + ["e3_learned"]
     for r in rows:
         ok = r["value"] <= r["bound"] if r["relation"] == "<=" else r["value"] > r["bound"]
         assert r["pass"] == ok
@@ -63,8 +76,8 @@ def test_bounds_table_consistent(results):
 
 def test_figures(tmp_path):
     ex.run_experiments(out_dir=tmp_path)
-    for i in range(1, 6):
-        png = tmp_path / f"e{i}.png"
+    for name in [f"e{i}" for i in range(1, 6)] + ["e3_learned", "e3_pid_baseline"]:
+        png = tmp_path / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -9,7 +9,7 @@ import numpy.typing as npt
 __version__: str
 DEFAULT_CONFIG_TOML: str
 
-_Mode = Literal["open_loop", "position", "force"]
+_Mode = Literal["open_loop", "position", "force", "position_pid"]
 _StateName = Literal["running", "stopping", "stopped", "faulted"]
 
 class ConfigError(ValueError):
@@ -22,6 +22,7 @@ class _LoopInfo(TypedDict):
     spectral_radius: float
     modulus_margin: float
     gain_margin: float
+    phase_margin_deg: float
     poles: list[complex]
     stable: bool
 
@@ -34,6 +35,7 @@ class _ScenarioInfo(TypedDict):
     duration_s: float
     metric_from_s: float
     seed: int
+    learning_cycles: int
     periods: int
     paper_value: Optional[float]
     paper_claim: Optional[str]
@@ -114,6 +116,8 @@ class Kernel:
     def mode(self) -> _Mode: ...
     @property
     def compensation(self) -> bool: ...
+    def learn_reference(self, period_s: float) -> None: ...
+    def stop_learning(self) -> None: ...
     def request_stop(self) -> None: ...
     def reset(self) -> None: ...
 

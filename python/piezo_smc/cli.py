@@ -57,6 +57,12 @@ def cmd_experiments(args: argparse.Namespace) -> int:
         print(json.dumps(results, indent=2))
     else:
         print(ex.format_table(rows))
+        if ex.E3_PID in results:
+            pid, smc = results[ex.E3_PID]["rms_error_m"], results[ex.E3]["rms_error_m"]
+            print(
+                f"\n{ex.E3_PID}: rms {pid:.4g} m, max {results[ex.E3_PID]['max_error_m']:.4g} m "
+                f"(e3 with the paper's method: rms {smc:.4g} m, {pid / smc:.3g}x lower)"
+            )
         if robustness is not None:
             print("\nrobustness (reported, not gated):")
             for label, case in robustness.items():

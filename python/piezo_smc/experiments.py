@@ -7,7 +7,12 @@ TRUE plant state recorded by the simulator:
 * e2: max / rms ``|x - x_nominal|`` (compensated open loop follows the nominal model);
 * e3, e4: rms / max ``|x_ref - x|`` (closed loop with / without compensation);
 * e5: rms ``|F_ext_hat - F_ext|`` in N and relative to the force's amplitude
-  (half its peak-to-peak in the window: 100 N on the reference rig).
+  (half its peak-to-peak in the window: 100 N on the reference rig);
+* e3_learned: rms / max ``|x_ref - x|`` over the last reference period, after
+  ``learning_cycles`` periods of the learned feed-forward (reported with it);
+* e3_pid_baseline: rms / max ``|x_ref - x|`` of e3's reference under the PID baseline.
+
+The last two run when the configuration has them (the default does).
 """
 
 from __future__ import annotations
@@ -28,6 +33,10 @@ E3 = "e3_closed_loop_compensated"
 E4 = "e4_closed_loop_uncompensated"
 E5 = "e5_force_estimation"
 EXPERIMENTS = (E1, E2, E3, E4, E5)
+E3_LEARNED = "e3_learned"
+E3_PID = "e3_pid_baseline"
+#: Beyond the paper (issue 8): run when the configuration has them.
+EXTRA_EXPERIMENTS = (E3_LEARNED, E3_PID)
 
 Progress = Callable[[str], None]
 
@@ -45,7 +54,7 @@ def _max(a: np.ndarray) -> float:
     return float(np.max(np.abs(a)))
 
 
-def metrics(name: str, run: Dict[str, Any], metric_from_s: float) -> Dict[str, float]:
+def metrics(name: str, run: Dict[str, Any], metric_from_s: float, learning_cycles: int = 0) -> Dict[str, Any]:
     """The metric of experiment ``name`` from one ``simulate`` result."""
     sel = run["time_s"] >= metric_from_s
     if name == E1:
@@ -54,9 +63,12 @@ def metrics(name: str, run: Dict[str, Any], metric_from_s: float) -> Dict[str, f
     if name == E2:
         e = run["x_m"][sel] - run["x_nominal_m"][sel]
         return {"max_error_m": _max(e), "rms_error_m": _rms(e)}
-    if name in (E3, E4):
+    if name in (E3, E4, E3_PID):
         e = run["reference"][sel] - run["x_m"][sel]
         return {"rms_error_m": _rms(e), "max_error_m": _max(e)}
+    if name == E3_LEARNED:
+        e = run["reference"][sel] - run["x_m"][sel]
+        return {"rms_error_m": _rms(e), "max_error_m": _max(e), "learning_cycles": int(learning_cycles)}
     if name == E5:
         e = run["f_ext_hat_n"][sel] - run["f_ext_n"][sel]
         rms = _rms(e)
@@ -64,7 +76,7 @@ def metrics(name: str, run: Dict[str, Any], metric_from_s: float) -> Dict[str, f
         amplitude = 0.5 * float(np.max(f) - np.min(f))
         relative = rms / amplitude if amplitude > 0.0 else math.inf
         return {"rms_error_n": rms, "rms_error_relative": relative}
-    raise ValueError(f"unknown experiment `{name}` (expected one of: {', '.join(EXPERIMENTS)})")
+    raise ValueError(f"unknown experiment `{name}` (expected one of: {', '.join(EXPERIMENTS + EXTRA_EXPERIMENTS)})")
 
 
 def run_experiments(
@@ -73,18 +85,23 @@ def run_experiments(
     progress: Optional[Progress] = None,
     label: str = "",
 ) -> Dict[str, Dict[str, float]]:
-    """Runs e1..e5; returns ``{experiment: {metric: value}}``; writes one PNG per
-    experiment into ``out_dir`` when given."""
+    """Runs e1..e5 and those of ``EXTRA_EXPERIMENTS`` the configuration has;
+    returns ``{experiment: {metric: value}}``; writes one PNG per experiment into
+    ``out_dir`` when given (``e1.png`` ... ``e5.png``, ``e3_learned.png``,
+    ``e3_pid_baseline.png``)."""
     cfg = config if config is not None else Config.default()
-    results: Dict[str, Dict[str, float]] = {}
-    for i, name in enumerate(EXPERIMENTS, 1):
+    present = set(cfg.scenario_names())
+    names = list(EXPERIMENTS) + [n for n in EXTRA_EXPERIMENTS if n in present]
+    results: Dict[str, Dict[str, Any]] = {}
+    for i, name in enumerate(names, 1):
         if progress:
-            progress(f"[{i}/{len(EXPERIMENTS)}]{label} {name}")
+            progress(f"[{i}/{len(names)}]{label} {name}")
         info = cfg.scenario_info(name)
         run = simulate(cfg, name)
-        results[name] = metrics(name, run, info["metric_from_s"])
+        results[name] = metrics(name, run, info["metric_from_s"], info["learning_cycles"])
         if out_dir is not None:
-            plot_experiment(name, run, info["metric_from_s"], Path(out_dir) / f"{name.split('_')[0]}.png")
+            png = f"{name.split('_')[0]}.png" if name in EXPERIMENTS else f"{name}.png"
+            plot_experiment(name, run, info["metric_from_s"], Path(out_dir) / png)
     return results
 
 
@@ -98,10 +115,18 @@ PAPER_BOUNDS = (
 )
 
 
-def bounds(results: Dict[str, Dict[str, float]]) -> List[Dict[str, Any]]:
-    """The paper-bounds table: one row per bound with value, bound and pass/fail."""
+#: Bounds beyond the paper, checked when the experiment ran.
+ISSUE_BOUNDS = (
+    (E3_LEARNED, "rms_error_m", 3e-9, "rms |x_ref - x| <= 3 nm, last period (learned feed-forward)"),
+)
+
+
+def bounds(results: Dict[str, Dict[str, Any]]) -> List[Dict[str, Any]]:
+    """The bounds table: one row per bound (the paper's, then ``ISSUE_BOUNDS``
+    of the experiments that ran) with value, bound and pass/fail."""
     rows = []
-    for name, metric, bound, text in PAPER_BOUNDS:
+    extra = tuple(b for b in ISSUE_BOUNDS if b[0] in results)
+    for name, metric, bound, text in PAPER_BOUNDS + extra:
         value = results[name][metric]
         if bound is None:  # e4 must be worse than e3
             bound = results[E3]["rms_error_m"]
@@ -238,17 +263,18 @@ def plot_experiment(name: str, run: Dict[str, Any], metric_from_s: float, path: 
         ax2.plot(t, (run["x_m"] - run["x_nominal_m"]) * nm)
         ax2.set_ylabel("x - x_nominal [nm]")
         title = "e2: compensated open loop (cf. Fig. 7c/d)"
-    elif name in (E3, E4):
+    elif name in (E3, E4, E3_LEARNED, E3_PID):
         ax1.plot(t, run["reference"] * um, label="x_ref")
         ax1.plot(t, run["x_m"] * um, "--", label="x (true)")
         ax1.set_ylabel("position [um]")
         ax2.plot(t, (run["reference"] - run["x_m"]) * nm)
         ax2.set_ylabel("x_ref - x [nm]")
-        title = (
-            "e3: closed loop with compensation (cf. Fig. 8/9b)"
-            if name == E3
-            else "e4: closed loop without compensation (cf. Fig. 9a)"
-        )
+        title = {
+            E3: "e3: closed loop with compensation (cf. Fig. 8/9b)",
+            E4: "e4: closed loop without compensation (cf. Fig. 9a)",
+            E3_LEARNED: "e3_learned: e3's reference with the learned feed-forward (last period is the metric)",
+            E3_PID: "e3_pid_baseline: e3's reference with the PID-with-notches baseline, no observer",
+        }[name]
     elif name == E5:
         ax1.plot(t, run["f_ext_n"], label="F_ext (true)")
         ax1.plot(t, run["f_ext_hat_n"], "--", label="F_ext_hat (estimate)")

@@ -28,6 +28,7 @@ use crate::discrete::{AmplifiedMechanics, Mechanics};
 use crate::filter::LowPass;
 use crate::kernel::Mode;
 use crate::params::{FilterParams, KernelParams, PlantParams, SmcGains};
+use crate::pid::PidParams;
 
 /// `|z|`.
 fn modulus(z: Complex<f64>) -> f64 {
@@ -207,6 +208,166 @@ fn nominal_tf(p: &PlantParams, ts: f64) -> Tf {
     Tf { num: Poly::from_desc(&num), den: Poly::from_desc(&den) }
 }
 
+/// The PID with its notches, `C(z) = kp + ki Ts z/(z - 1) + kd V(z)` times the
+/// biquads, `V` the filtered difference at `derivative_cutoff_hz`.
+fn pid_tf(p: &PidParams, ts: f64) -> Tf {
+    let g = LowPass::gain_for(p.derivative_cutoff_hz, ts);
+    let a = 1.0 - g;
+    let zm1_zma = Poly::from_asc(&[a, -(1.0 + a), 1.0]);
+    let z_zma = Poly::from_asc(&[0.0, -a, 1.0]);
+    let zm1_sq = Poly::from_asc(&[1.0, -2.0, 1.0]);
+    let num = zm1_zma
+        .scale(p.kp_v_per_m * ts)
+        .add(&z_zma.scale(p.ki_v_per_m_s * ts * ts))
+        .add(&zm1_sq.scale(p.kd_v_s_per_m * g));
+    let mut c = Tf { num, den: zm1_zma.scale(ts) };
+    for n in p.notches() {
+        let (b, a) = n.coefficients(ts);
+        c = c.series(&Tf { num: Poly::from_asc(&[b[2], b[1], b[0]]), den: Poly::from_asc(&[a[2], a[1], a[0]]) });
+    }
+    c
+}
+
+/// The blocks of the sampled loops for a kernel on a rig (see the module doc).
+struct Blocks {
+    /// The observer's law `H`.
+    h: Tf,
+    /// The position law `H_c`.
+    hc: Tf,
+    /// The nominal mechanics `G_N`.
+    gn: Tf,
+    /// The rig, command to position `F`.
+    f: Tf,
+    /// The observer's prediction from the commands `P`.
+    p: Tf,
+    /// The compensation path in open loop and force mode.
+    q_open: Tf,
+    /// The compensation path in position mode.
+    q_pos: Tf,
+    /// The PID baseline, when configured.
+    pid: Option<Tf>,
+}
+
+impl Blocks {
+    fn new(kernel: &KernelParams, plant: &PlantParams) -> Self {
+        let ts = kernel.sample_time_s;
+        let fg = LowPass::gain_for(kernel.filter.velocity_cutoff_hz, ts);
+        let h = law(&kernel.observer, ts, fg);
+        let hc = law(&kernel.controller, ts, fg);
+        let gn = nominal_tf(&kernel.nominal, ts);
+        let am = AmplifiedMechanics::zoh(plant, kernel.amplifier.time_constant_s, ts);
+        let (fnum, fden) = am.position_tf();
+        let f = Tf { num: Poly::from_desc(&fnum), den: Poly::from_desc(&fden) };
+        // The amplifier: v(k) = e v(k-1) + (1 - e) v_cmd(k-1), A(z) = (1 - e) / (z - e).
+        let e = libm::exp(-ts / kernel.amplifier.time_constant_s);
+        let (an, ad) = (Poly::from_asc(&[1.0 - e]), Poly::from_asc(&[-e, 1.0]));
+        // The observer's prediction from the commands, with the nominal mechanics:
+        // P(z) = c (zI - phi)^-1 (phi_v A(z) + gamma_cmd).
+        let nom = AmplifiedMechanics::zoh(&kernel.nominal, kernel.amplifier.time_constant_s, ts);
+        let phi_v = nalgebra::Vector2::new(nom.phi[(0, 2)], nom.phi[(1, 2)]);
+        let gamma_cmd = nalgebra::Vector2::new(nom.gamma[0], nom.gamma[1]);
+        let nv = Poly::from_desc(&nom.mechanical_numerator(&phi_v));
+        let nc = Poly::from_desc(&nom.mechanical_numerator(&gamma_cmd));
+        let p = Tf { num: nv.mul(&an).add(&nc.mul(&ad)), den: gn.den.mul(&ad) };
+        // The compensation's Q-filter on u_c, one cut-off per mode, with its lead.
+        let q_open = compensation_tf(kernel.filter.compensation_cutoff_hz, &kernel.filter, ts);
+        let q_pos = compensation_tf(kernel.filter.position_compensation_cutoff_hz, &kernel.filter, ts);
+        let pid = kernel.pid.as_ref().map(|c| pid_tf(c, ts));
+        Self { h, hc, gn, f, p, q_open, q_pos, pid }
+    }
+
+    /// The closed loop from a correction of the position reference's value to
+    /// the position, at `z`, in `mode`; `k_ff` is the feed-forward's static gain
+    /// on the value (`k_N / T_N`, or 0 without feed-forward).
+    fn reference_to_position(
+        &self,
+        mode: Mode,
+        compensation: bool,
+        k_ff: f64,
+        z: Complex<f64>,
+    ) -> Option<Complex<f64>> {
+        let one = Complex::new(1.0, 0.0);
+        let f = self.f.eval(z);
+        match (mode, compensation) {
+            (Mode::PositionPid, false) => {
+                let c = self.pid.as_ref()?.eval(z);
+                Some(f * (c + k_ff) / (one + c * f))
+            }
+            (Mode::Position, false) => {
+                let c = self.hc.eval(z);
+                Some(f * (c + k_ff) / (one + c * f))
+            }
+            (Mode::Position, true) => {
+                let c = self.hc.eval(z);
+                let (h, gn, p, q) = (self.h.eval(z), self.gn.eval(z), self.p.eval(z), self.q_pos.eval(z));
+                let obs = one + h * gn;
+                Some(f * (c + k_ff) * obs / ((one + c * f) * obs - q * h * (p - f)))
+            }
+            _ => None,
+        }
+    }
+}
+
+/// Whether the learned feed-forward converges on one plant: the largest
+/// `|Q(e^jw) (1 - L e^{jw lead} G(e^jw))|` over frequency and where it is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LearningReport {
+    /// `sup_w |Q (1 - L e^{jw lead} G)|`; below 1 means the learning converges.
+    pub convergence_factor: f64,
+    /// The frequency of that supremum, in Hz.
+    pub worst_frequency_hz: f64,
+}
+
+impl LearningReport {
+    /// Whether the learning converges (factor below 1).
+    pub fn converges(&self) -> bool {
+        self.convergence_factor < 1.0
+    }
+}
+
+/// The convergence of the learned feed-forward ([`crate::learning`]) of `kernel`
+/// in `mode` (with or without compensation and the position feed-forward), on
+/// the rig `plant` and on its small-signal plant: `G` is the closed loop from the
+/// learned correction of the reference to the position. `None` without
+/// `[learning]`, or for a mode without a position loop.
+pub fn learning_convergence(
+    kernel: &KernelParams,
+    plant: &PlantParams,
+    mode: Mode,
+    compensation: bool,
+    feedforward: bool,
+) -> Option<[LearningReport; 2]> {
+    let l = kernel.learning.as_ref()?;
+    let ts = kernel.sample_time_s;
+    let (taps, m) = crate::learning::q_taps(l.q_cutoff_hz, ts);
+    let k_ff =
+        if feedforward { kernel.nominal.stiffness_n_per_m / kernel.nominal.transformer_ratio_n_per_v } else { 0.0 };
+    let one = |b: &Blocks| -> Option<LearningReport> {
+        let mut worst = LearningReport { convergence_factor: 0.0, worst_frequency_hz: 0.0 };
+        let steps = 8192;
+        for i in 1..=steps {
+            let w = core::f64::consts::PI * i as f64 / steps as f64;
+            let z = Complex::new(libm::cos(w), libm::sin(w));
+            let g = b.reference_to_position(mode, compensation, k_ff, z)?;
+            let q = taps
+                .iter()
+                .enumerate()
+                .take(m + 1)
+                .fold(0.0, |acc, (k, t)| acc + if k == 0 { *t } else { 2.0 * t * libm::cos(k as f64 * w) });
+            let lead = Complex::new(libm::cos(w * f64::from(l.lead_periods)), libm::sin(w * f64::from(l.lead_periods)));
+            let factor = libm::fabs(q) * modulus(Complex::new(1.0, 0.0) - lead * g * l.gain);
+            if !(factor <= worst.convergence_factor) {
+                worst = LearningReport {
+                    convergence_factor: factor,
+                    worst_frequency_hz: w / (2.0 * core::f64::consts::PI * ts),
+                };
+            }
+        }
+        Some(worst)
+    };
+    Some([one(&Blocks::new(kernel, plant))?, one(&Blocks::new(kernel, &small_signal_plant(plant)))?])
+}
+
 /// Stability of one loop, or of the whole closed loop.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopReport {
@@ -222,6 +383,9 @@ pub struct LoopReport {
     /// Gain margin as a factor (`inf` when the phase never crosses -180 deg);
     /// `NaN` for the coupled loop.
     pub gain_margin: f64,
+    /// Phase margin in degrees at the gain crossovers `|L| = 1` (the smallest;
+    /// `inf` when `|L|` never crosses 1); `NaN` for the coupled loop.
+    pub phase_margin_deg: f64,
 }
 
 impl LoopReport {
@@ -245,14 +409,25 @@ impl LoopReport {
     }
 }
 
+/// A placeholder for a loop that is not configured (never reported).
+const EMPTY_REPORT: LoopReport = LoopReport {
+    poles: [Complex::new(0.0, 0.0); N],
+    pole_count: 0,
+    spectral_radius: 0.0,
+    modulus_margin: f64::NAN,
+    gain_margin: f64::NAN,
+    phase_margin_deg: f64::NAN,
+};
+
 fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
     let mut poles = [Complex::new(0.0, 0.0); N];
     let n = char_poly.roots(&mut poles);
     let spectral_radius = poles[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
-    let (mut modulus_margin, mut gain_margin) = (f64::NAN, f64::NAN);
+    let (mut modulus_margin, mut gain_margin, mut phase_margin_deg) = (f64::NAN, f64::NAN, f64::NAN);
     if let Some(l) = open_loop {
         modulus_margin = f64::INFINITY;
         gain_margin = f64::INFINITY;
+        phase_margin_deg = f64::INFINITY;
         let nyq = core::f64::consts::PI / ts;
         let steps = 4000;
         let mut prev: Option<Complex<f64>> = None;
@@ -276,11 +451,19 @@ fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
                         gain_margin = gm;
                     }
                 }
+                // Gain crossover: |L| passes 1; the phase margin is the distance
+                // of arg L from -180 deg.
+                if (modulus(p) - 1.0) * (modulus(lz) - 1.0) <= 0.0 {
+                    let pm = 180.0 - libm::fabs(libm::atan2(lz.im, lz.re).to_degrees());
+                    if pm < phase_margin_deg {
+                        phase_margin_deg = pm;
+                    }
+                }
             }
             prev = Some(lz);
         }
     }
-    LoopReport { poles, pole_count: n, spectral_radius, modulus_margin, gain_margin }
+    LoopReport { poles, pole_count: n, spectral_radius, modulus_margin, gain_margin, phase_margin_deg }
 }
 
 /// The loop analysis of a kernel configuration on a rig.
@@ -300,6 +483,10 @@ pub struct Analysis {
     pub small_signal_compensated_open_loop: LoopReport,
     /// The compensated position loop on the small-signal plant.
     pub small_signal_compensated_position: LoopReport,
+    /// The PID baseline's position loop on the rig (`None`: no `[pid]`).
+    pub pid_position: Option<LoopReport>,
+    /// The PID baseline's position loop on the small-signal plant.
+    pub small_signal_pid_position: Option<LoopReport>,
 }
 
 /// The stack as small, fast motions see it. For an increment, (*) of
@@ -323,9 +510,10 @@ impl Analysis {
     /// Analyses `kernel` (gains, nominal model, filter) on a rig whose true
     /// mechanics are `plant` behind an amplifier of lag `amplifier_tau_s`.
     pub fn new(kernel: &KernelParams, plant: &PlantParams) -> Self {
-        let [observer, position, compensated_open_loop, compensated_position] = Self::loops(kernel, plant);
-        let [_, small_signal_position, small_signal_compensated_open_loop, small_signal_compensated_position] =
+        let [observer, position, compensated_open_loop, compensated_position, pid] = Self::loops(kernel, plant);
+        let [_, small_signal_position, small_signal_compensated_open_loop, small_signal_compensated_position, ss_pid] =
             Self::loops(kernel, &small_signal_plant(plant));
+        let configured = kernel.pid.is_some();
         Self {
             observer,
             position,
@@ -334,57 +522,46 @@ impl Analysis {
             small_signal_position,
             small_signal_compensated_open_loop,
             small_signal_compensated_position,
+            pid_position: configured.then_some(pid),
+            small_signal_pid_position: configured.then_some(ss_pid),
         }
     }
 
-    fn loops(kernel: &KernelParams, plant: &PlantParams) -> [LoopReport; 4] {
+    fn loops(kernel: &KernelParams, plant: &PlantParams) -> [LoopReport; 5] {
         let ts = kernel.sample_time_s;
-        let fg = LowPass::gain_for(kernel.filter.velocity_cutoff_hz, ts);
-        let h = law(&kernel.observer, ts, fg);
-        let hc = law(&kernel.controller, ts, fg);
-        let gn = nominal_tf(&kernel.nominal, ts);
-        let am = AmplifiedMechanics::zoh(plant, kernel.amplifier.time_constant_s, ts);
-        let (fnum, fden) = am.position_tf();
-        let f = Tf { num: Poly::from_desc(&fnum), den: Poly::from_desc(&fden) };
-        // The amplifier: v(k) = e v(k-1) + (1 - e) v_cmd(k-1), A(z) = (1 - e) / (z - e).
-        let e = libm::exp(-ts / kernel.amplifier.time_constant_s);
-        let (an, ad) = (Poly::from_asc(&[1.0 - e]), Poly::from_asc(&[-e, 1.0]));
-        // The observer's prediction from the commands, with the nominal mechanics:
-        // P(z) = c (zI - phi)^-1 (phi_v A(z) + gamma_cmd).
-        let nom = AmplifiedMechanics::zoh(&kernel.nominal, kernel.amplifier.time_constant_s, ts);
-        let phi_v = nalgebra::Vector2::new(nom.phi[(0, 2)], nom.phi[(1, 2)]);
-        let gamma_cmd = nalgebra::Vector2::new(nom.gamma[0], nom.gamma[1]);
-        let nv = Poly::from_desc(&nom.mechanical_numerator(&phi_v));
-        let nc = Poly::from_desc(&nom.mechanical_numerator(&gamma_cmd));
-        let p = Tf { num: nv.mul(&an).add(&nc.mul(&ad)), den: gn.den.mul(&ad) };
-
+        let b = Blocks::new(kernel, plant);
+        let (h, hc, gn, f, p) = (&b.h, &b.hc, &b.gn, &b.f, &b.p);
         let obs_char = h.den.mul(&gn.den).add(&h.num.mul(&gn.num));
         let pos_char = hc.den.mul(&f.den).add(&hc.num.mul(&f.num));
-        // The compensation's Q-filter on u_c, one cut-off per mode, with its lead.
-        let q_open = compensation_tf(kernel.filter.compensation_cutoff_hz, &kernel.filter, ts);
-        let q_pos = compensation_tf(kernel.filter.position_compensation_cutoff_hz, &kernel.filter, ts);
         // (dC dF + nC nF)(dH dN + nH nN) dP dQ - nQ nH dC dN (nP dF - nF dP)
         let coupling =
             |dc: &Poly, q: &Tf| q.num.mul(&h.num).mul(dc).mul(&gn.den).mul(&p.num.mul(&f.den).sub(&f.num.mul(&p.den)));
-        let open_char = f.den.mul(&obs_char).mul(&p.den).mul(&q_open.den).sub(&coupling(&Poly::one(), &q_open));
-        let comp_char = pos_char.mul(&obs_char).mul(&p.den).mul(&q_pos.den).sub(&coupling(&hc.den, &q_pos));
-        let l_obs = h.series(&gn);
-        let l_pos = hc.series(&f);
+        let open_char = f.den.mul(&obs_char).mul(&p.den).mul(&b.q_open.den).sub(&coupling(&Poly::one(), &b.q_open));
+        let comp_char = pos_char.mul(&obs_char).mul(&p.den).mul(&b.q_pos.den).sub(&coupling(&hc.den, &b.q_pos));
+        let l_obs = h.series(gn);
+        let l_pos = hc.series(f);
+        let pid = b.pid.map(|c| {
+            let char = c.den.mul(&f.den).add(&c.num.mul(&f.num));
+            report(&char, Some(&c.series(f)), ts)
+        });
         [
             report(&obs_char, Some(&l_obs), ts),
             report(&pos_char, Some(&l_pos), ts),
             report(&open_char, None, ts),
             report(&comp_char, None, ts),
+            pid.unwrap_or(EMPTY_REPORT),
         ]
     }
 
-    /// The report that governs a mode: the loop the kernel closes in it.
-    pub fn for_mode(&self, mode: Mode, compensation: bool) -> &LoopReport {
+    /// The report that governs a mode: the loop the kernel closes in it
+    /// (`None` for `position_pid` without `[pid]`).
+    pub fn for_mode(&self, mode: Mode, compensation: bool) -> Option<&LoopReport> {
         match (mode, compensation) {
-            (Mode::Position, true) => &self.compensated_position,
-            (Mode::Position, false) => &self.position,
-            (_, true) => &self.compensated_open_loop,
-            (_, false) => &self.observer,
+            (Mode::PositionPid, _) => self.pid_position.as_ref(),
+            (Mode::Position, true) => Some(&self.compensated_position),
+            (Mode::Position, false) => Some(&self.position),
+            (_, true) => Some(&self.compensated_open_loop),
+            (_, false) => Some(&self.observer),
         }
     }
 
@@ -400,6 +577,13 @@ impl Analysis {
             ("small-signal compensated position", &self.small_signal_compensated_position),
         ] {
             if !r.is_stable() {
+                return Err(UnstableLoop { loop_name: name, spectral_radius: r.spectral_radius });
+            }
+        }
+        for (name, r) in
+            [("pid position", &self.pid_position), ("small-signal pid position", &self.small_signal_pid_position)]
+        {
+            if let Some(r) = r.filter(|r| !r.is_stable()) {
                 return Err(UnstableLoop { loop_name: name, spectral_radius: r.spectral_radius });
             }
         }

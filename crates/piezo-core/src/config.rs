@@ -7,12 +7,14 @@ use alloc::string::{String, ToString};
 
 use serde::Deserialize;
 
-use crate::analysis::{Analysis, UnstableLoop};
+use crate::analysis::{learning_convergence, Analysis, UnstableLoop};
 use crate::kernel::Mode;
+use crate::learning::LearningParams;
 use crate::params::{
     AmplifierParams, FilterParams, KernelParams, LimitsParams, LoopParams, ParamError, PlantParams, Prefix, RigParams,
     SensorParams, SimulatorParams, SmcGains,
 };
+use crate::pid::PidParams;
 use crate::plant::ExternalForce;
 use crate::reference::Reference;
 use crate::scenario::Scenario;
@@ -41,6 +43,20 @@ pub enum ConfigError {
     /// The gains make a sampled loop unstable.
     #[error(transparent)]
     Unstable(#[from] UnstableLoop),
+    /// The learned feed-forward's gains would not converge in a scenario.
+    #[error(
+        "scenario `{name}`: the learning (`learning.gain`, `learning.lead_periods`, `learning.q_cutoff_hz`) would not converge on the {plant} plant: sup |Q (1 - L e^(jw lead) G)| = {factor:.4} at {frequency_hz:.0} Hz (must be < 1); lower learning.gain or learning.q_cutoff_hz, or change learning.lead_periods (docs/gains.md)"
+    )]
+    Learning {
+        /// Scenario name.
+        name: String,
+        /// `rig` or `small-signal`.
+        plant: &'static str,
+        /// The convergence factor.
+        factor: f64,
+        /// Where it peaks, in Hz.
+        frequency_hz: f64,
+    },
     /// No scenario of that name.
     #[error("no scenario `{name}` in the configuration (have: {available})")]
     UnknownScenario {
@@ -76,6 +92,10 @@ pub struct ScenarioConfig {
     /// The environment (default: none).
     #[serde(default)]
     pub external_force: ExternalForce,
+    /// Reference periods the learned feed-forward learns before the metric's
+    /// last period (default 0: no learning).
+    #[serde(default)]
+    pub learning_cycles: u32,
     /// Free text.
     #[serde(default)]
     pub description: Option<String>,
@@ -115,6 +135,7 @@ impl ScenarioConfig {
             seed: self.seed,
             reference: self.reference,
             external_force: self.external_force,
+            learning_cycles: self.learning_cycles,
         }
     }
 }
@@ -150,6 +171,12 @@ pub struct Config {
     /// Simulator settings.
     #[serde(default)]
     pub simulator: SimulatorParams,
+    /// The PID baseline (mode `position_pid`), optional.
+    #[serde(default)]
+    pub pid: Option<PidParams>,
+    /// The learned feed-forward, optional.
+    #[serde(default)]
+    pub learning: Option<LearningParams>,
     /// Scenarios by name.
     #[serde(default)]
     pub scenario: BTreeMap<String, ScenarioConfig>,
@@ -183,9 +210,63 @@ impl Config {
         self.rig_params().validate()?;
         self.kernel_params().validate()?;
         for (name, s) in &self.scenario {
-            s.scenario().validate().map_err(|error| ConfigError::Scenario { name: name.clone(), error })?;
+            let scenario_error = |error| ConfigError::Scenario { name: name.clone(), error };
+            s.scenario().validate().map_err(scenario_error)?;
+            if s.mode == Mode::PositionPid && self.pid.is_none() {
+                return Err(scenario_error(ParamError {
+                    field: "pid",
+                    reason: "mode position_pid needs a [pid] table",
+                    value: 0.0,
+                }));
+            }
+            if s.mode == Mode::PositionPid && s.compensation {
+                return Err(scenario_error(ParamError {
+                    field: "scenario.compensation",
+                    reason: "mode position_pid is the baseline without the observer's compensation",
+                    value: 1.0,
+                }));
+            }
+            if s.learning_cycles > 0 {
+                if self.learning.is_none() {
+                    return Err(scenario_error(ParamError {
+                        field: "learning",
+                        reason: "learning_cycles needs a [learning] table",
+                        value: f64::from(s.learning_cycles),
+                    }));
+                }
+                if !matches!(s.mode, Mode::Position | Mode::PositionPid) {
+                    return Err(scenario_error(ParamError {
+                        field: "scenario.learning_cycles",
+                        reason: "the learned feed-forward needs mode position or position_pid",
+                        value: f64::from(s.learning_cycles),
+                    }));
+                }
+                // The table must hold the reference's period.
+                if let (Some(l), Some(period_s)) = (self.learning, s.reference.period_s()) {
+                    crate::learning::Learning::new(l, self.loop_.sample_time_s, 1.0)
+                        .period_for(period_s)
+                        .map_err(scenario_error)?;
+                }
+            }
         }
         self.analysis().check()?;
+        for (name, s) in &self.scenario {
+            if s.learning_cycles == 0 {
+                continue;
+            }
+            let reports =
+                learning_convergence(&self.kernel_params(), &self.plant, s.mode, s.compensation, s.feedforward);
+            for (plant, r) in ["rig", "small-signal"].into_iter().zip(reports.iter().flatten()) {
+                if !r.converges() {
+                    return Err(ConfigError::Learning {
+                        name: name.clone(),
+                        plant,
+                        factor: r.convergence_factor,
+                        frequency_hz: r.worst_frequency_hz,
+                    });
+                }
+            }
+        }
         Ok(())
     }
 
@@ -217,6 +298,8 @@ impl Config {
             force_controller: self.force_controller,
             filter: self.filter,
             limits: self.limits,
+            pid: self.pid,
+            learning: self.learning,
         }
     }
 

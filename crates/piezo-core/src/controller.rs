@@ -63,6 +63,11 @@ impl PositionController {
         self.feedforward = on;
     }
 
+    /// Whether the nominal feed-forward is on.
+    pub fn feedforward(&self) -> bool {
+        self.feedforward
+    }
+
     /// Forgets the state.
     pub fn reset(&mut self) {
         self.law.reset_to(0.0);

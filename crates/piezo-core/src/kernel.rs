@@ -17,8 +17,10 @@ use crate::controller::{ForceController, PositionController};
 use crate::discrete::{dc_group_delay_s, AmplifiedMechanics, Mechanics};
 use crate::duhem::{Duhem, HysteresisEstimator};
 use crate::filter::{LowPass, VelocityEstimator};
+use crate::learning::Learning;
 use crate::observer::{DisturbanceObserver, ObserverOutput};
 use crate::params::{KernelParams, ParamError};
+use crate::pid::PidController;
 use crate::reference::Setpoint;
 use crate::safety::{Channel, Fault};
 
@@ -33,6 +35,9 @@ pub enum Mode {
     Position,
     /// The setpoint is the external force `F_ref` in N; controller on `F_ext_hat`.
     Force,
+    /// The setpoint is the position `x_ref` in m; the PID-with-notches baseline
+    /// ([`crate::pid`], `[pid]`), without disturbance compensation.
+    PositionPid,
 }
 
 impl Mode {
@@ -42,6 +47,7 @@ impl Mode {
             Mode::OpenLoop => "open_loop",
             Mode::Position => "position",
             Mode::Force => "force",
+            Mode::PositionPid => "position_pid",
         }
     }
 }
@@ -105,6 +111,9 @@ pub struct Telemetry {
     /// Whether the `v_h` estimator met an ill-posed state and held its value
     /// this period (a fault in force mode).
     pub hysteresis_held: bool,
+    /// The learned feed-forward's correction added to the position reference, in m
+    /// (0 without learning).
+    pub learned_m: f64,
 }
 
 /// The kernel's answer for one period.
@@ -133,6 +142,8 @@ pub struct Kernel {
     model_matching_lag_s: f64,
     position: PositionController,
     force: ForceController,
+    pid: Option<PidController>,
+    learning: Option<Learning>,
     state: State,
     last_output_v: f64,
     last_sequence: Option<u32>,
@@ -151,6 +162,18 @@ impl Kernel {
         let ts = params.sample_time_s;
         let amp = params.amplifier;
         let span = amp.voltage_max_v - amp.voltage_min_v;
+        if mode == Mode::PositionPid {
+            if params.pid.is_none() {
+                return Err(ParamError { field: "pid", reason: "mode position_pid needs a [pid] table", value: 0.0 });
+            }
+            if compensation {
+                return Err(ParamError {
+                    field: "compensation",
+                    reason: "mode position_pid is the baseline without the observer's compensation",
+                    value: 1.0,
+                });
+            }
+        }
         let n = params.nominal;
         let filter = params.filter;
         let q_cutoff_hz =
@@ -202,6 +225,8 @@ impl Kernel {
                 amp.voltage_min_v,
                 amp.voltage_max_v,
             ),
+            pid: params.pid.map(|p| PidController::new(p, ts, span)),
+            learning: params.learning.map(|l| Learning::new(l, ts, params.limits.following_error_max_m)),
             state: State::Running,
             last_output_v: params.limits.safe_voltage_v,
             last_sequence: None,
@@ -235,11 +260,48 @@ impl Kernel {
         self.position.set_feedforward(on);
     }
 
+    /// Keys the learned feed-forward to a periodic position reference of
+    /// `period_s` whose phase 0 is the next step (see [`crate::learning`]): from
+    /// then on a correction learned over each period is added to the reference.
+    /// The same period again keeps the table; the kernel restarts it whenever the
+    /// reference differs from the one it was learned on.
+    ///
+    /// # Errors
+    /// No `[learning]` configured, a mode without a position loop, or a period the
+    /// table cannot hold ([`Learning::period_for`]).
+    pub fn learn_reference(&mut self, period_s: f64) -> Result<(), ParamError> {
+        if !matches!(self.mode, Mode::Position | Mode::PositionPid) {
+            return Err(ParamError {
+                field: "learning",
+                reason: "the learned feed-forward needs a position mode",
+                value: period_s,
+            });
+        }
+        match &mut self.learning {
+            Some(l) => l.arm(period_s),
+            None => Err(ParamError { field: "learning", reason: "needs a [learning] table", value: period_s }),
+        }
+    }
+
+    /// Stops learning: the learned correction fades out and the table is forgotten.
+    pub fn stop_learning(&mut self) {
+        if let Some(l) = &mut self.learning {
+            l.disarm();
+        }
+    }
+
+    /// The learned feed-forward's state (`None`: no `[learning]` configured).
+    pub fn learning(&self) -> Option<&Learning> {
+        self.learning.as_ref()
+    }
+
     /// Starts a clean stop: the output ramps to the safe voltage at the slew
     /// limit, then the state becomes [`State::Stopped`]. No effect when faulted.
+    /// Learning stops (its correction fades out).
     pub fn request_stop(&mut self) {
         if matches!(self.state, State::Running) {
             self.state = State::Stopping;
+            self.stop_learning();
         }
     }
 
@@ -252,6 +314,12 @@ impl Kernel {
         self.compensation_slope.reset();
         self.position.reset();
         self.force.reset_to(self.params.limits.safe_voltage_v);
+        if let Some(p) = &mut self.pid {
+            p.reset();
+        }
+        if let Some(l) = &mut self.learning {
+            l.reset();
+        }
         self.state = State::Running;
         self.last_sequence = None;
         self.stale_periods = 0;
@@ -262,6 +330,9 @@ impl Kernel {
     /// every later output is the safe voltage.
     pub fn inject_fault(&mut self, fault: Fault) {
         self.state = State::Faulted(fault);
+        if let Some(l) = &mut self.learning {
+            l.reset();
+        }
         self.last_output_v = self.params.limits.safe_voltage_v;
     }
 
@@ -346,11 +417,28 @@ impl Kernel {
                 let v = setpoint.value + self.params.amplifier.time_constant_s * setpoint.rate;
                 crate::controller::ControllerOutput { v_ctr_v: v, sigma: 0.0, error: 0.0 }
             }
-            Mode::Position => {
-                let out = self.position.update(setpoint, x);
-                if out.error.abs() > limits.following_error_max_m {
+            Mode::Position | Mode::PositionPid => {
+                // The learned feed-forward corrects the reference; the following
+                // error is checked against the reference itself.
+                let learned = match &mut self.learning {
+                    Some(l) => l.update(setpoint.value, x),
+                    None => 0.0,
+                };
+                telemetry.learned_m = learned;
+                let corrected = Setpoint { value: setpoint.value + learned, ..*setpoint };
+                let out = match &mut self.pid {
+                    Some(pid) if self.mode == Mode::PositionPid => {
+                        let p = pid.update(corrected.value, x);
+                        let ff =
+                            if self.position.feedforward() { self.position.feedforward_v(&corrected) } else { 0.0 };
+                        crate::controller::ControllerOutput { v_ctr_v: ff + p.v_v, sigma: 0.0, error: p.error_m }
+                    }
+                    _ => self.position.update(&corrected, x),
+                };
+                let following = setpoint.value - x;
+                if following.abs() > limits.following_error_max_m {
                     return self.safe(
-                        Fault::FollowingError { error_m: out.error.abs(), limit_m: limits.following_error_max_m },
+                        Fault::FollowingError { error_m: following.abs(), limit_m: limits.following_error_max_m },
                         telemetry,
                     );
                 }
@@ -395,6 +483,11 @@ impl Kernel {
             // Anti-windup: what the limits removed is removed from the law too.
             match self.mode {
                 Mode::Position => self.position.unwind(lead - out),
+                Mode::PositionPid => {
+                    if let Some(p) = &mut self.pid {
+                        p.unwind(lead - out);
+                    }
+                }
                 Mode::Force => self.force.unwind(lead - out),
                 Mode::OpenLoop => {}
             }

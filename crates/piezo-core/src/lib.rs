@@ -8,6 +8,8 @@
 //! * [`duhem`]: the hysteresis law (7), in the plant and as the `v_h` estimator;
 //! * [`observer`]: the sliding-mode disturbance observer (9)-(14);
 //! * [`controller`]: sliding-mode position (14)/(17) and force controllers;
+//! * [`pid`]: the PID-with-notches baseline (mode `position_pid`);
+//! * [`learning`]: the learned feed-forward for periodic references;
 //! * [`kernel`]: one `step` per control period: checks, filters, observer,
 //!   force estimate (16), controller, compensation (15), limits;
 //! * [`mod@reference`]: allocation-free reference generators;
@@ -32,8 +34,10 @@ pub mod discrete;
 pub mod duhem;
 pub mod filter;
 pub mod kernel;
+pub mod learning;
 pub mod observer;
 pub mod params;
+pub mod pid;
 pub mod plant;
 pub mod reference;
 pub mod safety;

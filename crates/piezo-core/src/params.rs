@@ -499,6 +499,10 @@ pub struct KernelParams {
     pub filter: FilterParams,
     /// Limits and the safe state.
     pub limits: LimitsParams,
+    /// The PID baseline's gains (mode `position_pid`; `None`: not configured).
+    pub pid: Option<crate::pid::PidParams>,
+    /// The learned feed-forward (`None`: not configured).
+    pub learning: Option<crate::learning::LearningParams>,
 }
 
 impl KernelParams {
@@ -512,6 +516,12 @@ impl KernelParams {
         self.controller.validate(GainTable::Controller)?;
         self.force_controller.validate(GainTable::ForceController)?;
         self.filter.validate(self.sample_time_s)?;
+        if let Some(pid) = &self.pid {
+            pid.validate(self.sample_time_s)?;
+        }
+        if let Some(learning) = &self.learning {
+            learning.validate(self.sample_time_s)?;
+        }
         self.limits.validate(&self.amplifier)
     }
 }

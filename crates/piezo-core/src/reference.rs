@@ -323,6 +323,16 @@ fn chirp(offset: f64, amplitude: f64, start_hz: f64, end_hz: f64, duration_s: f6
 }
 
 impl Reference {
+    /// The period in s of a periodic reference (a sine of non-zero frequency, a
+    /// trapezoid); `None` for the others.
+    pub fn period_s(&self) -> Option<f64> {
+        match *self {
+            Reference::Sine { frequency_hz, .. } if frequency_hz > 0.0 => Some(1.0 / frequency_hz),
+            Reference::Trapezoid { period_s, .. } => Some(period_s),
+            _ => None,
+        }
+    }
+
     /// Checks the parameters; `field` names the configuration key.
     pub fn validate(&self, field: &'static str) -> Result<(), ParamError> {
         use crate::params::{finite, non_negative, positive};

@@ -30,6 +30,9 @@ pub struct Scenario {
     pub reference: Reference,
     /// The environment.
     pub external_force: ExternalForce,
+    /// Reference periods of learning before the last one, which the metric
+    /// covers (0: no learned feed-forward). See [`crate::learning`].
+    pub learning_cycles: u32,
 }
 
 impl Scenario {
@@ -45,6 +48,31 @@ impl Scenario {
             });
         }
         self.reference.validate("scenario.reference")?;
+        if self.learning_cycles > 0 {
+            let Some(period) = self.reference.period_s() else {
+                return Err(ParamError {
+                    field: "scenario.learning_cycles",
+                    reason: "learning needs a periodic reference (sine or trapezoid)",
+                    value: f64::from(self.learning_cycles),
+                });
+            };
+            // The metric covers the last reference period after the learning cycles.
+            let cycles = f64::from(self.learning_cycles);
+            if libm::fabs(self.metric_from_s - cycles * period) > 1e-9 * period * (cycles + 1.0) {
+                return Err(ParamError {
+                    field: "scenario.metric_from_s",
+                    reason: "must be learning_cycles reference periods when learning",
+                    value: self.metric_from_s,
+                });
+            }
+            if libm::fabs(self.duration_s - (cycles + 1.0) * period) > 1e-9 * period * (cycles + 1.0) {
+                return Err(ParamError {
+                    field: "scenario.duration_s",
+                    reason: "must be learning_cycles + 1 reference periods when learning",
+                    value: self.duration_s,
+                });
+            }
+        }
         self.external_force.validate()
     }
 
@@ -153,6 +181,11 @@ impl Simulation {
         let rig_sim = SimulatedRig::new(rig, scenario.external_force, scenario.seed)?;
         let mut k = Kernel::new(kernel, scenario.mode, scenario.compensation)?;
         k.set_feedforward(scenario.feedforward);
+        if scenario.learning_cycles > 0 {
+            if let Some(period_s) = scenario.reference.period_s() {
+                k.learn_reference(period_s)?;
+            }
+        }
         let x0 = rig_sim.state().x_m;
         Ok(Self {
             rig: rig_sim,

@@ -58,4 +58,19 @@ fn kernel_step_and_simulated_period_allocate_nothing() {
     let out = k.step(&bad, &piezo_core::Setpoint::constant(2e-6));
     assert!(out.state.fault().is_some());
     assert_eq!(ALLOCATIONS.load(Ordering::SeqCst) - before, 0, "Kernel::step allocated");
+    // The PID baseline and the learned feed-forward (arming, a reference change, a stop).
+    for mode in [Mode::PositionPid, Mode::Position] {
+        let mut k = Kernel::new(cfg.kernel_params(), mode, false).expect("valid");
+        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        k.learn_reference(0.01).expect("100 periods");
+        for i in 0..1000u32 {
+            let x_ref = if i < 600 { 2e-6 } else { 3e-6 };
+            let m = Measurement { sequence: i, position_m: 1e-6, force_n: 0.0, voltage_v: 10.0 };
+            let _ = k.step(&m, &piezo_core::Setpoint::constant(x_ref));
+        }
+        k.request_stop();
+        let m = Measurement { sequence: 2000, position_m: 1e-6, force_n: 0.0, voltage_v: 10.0 };
+        let _ = k.step(&m, &piezo_core::Setpoint::constant(3e-6));
+        assert_eq!(ALLOCATIONS.load(Ordering::SeqCst) - before, 0, "{mode:?}: Kernel::step allocated");
+    }
 }

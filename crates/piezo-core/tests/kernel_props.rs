@@ -27,7 +27,7 @@ proptest! {
     fn kernel_never_panics_and_commands_stay_in_range(
         scale_m in 0.5..2.0f64, scale_k in 0.5..2.0f64, scale_t in 0.5..2.0f64,
         obs_ku in 1e-4..0.02f64, ctl_ku in 1e-4..0.002f64,
-        mode in 0usize..3, compensation in any::<bool>(),
+        mode in 0usize..4, compensation in any::<bool>(), learn in any::<bool>(),
         inputs in proptest::collection::vec((any_value(), any_value(), any_value(), any_value(), 0u32..3), 1..200),
     ) {
         let cfg = Config::default_config().expect("default");
@@ -37,8 +37,13 @@ proptest! {
         p.nominal.transformer_ratio_n_per_v *= scale_t;
         p.observer.k_u = obs_ku;
         p.controller.k_u = ctl_ku;
-        let mode = [Mode::OpenLoop, Mode::Position, Mode::Force][mode];
+        let mode = [Mode::OpenLoop, Mode::Position, Mode::Force, Mode::PositionPid][mode];
+        // The PID baseline runs without compensation (refused otherwise, by name).
+        let compensation = compensation && mode != Mode::PositionPid;
         let mut k = Kernel::new(p, mode, compensation).expect("valid parameters");
+        if learn && matches!(mode, Mode::Position | Mode::PositionPid) {
+            k.learn_reference(0.005).expect("50 periods fit the table");
+        }
         let mut seq = 0u32;
         for (x, f, v, sp, advance) in inputs {
             seq = seq.wrapping_add(advance);

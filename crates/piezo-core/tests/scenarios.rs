@@ -18,6 +18,8 @@ fn default_config_is_valid_and_has_the_five_experiments_and_the_identification()
             "e1_observer_trapezoid",
             "e2_compensated_open_loop",
             "e3_closed_loop_compensated",
+            "e3_learned",
+            "e3_pid_baseline",
             "e4_closed_loop_uncompensated",
             "e5_force_estimation",
             "identification"
@@ -261,6 +263,7 @@ fn force_mode_tracks_the_estimate_on_a_contact() {
         seed: 3,
         reference: Reference::Step { initial: 20.0, final_: 80.0, time_s: 0.3 },
         external_force: ExternalForce::Contact { stiffness_n_per_m: 10.0e6, position_m: 5.0e-6 },
+        learning_cycles: 0,
     };
     let mut last = piezo_core::Record::default();
     let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| last = *r).expect("runs");

@@ -45,9 +45,10 @@ fn parse_mode(mode: &str) -> PyResult<Mode> {
         "open_loop" => Ok(Mode::OpenLoop),
         "position" => Ok(Mode::Position),
         "force" => Ok(Mode::Force),
-        other => {
-            Err(PyValueError::new_err(format!("unknown mode `{other}` (expected one of: open_loop, position, force)")))
-        }
+        "position_pid" => Ok(Mode::PositionPid),
+        other => Err(PyValueError::new_err(format!(
+            "unknown mode `{other}` (expected one of: open_loop, position, force, position_pid)"
+        ))),
     }
 }
 
@@ -78,6 +79,7 @@ fn loop_dict<'py>(py: Python<'py>, r: &LoopReport) -> PyResult<Bound<'py, PyDict
     d.set_item("spectral_radius", r.spectral_radius)?;
     d.set_item("modulus_margin", r.modulus_margin)?;
     d.set_item("gain_margin", r.gain_margin)?;
+    d.set_item("phase_margin_deg", r.phase_margin_deg)?;
     let poles = PyList::empty(py);
     for p in r.poles() {
         poles.append(PyComplex::from_doubles(py, p.re, p.im))?;
@@ -141,6 +143,7 @@ impl PyConfig {
         d.set_item("duration_s", s.duration_s)?;
         d.set_item("metric_from_s", s.metric_from_s)?;
         d.set_item("seed", s.seed)?;
+        d.set_item("learning_cycles", s.learning_cycles)?;
         d.set_item("periods", s.periods(self.inner.loop_.sample_time_s))?;
         d.set_item("paper_value", sc.paper_value)?;
         d.set_item("paper_claim", sc.paper_claim.clone())?;
@@ -158,6 +161,10 @@ impl PyConfig {
         d.set_item("small_signal_position", loop_dict(py, &a.small_signal_position)?)?;
         d.set_item("small_signal_compensated_open_loop", loop_dict(py, &a.small_signal_compensated_open_loop)?)?;
         d.set_item("small_signal_compensated_position", loop_dict(py, &a.small_signal_compensated_position)?)?;
+        if let (Some(r), Some(s)) = (&a.pid_position, &a.small_signal_pid_position) {
+            d.set_item("pid_position", loop_dict(py, r)?)?;
+            d.set_item("small_signal_pid_position", loop_dict(py, s)?)?;
+        }
         Ok(d)
     }
 
@@ -446,6 +453,7 @@ fn output_dict<'py>(py: Python<'py>, out: &Output) -> PyResult<Bound<'py, PyDict
     d.set_item("error", t.error)?;
     d.set_item("limited", t.limited)?;
     d.set_item("hysteresis_held", t.hysteresis_held)?;
+    d.set_item("learned_m", t.learned_m)?;
     Ok(d)
 }
 
@@ -458,7 +466,7 @@ struct PyKernel {
 #[pymethods]
 impl PyKernel {
     /// `Kernel(config, mode="position", compensation=False)`; mode is
-    /// "open_loop", "position" or "force".
+    /// "open_loop", "position", "force" or "position_pid" (needs `[pid]`).
     #[new]
     #[pyo3(signature = (config, mode = "position", compensation = false))]
     fn new(config: PyRef<'_, PyConfig>, mode: &str, compensation: bool) -> PyResult<Self> {
@@ -512,6 +520,17 @@ impl PyKernel {
     #[getter]
     fn compensation(&self) -> bool {
         self.inner.compensation()
+    }
+
+    /// Keys the learned feed-forward (`[learning]`) to a periodic position
+    /// reference of `period_s` whose phase 0 is the next step. Raises ConfigError.
+    fn learn_reference(&mut self, period_s: f64) -> PyResult<()> {
+        self.inner.learn_reference(period_s).map_err(config_err)
+    }
+
+    /// Stops learning (the correction fades out, the table is forgotten).
+    fn stop_learning(&mut self) {
+        self.inner.stop_learning();
     }
 
     /// Ramp to the safe voltage at the slew limit.
