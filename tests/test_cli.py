@@ -12,8 +12,12 @@ def test_experiments_json_exit_code():
         "e3_closed_loop_compensated",
         "e4_closed_loop_uncompensated",
         "e5_force_estimation",
+        "e3_learned",
+        "e3_pid_baseline",
     }
-    assert "[1/5]" in p.stderr  # progress on stderr
+    assert set(results["e3_learned"]) == {"rms_error_m", "max_error_m", "learning_cycles"}
+    assert set(results["e3_pid_baseline"]) == {"rms_error_m", "max_error_m"}
+    assert "[1/7]" in p.stderr  # progress on stderr
     from piezo_smc import experiments as ex
 
     all_pass = all(r["pass"] for r in ex.bounds(results))
@@ -25,6 +29,8 @@ def test_experiments_table_and_out(tmp_path):
     assert p.returncode in (0, 1), p.stderr
     assert "e3_closed_loop_compensated" in p.stdout and ("PASS" in p.stdout or "FAIL" in p.stdout)
     assert (tmp_path / "e3.png").exists() and (tmp_path / "results.json").exists()
+    assert (tmp_path / "e3_learned.png").exists() and (tmp_path / "e3_pid_baseline.png").exists()
+    assert "e3_pid_baseline: rms" in p.stdout
 
 
 def test_check_config(tmp_path, root):

@@ -37,7 +37,6 @@ def test_structure_and_finite(results):
             assert isinstance(v, float) and math.isfinite(v) and v >= 0, (name, key)
 
 
-@pytest.mark.xfail(strict=False, reason=FLOOR)
 def test_learned_feedforward_bound(results, default_config):
     info = default_config.scenario_info("e3_learned")
     assert results["e3_learned"]["learning_cycles"] == info["learning_cycles"] > 0

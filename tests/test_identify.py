@@ -43,7 +43,7 @@ def stack_text(mass_kg, stiffness_n_per_m, t_n_per_v, capacitance_f, zeta=0.05, 
             }
         )
     v.update(extra)
-    return tuning.set_values(ps.DEFAULT_CONFIG_TOML, v)
+    return tuning.without_baselines(tuning.set_values(ps.DEFAULT_CONFIG_TOML, v))
 
 
 def test_shipped_excitation_is_the_generated_one():

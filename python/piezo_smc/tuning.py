@@ -726,6 +726,30 @@ def default_evaluations(text: str) -> int:
     return int(min(EVALUATIONS_MAX, max(EVALUATIONS_MIN, SIMULATED_PERIODS // periods)))
 
 
+#: Tables designed for the reference rig only, with the scenarios that use them:
+#: the tuner does not design them, so a configuration for another stack drops them.
+BASELINE_TABLES = ("pid", "pid.notch_1", "pid.notch_2", "learning")
+
+
+def without_baselines(text: str) -> str:
+    """``text`` without the PID baseline and the learned feed-forward (``BASELINE_TABLES``)
+    and without the scenarios that use them (mode ``position_pid``, ``learning_cycles``):
+    their gains come from the reference rig (docs/gains.md) and are refused on another stack."""
+    data = tomllib.loads(text)
+    drop = set(BASELINE_TABLES)
+    for name, sc in data.get("scenario", {}).items():
+        if sc.get("mode") == "position_pid" or sc.get("learning_cycles", 0):
+            drop.add(f"scenario.{name}")
+    out, keep = [], True
+    for line in text.splitlines(keepends=True):
+        m = re.match(r"\s*\[\s*([A-Za-z0-9_.\"]+)\s*\]", line)
+        if m and not line.lstrip().startswith("[["):
+            keep = m.group(1).replace('"', "") not in drop
+        if keep:
+            out.append(line)
+    return "".join(out)
+
+
 def tune_toml(
     text: str,
     margins: Optional[Margins] = None,
@@ -744,6 +768,8 @@ def tune_toml(
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"not valid TOML: {e}") from None
+    text = without_baselines(text)
+    data = tomllib.loads(text)
     try:
         stack = Stack.of(data)
     except (KeyError, TypeError, ValueError) as e:

@@ -331,6 +331,7 @@ impl PyConfig {
                 seed: 1,
                 reference: Reference::Constant { value: 0.0 },
                 external_force: ExternalForce::None,
+                learning_cycles: 0,
             },
         };
         if let Some(m) = opts.mode {
