@@ -70,3 +70,88 @@ def test_excitation_scales_to_a_flexure_stage_and_stays_in_its_limits():
     assert slew <= 1e4 * (1 + 1e-9)  # the steps at the slew limit, the rest below half of it
     assert run["f_ext_n"].max() == 20.0
     assert run["x_m"].min() >= 0.0 and run["x_m"].max() < 0.9 * 100e-6
+
+
+def test_identify_the_reference_rig_from_a_simulate_npz(tmp_path):
+    # The prior is off by 7-10 % in k, T, a, b, alpha; the identification scenario
+    # run on the true rig (noise 3 nm, 0.1 N) through `piezo simulate`.
+    from conftest import run_cli
+
+    npz = tmp_path / "run.npz"
+    p = run_cli("simulate", str(ROOT / "configs" / "pst150.toml"), "--scenario", "identification", "--out", str(npz))
+    assert p.returncode == 0, p.stderr
+    prior = {
+        "nominal.stiffness_n_per_m": 14.6e6,
+        "nominal.transformer_ratio_n_per_v": 6.44,
+        "nominal.hysteresis.a_f": 5.5e-5,
+        "nominal.hysteresis.b_f": 5.4e-6,
+        "nominal.hysteresis.alpha_per_v": 0.0132,
+    }
+    src = tmp_path / "prior.toml"
+    src.write_text(tuning.set_values(ps.DEFAULT_CONFIG_TOML, prior))
+    out, rep = tmp_path / "stack.toml", tmp_path / "rep"
+    p = run_cli(
+        "identify", str(npz), "--config", str(src), "--out", str(out), "--report", str(rep), "--fit-from-s", "0.02"
+    )
+    assert p.returncode == 0, p.stderr
+    assert "only locally well-posed" in p.stderr  # a = 50 uF >= 2 b + C = 16 uF
+    assert "aliased" in p.stdout  # the 10 kHz mode at a 10 kHz rate: m and c kept
+    assert run_cli("check-config", str(out)).returncode == 0
+    assert {f.name for f in rep.iterdir()} == {"report.json", "fit.png", "loop.png"}
+    got = idn.tomllib.loads(out.read_text())
+    true = idn.tomllib.loads(ps.DEFAULT_CONFIG_TOML)["plant"]
+    for key in ("stiffness_n_per_m", "transformer_ratio_n_per_v"):
+        assert abs(got["nominal"][key] / true[key] - 1) < 0.03, key
+        assert got["plant"][key] == got["nominal"][key]
+    for key in ("a_f", "b_f", "alpha_per_v"):
+        assert abs(got["nominal"]["hysteresis"][key] / true["hysteresis"][key] - 1) < 0.03, key
+    assert got["nominal"]["mass_kg"] == true["mass_kg"]
+    assert abs(got["sensors"]["position"]["noise_rms_m"] / 3e-9 - 1) < 0.05
+    assert abs(got["sensors"]["force"]["noise_rms_n"] / 0.1 - 1) < 0.03
+    import json
+
+    r = json.loads((rep / "report.json").read_text())
+    assert abs(r["loop_area_model_m_v"] / r["loop_area_measured_m_v"] - 1) < 0.1
+    assert r["estimates"]["mass_kg"]["determined"] is False
+
+
+def test_user_csv_layout_and_errors(tmp_path):
+    cfg = ps.Config.default()
+    run = ps.simulate(cfg, "identification")
+    n = 4000
+    cols = [
+        run["time_s"],
+        run["voltage_command_v"],
+        run["voltage_measured_v"],
+        run["x_measured_m"],
+        run["f_measured_n"],
+    ]
+    csv = tmp_path / "mine.csv"
+    np.savetxt(csv, np.column_stack([c[:n] for c in cols]), delimiter=",", header=",".join(idn.COLUMNS), comments="")
+    d = idn.load_data(csv)
+    assert abs(d.sample_time_s - 1e-4) < 1e-12 and np.allclose(
+        d.position_m, run["x_measured_m"][:n], rtol=1e-15, atol=0
+    )
+    np.savez(tmp_path / "mine.npz", t_s=cols[0][:n], command_v=cols[1][:n], position_m=cols[3][:n])
+    d = idn.load_data(tmp_path / "mine.npz")
+    assert np.all(np.isnan(d.force_n)) and np.all(np.isnan(d.voltage_v))
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,volts\n0,1\n")
+    try:
+        idn.load_data(bad)
+    except idn.IdentifyError as e:
+        assert "t_s" in str(e) and "position_m" in str(e)
+    else:
+        raise AssertionError("missing columns accepted")
+    np.savez(
+        tmp_path / "gap.npz",
+        t_s=np.r_[cols[0][:200], cols[0][300:500]],
+        command_v=np.zeros(400),
+        position_m=np.zeros(400),
+    )
+    try:
+        idn.load_data(tmp_path / "gap.npz").check()
+    except idn.IdentifyError as e:
+        assert "uniformly" in str(e)
+    else:
+        raise AssertionError("non-uniform sampling accepted")

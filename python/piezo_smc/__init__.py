@@ -16,8 +16,10 @@ from ._native import (
     Simulation,
     SimulationError,
     __version__,
+    replay,
     simulate,
 )
+from .identification import IdentifyError, identify, load_data
 from .runs import load_run, load_samples, save_run
 from .tuning import Margins, TuneError, tune, tune_toml
 
@@ -25,6 +27,7 @@ __all__ = [
     "DEFAULT_CONFIG_TOML",
     "Config",
     "ConfigError",
+    "IdentifyError",
     "Kernel",
     "Margins",
     "RECORD_FIELDS",
@@ -32,8 +35,11 @@ __all__ = [
     "SimulationError",
     "TuneError",
     "__version__",
+    "identify",
+    "load_data",
     "load_run",
     "load_samples",
+    "replay",
     "save_run",
     "simulate",
     "tune",

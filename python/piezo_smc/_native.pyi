@@ -92,6 +92,23 @@ def simulate(
     ``sample_time_s``.
     """
 
+def replay(
+    config: Config,
+    command_v: Any,
+    force_n: Any = None,
+    plant: Optional[dict[str, float]] = None,
+    sample_time_s: Optional[float] = None,
+) -> dict[str, Any]:
+    """Drives the simulated rig open-loop, one command per period (before the DAC),
+    the external force linear from ``force_n[k]`` to ``force_n[k + 1]`` over period k
+    (else none), from rest.
+
+    Returns the true state at the start of each period: ``time_s``, ``x_m``,
+    ``v_m_per_s``, ``voltage_v``, ``v_h_v`` (no sensor noise). ``plant`` replaces
+    plant values (keys of ``[plant]``, ``[plant.hysteresis]`` and the amplifier's
+    ``time_constant_s``); ``sample_time_s`` the sample time (sub-steps scaled).
+    """
+
 class Kernel:
     """The real-time kernel, one ``step`` per control period."""
 

@@ -173,6 +173,33 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_identify(args: argparse.Namespace) -> int:
+    from . import identification as idn
+
+    prior = Config.load(args.config)
+    try:
+        data = idn.load_data(args.data, scenario=args.scenario)
+        if args.fit_from_s is not None:
+            data.fit_from_s = args.fit_from_s
+        result = idn.identify(data, prior, progress=ex.stderr_progress)
+    except idn.IdentifyError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    Path(args.out).write_text(result.text)
+    print(result.table())
+    print(
+        f"residual {result.residual_rms_m:.4g} m rms; loop area measured {result.loop_area_measured:.4g}, "
+        f"model {result.loop_area_model:.4g} V m"
+    )
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.report:
+        paths = idn.write_report(result, args.report)
+        print("report: " + ", ".join(str(p) for p in paths))
+    print(f"wrote {args.out}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="piezo", description="piezo-smc: sliding-mode control of piezo stacks")
     sub = p.add_subparsers(dest="command", required=True)
@@ -242,6 +269,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="slowest closed-loop mode allowed, s (default 1e-3; see docs/tuning.md)",
     )
     t.set_defaults(func=cmd_tune)
+
+    i = sub.add_parser("identify", help="identify a stack from measured data (docs/identify.md)")
+    i.add_argument(
+        "data", metavar="DATA", help="piezo-rt MCAP log, npz from piezo simulate, or CSV/npz (docs/identify.md)"
+    )
+    i.add_argument("--config", required=True, metavar="PRIOR.toml", help="configuration with the prior stack")
+    i.add_argument("--out", required=True, metavar="STACK.toml", help="write the identified configuration here")
+    i.add_argument("--report", metavar="DIR", help="write report.json, fit.png and loop.png here")
+    i.add_argument("--scenario", metavar="NAME", help="the scenario in an npz of several")
+    i.add_argument(
+        "--fit-from-s", type=float, metavar="S", help="fit from this time (default: the log's metric_from_s, else 0)"
+    )
+    i.set_defaults(func=cmd_identify)
 
     a = sub.add_parser("analyze", help="loop analysis (poles, margins) of a configuration")
     a.add_argument("config", metavar="CONFIG", nargs="?")

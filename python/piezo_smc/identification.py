@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Any, Dict, List, Mapping, Tuple
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Tuple
+
+import numpy as np
 
 try:
     import tomllib
@@ -176,3 +180,520 @@ def with_excitation(text: str) -> str:
     if not out.endswith("\n"):
         out += "\n"
     return out.rstrip("\n") + "\n\n" + block
+
+
+# --- data -----------------------------------------------------------------------
+
+#: Columns of a user's CSV or npz (the names of the piezo-rt log, docs/identify.md).
+COLUMNS = ("t_s", "command_v", "voltage_v", "position_m", "force_n")
+#: Of those, the ones a file must have.
+REQUIRED = ("t_s", "command_v", "position_m")
+
+
+class IdentifyError(ValueError):
+    """Data or settings that identification cannot use (the message says why)."""
+
+
+@dataclass
+class Data:
+    """Measured signals, one sample per control period (SI units).
+
+    ``command_v[k]`` is the command applied over period k; ``position_m[k]``,
+    ``voltage_v[k]`` and ``force_n[k]`` are sampled at ``t_s[k]``, before it.
+    ``voltage_v`` and ``force_n`` may be all NaN (not measured); NaN position
+    samples are left out of the fit. ``fit_from_s``: the fit starts there."""
+
+    t_s: np.ndarray
+    command_v: np.ndarray
+    position_m: np.ndarray
+    voltage_v: np.ndarray
+    force_n: np.ndarray
+    source: str = ""
+    fit_from_s: float = 0.0
+    config_text: Optional[str] = None
+
+    @property
+    def sample_time_s(self) -> float:
+        return float(np.median(np.diff(self.t_s)))
+
+    def check(self) -> None:
+        n = len(self.t_s)
+        if n < 100:
+            raise IdentifyError(f"{self.source}: {n} samples; identification needs at least 100")
+        for name in ("command_v", "position_m", "voltage_v", "force_n"):
+            a = getattr(self, name)
+            if a.shape != (n,):
+                raise IdentifyError(f"{self.source}: `{name}` has {a.shape[0]} samples, `t_s` {n}")
+        if not np.all(np.isfinite(self.t_s)) or not np.all(np.isfinite(self.command_v)):
+            raise IdentifyError(f"{self.source}: `t_s` and `command_v` must be finite everywhere")
+        dt = np.diff(self.t_s)
+        ts = self.sample_time_s
+        if ts <= 0.0 or np.max(np.abs(dt - ts)) > 1e-3 * ts:
+            raise IdentifyError(
+                f"{self.source}: `t_s` must be uniformly sampled (one sample per period); "
+                f"steps from {dt.min():g} to {dt.max():g} s"
+            )
+        if np.count_nonzero(np.isfinite(self.position_m)) < 100:
+            raise IdentifyError(f"{self.source}: fewer than 100 finite `position_m` samples")
+
+
+def _columns(get, keys, source: str) -> Dict[str, np.ndarray]:
+    missing = [c for c in REQUIRED if c not in keys]
+    if missing:
+        raise IdentifyError(
+            f"{source}: missing column(s) {', '.join(missing)}; expected {', '.join(COLUMNS)} "
+            "(voltage_v and force_n optional; docs/identify.md)"
+        )
+    n = len(np.asarray(get("t_s")))
+    out = {}
+    for c in COLUMNS:
+        out[c] = np.asarray(get(c), dtype=float).reshape(-1) if c in keys else np.full(n, np.nan)
+    return out
+
+
+def load_data(path, scenario: Optional[str] = None) -> Data:
+    """Measured data from a file: a piezo-rt MCAP log (``.mcap``), an ``.npz`` from
+    ``piezo simulate`` (``scenario`` picks one of several), or the user's CSV or
+    npz with the columns :data:`COLUMNS` (docs/identify.md)."""
+    path = Path(path)
+    source = str(path)
+    if not path.exists():
+        raise IdentifyError(f"{source}: no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".mcap":
+        from . import mcaplog
+
+        d = mcaplog.load(path)
+        if "t_s" not in d:
+            raise IdentifyError(f"{source}: no /piezo/batch samples in the log")
+        pos = d["position_m"].astype(float).copy()
+        pos[(d["flags"] & 0b10) != 0] = np.nan  # missing measurement: the previous one repeated
+        meta = d["meta"][0] if len(d["meta"]) else {}
+        text = meta.get("config_toml")
+        fit_from = 0.0
+        name = meta.get("scenario")
+        if text and name:
+            try:
+                fit_from = float(tomllib.loads(text)["scenario"][name].get("metric_from_s", 0.0))
+            except (KeyError, tomllib.TOMLDecodeError):
+                fit_from = 0.0
+        return Data(
+            d["t_s"].astype(float),
+            d["command_v"].astype(float),
+            pos,
+            d["voltage_v"].astype(float),
+            d["force_n"].astype(float),
+            source,
+            fit_from,
+            text,
+        )
+    if suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            keys = set(z.files)
+            if any(k.endswith("x_measured_m") for k in keys):
+                prefixes = sorted({k[: -len("x_measured_m")] for k in keys if k.endswith("x_measured_m")})
+                if scenario is not None:
+                    prefix = f"{scenario}." if f"{scenario}.x_measured_m" in keys else None
+                    if prefix is None and prefixes == [""]:
+                        prefix = ""
+                    if prefix is None:
+                        raise IdentifyError(f"{source}: no scenario `{scenario}` in the file")
+                elif len(prefixes) == 1:
+                    prefix = prefixes[0]
+                else:
+                    names = ", ".join(p.rstrip(".") for p in prefixes)
+                    raise IdentifyError(f"{source}: several scenarios ({names}); pick one with --scenario")
+                cols = {
+                    "t_s": "time_s",
+                    "command_v": "voltage_command_v",
+                    "voltage_v": "voltage_measured_v",
+                    "position_m": "x_measured_m",
+                    "force_n": "f_measured_n",
+                }
+                c = {k: np.asarray(z[prefix + v], dtype=float) for k, v in cols.items()}
+            else:
+                c = _columns(lambda k: z[k], keys, source)
+        return Data(c["t_s"], c["command_v"], c["position_m"], c["voltage_v"], c["force_n"], source)
+    if suffix == ".csv":
+        try:
+            arr = np.genfromtxt(path, delimiter=",", names=True, dtype=float, encoding="utf-8")
+        except ValueError as e:
+            raise IdentifyError(f"{source}: not a CSV with a header row of column names: {e}") from e
+        if arr.dtype.names is None:
+            raise IdentifyError(f"{source}: no header row (expected {', '.join(COLUMNS)})")
+        c = _columns(lambda k: arr[k], set(arr.dtype.names), source)
+        return Data(c["t_s"], c["command_v"], c["position_m"], c["voltage_v"], c["force_n"], source)
+    raise IdentifyError(f"{source}: unknown data format `{suffix}` (.mcap, .npz or .csv)")
+
+
+# --- the fit --------------------------------------------------------------------
+
+#: Parameters of the stack the fit can determine, with the `[nominal]`/`[plant]` key.
+PARAMETERS = {
+    "mass_kg": "mass_kg",
+    "damping_n_s_per_m": "damping_n_s_per_m",
+    "stiffness_n_per_m": "stiffness_n_per_m",
+    "transformer_ratio_n_per_v": "transformer_ratio_n_per_v",
+    "a_f": "hysteresis.a_f",
+    "b_f": "hysteresis.b_f",
+    "alpha_per_v": "hysteresis.alpha_per_v",
+}
+#: A parameter whose relative standard deviation (from the fit's Jacobian) is
+#: above this is not determined by the data: the prior is kept.
+DETERMINED_REL_STD = 0.01
+#: The first mode must lie below this fraction of the sample rate (0.3: 60 % of
+#: Nyquist) for m and c to be fitted; above, it aliases and the prior is kept.
+MODE_FRACTION_OF_RATE = 0.3
+#: Cut-off (Hz, at most 0.05 of the sample rate) of the zero-phase low-pass on the
+#: measured force before it drives the model.
+FORCE_SMOOTHING_HZ = 500.0
+
+
+@dataclass
+class Estimate:
+    """One identified quantity: value, prior, relative standard deviation (None
+    where not fitted), whether the data determine it, and why not."""
+
+    value: float
+    prior: float
+    rel_std: Optional[float]
+    determined: bool
+    note: str = ""
+
+
+@dataclass
+class Result:
+    """What :func:`identify` found: the estimates, the complete configuration
+    text, warnings, residuals and the replayed model."""
+
+    estimates: Dict[str, Estimate]
+    text: str
+    warnings: List[str]
+    residual_rms_m: float
+    position_offset_m: float
+    loop_area_measured: float
+    loop_area_model: float
+    model_position_m: np.ndarray = field(repr=False)
+    data: Data = field(repr=False)
+
+    def table(self) -> str:
+        """The estimates as a text table."""
+        rows = [f"{'parameter':<28} {'identified':>12} {'prior':>12} {'rel. std':>9}  note"]
+        for name, e in self.estimates.items():
+            std = f"{100 * e.rel_std:.2f} %" if e.rel_std is not None else "-"
+            rows.append(f"{name:<28} {e.value:>12.5g} {e.prior:>12.5g} {std:>9}  {e.note}")
+        return "\n".join(rows)
+
+    def to_json(self) -> Dict[str, Any]:
+        return {
+            "source": self.data.source,
+            "estimates": {
+                k: {
+                    "value": e.value,
+                    "prior": e.prior,
+                    "rel_std": e.rel_std,
+                    "determined": e.determined,
+                    "note": e.note,
+                }
+                for k, e in self.estimates.items()
+            },
+            "warnings": self.warnings,
+            "residual_rms_m": self.residual_rms_m,
+            "position_offset_m": self.position_offset_m,
+            "loop_area_measured_m_v": self.loop_area_measured,
+            "loop_area_model_m_v": self.loop_area_model,
+        }
+
+
+def _dac(u: np.ndarray, vmin: float, vmax: float, bits: int) -> np.ndarray:
+    """The command after the DAC (as the rig: clamped, quantised)."""
+    lsb = (vmax - vmin) / (2.0**bits - 1.0)
+    return vmin + np.round((np.clip(u, vmin, vmax) - vmin) / lsb) * lsb
+
+
+def _amplifier_lag(
+    data: Data, u: np.ndarray, prior_tau: float, ts: float, lsb_v: float
+) -> Tuple[Estimate, Optional[float]]:
+    """The amplifier's first-order lag from the measured voltage:
+    ``v[k+1] - u[k] = p (v[k] - u[k])`` (``u`` after the DAC), ``tau = -Ts / ln p``;
+    and the voltage noise from the regression's residual."""
+    v = data.voltage_v
+    if not np.any(np.isfinite(v)):
+        return Estimate(prior_tau, prior_tau, None, False, "no measured voltage: prior kept"), None
+    a, b = v[:-1] - u[:-1], v[1:] - u[:-1]
+    ok = np.isfinite(a) & np.isfinite(b) & (np.abs(a) > 20.0 * lsb_v)
+    if np.count_nonzero(ok) < 20:
+        return Estimate(prior_tau, prior_tau, None, False, "the command hardly moves: prior kept"), None
+    a, b = a[ok], b[ok]
+    p = float(np.dot(a, b) / np.dot(a, a))
+    resid = b - p * a
+    s2 = float(np.dot(resid, resid) / max(len(a) - 1, 1))
+    p_std = math.sqrt(s2 / float(np.dot(a, a)))
+    noise = math.sqrt(max(s2 / (1.0 + p * p) - lsb_v**2 / 12.0, 0.0))
+    if not (0.0 < p < 1.0) or p_std > 0.2 * p:
+        note = f"lag below the voltage resolution at this rate (p = {p:.3g} +- {p_std:.2g}): prior kept"
+        return Estimate(prior_tau, prior_tau, None, False, note), noise
+    tau = -ts / math.log(p)
+    rel = p_std / (p * abs(math.log(p)))
+    # What is left of a step after one period must span many voltage codes, or
+    # the codes' rounding biases p.
+    det = rel <= 0.03 and p * float(np.median(np.abs(a))) >= 20.0 * lsb_v
+    if not det:
+        codes = p * float(np.median(np.abs(a))) / lsb_v
+        note = f"the lag's trace after one period is {codes:.1f} voltage codes: prior kept"
+        return Estimate(prior_tau, prior_tau, rel, False, note), noise
+    return Estimate(tau, prior_tau, rel, True), noise
+
+
+def _robust_noise(x: np.ndarray, lsb: float) -> float:
+    """White-noise rms from second differences (``var = 6 sigma^2``), the
+    differences beyond 5 robust sigmas (steps, edges) left out, less the
+    quantisation's ``lsb^2 / 12``."""
+    x = x[np.isfinite(x)]
+    if len(x) < 10:
+        return float("nan")
+    d2 = np.diff(x, 2)
+    robust = 1.4826 * float(np.median(np.abs(d2 - np.median(d2))))
+    if robust > 0.0:
+        d2 = d2[np.abs(d2 - np.median(d2)) < 5.0 * robust]
+    sigma2 = float(np.mean((d2 - d2.mean()) ** 2)) / 6.0
+    return math.sqrt(max(sigma2 - lsb**2 / 12.0, 0.0))
+
+
+def _loop_area(v: np.ndarray, x: np.ndarray) -> float:
+    """Area of the voltage-position loop (V m), ``|sum x dv|`` over the samples."""
+    return float(abs(np.sum(0.5 * (x[1:] + x[:-1]) * np.diff(v))))
+
+
+def identify(data: Data, prior: Any, *, progress=None) -> Result:
+    """Fits the stack of ``prior`` (a :class:`piezo_smc.Config`; its ``[nominal]``
+    values are the start and the prior) to ``data`` (docs/identify.md)."""
+    from scipy.optimize import least_squares
+
+    from ._native import Config, ConfigError, SimulationError, replay
+    from .tuning import set_values, tune_toml
+
+    data.check()
+    say = progress or (lambda _m: None)
+    pd = tomllib.loads(prior.text)
+    nominal = pd["nominal"]
+    amp = pd["amplifier"]
+    sens = pd["sensors"]
+    ts = data.sample_time_s
+    warnings: List[str] = []
+    cfg_ts = float(pd["loop"]["sample_time_s"])
+    if abs(ts - cfg_ts) > 1e-6 * cfg_ts:
+        warnings.append(f"the data are sampled every {ts:g} s, the configuration's loop every {cfg_ts:g} s")
+    estimates: Dict[str, Estimate] = {}
+
+    # Amplifier lag and voltage noise.
+    vspan = float(amp["voltage_max_v"]) - float(amp["voltage_min_v"])
+    v_lsb = vspan / 2 ** int(sens.get("voltage", {}).get("adc_bits", 16))
+    u_dac = _dac(data.command_v, float(amp["voltage_min_v"]), float(amp["voltage_max_v"]), int(amp["dac_bits"]))
+    tau_est, v_noise = _amplifier_lag(data, u_dac, float(amp["time_constant_s"]), ts, v_lsb)
+    estimates["amplifier.time_constant_s"] = tau_est
+
+    # Which parameters the data determine.
+    prior_vals = {
+        k: float(nominal[k]) if "." not in key else float(nominal["hysteresis"][key.split(".")[1]])
+        for k, key in PARAMETERS.items()
+    }
+    f_lsb = (sens["force"]["range_n"][1] - sens["force"]["range_n"][0]) / 2 ** int(sens["force"]["adc_bits"])
+    force = data.force_n
+    has_force = np.any(np.isfinite(force))
+    f_noise = _robust_noise(force, f_lsb) if has_force else float("nan")
+    fin = force[np.isfinite(force)]
+    load_span = float(np.percentile(fin, 99.5) - np.percentile(fin, 0.5)) if has_force else 0.0
+    loaded = has_force and load_span > max(20.0 * (f_noise if math.isfinite(f_noise) else 0.0), 10.0 * f_lsb)
+    mode_hz = math.sqrt(prior_vals["stiffness_n_per_m"] / prior_vals["mass_kg"]) / (2 * math.pi)
+    fixed: Dict[str, str] = {}
+    if not loaded:
+        fixed["transformer_ratio_n_per_v"] = "no load change in the data: only T/k is determined, prior T kept"
+    if mode_hz > MODE_FRACTION_OF_RATE / ts:
+        rate = f"{MODE_FRACTION_OF_RATE:g} x the {1 / ts:.0f} Hz rate"
+        note = f"first mode ~{mode_hz:.0f} Hz above {rate} (aliased): prior kept"
+        fixed["mass_kg"] = note
+        fixed["damping_n_s_per_m"] = note
+    force_in = None
+    if loaded:
+        # The measured force, zero-phase low-passed: its noise, replayed period by
+        # period, would ring the stack (and ratchet its hysteresis) as no real load does.
+        from scipy.signal import butter, filtfilt
+
+        raw = np.where(np.isfinite(force), force, np.interp(data.t_s, data.t_s[np.isfinite(force)], fin))
+        fb, fa = butter(2, min(FORCE_SMOOTHING_HZ, 0.05 / ts) * 2.0 * ts)
+        force_in = np.ascontiguousarray(filtfilt(fb, fa, raw))
+
+    # The residual: replayed model against the measured position, on the fit window,
+    # inside the gauge's range (saturated readings left out); an offset projected out.
+    x_lo, x_hi = (float(r) for r in sens["position"]["range_m"])
+    x_lsb = (x_hi - x_lo) / 2 ** int(sens["position"]["adc_bits"])
+    pos = data.position_m
+    mask = (data.t_s >= data.fit_from_s) & np.isfinite(pos) & (pos > x_lo + x_lsb) & (pos < x_hi - x_lsb)
+    if np.count_nonzero(mask) < 100:
+        raise IdentifyError(f"{data.source}: fewer than 100 usable position samples after {data.fit_from_s} s")
+    sigma0 = max(float(sens["position"]["noise_rms_m"]), x_lsb)
+    cmd = np.ascontiguousarray(data.command_v, dtype=float)
+    fit_names = [n for n in PARAMETERS if n not in fixed]
+    base_plant = dict(prior_vals)
+    base_plant.update({"capacitance_f": float(nominal["capacitance_f"]), "time_constant_s": tau_est.value})
+
+    def plant_of(theta: np.ndarray) -> Dict[str, float]:
+        p = dict(base_plant)
+        p.update({n: float(math.exp(t)) for n, t in zip(fit_names, theta)})
+        return p
+
+    def model(theta: np.ndarray) -> Optional[np.ndarray]:
+        try:
+            return replay(prior, cmd, force_in, plant=plant_of(theta), sample_time_s=ts)["x_m"]
+        except (SimulationError, ConfigError):
+            return None
+
+    def residual(theta: np.ndarray) -> np.ndarray:
+        x = model(theta)
+        if x is None:
+            return np.full(np.count_nonzero(mask), 1e3)
+        d = pos[mask] - x[mask]
+        return (d - d.mean()) / sigma0
+
+    theta0 = np.log([prior_vals[n] for n in fit_names])
+    say(f"fitting {', '.join(fit_names)} to {np.count_nonzero(mask)} samples")
+    r0 = residual(theta0)
+    if np.all(r0 == 1e3):
+        raise IdentifyError("the prior's model fails on this excitation (ill-posed Duhem law); check the prior")
+    sol = least_squares(residual, theta0, method="trf", diff_step=1e-4, x_scale="jac", max_nfev=60 * (len(theta0) + 1))
+    theta = sol.x
+    # Determined or not: the bound at the prior's noise level (a misfit is not
+    # the data's lack of information).
+    try:
+        bound = np.sqrt(np.maximum(np.diag(np.linalg.inv(sol.jac.T @ sol.jac)), 0.0))
+    except np.linalg.LinAlgError:
+        bound = np.full(len(theta), np.inf)
+    # Undetermined ones back to the prior, and fit the rest again.
+    weak = [n for n, r in zip(fit_names, bound) if not r <= DETERMINED_REL_STD]
+    rel = bound
+    if weak:
+        for n, r in zip(fit_names, bound):
+            if n in weak:
+                fixed[n] = f"not determined by the data (relative std {100 * r:.1f} %): prior kept"
+        keep = [i for i, n in enumerate(fit_names) if n not in weak]
+        fit_names = [fit_names[i] for i in keep]
+        say(f"refitting {', '.join(fit_names)} ({', '.join(weak)} kept at the prior)")
+        sol = least_squares(
+            residual, theta[keep], method="trf", diff_step=1e-4, x_scale="jac", max_nfev=60 * (len(keep) + 1)
+        )
+        theta = sol.x
+    # The reported uncertainty: the fit's covariance at its residual level.
+    dof = max(len(sol.fun) - len(theta), 1)
+    s2 = max(float(np.dot(sol.fun, sol.fun)) / dof, 1.0)
+    try:
+        rel = np.sqrt(np.maximum(np.diag(np.linalg.inv(sol.jac.T @ sol.jac)) * s2, 0.0))
+    except np.linalg.LinAlgError:
+        rel = np.full(len(theta), np.inf)
+    values = plant_of(theta)
+    rel_of = dict(zip(fit_names, rel))
+    for n in PARAMETERS:
+        if n in rel_of:
+            estimates[n] = Estimate(values[n], prior_vals[n], float(rel_of[n]), True)
+        else:
+            estimates[n] = Estimate(prior_vals[n], prior_vals[n], None, False, fixed.get(n, ""))
+    x_model = model(theta)
+    assert x_model is not None
+    diff = pos[mask] - x_model[mask]
+    offset = float(diff.mean())
+    resid_rms = float(np.sqrt(np.mean((diff - offset) ** 2)))
+    x_noise = _robust_noise(diff - offset, x_lsb)
+    estimates["sensors.position.noise_rms_m"] = Estimate(
+        x_noise,
+        float(sens["position"]["noise_rms_m"]),
+        1.0 / math.sqrt(len(diff)),
+        True,
+        "fit residual, second differences",
+    )
+    if has_force and math.isfinite(f_noise):
+        estimates["sensors.force.noise_rms_n"] = Estimate(
+            f_noise, float(sens["force"]["noise_rms_n"]), 1.0 / math.sqrt(len(fin)), True, "second differences"
+        )
+    if v_noise is not None:
+        estimates["sensors.voltage.noise_rms_v"] = Estimate(
+            v_noise, float(sens.get("voltage", {}).get("noise_rms_v", 0.0)), None, True, "lag regression residual"
+        )
+
+    # Well-posedness (paper-notes note 10).
+    a, b, cap = values["a_f"], values["b_f"], values["capacitance_f"]
+    if a >= 2.0 * b + cap:
+        warnings.append(
+            f"a = {a:.4g} F >= 2 b + C = {2 * b + cap:.4g} F: the Duhem law with these values is only locally "
+            "well-posed (paper-notes note 10); keep excitations as smooth and small as the identification's"
+        )
+
+    # The hysteresis loop (largest sweep: the whole fit window), measured against the model.
+    sel = mask
+    area_meas = _loop_area(data.command_v[sel], pos[sel] - offset)
+    area_model = _loop_area(data.command_v[sel], x_model[sel])
+
+    # The complete configuration: [nominal] and [plant] hold the identified stack.
+    updates: Dict[str, Any] = {}
+    for n, key in PARAMETERS.items():
+        for table in ("nominal", "plant"):
+            updates[f"{table}.{key}"] = estimates[n].value
+    updates["amplifier.time_constant_s"] = estimates["amplifier.time_constant_s"].value
+    for k in ("sensors.position.noise_rms_m", "sensors.force.noise_rms_n", "sensors.voltage.noise_rms_v"):
+        if k in estimates:
+            updates[k] = estimates[k].value
+    header = (
+        f"# Identified by `piezo identify` from {data.source} (docs/identify.md): [nominal] and [plant]\n"
+        "# hold the identified stack (C and the hysteresis estimator's step relaxation kept from the prior).\n"
+    )
+    text = header + set_values(prior.text, updates, note="piezo identify")
+    try:
+        Config.from_toml(text)
+    except ConfigError as e:
+        say(f"the prior's gains do not fit the identified stack ({e}); choosing them by piezo tune's analysis")
+        text, _ = tune_toml(text, simulation=False)
+        warnings.append("gains re-chosen by `piezo tune`'s analysis stage: run `piezo tune` for the full search")
+        Config.from_toml(text)
+    return Result(estimates, text, warnings, resid_rms, offset, area_meas, area_model, x_model, data)
+
+
+def write_report(result: Result, out_dir) -> List[Path]:
+    """``report.json`` (estimates, uncertainties, warnings, residuals) and the
+    figures ``fit.png`` (measured against model position, residual) and
+    ``loop.png`` (voltage-position loops) in ``out_dir``."""
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    d = result.data
+    paths = [out / "report.json", out / "fit.png", out / "loop.png"]
+    paths[0].write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    meas = d.position_m - result.position_offset_m
+    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    ax[0].plot(d.t_s, meas * 1e6, lw=0.6, label="measured (offset removed)")
+    ax[0].plot(d.t_s, result.model_position_m * 1e6, lw=0.6, label="identified model")
+    ax[0].set_ylabel("position (um)")
+    ax[0].legend(loc="upper right")
+    ax[1].plot(d.t_s, (meas - result.model_position_m) * 1e9, lw=0.5)
+    ax[1].set_ylabel("measured - model (nm)")
+    ax[1].set_xlabel("time (s)")
+    ax[0].set_title(f"{d.source}: residual {result.residual_rms_m * 1e9:.2f} nm rms")
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    sel = d.t_s >= d.fit_from_s
+    ax.plot(d.command_v[sel], meas[sel] * 1e6, lw=0.6, label="measured")
+    ax.plot(d.command_v[sel], result.model_position_m[sel] * 1e6, lw=0.6, label="identified model")
+    ax.set_xlabel("command (V)")
+    ax.set_ylabel("position (um)")
+    ax.set_title(f"loop area: measured {result.loop_area_measured:.4g}, model {result.loop_area_model:.4g} V m")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(paths[2], dpi=120)
+    plt.close(fig)
+    return paths

@@ -19,7 +19,7 @@ use piezo_core::config::{Config, DEFAULT_CONFIG_TOML};
 use piezo_core::plant::ExternalForce;
 use piezo_core::reference::{Reference, Setpoint, Signal};
 use piezo_core::scenario::{Record, RunError, Simulation};
-use piezo_core::{Kernel, Measurement, Mode, Output, Scenario, State};
+use piezo_core::{Kernel, Measurement, Mode, Output, Scenario, SimulatedRig, State};
 
 create_exception!(
     _native,
@@ -419,6 +419,131 @@ fn simulate<'py>(
     Ok(d)
 }
 
+/// The rig's parameters of `config` with the plant values in `plant` replaced
+/// (keys of `[plant]`, of `[plant.hysteresis]`, and the amplifier's
+/// `time_constant_s`) and, with `sample_time_s`, another sample time (the
+/// sub-steps scaled to keep the configured sub-step length, as `piezo-rig-emu`).
+fn rig_with(
+    config: &Config,
+    plant: Option<std::collections::HashMap<String, f64>>,
+    sample_time_s: Option<f64>,
+) -> PyResult<piezo_core::RigParams> {
+    let mut rp = config.rig_params();
+    for (key, v) in plant.unwrap_or_default() {
+        let p = &mut rp.plant;
+        let slot = match key.as_str() {
+            "mass_kg" => &mut p.mass_kg,
+            "damping_n_s_per_m" => &mut p.damping_n_s_per_m,
+            "stiffness_n_per_m" => &mut p.stiffness_n_per_m,
+            "transformer_ratio_n_per_v" => &mut p.transformer_ratio_n_per_v,
+            "capacitance_f" => &mut p.capacitance_f,
+            "alpha_per_v" => &mut p.hysteresis.alpha_per_v,
+            "a_f" => &mut p.hysteresis.a_f,
+            "b_f" => &mut p.hysteresis.b_f,
+            "time_constant_s" => &mut rp.amplifier.time_constant_s,
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "unknown plant value `{other}` (mass_kg, damping_n_s_per_m, stiffness_n_per_m, \
+                     transformer_ratio_n_per_v, capacitance_f, alpha_per_v, a_f, b_f, time_constant_s)"
+                )))
+            }
+        };
+        *slot = v;
+    }
+    if let Some(ts) = sample_time_s {
+        if !(ts.is_finite() && ts > 0.0) {
+            return Err(PyValueError::new_err(format!("sample_time_s must be finite and > 0 (got {ts})")));
+        }
+        let h0 = rp.sample_time_s / f64::from(rp.simulator.substeps.max(1));
+        rp.sample_time_s = ts;
+        rp.simulator.substeps = ((ts / h0).ceil() as u32).clamp(1, 10_000);
+    }
+    rp.validate().map_err(config_err)?;
+    Ok(rp)
+}
+
+/// Drives the simulated rig of `config` open-loop with one command per period
+/// (`command_v`, before the DAC) and, with `force_n`, the external force going
+/// linearly from `force_n[k]` to `force_n[k + 1]` over period k (held after the
+/// last sample; else none), from rest at 0 V. Returns the true
+/// state at the start of each period, before its command: {`time_s`, `x_m`,
+/// `v_m_per_s`, `voltage_v`, `v_h_v`} as float64 arrays (no sensor noise). `plant`
+/// replaces plant values (keys of `[plant]`, `[plant.hysteresis]` and the
+/// amplifier's `time_constant_s`); `sample_time_s` replaces the sample time. Runs
+/// with the GIL released. For model fits (`piezo_smc.identification`).
+#[pyfunction]
+#[pyo3(signature = (config, command_v, force_n=None, plant=None, sample_time_s=None))]
+fn replay<'py>(
+    py: Python<'py>,
+    config: PyRef<'py, PyConfig>,
+    command_v: numpy::PyReadonlyArray1<'py, f64>,
+    force_n: Option<numpy::PyReadonlyArray1<'py, f64>>,
+    plant: Option<std::collections::HashMap<String, f64>>,
+    sample_time_s: Option<f64>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let rp = rig_with(&config.inner, plant, sample_time_s)?;
+    drop(config);
+    let u: Vec<f64> = command_v.as_array().iter().copied().collect();
+    let f = match &force_n {
+        Some(f) => {
+            let f: Vec<f64> = f.as_array().iter().copied().collect();
+            if f.len() != u.len() {
+                return Err(PyValueError::new_err(format!(
+                    "force_n has {} samples, command_v {}: they must match",
+                    f.len(),
+                    u.len()
+                )));
+            }
+            Some(f)
+        }
+        None => None,
+    };
+    if let Some(i) = u.iter().position(|v| !v.is_finite()) {
+        return Err(PyValueError::new_err(format!("command_v[{i}] is not finite")));
+    }
+    if let Some(i) = f.as_ref().and_then(|f| f.iter().position(|v| !v.is_finite())) {
+        return Err(PyValueError::new_err(format!("force_n[{i}] is not finite")));
+    }
+    let result = py.detach(move || {
+        let n = u.len();
+        let (mut t, mut x, mut xd, mut v, mut vh) = (
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+        );
+        let mut rig = SimulatedRig::new(rp, piezo_core::ExternalForce::None, 0).map_err(config_err_msg)?;
+        for (k, &cmd) in u.iter().enumerate() {
+            let s = *rig.state();
+            t.push(rig.time_s());
+            x.push(s.x_m);
+            xd.push(s.v_m_per_s);
+            v.push(s.voltage_v);
+            vh.push(s.v_h_v);
+            let time_s = rig.time_s();
+            let r = match &f {
+                Some(f) => rig.advance_with_force_ramp(cmd, f[k], f.get(k + 1).copied().unwrap_or(f[k])),
+                None => rig.advance(cmd),
+            };
+            r.map_err(|e| format!("simulation failed at t = {time_s} s: {e}"))?;
+        }
+        Ok::<_, String>((t, x, xd, v, vh))
+    });
+    let (t, x, xd, v, vh) = result.map_err(SimulationError::new_err)?;
+    let d = PyDict::new(py);
+    d.set_item("time_s", t.into_pyarray(py))?;
+    d.set_item("x_m", x.into_pyarray(py))?;
+    d.set_item("v_m_per_s", xd.into_pyarray(py))?;
+    d.set_item("voltage_v", v.into_pyarray(py))?;
+    d.set_item("v_h_v", vh.into_pyarray(py))?;
+    Ok(d)
+}
+
+fn config_err_msg(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
+
 fn output_dict<'py>(py: Python<'py>, out: &Output) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     let t = &out.telemetry;
@@ -685,6 +810,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyKernel>()?;
     m.add_class::<PySimulation>()?;
     m.add_function(wrap_pyfunction!(simulate, m)?)?;
+    m.add_function(wrap_pyfunction!(replay, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("RECORD_FIELDS", pyo3::types::PyTuple::new(py, RECORD_FIELDS)?)?;
     Ok(())
