@@ -80,8 +80,13 @@ def test_simulate_external_force_array():
                 "reference": {"kind": "constant", "value": 20e-6},
                 "external_force": {
                     "kind": "prescribed",
-                    "force_n": {"kind": "sine", "offset": 20.0, "amplitude": 20.0, "frequency_hz": 5.0,
-                                "phase_rad": -np.pi / 2},
+                    "force_n": {
+                        "kind": "sine",
+                        "offset": 20.0,
+                        "amplitude": 20.0,
+                        "frequency_hz": 5.0,
+                        "phase_rad": -np.pi / 2,
+                    },
                 },
             }
         }

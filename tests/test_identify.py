@@ -155,3 +155,69 @@ def test_user_csv_layout_and_errors(tmp_path):
         assert "uniformly" in str(e)
     else:
         raise AssertionError("non-uniform sampling accepted")
+
+
+def _identify_stack(truth_text, prior_factors, hysteresis_prior):
+    """Runs the identification scenario on the true rig of `truth_text` and
+    identifies it from a prior with [nominal] scaled by `prior_factors` and the
+    hysteresis values `hysteresis_prior`; returns the result and the true [plant]."""
+    truth = ps.Config.from_toml(truth_text)
+    r = ps.simulate(truth, "identification")
+    assert r["first_fault"] is None
+    data = idn.Data(
+        r["time_s"], r["voltage_command_v"], r["x_measured_m"], r["voltage_measured_v"], r["f_measured_n"], "sim", 0.02
+    )
+    plant = idn.tomllib.loads(truth_text)["plant"]
+    vals = {f"nominal.{k}": plant[k] * f for k, f in prior_factors.items()}
+    vals.update({f"nominal.hysteresis.{k}": v for k, v in hysteresis_prior.items()})
+    prior = ps.Config.from_toml(tuning.set_values(truth_text, vals))
+    return idn.identify(data, prior), plant
+
+
+def _assert_within(res, plant, keys, tol=0.03):
+    for k in keys:
+        true = plant["hysteresis"][k] if k in ("a_f", "b_f", "alpha_per_v") else plant[k]
+        e = res.estimates[k]
+        assert e.determined, (k, e.note)
+        assert abs(e.value / true - 1) < tol, (k, e.value, true)
+    assert abs(res.estimates["sensors.position.noise_rms_m"].value / 3e-9 - 1) < tol
+    assert abs(res.estimates["sensors.force.noise_rms_n"].value / 0.1 - 1) < tol
+    assert abs(res.loop_area_model / res.loop_area_measured - 1) < 0.1
+
+
+def test_identify_a_slow_flexure_stage_with_its_mode():
+    # 100 g on 2 N/um (first mode 712 Hz, below Nyquist at 10 kHz): m and c are fitted too.
+    hyst = {f"{t}.hysteresis.{k}": v for t in ("plant", "nominal") for k, v in (("a_f", 3e-5), ("b_f", 1.2e-5))}
+    truth_text = tuning.set_values(idn.with_excitation(stack_text(0.1, 2e6, 1.33, 10e-6)), {**FLEXURE_GAINS, **hyst})
+    factors = {"mass_kg": 1.08, "damping_n_s_per_m": 0.85, "stiffness_n_per_m": 1.1, "transformer_ratio_n_per_v": 0.92}
+    res, plant = _identify_stack(truth_text, factors, {"a_f": 3.3e-5, "b_f": 1.1e-5, "alpha_per_v": 0.0132})
+    _assert_within(res, plant, list(idn.PARAMETERS))
+    assert res.warnings == []  # a = 30 uF < 2 b + C = 34 uF: well-posed
+    assert not res.estimates["amplifier.time_constant_s"].determined  # 20 us at 10 kHz: below the resolution
+    ps.Config.from_toml(res.text)
+
+
+def test_identify_a_small_fast_stack_whose_mode_aliases():
+    # 1 g on 20 N/um (first mode 22 kHz, aliased at 10 kHz), T 5 N/V, C 2 uF: m and c
+    # are not determined and stay at the prior (here the true values: an error there
+    # moves a, b, alpha, docs/identify.md).
+    hyst = {f"{t}.hysteresis.{k}": v for t in ("plant", "nominal") for k, v in (("a_f", 5e-6), ("b_f", 2e-6))}
+    hyst.update({"plant.hysteresis.alpha_per_v": 0.02, "nominal.hysteresis.alpha_per_v": 0.02})
+    truth_text = tuning.set_values(idn.with_excitation(stack_text(1e-3, 20e6, 5.0, 2e-6)), hyst)
+    factors = {"stiffness_n_per_m": 0.9, "transformer_ratio_n_per_v": 1.08}
+    res, plant = _identify_stack(truth_text, factors, {"a_f": 5.4e-6, "b_f": 1.85e-6, "alpha_per_v": 0.018})
+    _assert_within(res, plant, ["stiffness_n_per_m", "transformer_ratio_n_per_v", "a_f", "b_f", "alpha_per_v"])
+    for k in ("mass_kg", "damping_n_s_per_m"):
+        assert not res.estimates[k].determined and "aliased" in res.estimates[k].note
+    ps.Config.from_toml(res.text)
+
+
+def test_without_a_load_t_is_kept_at_the_prior():
+    cfg = ps.Config.default()
+    r = ps.simulate(cfg, "e1_observer_trapezoid")
+    data = idn.Data(r["time_s"], r["voltage_command_v"], r["x_measured_m"], r["voltage_measured_v"], r["f_measured_n"])
+    prior = ps.Config.from_toml(tuning.set_values(ps.DEFAULT_CONFIG_TOML, {"nominal.transformer_ratio_n_per_v": 7.7}))
+    res = idn.identify(data, prior)
+    e = res.estimates["transformer_ratio_n_per_v"]
+    assert not e.determined and e.value == 7.7 and "no load change" in e.note
+    ps.Config.from_toml(res.text)

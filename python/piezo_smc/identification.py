@@ -445,19 +445,22 @@ def _amplifier_lag(
     return Estimate(tau, prior_tau, rel, True), noise
 
 
-def _robust_noise(x: np.ndarray, lsb: float) -> float:
-    """White-noise rms from second differences (``var = 6 sigma^2``), the
-    differences beyond 5 robust sigmas (steps, edges) left out, less the
+def _robust_noise(x: np.ndarray, lsb: float, block: int = 200, order: int = 4) -> float:
+    """White-noise rms from differences of ``order`` (variance ``C(2 order, order)
+    sigma^2``; a fourth difference keeps 0.1 % of the power of a motion at 0.07 of
+    the sample rate): the median of their variance over blocks of ``block``
+    samples (robust to the few blocks with steps, edges or model error), less the
     quantisation's ``lsb^2 / 12``."""
     x = x[np.isfinite(x)]
     if len(x) < 10:
         return float("nan")
-    d2 = np.diff(x, 2)
-    robust = 1.4826 * float(np.median(np.abs(d2 - np.median(d2))))
-    if robust > 0.0:
-        d2 = d2[np.abs(d2 - np.median(d2)) < 5.0 * robust]
-    sigma2 = float(np.mean((d2 - d2.mean()) ** 2)) / 6.0
-    return math.sqrt(max(sigma2 - lsb**2 / 12.0, 0.0))
+    d2 = np.diff(x, order)
+    n = max(min(block, len(d2)), 3)
+    blocks = d2[: len(d2) // n * n].reshape(-1, n)
+    var = float(np.median(np.var(blocks, axis=1, ddof=1)))
+    # The median of a chi-square with n - 1 degrees of freedom, relative to its mean.
+    var /= (1.0 - 2.0 / (9.0 * (n - 1))) ** 3
+    return math.sqrt(max(var / math.comb(2 * order, order) - lsb**2 / 12.0, 0.0))
 
 
 def _loop_area(v: np.ndarray, x: np.ndarray) -> float:
@@ -508,7 +511,7 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
     mode_hz = math.sqrt(prior_vals["stiffness_n_per_m"] / prior_vals["mass_kg"]) / (2 * math.pi)
     fixed: Dict[str, str] = {}
     if not loaded:
-        fixed["transformer_ratio_n_per_v"] = "no load change in the data: only T/k is determined, prior T kept"
+        fixed["transformer_ratio_n_per_v"] = "no load change in the data: T not determined apart from k, prior kept"
     if mode_hz > MODE_FRACTION_OF_RATE / ts:
         rate = f"{MODE_FRACTION_OF_RATE:g} x the {1 / ts:.0f} Hz rate"
         note = f"first mode ~{mode_hz:.0f} Hz above {rate} (aliased): prior kept"
@@ -608,11 +611,11 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
         float(sens["position"]["noise_rms_m"]),
         1.0 / math.sqrt(len(diff)),
         True,
-        "fit residual, second differences",
+        "fit residual, fourth differences",
     )
     if has_force and math.isfinite(f_noise):
         estimates["sensors.force.noise_rms_n"] = Estimate(
-            f_noise, float(sens["force"]["noise_rms_n"]), 1.0 / math.sqrt(len(fin)), True, "second differences"
+            f_noise, float(sens["force"]["noise_rms_n"]), 1.0 / math.sqrt(len(fin)), True, "fourth differences"
         )
     if v_noise is not None:
         estimates["sensors.voltage.noise_rms_v"] = Estimate(
