@@ -66,18 +66,3 @@ def test_figures(tmp_path):
     for i in range(1, 6):
         png = tmp_path / f"e{i}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
-
-def test_scale_nominal(default_config):
-    text = ex.scale_nominal(default_config.text, 1.1, 1.1)
-    assert "mass_kg = 3.4e-3" in text  # [plant] untouched
-    assert "mass_kg = 0.00374" in text
-    with pytest.raises(ValueError):
-        ex.scale_nominal("[nominal]\nmass_kg = 1.0\n", 1.1)
-
-
-def test_robustness_reports(default_config):
-    report = ex.run_robustness(default_config)
-    assert len(report) == len(ex.ROBUSTNESS_CASES)
-    for case in report.values():
-        assert "error" in case or set(case["results"]) == set(EXPECTED_KEYS)

@@ -17,7 +17,9 @@ from ._native import (
     SimulationError,
     __version__,
     replay,
+    rig_parameters,
     simulate,
+    simulate_rigs,
 )
 from .identification import IdentifyError, identify, load_data
 from .runs import load_run, load_samples, save_run
@@ -40,8 +42,10 @@ __all__ = [
     "load_run",
     "load_samples",
     "replay",
+    "rig_parameters",
     "save_run",
     "simulate",
+    "simulate_rigs",
     "tune",
     "tune_toml",
 ]

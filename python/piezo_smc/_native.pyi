@@ -109,6 +109,27 @@ def replay(
     ``time_constant_s``); ``sample_time_s`` the sample time (sub-steps scaled).
     """
 
+class _RigRun(TypedDict, total=False):
+    error: Optional[str]
+    error_time_s: Optional[float]
+    ill_posed: bool
+    first_fault: Optional[str]
+    first_fault_time_s: Optional[float]
+
+def simulate_rigs(
+    config: Config, scenario: str, rigs: list[dict[str, float]], *, threads: Optional[int] = None
+) -> list[_RigRun]:
+    """Runs ``scenario`` once per rig variant ({rig key: value} over the configured rig;
+    the kernel keeps its nominal model), in parallel Rust threads with the GIL released.
+
+    Each result is as ``simulate`` (every record field as an array) with ``error`` None,
+    or ``error`` (the reason), ``error_time_s`` and ``ill_posed`` for a run that could
+    not be simulated. A failing run never stops the others.
+    """
+
+def rig_parameters(config: Config) -> dict[str, float]:
+    """The configured rig's value of every key ``simulate_rigs`` can set."""
+
 class Kernel:
     """The real-time kernel, one ``step`` per control period."""
 

@@ -46,30 +46,14 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     results = ex.run_experiments(cfg, out_dir=out, progress=ex.stderr_progress)
     rows = ex.bounds(results)
-    robustness = ex.run_robustness(cfg, progress=ex.stderr_progress) if args.robustness else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
         (out / "bounds.json").write_text(json.dumps(rows, indent=2) + "\n")
-        if robustness is not None:
-            (out / "robustness.json").write_text(json.dumps(robustness, indent=2) + "\n")
     if args.json:
         print(json.dumps(results, indent=2))
     else:
         print(ex.format_table(rows))
-        if robustness is not None:
-            print("\nrobustness (reported, not gated):")
-            for label, case in robustness.items():
-                if "error" in case:
-                    print(f"  {label}: configuration rejected: {case['error']}")
-                    continue
-                r = case["results"]
-                print(
-                    f"  {label}: e1 max {r[ex.E1]['max_error_m']:.3g} m, e2 max {r[ex.E2]['max_error_m']:.3g} m, "
-                    f"e3 rms {r[ex.E3]['rms_error_m']:.3g} m, e4 rms {r[ex.E4]['rms_error_m']:.3g} m, "
-                    f"e5 rel {r[ex.E5]['rms_error_relative']:.3g}; bounds met: "
-                    f"{sum(case['bounds'].values())}/{len(case['bounds'])}"
-                )
         if out is not None:
             print(f"\nfigures and JSON in {out}/")
     failed = [r["experiment"] for r in rows if not r["pass"]]
@@ -200,6 +184,48 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_robustness(args: argparse.Namespace) -> int:
+    from . import robustness as rb
+
+    cfg = _load(args.config)
+    if args.nominal_mismatch:
+        report = rb.nominal_mismatch(cfg, progress=ex.stderr_progress)
+        print(json.dumps(report, indent=2) if args.json else rb.format_nominal_mismatch(report))
+        return EXIT_OK
+    if args.draws < 1:
+        raise ValueError(f"--draws must be >= 1 (got {args.draws})")
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads must be >= 1 (got {args.threads})")
+    client = None
+    if args.dask:
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            print("error: --dask needs dask[distributed] (pip install 'piezo-smc[dask]')", file=sys.stderr)
+            return EXIT_USAGE
+        client = Client(args.dask)
+    try:
+        report = rb.rig_spread(
+            cfg,
+            draws=args.draws,
+            spread=args.spread,
+            seed=args.seed,
+            scenarios=args.scenario or None,
+            client=client,
+            threads=args.threads,
+            progress=ex.stderr_progress,
+        )
+    finally:
+        if client is not None:
+            client.close()
+    print(json.dumps(report, indent=2) if args.json else rb.format_spread(report))
+    failures = sum(r["failures"] for r in report.values())
+    if failures:
+        print(f"{failures} run(s) failed (see `failed`)", file=sys.stderr)
+        return EXIT_BOUND_FAILED
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="piezo", description="piezo-smc: sliding-mode control of piezo stacks")
     sub = p.add_subparsers(dest="command", required=True)
@@ -208,7 +234,6 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--config", help="configuration file (default: the built-in configs/pst150.toml)")
     e.add_argument("--out", metavar="DIR", help="write one PNG per experiment and the JSON results here")
     e.add_argument("--json", action="store_true", help="print only the results as a JSON object")
-    e.add_argument("--robustness", action="store_true", help="also run with a mismatched nominal model")
     e.set_defaults(func=cmd_experiments)
 
     s = sub.add_parser(
@@ -282,6 +307,30 @@ def build_parser() -> argparse.ArgumentParser:
         "--fit-from-s", type=float, metavar="S", help="fit from this time (default: the log's metric_from_s, else 0)"
     )
     i.set_defaults(func=cmd_identify)
+
+    r = sub.add_parser(
+        "robustness",
+        help="every scenario on drawn true rigs (the kernel keeps its nominal model)",
+        description="Draws true rigs with every parameter (m, c, k, T, C, a, b, alpha, amplifier lag) "
+        "within +/- SPREAD of the configured value and runs every scenario on each; prints per scenario the "
+        "nominal value and the p50/p95/max of its metric, the ill-posed draws and the failures "
+        "(docs/robustness.md). Exit 1 if any run failed. --nominal-mismatch instead runs e1..e5 with the "
+        "kernel's nominal model off by -/+10 %%, one parameter at a time.",
+    )
+    r.add_argument("--config", help="configuration file (default: the built-in configs/pst150.toml)")
+    r.add_argument("--draws", type=int, default=200, help="number of drawn rigs (default 200)")
+    r.add_argument("--spread", type=float, default=0.1, help="relative half-width S of the draws (default 0.1)")
+    r.add_argument("--seed", type=int, default=1, help="seed of the draws (default 1)")
+    r.add_argument("--scenario", action="append", metavar="NAME", help="only this scenario (repeatable)")
+    r.add_argument("--threads", type=int, help="Rust threads (default: the available cores)")
+    r.add_argument("--dask", metavar="ADDRESS", help="run the draws on this Dask scheduler (dask[distributed])")
+    r.add_argument("--json", action="store_true", help="print only the report as a JSON object")
+    r.add_argument(
+        "--nominal-mismatch",
+        action="store_true",
+        help="instead: the configured rig, the kernel's nominal model off by -/+10 %% one parameter at a time",
+    )
+    r.set_defaults(func=cmd_robustness)
 
     a = sub.add_parser("analyze", help="loop analysis (poles, margins) of a configuration")
     a.add_argument("config", metavar="CONFIG", nargs="?")

@@ -13,7 +13,6 @@ TRUE plant state recorded by the simulator:
 from __future__ import annotations
 
 import math
-import re
 import sys
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
@@ -133,82 +132,6 @@ def format_table(rows: List[Dict[str, Any]]) -> str:
             f"{r['bound']:>10.4g}  {'PASS' if r['pass'] else 'FAIL':4}  {r['paper']}"
         )
     return "\n".join(lines)
-
-
-# --- robustness --------------------------------------------------------------
-
-_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
-
-
-MECHANICAL_KEYS = ("mass_kg", "damping_n_s_per_m", "stiffness_n_per_m", "transformer_ratio_n_per_v")
-HYSTERESIS_KEYS = ("alpha_per_v", "a_f", "b_f")
-
-
-def scale_nominal(
-    text: str, mechanical: float = 1.0, hysteresis: float = 1.0, factors: Optional[Dict[str, float]] = None
-) -> str:
-    """The TOML ``text`` with [nominal] m, c, k, T scaled by ``mechanical`` and
-    [nominal.hysteresis] alpha, a, b scaled by ``hysteresis`` (comments kept).
-    ``factors`` ({"nominal.mass_kg": 1.1, ...}) overrides single keys."""
-    scale = {f"nominal.{k}": mechanical for k in MECHANICAL_KEYS}
-    scale.update({f"nominal.hysteresis.{k}": hysteresis for k in HYSTERESIS_KEYS})
-    for key, f in (factors or {}).items():
-        if key not in scale:
-            raise ValueError(f"cannot scale `{key}` (have: {', '.join(scale)})")
-        scale[key] = f
-    table = ""
-    found = set()
-    out = []
-    for line in text.splitlines(keepends=True):
-        m = re.match(r"\s*\[\s*([A-Za-z0-9_.\"]+)\s*\]", line)
-        if m and not line.lstrip().startswith("[["):
-            table = m.group(1).replace(" ", "")
-        else:
-            m = re.match(rf"(\s*)([A-Za-z0-9_]+)(\s*=\s*)({_NUM})(.*)", line, re.S)
-            key = f"{table}.{m.group(2)}" if m else ""
-            if m and key in scale:
-                value = float(m.group(4)) * scale[key]
-                line = f"{m.group(1)}{m.group(2)}{m.group(3)}{value!r}{m.group(5)}"
-                found.add(key)
-        out.append(line)
-    missing = [k for k in scale if k not in found]
-    if missing:
-        raise ValueError(f"cannot scale: keys not found as plain numbers: {', '.join(missing)}")
-    return "".join(out)
-
-
-#: (label, mechanical factor, hysteresis factor, single-key overrides).
-#: Each of m, c, k and T off by -10 % and +10 % on its own (scaling all four by
-#: one factor would leave the nominal transfer function T / (m s^2 + c s + k)
-#: unchanged), then the three hysteresis parameters together off by -10 % and +10 %.
-ROBUSTNESS_CASES = tuple(
-    [
-        (f"nominal {short} x{f}", 1.0, 1.0, {f"nominal.{key}": f})
-        for short, key in (
-            ("m", "mass_kg"),
-            ("c", "damping_n_s_per_m"),
-            ("k", "stiffness_n_per_m"),
-            ("T", "transformer_ratio_n_per_v"),
-        )
-        for f in (0.9, 1.1)
-    ]
-    + [(f"nominal hysteresis x{f}", 1.0, f, None) for f in (0.9, 1.1)]
-)
-
-
-def run_robustness(config: Optional[Config] = None, progress: Optional[Progress] = None) -> Dict[str, Any]:
-    """e1..e5 with a mismatched nominal model. Reported, not gated; a case whose
-    configuration is rejected (e.g. an unstable loop) reports the error."""
-    cfg = config if config is not None else Config.default()
-    report: Dict[str, Any] = {}
-    for label, mech, hyst, factors in ROBUSTNESS_CASES:
-        try:
-            case = Config.from_toml(scale_nominal(cfg.text, mech, hyst, factors))
-            res = run_experiments(case, progress=progress, label=f" ({label})")
-            report[label] = {"results": res, "bounds": {r["experiment"]: r["pass"] for r in bounds(res)}}
-        except ValueError as e:  # ConfigError included
-            report[label] = {"error": str(e)}
-    return report
 
 
 # --- figures -----------------------------------------------------------------

@@ -12,13 +12,14 @@ use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyComplex, PyDict, PyList, PyTuple};
 
+mod rigs;
 mod toml_py;
 
 use piezo_core::analysis::LoopReport;
 use piezo_core::config::{Config, DEFAULT_CONFIG_TOML};
 use piezo_core::plant::ExternalForce;
 use piezo_core::reference::{Reference, Setpoint, Signal};
-use piezo_core::scenario::{Record, RunError, Simulation};
+use piezo_core::scenario::{Record, RunError, Simulation, Summary};
 use piezo_core::{Kernel, Measurement, Mode, Output, Scenario, SimulatedRig, State};
 
 create_exception!(
@@ -299,6 +300,27 @@ fn samples(py: Python<'_>, name: &str, obj: &Bound<'_, PyAny>, sample_time_s: f6
     Ok(v)
 }
 
+/// `first_fault` ("name: reason" or None) and `first_fault_time_s` (float or None) of a run.
+fn set_first_fault<'py>(py: Python<'py>, d: &Bound<'py, PyDict>, summary: &Summary) -> PyResult<()> {
+    match summary.first_fault {
+        Some((t, f)) => {
+            d.set_item("first_fault", format!("{}: {f}", f.name()))?;
+            d.set_item("first_fault_time_s", t)?;
+        }
+        None => {
+            d.set_item("first_fault", py.None())?;
+            d.set_item("first_fault_time_s", py.None())?;
+        }
+    }
+    Ok(())
+}
+
+/// The configured rig's value of every parameter `simulate_rigs` can vary: {key: value}.
+#[pyfunction]
+fn rig_parameters<'py>(py: Python<'py>, config: PyRef<'py, PyConfig>) -> PyResult<Bound<'py, PyDict>> {
+    rigs::rig_values(py, &config)
+}
+
 /// Run settings given from Python; `None` takes the scenario's value, or the
 /// ad-hoc default without a scenario.
 struct RunOptions {
@@ -400,16 +422,7 @@ fn simulate<'py>(
     let (cols, summary) = result.map_err(|e| run_err(&e))?;
     let d = PyDict::new(py);
     cols.into_dict(py, &d)?;
-    match summary.first_fault {
-        Some((t, f)) => {
-            d.set_item("first_fault", format!("{}: {f}", f.name()))?;
-            d.set_item("first_fault_time_s", t)?;
-        }
-        None => {
-            d.set_item("first_fault", py.None())?;
-            d.set_item("first_fault_time_s", py.None())?;
-        }
-    }
+    set_first_fault(py, &d, &summary)?;
     d.set_item("scenario", scenario)?;
     d.set_item("mode", sc.mode.name())?;
     d.set_item("compensation", sc.compensation)?;
@@ -811,6 +824,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySimulation>()?;
     m.add_function(wrap_pyfunction!(simulate, m)?)?;
     m.add_function(wrap_pyfunction!(replay, m)?)?;
+    m.add_function(wrap_pyfunction!(rigs::simulate_rigs, m)?)?;
+    m.add_function(wrap_pyfunction!(rig_parameters, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("RECORD_FIELDS", pyo3::types::PyTuple::new(py, RECORD_FIELDS)?)?;
     Ok(())
