@@ -37,7 +37,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 import numpy as np
 
 from . import experiments as ex
-from . import identification
+from . import identification, robustness
 from ._native import Config, ConfigError, SimulationError, simulate
 
 if sys.version_info >= (3, 11):
@@ -499,8 +499,8 @@ def _design_text(text: str, data: Mapping[str, Any]) -> str:
     """The configuration with its [plant] replaced by the nominal model (the
     analysis then runs on the nominal and its small-signal plant)."""
     n = data["nominal"]
-    values: Dict[str, Value] = {f"plant.{k}": float(n[k]) for k in ex.MECHANICAL_KEYS + ("capacitance_f",)}
-    values.update({f"plant.hysteresis.{k}": float(n["hysteresis"][k]) for k in ex.HYSTERESIS_KEYS})
+    values: Dict[str, Value] = {f"plant.{k}": float(n[k]) for k in robustness.MECHANICAL_KEYS + ("capacitance_f",)}
+    values.update({f"plant.hysteresis.{k}": float(n["hysteresis"][k]) for k in robustness.HYSTERESIS_KEYS})
     return set_values(text, values)
 
 
