@@ -99,11 +99,9 @@ def test_tune_a_fast_stiff_stack_at_50_khz():
     assert "piezo tune" in tuned
     # Stage 1 depends on the stack only, not on the gains it starts from, and is deterministic:
     # tuning the tuned configuration (Python API, analysis only) gives the analysis-only design again.
-    first, _ = tuning.tune_toml(text, simulation=False)
     again = ps.tune(ps.Config.from_toml(tuned), simulation=False)
-    keys = ("observer", "controller", "force_controller", "filter")
-    a, b = tuning.tomllib.loads(first), tuning.tomllib.loads(again.text)
-    assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
+    data = tuning.tomllib.loads(again.text)
+    assert {k: data[t][n] for k in report.stage1_values for t, _, n in [k.rpartition(".")]} == report.stage1_values
 
 
 def test_cli_tunes_the_flexure_stage(tmp_path):

@@ -667,6 +667,8 @@ class TuneReport:
     stage1_errors: Dict[str, float] = field(default_factory=dict)
     stage2_errors: Dict[str, float] = field(default_factory=dict)
     analyses: int = 0
+    #: The keys and values after stage 1 (analysis only).
+    stage1_values: Dict[str, float] = field(default_factory=dict)
     #: First fault of each scenario of the result at full length (none expected).
     faults: Dict[str, str] = field(default_factory=dict)
     simulations: int = 0
@@ -779,6 +781,7 @@ def tune_toml(
                 )
     margins = trial_margins
     report = TuneReport(margins, ev.radius, {}, {})
+    report.stage1_values = {k: float(v) for k, v in values.items()}  # type: ignore[arg-type]
     if simulation and data.get("scenario"):
         if max_evaluations is None:
             max_evaluations = default_evaluations(text)
