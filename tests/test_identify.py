@@ -221,3 +221,75 @@ def test_without_a_load_t_is_kept_at_the_prior():
     e = res.estimates["transformer_ratio_n_per_v"]
     assert not e.determined and e.value == 7.7 and "no load change" in e.note
     ps.Config.from_toml(res.text)
+
+
+def test_round_trip_over_the_hardware_path(tmp_path):
+    """The excitation through piezo-rt on the emulated rig (TCP, SLCAN, 1 kHz), the MCAP
+    log, `piezo identify`. Skips without the
+    `mcap` package or the built binaries (cargo build --release -p piezo-hw)."""
+    import json
+    import subprocess
+
+    import pytest
+
+    pytest.importorskip("mcap")
+    from conftest import run_cli
+    from test_hw_slcan import _binary
+
+    cfg = ROOT / "configs" / "pst150-1khz.toml"
+    emu = subprocess.Popen(
+        [
+            str(_binary("piezo-rig-emu")),
+            "--listen",
+            "127.0.0.1:0",
+            "--once",
+            "--config",
+            str(cfg),
+            "--scenario",
+            "identification",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    log = tmp_path / "ident.mcap"
+    try:
+        addr = emu.stdout.readline().strip().split(" ", 1)[1]
+        cmd = [str(_binary("piezo-rt")), "--config", str(cfg), "--scenario", "identification"]
+        cmd += ["--link", f"tcp://{addr}", "--log", str(log)]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        summary = json.loads(r.stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
+    finally:
+        emu.kill()
+        emu.wait()
+    data = idn.load_data(log)
+    assert data.fit_from_s == 0.02 and abs(data.sample_time_s - 1e-3) < 1e-9
+    assert len(data.t_s) == summary["periods"]
+    prior = {
+        "nominal.stiffness_n_per_m": 14.6e6,
+        "nominal.transformer_ratio_n_per_v": 6.44,
+        "nominal.hysteresis.a_f": 5.5e-5,
+        "nominal.hysteresis.b_f": 5.4e-6,
+        "nominal.hysteresis.alpha_per_v": 0.0132,
+    }
+    src = tmp_path / "prior.toml"
+    src.write_text(tuning.set_values(cfg.read_text(), prior))
+    out = tmp_path / "stack.toml"
+    p = run_cli("identify", str(log), "--config", str(src), "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert run_cli("check-config", str(out)).returncode == 0
+    got = idn.tomllib.loads(out.read_text())["nominal"]
+    true = idn.tomllib.loads(cfg.read_text())["plant"]
+    for key in ("stiffness_n_per_m", "transformer_ratio_n_per_v"):
+        assert abs(got[key] / true[key] - 1) < 0.03, key
+    # 1750 samples at 1 kHz: a and alpha may not be determined (relative std above
+    # 1 %); then they are kept at the prior and the table says so (docs/identify.md).
+    for key in ("a_f", "alpha_per_v"):
+        value = got["hysteresis"][key]
+        kept = value == prior[f"nominal.hysteresis.{key}"]
+        assert (
+            kept
+            and f"{key} " in p.stdout
+            and "not determined" in p.stdout
+            or abs(value / true["hysteresis"][key] - 1) < 0.03
+        ), key
