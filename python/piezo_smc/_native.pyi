@@ -22,6 +22,11 @@ class _LoopInfo(TypedDict):
     spectral_radius: float
     modulus_margin: float
     gain_margin: float
+    phase_margin_deg: float
+    crossover_hz: float
+    bandwidth_hz: float
+    sensitivity_peak: float
+    sensitivity_peak_hz: float
     poles: list[complex]
     stable: bool
 
@@ -57,6 +62,11 @@ class Config:
     def scenario_names(self) -> list[str]: ...
     def scenario_info(self, name: str) -> _ScenarioInfo: ...
     def analysis(self) -> dict[str, _LoopInfo]: ...
+    def frequency_response(self, frequencies_hz: Optional[_Samples] = None) -> dict[str, dict[str, np.ndarray]]:
+        """Per loop: ``frequency_hz``, ``open_loop`` L, ``sensitivity`` 1/(1+L),
+        ``complementary_sensitivity`` L/(1+L) (complex arrays)."""
+    def loop_transfer_functions(self) -> dict[str, dict[str, Any]]:
+        """Per loop: ``num``, ``den`` (descending powers of z) and ``dt`` of its return ratio."""
     def replace(self, changes: dict[str, Any]) -> Config:
         """A new, validated Config: ``{"plant.mass_kg": 3.0e-3, ...}``; ``None`` removes a key."""
     def to_dict(self) -> dict[str, Any]:

@@ -118,6 +118,12 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         f"configuration: {args.config or 'built-in default (configs/pst150.toml)'}; sample time {cfg.sample_time_s:g} s"
     )
     print(_format_analysis(cfg, poles=True))
+    from . import analysis as an
+
+    print("\nmargins (PM phase, GM gain margin, |S| peak = 1/modulus margin, f_c gain crossover, BW -3 dB of L/(1+L)):")
+    print(an.format_margins(cfg))
+    if args.plot:
+        print(f"Bode and sensitivity figure: {an.plot(cfg, Path(args.plot))}")
     for name in cfg.scenario_names():
         info = cfg.scenario_info(name)
         paper = info["paper_value"] if info["paper_value"] is not None else info["paper_claim"]
@@ -332,8 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.set_defaults(func=cmd_robustness)
 
-    a = sub.add_parser("analyze", help="loop analysis (poles, margins) of a configuration")
+    a = sub.add_parser("analyze", help="loop analysis (poles, margins, crossover, bandwidth) of a configuration")
     a.add_argument("config", metavar="CONFIG", nargs="?")
+    a.add_argument("--plot", metavar="FILE", help="draw the Bode and sensitivity figure (docs/analysis.md)")
     a.set_defaults(func=cmd_analyze)
     return p
 

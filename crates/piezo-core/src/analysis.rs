@@ -82,6 +82,11 @@ impl Poly {
         Poly { c }
     }
 
+    /// The product, or `None` if its degree exceeds the capacity.
+    fn checked_mul(&self, o: &Poly) -> Option<Poly> {
+        (self.degree() + o.degree() <= N).then(|| self.mul(o))
+    }
+
     fn add(&self, o: &Poly) -> Poly {
         let mut c = self.c;
         for (d, s) in c.iter_mut().zip(o.c.iter()) {
@@ -216,12 +221,31 @@ pub struct LoopReport {
     pub pole_count: usize,
     /// Largest pole modulus; below 1 means stable.
     pub spectral_radius: f64,
-    /// Smallest `|1 + L|` over frequency (the modulus margin), for single loops;
-    /// `NaN` for the coupled loop.
+    /// Smallest `|1 + L|` over frequency (the modulus margin), `L` the loop's
+    /// return ratio (see [`Analysis`] for where each loop is broken); `NaN` if
+    /// the loop has none.
     pub modulus_margin: f64,
     /// Gain margin as a factor (`inf` when the phase never crosses -180 deg);
-    /// `NaN` for the coupled loop.
+    /// `NaN` without a return ratio.
     pub gain_margin: f64,
+    /// Phase margin in degrees: the smallest angle between `L` and -1 at the
+    /// gain crossovers `|L| = 1`, `180 - |arg L|` (`inf` when `|L|` never
+    /// crosses 1; `NaN` without a return ratio).
+    pub phase_margin_deg: f64,
+    /// The lowest gain crossover frequency (`|L|` falls through 1) in Hz (`NaN` if none).
+    pub crossover_hz: f64,
+    /// The closed-loop bandwidth in Hz: the lowest frequency where the
+    /// complementary sensitivity `|L / (1 + L)|` falls below `1/sqrt(2)` (-3 dB)
+    /// (`NaN` if it never starts above it, or never falls).
+    pub bandwidth_hz: f64,
+    /// The sensitivity peak `max |1 / (1 + L)|` (the inverse of the modulus margin).
+    pub sensitivity_peak: f64,
+    /// Where the sensitivity peaks, in Hz.
+    pub sensitivity_peak_hz: f64,
+    /// The return ratio `L(z)`, where the loop has one.
+    open_loop: Option<Tf>,
+    /// The sample time of `L` in s.
+    sample_time_s: f64,
 }
 
 impl LoopReport {
@@ -233,6 +257,28 @@ impl LoopReport {
     /// The poles as a slice.
     pub fn poles(&self) -> &[Complex<f64>] {
         &self.poles[..self.pole_count]
+    }
+
+    /// The return ratio `L(e^{j 2 pi f Ts})` at `frequency_hz` (`None` if the
+    /// loop has none: see [`Analysis`] for where each loop is broken).
+    pub fn open_loop_response(&self, frequency_hz: f64) -> Option<Complex<f64>> {
+        let l = self.open_loop.as_ref()?;
+        let w = 2.0 * core::f64::consts::PI * frequency_hz * self.sample_time_s;
+        Some(l.eval(Complex::new(libm::cos(w), libm::sin(w))))
+    }
+
+    /// The return ratio as a discrete transfer function: numerator and
+    /// denominator coefficients in descending powers of `z` (the convention of
+    /// python-control's `TransferFunction(num, den, dt)` and SciPy's `dlti`),
+    /// each `N + 1` long with leading zeros; `None` if the loop has none.
+    pub fn open_loop_coefficients(&self) -> Option<([f64; N + 1], [f64; N + 1])> {
+        let l = self.open_loop.as_ref()?;
+        let desc = |p: &Poly| {
+            let mut c = p.c;
+            c.reverse();
+            c
+        };
+        Some((desc(&l.num), desc(&l.den)))
     }
 
     /// The slowest closed-loop time constant in s (from the largest pole).
@@ -249,41 +295,116 @@ fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
     let mut poles = [Complex::new(0.0, 0.0); N];
     let n = char_poly.roots(&mut poles);
     let spectral_radius = poles[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
-    let (mut modulus_margin, mut gain_margin) = (f64::NAN, f64::NAN);
+    let mut r = LoopReport {
+        poles,
+        pole_count: n,
+        spectral_radius,
+        modulus_margin: f64::NAN,
+        gain_margin: f64::NAN,
+        phase_margin_deg: f64::NAN,
+        crossover_hz: f64::NAN,
+        bandwidth_hz: f64::NAN,
+        sensitivity_peak: f64::NAN,
+        sensitivity_peak_hz: f64::NAN,
+        open_loop: open_loop.copied(),
+        sample_time_s: ts,
+    };
     if let Some(l) = open_loop {
-        modulus_margin = f64::INFINITY;
-        gain_margin = f64::INFINITY;
+        r.modulus_margin = f64::INFINITY;
+        r.gain_margin = f64::INFINITY;
+        r.phase_margin_deg = f64::INFINITY;
         let nyq = core::f64::consts::PI / ts;
         let steps = 4000;
-        let mut prev: Option<Complex<f64>> = None;
+        let f_lo = 0.01;
+        let f_hi = nyq / (2.0 * core::f64::consts::PI);
+        let mut prev: Option<(f64, Complex<f64>)> = None;
+        let mut t_started_above = false;
         for i in 0..=steps {
             // Log-spaced from 0.01 Hz to Nyquist.
-            let w = 2.0
-                * core::f64::consts::PI
-                * 0.01
-                * libm::pow(nyq / (2.0 * core::f64::consts::PI * 0.01), i as f64 / steps as f64);
+            let f = f_lo * libm::pow(f_hi / f_lo, i as f64 / steps as f64);
+            let w = 2.0 * core::f64::consts::PI * f;
             let z = Complex::new(libm::cos(w * ts), libm::sin(w * ts));
             let lz = l.eval(z);
             let d = modulus(lz + 1.0);
-            if d < modulus_margin {
-                modulus_margin = d;
+            if d < r.modulus_margin {
+                r.modulus_margin = d;
+                r.sensitivity_peak_hz = f;
             }
-            if let Some(p) = prev {
+            let t = modulus(lz) / d;
+            if i == 0 {
+                t_started_above = t >= core::f64::consts::FRAC_1_SQRT_2;
+            }
+            if let Some((fp, p)) = prev {
                 // Phase crossover: imaginary part changes sign on the negative real axis.
                 if p.im * lz.im <= 0.0 && lz.re < 0.0 {
                     let gm = 1.0 / modulus(lz);
-                    if gm < gain_margin {
-                        gain_margin = gm;
+                    if gm < r.gain_margin {
+                        r.gain_margin = gm;
                     }
                 }
+                // Gain crossover: |L| passes 1; the phase margin is the distance
+                // of arg L from -180 deg.
+                let (mp, ml) = (modulus(p), modulus(lz));
+                if (mp - 1.0) * (ml - 1.0) <= 0.0 && mp != ml {
+                    let pm = 180.0 - libm::fabs(libm::atan2(lz.im, lz.re).to_degrees());
+                    if pm < r.phase_margin_deg {
+                        r.phase_margin_deg = pm;
+                    }
+                    if mp >= 1.0 && ml < 1.0 && r.crossover_hz.is_nan() {
+                        r.crossover_hz = log_interpolate(fp, f, libm::log(mp), libm::log(ml), 0.0);
+                    }
+                }
+                let tp = modulus(p) / modulus(p + 1.0);
+                let edge = core::f64::consts::FRAC_1_SQRT_2;
+                if t_started_above && r.bandwidth_hz.is_nan() && tp >= edge && t < edge {
+                    r.bandwidth_hz = log_interpolate(fp, f, libm::log(tp), libm::log(t), libm::log(edge));
+                }
             }
-            prev = Some(lz);
+            prev = Some((f, lz));
+        }
+        r.sensitivity_peak = 1.0 / r.modulus_margin;
+    }
+    r
+}
+
+/// The frequency between `f0` and `f1` (log-spaced) where `y` (linear in
+/// `log f` between `y0` and `y1`) reaches `target`.
+fn log_interpolate(f0: f64, f1: f64, y0: f64, y1: f64, target: f64) -> f64 {
+    if y1 == y0 {
+        return f1;
+    }
+    let s = ((target - y0) / (y1 - y0)).clamp(0.0, 1.0);
+    libm::exp(libm::log(f0) + s * (libm::log(f1) - libm::log(f0)))
+}
+
+/// The return ratio of a compensated loop, broken at the command:
+/// `L = H_c F - Q H (P - F) / (1 + H G_N)` (`H_c` absent in open loop), so that
+/// `1 + L = 0` is the loop's characteristic equation (module doc). `None` if its
+/// degree exceeds the capacity.
+fn compensated_return_ratio(hc: Option<&Tf>, f: &Tf, q: &Tf, h: &Tf, gn: &Tf, p: &Tf, obs_char: &Poly) -> Option<Tf> {
+    // Q H (P - F) / (1 + H G_N) with H / (1 + H G_N) = nH dGN / obs_char.
+    let p_minus_f = p.num.checked_mul(&f.den)?.sub(&f.num.checked_mul(&p.den)?);
+    let num = q.num.checked_mul(&h.num)?.checked_mul(&gn.den)?.checked_mul(&p_minus_f)?;
+    let den = q.den.checked_mul(obs_char)?.checked_mul(&p.den)?.checked_mul(&f.den)?;
+    match hc {
+        None => Some(Tf { num: num.scale(-1.0), den }),
+        Some(hc) => {
+            let first = hc.num.checked_mul(&f.num)?.checked_mul(&q.den)?.checked_mul(obs_char)?.checked_mul(&p.den)?;
+            Some(Tf { num: first.sub(&hc.den.checked_mul(&num)?), den: hc.den.checked_mul(&den)? })
         }
     }
-    LoopReport { poles, pole_count: n, spectral_radius, modulus_margin, gain_margin }
 }
 
 /// The loop analysis of a kernel configuration on a rig.
+///
+/// Each loop's margins are those of its return ratio `L` (`1 + L = 0` is its
+/// characteristic equation), on a log-spaced grid of 4001 frequencies from
+/// 0.01 Hz to Nyquist: the observer's `L = H G_N` broken at `u_c`; the position
+/// loop's `L = H_c F` broken at the command; the compensated loops'
+/// `L = H_c F - Q H (P - F) / (1 + H G_N)` broken at the command (`H_c = 0` in
+/// open loop), whose sensitivity `1 / (1 + L)` is the command's response to a
+/// disturbance injected there. With the nominal model equal to the rig, `P = F`
+/// and the compensated open loop has `L = 0` (margins 1 and infinite).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Analysis {
     /// The observer's own loop, `1 + H G_N = 0` (no plant involved).
@@ -370,11 +491,13 @@ impl Analysis {
         let comp_char = pos_char.mul(&obs_char).mul(&p.den).mul(&q_pos.den).sub(&coupling(&hc.den, &q_pos));
         let l_obs = h.series(&gn);
         let l_pos = hc.series(&f);
+        let l_open = compensated_return_ratio(None, &f, &q_open, &h, &gn, &p, &obs_char);
+        let l_comp = compensated_return_ratio(Some(&hc), &f, &q_pos, &h, &gn, &p, &obs_char);
         [
             report(&obs_char, Some(&l_obs), ts),
             report(&pos_char, Some(&l_pos), ts),
-            report(&open_char, None, ts),
-            report(&comp_char, None, ts),
+            report(&open_char, l_open.as_ref(), ts),
+            report(&comp_char, l_comp.as_ref(), ts),
         ]
     }
 
@@ -420,6 +543,71 @@ pub struct UnstableLoop {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn margins_of_a_sampled_integrator() {
+        // L = k / (z - 1): |L| = 1 at 2 sin(w Ts / 2) = k, arg L = -(90 deg + w Ts / 2),
+        // closed loop T = k / (z - 1 + k).
+        let (k, ts) = (0.3, 1e-4);
+        let l = Tf { num: Poly::from_asc(&[k]), den: Poly::from_asc(&[-1.0, 1.0]) };
+        let r = report(&Poly::from_asc(&[k - 1.0, 1.0]), Some(&l), ts);
+        let wc = 2.0 * libm::asin(k / 2.0) / ts;
+        let fc = wc / (2.0 * core::f64::consts::PI);
+        assert!((r.crossover_hz - fc).abs() < 1e-3 * fc, "{} vs {fc}", r.crossover_hz);
+        let pm = 90.0 - (wc * ts / 2.0).to_degrees();
+        assert!((r.phase_margin_deg - pm).abs() < 0.2, "{} vs {pm}", r.phase_margin_deg);
+        assert_eq!(r.gain_margin, f64::INFINITY); // the phase stays above -180 deg below Nyquist
+        let t = |f: f64| {
+            let w = 2.0 * core::f64::consts::PI * f * ts;
+            let z = Complex::new(libm::cos(w), libm::sin(w));
+            modulus(Complex::new(k, 0.0) / (z - 1.0 + k))
+        };
+        assert!((t(r.bandwidth_hz) - core::f64::consts::FRAC_1_SQRT_2).abs() < 2e-3, "{}", t(r.bandwidth_hz));
+        assert!((r.sensitivity_peak - 1.0 / r.modulus_margin).abs() < 1e-12);
+        // |1 + L| is smallest at Nyquist (z = -1): |1 - k/2|.
+        assert!((r.modulus_margin - (1.0 - k / 2.0)).abs() < 1e-6, "{}", r.modulus_margin);
+        let resp = r.open_loop_response(fc).expect("has L");
+        assert!((modulus(resp) - 1.0).abs() < 2e-3);
+        let (num, den) = r.open_loop_coefficients().expect("has L");
+        assert_eq!((num[N], den[N - 1], den[N]), (k, 1.0, -1.0));
+    }
+
+    #[test]
+    fn compensated_return_ratios_carry_the_closed_loop_poles() {
+        let cfg = crate::config::Config::default_config().expect("valid");
+        let a = cfg.analysis();
+        for r in [
+            &a.compensated_position,
+            &a.compensated_open_loop,
+            &a.small_signal_compensated_position,
+            &a.small_signal_compensated_open_loop,
+        ] {
+            let l = r.open_loop.expect("a return ratio");
+            // 1 + L = (num + den) / den: num + den is the characteristic polynomial,
+            // so its roots are the closed-loop poles.
+            let mut roots = [Complex::new(0.0, 0.0); N];
+            let n = l.num.add(&l.den).roots(&mut roots);
+            assert_eq!(n, r.pole_count);
+            let radius = roots[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
+            assert!((radius - r.spectral_radius).abs() < 1e-4, "{radius} vs {}", r.spectral_radius);
+            let mut a: [f64; N] = [0.0; N];
+            let mut b: [f64; N] = [0.0; N];
+            for i in 0..n {
+                a[i] = modulus(roots[i]);
+                b[i] = modulus(r.poles[i]);
+            }
+            a[..n].sort_by(|x, y| x.total_cmp(y));
+            b[..n].sort_by(|x, y| x.total_cmp(y));
+            for i in 0..n {
+                assert!((a[i] - b[i]).abs() < 2e-3, "pole {i}: {} vs {}", a[i], b[i]);
+            }
+            assert!(r.modulus_margin > 0.0 && r.modulus_margin.is_finite());
+        }
+        // On the nominal plant the compensated open loop has no feedback: L = 0.
+        let exact = Analysis::new(&cfg.kernel_params(), &cfg.nominal);
+        assert!((exact.compensated_open_loop.modulus_margin - 1.0).abs() < 1e-6);
+        assert!(exact.compensated_open_loop.crossover_hz.is_nan());
+    }
 
     #[test]
     fn polynomial_roots() {

@@ -74,11 +74,29 @@ impl PyConfig {
     }
 }
 
+/// Every loop of an analysis with its Python name.
+fn analysis_loops(a: &piezo_core::analysis::Analysis) -> [(&'static str, LoopReport); 7] {
+    [
+        ("observer", a.observer),
+        ("position", a.position),
+        ("compensated_open_loop", a.compensated_open_loop),
+        ("compensated_position", a.compensated_position),
+        ("small_signal_position", a.small_signal_position),
+        ("small_signal_compensated_open_loop", a.small_signal_compensated_open_loop),
+        ("small_signal_compensated_position", a.small_signal_compensated_position),
+    ]
+}
+
 fn loop_dict<'py>(py: Python<'py>, r: &LoopReport) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("spectral_radius", r.spectral_radius)?;
     d.set_item("modulus_margin", r.modulus_margin)?;
     d.set_item("gain_margin", r.gain_margin)?;
+    d.set_item("phase_margin_deg", r.phase_margin_deg)?;
+    d.set_item("crossover_hz", r.crossover_hz)?;
+    d.set_item("bandwidth_hz", r.bandwidth_hz)?;
+    d.set_item("sensitivity_peak", r.sensitivity_peak)?;
+    d.set_item("sensitivity_peak_hz", r.sensitivity_peak_hz)?;
     let poles = PyList::empty(py);
     for p in r.poles() {
         poles.append(PyComplex::from_doubles(py, p.re, p.im))?;
@@ -148,7 +166,8 @@ impl PyConfig {
         Ok(d)
     }
 
-    /// The discrete-time loop analysis: {loop: {spectral_radius, modulus_margin, gain_margin, poles, stable}}.
+    /// The discrete-time loop analysis: {loop: {spectral_radius, modulus_margin, gain_margin,
+    /// phase_margin_deg, crossover_hz, bandwidth_hz, sensitivity_peak, sensitivity_peak_hz, poles, stable}}.
     fn analysis<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let a = self.inner.analysis();
         let d = PyDict::new(py);
@@ -159,6 +178,73 @@ impl PyConfig {
         d.set_item("small_signal_position", loop_dict(py, &a.small_signal_position)?)?;
         d.set_item("small_signal_compensated_open_loop", loop_dict(py, &a.small_signal_compensated_open_loop)?)?;
         d.set_item("small_signal_compensated_position", loop_dict(py, &a.small_signal_compensated_position)?)?;
+        Ok(d)
+    }
+
+    /// Each loop's return ratio `L` at `frequencies_hz` (default: 400 log-spaced
+    /// from 1 Hz to Nyquist): {loop: {"frequency_hz", "open_loop", "sensitivity",
+    /// "complementary_sensitivity"}} as numpy arrays (complex128 but the first).
+    #[pyo3(signature = (frequencies_hz = None))]
+    fn frequency_response<'py>(
+        &self,
+        py: Python<'py>,
+        frequencies_hz: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let ts = self.inner.loop_.sample_time_s;
+        let freqs: Vec<f64> = match frequencies_hz {
+            Some(f) => samples(py, "frequencies_hz", f, ts)?,
+            None => {
+                let (lo, hi) = (1.0f64, 0.5 / ts);
+                (0..400).map(|i| lo * (hi / lo).powf(f64::from(i) / 399.0)).collect()
+            }
+        };
+        if let Some(bad) = freqs.iter().find(|f| !(**f > 0.0 && **f <= 0.5 / ts * (1.0 + 1e-12))) {
+            return Err(PyValueError::new_err(format!(
+                "frequencies_hz must lie in (0, Nyquist = {} Hz]; got {bad}",
+                0.5 / ts
+            )));
+        }
+        let d = PyDict::new(py);
+        for (name, r) in analysis_loops(&self.inner.analysis()) {
+            let Some(_) = r.open_loop_response(1.0) else { continue };
+            let l: Vec<numpy::Complex64> = freqs
+                .iter()
+                .map(|f| {
+                    r.open_loop_response(*f)
+                        .map_or(numpy::Complex64::new(f64::NAN, 0.0), |z| numpy::Complex64::new(z.re, z.im))
+                })
+                .collect();
+            let one = numpy::Complex64::new(1.0, 0.0);
+            let s: Vec<_> = l.iter().map(|x| one / (one + x)).collect();
+            let t: Vec<_> = l.iter().map(|x| x / (one + x)).collect();
+            let e = PyDict::new(py);
+            e.set_item("frequency_hz", freqs.clone().into_pyarray(py))?;
+            e.set_item("open_loop", l.into_pyarray(py))?;
+            e.set_item("sensitivity", s.into_pyarray(py))?;
+            e.set_item("complementary_sensitivity", t.into_pyarray(py))?;
+            d.set_item(name, e)?;
+        }
+        Ok(d)
+    }
+
+    /// Each loop's return ratio as a discrete transfer function:
+    /// {loop: {"num", "den" (lists, descending powers of z), "dt" (s)}}, for
+    /// python-control's `TransferFunction(num, den, dt)` or SciPy's `dlti`.
+    fn loop_transfer_functions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for (name, r) in analysis_loops(&self.inner.analysis()) {
+            let Some((num, den)) = r.open_loop_coefficients() else { continue };
+            // Drop the leading zeros (keep at least one coefficient).
+            let trim = |c: &[f64]| -> Vec<f64> {
+                let first = c.iter().position(|v| *v != 0.0).unwrap_or(c.len().saturating_sub(1));
+                c[first..].to_vec()
+            };
+            let e = PyDict::new(py);
+            e.set_item("num", trim(&num))?;
+            e.set_item("den", trim(&den))?;
+            e.set_item("dt", self.inner.loop_.sample_time_s)?;
+            d.set_item(name, e)?;
+        }
         Ok(d)
     }
 
