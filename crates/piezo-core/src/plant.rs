@@ -21,6 +21,9 @@
 //!   the sub-step restarts on a new branch the other way, so no step straddles
 //!   the discontinuity of (7).
 //!
+//! Each sub-step carries error estimates and is redone shorter (or with the
+//! exact branch in the stages) where they exceed [`STEP_TOLERANCE_M`]
+//! (docs/simulator.md, test `accuracy.rs` against an independent fine solution).
 //! The test `default_substeps_agree_with_16x_finer` checks the default against
 //! 16x finer sub-steps on every scenario of the reference file (within 1 nm;
 //! measured 0.25-0.46 nm at the default 13). See `docs/simulator.md`.
@@ -108,6 +111,13 @@ pub enum SimError {
         /// Simulation time in s.
         time_s: f64,
     },
+    /// The error control needed more than [`MAX_STEPS_PER_PERIOD`] sub-steps
+    /// in one period (a parameter set far outside its bounds).
+    #[error("plant integration needs more than {MAX_STEPS_PER_PERIOD} sub-steps in the period at t = {time_s} s")]
+    StepLimit {
+        /// Simulation time in s.
+        time_s: f64,
+    },
 }
 
 /// The true state of the plant.
@@ -156,13 +166,43 @@ fn crossing(r0: f64, d0: f64, r1: f64, d1: f64, len: f64) -> f64 {
     th
 }
 
-/// A stretch of a control period: start `t` (s), length `h` (s), and
-/// `r6 = exp(-h / (6 tau))` for the amplifier's exact solution at the nodes.
+/// A stretch of a control period: start `t` (s), length `h` (s),
+/// `r6 = exp(-h / (6 tau))` for the amplifier's exact solution at the nodes, and
+/// `force_until` (s): the latest time at which the prescribed force is sampled
+/// (just before a jump of the force where the stretch ends at one).
 #[derive(Debug, Clone, Copy)]
 struct Span {
     t: f64,
     h: f64,
     r6: f64,
+    force_until: f64,
+}
+
+/// Local error bound of one sub-step, in m of position (velocity errors count
+/// as position by `sqrt(m / k)`): a sub-step whose error estimate exceeds it is
+/// redone shorter (docs/simulator.md).
+pub const STEP_TOLERANCE_M: f64 = 1e-11;
+
+/// Most sub-steps in one control period: the error control never spends more
+/// (a bounded cost); beyond it the period fails with [`SimError::StepLimit`].
+pub const MAX_STEPS_PER_PERIOD: u32 = 200_000;
+
+/// The largest float below `x` (for `x > 0`).
+#[inline]
+fn just_below(x: f64) -> f64 {
+    if x > 0.0 && x.is_finite() {
+        f64::from_bits(x.to_bits() - 1)
+    } else {
+        x
+    }
+}
+
+/// The end of one sub-step and its error estimates, in m of position.
+#[derive(Debug, Clone, Copy)]
+struct Step {
+    state: PlantState,
+    rk_err_m: f64,
+    branch_err_m: f64,
 }
 
 /// An external force given by the caller for one period instead of the
@@ -195,9 +235,25 @@ pub struct SimulatedRig {
     force_override: Option<ForceRamp>,
     inv_tau: f64,
     inv_mass: f64,
+    inv_omega: f64,
+    drive_floor: f64,
     substep_s: f64,
     r6: f64,
     branch: Option<Branch>,
+    work: StepCount,
+}
+
+/// The work of the error control in the last control period.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepCount {
+    /// Sub-steps taken (accepted).
+    pub accepted: u32,
+    /// Sub-steps redone shorter or with the exact branch.
+    pub rejected: u32,
+    /// Sub-steps that ended at a reversal of the hysteresis.
+    pub reversals: u32,
+    /// The length the error control proposes for the next sub-step, in s.
+    pub next_step_s: f64,
 }
 
 impl SimulatedRig {
@@ -227,13 +283,23 @@ impl SimulatedRig {
             force_override: None,
             inv_tau: 1.0 / params.amplifier.time_constant_s,
             inv_mass: 1.0 / p.mass_kg,
+            inv_omega: libm::sqrt(p.mass_kg / p.stiffness_n_per_m),
+            // 1e-9 of the drive of a full-range voltage change in one period.
+            drive_floor: 1.0e-9 * p.capacitance_f * (params.amplifier.voltage_max_v - params.amplifier.voltage_min_v)
+                / params.sample_time_s,
             substep_s,
             r6: libm::exp(-substep_s / (6.0 * params.amplifier.time_constant_s)),
             branch: None,
+            work: StepCount { next_step_s: substep_s, ..StepCount::default() },
         };
         rig.state.voltage_v = v0;
         rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
         Ok(rig)
+    }
+
+    /// The work of the error control in the last period ([`SimulatedRig::advance`]).
+    pub fn step_count(&self) -> StepCount {
+        self.work
     }
 
     /// The parameters.
@@ -268,6 +334,20 @@ impl SimulatedRig {
         quantise(command_v, a.voltage_min_v, a.voltage_max_v, a.dac_bits)
     }
 
+    /// Where the prescribed force jumps inside `(t0, t1)`, if it does (a step
+    /// of the force): sub-steps end there.
+    #[inline]
+    fn environment_jump(&self, t0: f64, t1: f64) -> Option<f64> {
+        match (self.force_override, &self.environment) {
+            (None, ExternalForce::Prescribed { force_n: Reference::Step { time_s, .. } })
+                if *time_s > t0 && *time_s < t1 =>
+            {
+                Some(*time_s)
+            }
+            _ => None,
+        }
+    }
+
     /// The charge drive `r = w' = C v' + T x'` (in A) at amplifier output `v`
     /// and velocity `xd` under command `u`.
     #[inline(always)]
@@ -290,27 +370,30 @@ impl SimulatedRig {
     }
 
     /// One sub-step over `span` from `s` under command `u`, with the hysteresis
-    /// on `branch`. With `watch = Some(r0)`
-    /// (the drive at the start), a drive of the other sign at the node 2/3 or at
+    /// on `branch`. With `watch = Some((r0, dir, floor))` (the drive at the
+    /// start, the direction of the branch, a negligible drive), a drive against
+    /// `dir` by more than `floor` at the node 2/3 or at
     /// the end ends the step with `Err(theta)`, the fraction of the step where
     /// the drive crosses zero ([`crossing`]). (A check at the node 1/3, where
     /// the stage is only first-order, was measured to locate worse.)
     ///
     /// The amplifier `v' = (u - v) / tau` is solved exactly; `v_h` is the branch's
-    /// function of `w = C v + T x` ([`crate::duhem::Branch`]); the mechanics
+    /// function of `w = C v + T x` ([`crate::duhem::Branch`]): to second order
+    /// in the stages, or exactly with `EXACT`; the mechanics
     /// `m x'' + c x' + k x = T (v - v_h) - F_ext` take one step of Butcher's
     /// seven-stage sixth-order Runge-Kutta method (Butcher 1964; nodes
-    /// 0, 1/3, 2/3, 1/3, 1/2, 1/2, 1).
+    /// 0, 1/3, 2/3, 1/3, 1/2, 1/2, 1). The step's error estimates come with the
+    /// result ([`Step`]).
     #[inline(always)]
-    fn substep<const CONTACT: bool>(
+    fn substep<const CONTACT: bool, const EXACT: bool>(
         &self,
         s: &PlantState,
         branch: &Branch,
         span: Span,
         u: f64,
-        watch: Option<f64>,
-    ) -> Result<PlantState, f64> {
-        let Span { t, h, r6 } = span;
+        watch: Option<(f64, f64, f64)>,
+    ) -> Result<Step, f64> {
+        let Span { t, h, r6, force_until } = span;
         let p = &self.params.plant;
         let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
         let inv_m = self.inv_mass;
@@ -341,26 +424,34 @@ impl SimulatedRig {
         let forces = match (self.force_override, &self.environment) {
             (Some(f), _) => [f.at(t), f.at(t + THIRD * h), f.at(t + 0.5 * h), f.at(t + TWO_THIRDS * h), f.at(t + h)],
             (None, ExternalForce::Prescribed { force_n }) => [
-                force_n.sample(t).value,
-                force_n.sample(t + THIRD * h).value,
-                force_n.sample(t + 0.5 * h).value,
-                force_n.sample(t + TWO_THIRDS * h).value,
-                force_n.sample(t + h).value,
+                force_n.sample(t.min(force_until)).value,
+                force_n.sample((t + THIRD * h).min(force_until)).value,
+                force_n.sample((t + 0.5 * h).min(force_until)).value,
+                force_n.sample((t + TWO_THIRDS * h).min(force_until)).value,
+                force_n.sample((t + h).min(force_until)).value,
             ],
             (None, ExternalForce::None | ExternalForce::Contact { .. }) => [0.0; 5],
         };
-        let node = |v: f64, f: f64| -> (f64, f64) {
+        let node = |v: f64, f: f64| -> (f64, f64, f64) {
             let ub = (cap * v - w0) * inv_d0;
-            (ub, t_m * (v - v_h0 - ub) - f * inv_m)
+            if EXACT {
+                (cap * v, t_m * v - f * inv_m, 0.0)
+            } else {
+                (ub, t_m * (v - v_h0 - ub) - f * inv_m, 0.0)
+            }
         };
         let n0 = node(v0, forces[0]);
         let n13 = node(v13, forces[1]);
         let n12 = node(v12, forces[2]);
         let n23 = node(v23, forces[3]);
         let n1 = node(v1, forces[4]);
-        let accel = |x: f64, xd: f64, n: (f64, f64)| -> f64 {
-            let u = n.0 + bx * x;
-            let mut a = n.1 - kx * x - c_m * xd - pc2 * (u * u);
+        let accel = |x: f64, xd: f64, n: (f64, f64, f64)| -> f64 {
+            let mut a = if EXACT {
+                n.1 - t_m * branch.v_h(n.0 + tr * x) - k_m * x - c_m * xd
+            } else {
+                let u = n.0 + bx * x;
+                n.1 - kx * x - c_m * xd - pc2 * (u * u)
+            };
             if CONTACT {
                 a -= self.environment.force_n(0.0, x) * inv_m;
             }
@@ -383,9 +474,9 @@ impl SimulatedRig {
         let inv_tau = self.inv_tau;
         let drive = |v: f64, xd: f64| self.drive(v, xd, u);
         let slope = |v: f64, a: f64| -cap * (u - v) * inv_tau * inv_tau + tr * a;
-        if let Some(r0) = watch {
+        if let Some((r0, dir, floor)) = watch {
             let r23 = drive(v23, xd3);
-            if r23 * r0 < 0.0 {
+            if r23 * dir < -floor {
                 return Err(TWO_THIRDS * crossing(r0, slope(v0, a1), r23, slope(v23, a3), h23));
             }
         }
@@ -403,30 +494,175 @@ impl SimulatedRig {
         let a7 = accel(x7, xd7, n1);
         let x_end = x + h * (B[0] * (xd + xd7) + B[1] * (xd3 + xd4) + B[2] * (xd5 + xd6));
         let xd_end = xd + h * (B[0] * (a1 + a7) + B[1] * (a3 + a4) + B[2] * (a5 + a6));
-        if let Some(r0) = watch {
+        if let Some((r0, dir, floor)) = watch {
             let r1 = drive(v1, xd_end);
-            if r1 * r0 < 0.0 {
+            if r1 * dir < -floor {
                 return Err(crossing(r0, slope(v0, a1), r1, slope(v1, a7), h));
             }
         }
-        Ok(PlantState { x_m: x_end, v_m_per_s: xd_end, voltage_v: v1, v_h_v: branch.v_h(cap * v1 + tr * x_end) })
+        let w_end = cap * v1 + tr * x_end;
+        let v_h_end = branch.v_h(w_end);
+        // The error estimates: the stages 5 and 6 share the node 1/2, and
+        // h (k6 - k5) is the method's embedded error estimate of fourth order
+        // (the one combination of its stages that satisfies the conditions of
+        // order four but not five); and the quadratic branch of the stages
+        // against the exact one at the end, as the position a force of that
+        // size moves the mass over the step.
+        let rk_err_m = (h * (xd6 - xd5)).abs().max((h * (a6 - a5)).abs() * self.inv_omega);
+        let branch_err_m = if EXACT {
+            0.0
+        } else {
+            let ue = (w_end - w0) * inv_d0;
+            (v_h0 + ue + c2 * ue * ue - v_h_end).abs() * t_m * 0.5 * h * h
+        };
+        Ok(Step {
+            state: PlantState { x_m: x_end, v_m_per_s: xd_end, voltage_v: v1, v_h_v: v_h_end },
+            rk_err_m,
+            branch_err_m,
+        })
     }
 
-    /// [`SimulatedRig::substep`] with or without a contact force depending on the state.
+    /// [`SimulatedRig::substep`] with or without a contact force depending on
+    /// the state, and with the quadratic or the exact branch.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn substep_any(
         &self,
         contact: bool,
+        exact: bool,
         s: &PlantState,
         branch: &Branch,
         span: Span,
         u: f64,
-        watch: Option<f64>,
-    ) -> Result<PlantState, f64> {
-        if contact {
-            self.substep::<true>(s, branch, span, u, watch)
-        } else {
-            self.substep::<false>(s, branch, span, u, watch)
+        watch: Option<(f64, f64, f64)>,
+    ) -> Result<Step, f64> {
+        match (contact, exact) {
+            (true, false) => self.substep::<true, false>(s, branch, span, u, watch),
+            (false, false) => self.substep::<false, false>(s, branch, span, u, watch),
+            (true, true) => self.substep::<true, true>(s, branch, span, u, watch),
+            (false, true) => self.substep::<false, true>(s, branch, span, u, watch),
+        }
+    }
+
+    /// Integrates over `[t0, t0 + length)` from `state` with the command `u`
+    /// (after the DAC) held, in sub-steps of at most `Ts / simulator.substeps`,
+    /// shortened where the error estimates ask for it, each ending at a
+    /// reversal of the hysteresis or a jump of the prescribed force that falls
+    /// inside it (docs/simulator.md).
+    fn integrate(
+        &self,
+        state: &mut PlantState,
+        current: &mut Option<Branch>,
+        work: &mut StepCount,
+        t0: f64,
+        length: f64,
+        u: f64,
+    ) -> Result<(), SimError> {
+        let contact = self.force_override.is_none() && matches!(self.environment, ExternalForce::Contact { .. });
+        let p = &self.params.plant;
+        let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
+        let h_max = self.substep_s;
+        let h_min = h_max * 1.0e-6;
+        let end = t0 + length;
+        let (mut t, mut h) = (t0, work.next_step_s.min(h_max));
+        let mut exact = false;
+        let mut just_reversed = false;
+        let mut zero_reversals = 0u32;
+        let mut steps = 0u32;
+        loop {
+            work.next_step_s = h;
+            let remaining = end - t;
+            if remaining <= 1.0e-9 * h_max {
+                return Ok(());
+            }
+            steps += 1;
+            if steps > MAX_STEPS_PER_PERIOD {
+                return Err(SimError::StepLimit { time_s: t });
+            }
+            let mut h_try = if remaining - h < 1.0e-3 * h_max { remaining } else { h };
+            let (mut t_end, mut force_until) = (t + h_try, f64::INFINITY);
+            if let Some(tj) = self.environment_jump(t, t + h_try) {
+                (h_try, t_end, force_until) = (tj - t, tj, just_below(tj));
+            }
+            let s = *state;
+            // The direction of the hysteresis branch: the sign of the drive, or
+            // the current one right after a reversal or while the drive is
+            // exactly zero (at rest).
+            let r0 = self.drive(s.voltage_v, s.v_m_per_s, u);
+            let dir_now = current.map_or(1.0, |b| b.sign());
+            let dir = if just_reversed || r0 == 0.0 {
+                dir_now
+            } else if r0 > 0.0 {
+                1.0
+            } else {
+                -1.0
+            };
+            let branch = self.branch_for(*current, &s, dir)?;
+            let r6 = |h: f64| {
+                if (h - h_max).abs() <= 1.0e-12 * h_max {
+                    self.r6
+                } else {
+                    libm::exp(-h * self.inv_tau / 6.0)
+                }
+            };
+            let span = Span { t, h: h_try, r6: r6(h_try), force_until };
+            // A reversal is located where the drive turns against the branch
+            // by more than a negligible floor (at rest its sign is rounding),
+            // except after two reversals of zero length in a row (a tangency:
+            // the drive touches zero and goes on).
+            let watch = (zero_reversals < 2).then_some((r0, dir, self.drive_floor));
+            let (step, reversal) = match self.substep_any(contact, exact, &s, &branch, span, u, watch) {
+                Ok(step) => (step, false),
+                Err(theta) => {
+                    // A reversal inside the sub-step: step to where the drive
+                    // crosses zero, then go on from there on a new branch the
+                    // other way (docs/simulator.md).
+                    h_try = theta.clamp(0.0, 1.0) * h_try;
+                    t_end = t + h_try;
+                    let first = Span { t, h: h_try, r6: r6(h_try), force_until };
+                    // (Without a watch the sub-step always ends.)
+                    let step = self.substep_any(contact, exact, &s, &branch, first, u, None);
+                    (step.unwrap_or(Step { state: s, rk_err_m: 0.0, branch_err_m: 0.0 }), true)
+                }
+            };
+            let err = step.rk_err_m.max(step.branch_err_m);
+            if err > STEP_TOLERANCE_M && h_try > h_min {
+                if step.branch_err_m > STEP_TOLERANCE_M && step.rk_err_m <= STEP_TOLERANCE_M && !exact {
+                    // The quadratic branch is what falls short: the exact one.
+                    exact = true;
+                } else {
+                    h = h_try * (0.9 * libm::pow(err / STEP_TOLERANCE_M, -0.2)).clamp(0.1, 0.9);
+                }
+                work.rejected += 1;
+                continue;
+            }
+            let next = step.state;
+            if !(next.x_m.is_finite()
+                && next.v_m_per_s.is_finite()
+                && next.voltage_v.is_finite()
+                && next.v_h_v.is_finite())
+            {
+                return Err(SimError::NonFiniteState { time_s: t_end });
+            }
+            *state = next;
+            t = t_end;
+            work.accepted += 1;
+            if reversal {
+                work.reversals += 1;
+                let w = cap * next.voltage_v + tr * next.x_m;
+                *current = Some(self.duhem.branch(next.v_h_v, w, -dir)?);
+                just_reversed = true;
+                zero_reversals = if h_try < h_min { zero_reversals + 1 } else { 0 };
+            } else {
+                *current = Some(branch);
+                just_reversed = false;
+                zero_reversals = 0;
+                if h_try < h_max {
+                    // Longer again as far as the estimate allows.
+                    let grow = if err > 0.0 { 0.9 * libm::pow(err / STEP_TOLERANCE_M, -0.2) } else { 4.0 };
+                    h = (h_try * grow.clamp(1.0, 4.0)).max(h).min(h_max);
+                }
+            }
         }
     }
 
@@ -467,56 +703,14 @@ impl SimulatedRig {
         }
         let u = self.dac(command_v);
         self.command_v = u;
-        let n = self.params.simulator.substeps;
-        let h = self.substep_s;
         let t0 = self.time_s;
-        let contact = self.force_override.is_none() && matches!(self.environment, ExternalForce::Contact { .. });
         // Work on copies: a period either completes or leaves the rig as it was.
         let mut state = self.state;
         let mut current = self.branch;
-        for i in 0..n {
-            let t = t0 + h * f64::from(i);
-            let s = state;
-            // The direction of the hysteresis branch: the sign of the drive, or
-            // the last one while the drive is exactly zero (at rest).
-            let r0 = self.drive(s.voltage_v, s.v_m_per_s, u);
-            let sign = if r0 > 0.0 {
-                1.0
-            } else if r0 < 0.0 {
-                -1.0
-            } else {
-                current.map_or(1.0, |b| b.sign())
-            };
-            let mut branch = self.branch_for(current, &s, sign)?;
-            let span = Span { t, h, r6: self.r6 };
-            let trial = self.substep_any(contact, &s, &branch, span, u, (r0 != 0.0).then_some(r0));
-            let next = match trial {
-                Ok(next) => next,
-                Err(theta) => {
-                    // A reversal inside the sub-step: step to where the drive
-                    // crosses zero, and restart the rest on a new branch the
-                    // other way (docs/simulator.md).
-                    let h1 = theta.clamp(0.0, 1.0) * h;
-                    let r6_1 = libm::exp(-h1 * self.inv_tau / 6.0);
-                    let first = Span { t, h: h1, r6: r6_1 };
-                    let mid = self.substep_any(contact, &s, &branch, first, u, None).unwrap_or(s);
-                    let p = &self.params.plant;
-                    let w_mid = p.capacitance_f * mid.voltage_v + p.transformer_ratio_n_per_v * mid.x_m;
-                    branch = self.duhem.branch(mid.v_h_v, w_mid, -sign)?;
-                    let rest = Span { t: t + h1, h: h - h1, r6: self.r6 / r6_1 };
-                    self.substep_any(contact, &mid, &branch, rest, u, None).unwrap_or(mid)
-                }
-            };
-            current = Some(branch);
-            if !(next.x_m.is_finite()
-                && next.v_m_per_s.is_finite()
-                && next.voltage_v.is_finite()
-                && next.v_h_v.is_finite())
-            {
-                return Err(SimError::NonFiniteState { time_s: t + h });
-            }
-            state = next;
-        }
+        let mut work = StepCount { next_step_s: self.work.next_step_s, ..StepCount::default() };
+        let r = self.integrate(&mut state, &mut current, &mut work, t0, self.params.sample_time_s, u);
+        self.work = work;
+        r?;
         // At rest the ringing decays towards zero velocity: skip the subnormal
         // numbers, on which arithmetic is many times slower.
         if state.v_m_per_s.abs() < crate::filter::TINY {

@@ -1,0 +1,271 @@
+//! The simulator against an independent, finely resolved solution of the model
+//! (eqs. (1)-(7) behind the amplifier), on the inputs that the shipped scenarios
+//! never give: full-range steps within one period, a 1e6 V/s slew, noise up to
+//! the Nyquist frequency, force steps. The independent solution is a classical
+//! Runge-Kutta method on all four states (`v_h'` from the implicit law solved
+//! for its direction) at 1280 steps per period, every reversal of the drive
+//! located by bisection, every jump of the force stepped to. Required: within
+//! 1 nm of position at every period, and "ill-posed" only where the fine
+//! solution is ill-posed too (docs/simulator.md).
+
+#![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
+
+use piezo_core::config::{Config, DEFAULT_CONFIG_TOML};
+use piezo_core::params::RigParams;
+use piezo_core::plant::{quantise, ExternalForce, SimError, SimulatedRig};
+use piezo_core::reference::{Reference, Signal};
+
+/// The fine solution: state `[x, x', v, v_h]` and the direction of the
+/// hysteresis branch.
+struct Fine {
+    rig: RigParams,
+    env: ExternalForce,
+    y: [f64; 4],
+    dir: f64,
+    t: f64,
+}
+
+/// Where the fine solution found the model ill-posed: the coefficient of
+/// `v_h'` for the new direction is not positive at a reversal.
+#[derive(Debug)]
+struct IllPosed {
+    time_s: f64,
+}
+
+impl Fine {
+    fn new(rig: RigParams, env: ExternalForce) -> Self {
+        let a = rig.amplifier;
+        let v0 = a.voltage_min_v.max(0.0).min(a.voltage_max_v);
+        let x0 = (rig.plant.transformer_ratio_n_per_v * v0 - env.force_n(0.0, 0.0)) / rig.plant.stiffness_n_per_m;
+        Self { rig, env, y: [x0, 0.0, v0, 0.0], dir: 1.0, t: 0.0 }
+    }
+
+    /// The coefficient of `v_h'` in `C v' + T x' = v_h' [b + C + alpha dir (a v_h - q)]`.
+    fn coefficient(&self, y: &[f64; 4], dir: f64) -> f64 {
+        let p = &self.rig.plant;
+        let h = &p.hysteresis;
+        let q = p.capacitance_f * (y[2] - y[3]) + p.transformer_ratio_n_per_v * y[0];
+        h.b_f + p.capacitance_f + h.alpha_per_v * dir * (h.a_f * y[3] - q)
+    }
+
+    fn drive(&self, y: &[f64; 4], u: f64) -> f64 {
+        let p = &self.rig.plant;
+        p.capacitance_f * (u - y[2]) / self.rig.amplifier.time_constant_s + p.transformer_ratio_n_per_v * y[1]
+    }
+
+    fn rhs(&self, y: &[f64; 4], u: f64, t: f64, until: f64, dir: f64) -> [f64; 4] {
+        let p = &self.rig.plant;
+        let vd = (u - y[2]) / self.rig.amplifier.time_constant_s;
+        let r = p.capacitance_f * vd + p.transformer_ratio_n_per_v * y[1];
+        let f = self.env.force_n(t.min(until), y[0]);
+        let xdd =
+            (p.transformer_ratio_n_per_v * (y[2] - y[3]) - f - p.damping_n_s_per_m * y[1] - p.stiffness_n_per_m * y[0])
+                / p.mass_kg;
+        [y[1], xdd, vd, r / self.coefficient(y, dir)]
+    }
+
+    fn rk4(&self, y: &[f64; 4], t: f64, h: f64, u: f64, until: f64, dir: f64) -> [f64; 4] {
+        let add =
+            |a: &[f64; 4], k: &[f64; 4], s: f64| [a[0] + s * k[0], a[1] + s * k[1], a[2] + s * k[2], a[3] + s * k[3]];
+        let k1 = self.rhs(y, u, t, until, dir);
+        let k2 = self.rhs(&add(y, &k1, 0.5 * h), u, t + 0.5 * h, until, dir);
+        let k3 = self.rhs(&add(y, &k2, 0.5 * h), u, t + 0.5 * h, until, dir);
+        let k4 = self.rhs(&add(y, &k3, h), u, t + h, until, dir);
+        let mut out = *y;
+        for i in 0..4 {
+            out[i] += h / 6.0 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]);
+        }
+        out
+    }
+
+    fn reverse(&mut self) -> Result<(), IllPosed> {
+        if self.coefficient(&self.y, -self.dir) <= 0.0 {
+            return Err(IllPosed { time_s: self.t });
+        }
+        self.dir = -self.dir;
+        Ok(())
+    }
+
+    /// One fine step of length `h` ending before `until` (a jump of the force).
+    fn step(&mut self, h: f64, u: f64, until: f64) -> Result<(), IllPosed> {
+        let scale = 1e-9 * self.rig.plant.capacitance_f * 150.0 / self.rig.sample_time_s;
+        if self.drive(&self.y, u) * self.dir < -scale {
+            self.reverse()?;
+        }
+        let y1 = self.rk4(&self.y, self.t, h, u, until, self.dir);
+        if self.drive(&y1, u) * self.dir < -scale {
+            // Bisection for the crossing, then the rest on the other branch.
+            let (mut lo, mut hi) = (0.0, 1.0);
+            for _ in 0..48 {
+                let mid = 0.5 * (lo + hi);
+                let ym = self.rk4(&self.y, self.t, mid * h, u, until, self.dir);
+                if self.drive(&ym, u) * self.dir < 0.0 {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            let h1 = hi * h;
+            self.y = self.rk4(&self.y, self.t, h1, u, until, self.dir);
+            self.t += h1;
+            self.reverse()?;
+            self.y = self.rk4(&self.y, self.t, h - h1, u, until, self.dir);
+            self.t += h - h1;
+        } else {
+            self.y = y1;
+            self.t += h;
+        }
+        Ok(())
+    }
+
+    /// One control period with command `command_v` (before the DAC).
+    fn advance(&mut self, command_v: f64, n: usize) -> Result<(), IllPosed> {
+        let a = self.rig.amplifier;
+        let u = quantise(command_v, a.voltage_min_v, a.voltage_max_v, a.dac_bits);
+        let ts = self.rig.sample_time_s;
+        let t0 = self.t;
+        let jump = match self.env {
+            ExternalForce::Prescribed { force_n: Reference::Step { time_s, .. } }
+                if time_s > t0 && time_s < t0 + ts =>
+            {
+                Some(time_s)
+            }
+            _ => None,
+        };
+        let h = ts / n as f64;
+        for i in 0..n {
+            let (a, b) = (t0 + h * i as f64, t0 + h * (i + 1) as f64);
+            match jump {
+                Some(tj) if tj > a && tj < b => {
+                    let below = f64::from_bits(tj.to_bits() - 1);
+                    self.step(tj - a, u, below)?;
+                    self.t = tj;
+                    self.step(b - tj, u, f64::INFINITY)?;
+                }
+                _ => self.step(h, u, f64::INFINITY)?,
+            }
+        }
+        self.t = t0 + ts;
+        Ok(())
+    }
+}
+
+/// How a run of commands ended: positions at the start of every period, and
+/// the period in which the model was found ill-posed, if it was.
+struct Outcome {
+    x: Vec<f64>,
+    ill_posed_at: Option<usize>,
+}
+
+fn simulate(rig: RigParams, env: ExternalForce, commands: &[f64]) -> Outcome {
+    let mut sim = SimulatedRig::new(rig, env, 0).expect("valid");
+    let mut x = Vec::with_capacity(commands.len());
+    for (i, &u) in commands.iter().enumerate() {
+        x.push(sim.state().x_m);
+        match sim.advance(u) {
+            Ok(()) => {}
+            Err(SimError::Model(_)) => return Outcome { x, ill_posed_at: Some(i) },
+            Err(e) => panic!("period {i}: {e}"),
+        }
+    }
+    Outcome { x, ill_posed_at: None }
+}
+
+fn fine(rig: RigParams, env: ExternalForce, commands: &[f64], n: usize) -> Outcome {
+    let mut f = Fine::new(rig, env);
+    let mut x = Vec::with_capacity(commands.len());
+    for (i, &u) in commands.iter().enumerate() {
+        x.push(f.y[0]);
+        if let Err(IllPosed { time_s }) = f.advance(u, n) {
+            assert!(time_s >= rig.sample_time_s * i as f64 - 1e-12);
+            return Outcome { x, ill_posed_at: Some(i) };
+        }
+    }
+    Outcome { x, ill_posed_at: None }
+}
+
+/// Largest position difference over the periods both ran, and both outcomes.
+fn compare(name: &str, rig: RigParams, env: ExternalForce, commands: &[f64]) -> (f64, Outcome, Outcome) {
+    let a = simulate(rig, env, commands);
+    let b = fine(rig, env, commands, 1280);
+    let worst = a.x.iter().zip(&b.x).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+    println!(
+        "{name:40} max |x - x_fine| = {:8.4} nm over {} periods; ill-posed: simulator {:?}, fine {:?}",
+        worst * 1e9,
+        a.x.len().min(b.x.len()),
+        a.ill_posed_at,
+        b.ill_posed_at
+    );
+    (worst, a, b)
+}
+
+fn rigs() -> (RigParams, RigParams) {
+    let cfg = Config::default_config().expect("default");
+    let bipolar = DEFAULT_CONFIG_TOML.replace("voltage_min_v = 0.0", "voltage_min_v = -30.0");
+    let bip = Config::from_toml_str(&bipolar).expect("bipolar");
+    (cfg.rig_params(), bip.rig_params())
+}
+
+/// `hold` periods at `from`, then `to` for `after` periods.
+fn step(from: f64, to: f64, hold: usize, after: usize) -> Vec<f64> {
+    let mut c = vec![from; hold];
+    c.extend(std::iter::repeat(to).take(after));
+    c
+}
+
+/// Band-limited noise: a random level each period (white up to the Nyquist
+/// frequency of the loop), seeded.
+fn noise(mean: f64, spread: f64, n: usize, seed: u64) -> Vec<f64> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            mean + spread * ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0
+        })
+        .collect()
+}
+
+#[test]
+fn hard_inputs_agree_with_a_fine_solution() {
+    let (rig, bip) = rigs();
+    let none = ExternalForce::None;
+    let mut cases: Vec<(&str, RigParams, ExternalForce, Vec<f64>)> = vec![
+        ("0 -> 44 V in one period", rig, none, step(0.0, 44.0, 5, 60)),
+        ("0 -> 30 V -> 0 V", rig, none, [step(0.0, 30.0, 5, 40), vec![0.0; 40]].concat()),
+        ("bipolar 20 -> -30 V", bip, none, [step(0.0, 20.0, 2, 40), vec![-30.0; 40]].concat()),
+        ("bipolar -30 -> 150 V", bip, none, step(-30.0, 150.0, 5, 40)),
+        ("0 -> 150 V", rig, none, step(0.0, 150.0, 5, 40)),
+        ("slew 1e6 V/s from rest to 150 V", rig, none, (0..10).map(|i| 100.0 * f64::from(i)).collect()),
+        (
+            "slew 1e6 V/s, 20 <-> 60 V",
+            bip,
+            none,
+            [vec![20.0; 5], (0..60).map(|i| if i % 2 == 0 { 60.0 } else { 20.0 }).collect()].concat(),
+        ),
+        ("noise 50 +- 10 V up to Nyquist", rig, none, noise(50.0, 10.0, 300, 7)),
+        ("noise 60 +- 25 V up to Nyquist", bip, none, noise(60.0, 25.0, 300, 11)),
+    ];
+    let force_step =
+        ExternalForce::Prescribed { force_n: Reference::Step { initial: 0.0, final_: 200.0, time_s: 12.537e-3 } };
+    let ramp: Vec<f64> = (0..160).map(|i| (0.5 * f64::from(i)).min(50.0)).collect();
+    cases.push(("force step 0 -> 200 N inside a period at 50 V", bip, force_step, ramp));
+    let mut report = String::new();
+    for (name, rig, env, commands) in &cases {
+        let (worst, a, b) = compare(name, *rig, *env, commands);
+        report.push_str(&format!(
+            "{name}: {:.3} nm, ill-posed {:?} / {:?}\n",
+            worst * 1e9,
+            a.ill_posed_at,
+            b.ill_posed_at
+        ));
+        assert!(worst <= 1.0e-9, "{name}: {:.3} nm from the fine solution", worst * 1e9);
+        assert_eq!(
+            a.ill_posed_at, b.ill_posed_at,
+            "{name}: ill-posed where the fine solution is not, or not where it is"
+        );
+    }
+    println!("{report}");
+    let _ = Signal::sample(&Reference::Constant { value: 0.0 }, 0.0);
+}
