@@ -118,7 +118,7 @@ fn default_substeps_agree_with_16x_finer() {
 fn closed_loop_amplifies_a_sub_nanometre_kick() {
     let cfg = Config::default_config().expect("valid");
     let s = cfg.scenario("e3_closed_loop_compensated").expect("exists").scenario();
-    let run_with_kick = |kick_n: f64| -> Vec<f64> {
+    let run_with_kick = |kick_n: f64, at: usize| -> Vec<f64> {
         let mut rig = SimulatedRig::new(cfg.rig_params(), s.external_force, s.seed).expect("valid");
         let mut kernel = Kernel::new(cfg.kernel_params(), s.mode, s.compensation).expect("valid");
         kernel.set_feedforward(s.feedforward);
@@ -128,7 +128,7 @@ fn closed_loop_amplifies_a_sub_nanometre_kick() {
             let m = rig.measure();
             let out = kernel.step(&m, &sp);
             xs.push(rig.state().x_m);
-            if i == 3000 {
+            if i == at {
                 // 1 mN for one period (no external force in e3): a ~0.1 nm kick.
                 rig.advance_with_force(out.voltage_v, kick_n).expect("runs");
             } else {
@@ -137,10 +137,15 @@ fn closed_loop_amplifies_a_sub_nanometre_kick() {
         }
         xs
     };
-    let (a, b) = (run_with_kick(0.0), run_with_kick(1.0e-3));
-    let kick = (a[3001] - b[3001]).abs();
-    let later = a.iter().zip(&b).skip(3001).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
-    assert!(kick < 0.2e-9, "the kick itself is sub-nanometre: {kick:e}");
+    // Whether one kick flips an ADC code is chance: the largest of three.
+    let plain = run_with_kick(0.0, 0);
+    let mut later: f64 = 0.0;
+    for at in [3000, 4000, 5000] {
+        let b = run_with_kick(1.0e-3, at);
+        let kick = (plain[at + 1] - b[at + 1]).abs();
+        assert!(kick < 0.2e-9, "the kick itself is sub-nanometre: {kick:e}");
+        later = later.max(plain.iter().zip(&b).skip(at + 1).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max));
+    }
     assert!(later > 10.0e-9, "and grows in closed loop: {later:e} m");
 }
 
