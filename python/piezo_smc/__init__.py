@@ -16,8 +16,12 @@ from ._native import (
     Simulation,
     SimulationError,
     __version__,
+    replay,
+    rig_parameters,
     simulate,
+    simulate_rigs,
 )
+from .identification import IdentifyError, identify, load_data
 from .runs import load_run, load_samples, save_run
 from .tuning import Margins, TuneError, tune, tune_toml
 
@@ -25,6 +29,7 @@ __all__ = [
     "DEFAULT_CONFIG_TOML",
     "Config",
     "ConfigError",
+    "IdentifyError",
     "Kernel",
     "Margins",
     "RECORD_FIELDS",
@@ -32,10 +37,15 @@ __all__ = [
     "SimulationError",
     "TuneError",
     "__version__",
+    "identify",
+    "load_data",
     "load_run",
     "load_samples",
+    "replay",
+    "rig_parameters",
     "save_run",
     "simulate",
+    "simulate_rigs",
     "tune",
     "tune_toml",
 ]

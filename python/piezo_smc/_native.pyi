@@ -23,6 +23,10 @@ class _LoopInfo(TypedDict):
     modulus_margin: float
     gain_margin: float
     phase_margin_deg: float
+    crossover_hz: float
+    bandwidth_hz: float
+    sensitivity_peak: float
+    sensitivity_peak_hz: float
     poles: list[complex]
     stable: bool
 
@@ -59,6 +63,11 @@ class Config:
     def scenario_names(self) -> list[str]: ...
     def scenario_info(self, name: str) -> _ScenarioInfo: ...
     def analysis(self) -> dict[str, _LoopInfo]: ...
+    def frequency_response(self, frequencies_hz: Optional[_Samples] = None) -> dict[str, dict[str, np.ndarray]]:
+        """Per loop: ``frequency_hz``, ``open_loop`` L, ``sensitivity`` 1/(1+L),
+        ``complementary_sensitivity`` L/(1+L) (complex arrays)."""
+    def loop_transfer_functions(self) -> dict[str, dict[str, Any]]:
+        """Per loop: ``num``, ``den`` (descending powers of z) and ``dt`` of its return ratio."""
     def replace(self, changes: dict[str, Any]) -> Config:
         """A new, validated Config: ``{"plant.mass_kg": 3.0e-3, ...}``; ``None`` removes a key."""
     def to_dict(self) -> dict[str, Any]:
@@ -93,6 +102,44 @@ def simulate(
     ``scenario``, ``mode``, ``compensation``, ``feedforward``, ``seed`` and
     ``sample_time_s``.
     """
+
+def replay(
+    config: Config,
+    command_v: Any,
+    force_n: Any = None,
+    plant: Optional[dict[str, float]] = None,
+    sample_time_s: Optional[float] = None,
+) -> dict[str, Any]:
+    """Drives the simulated rig open-loop, one command per period (before the DAC),
+    the external force linear from ``force_n[k]`` to ``force_n[k + 1]`` over period k
+    (else none), from rest.
+
+    Returns the true state at the start of each period: ``time_s``, ``x_m``,
+    ``v_m_per_s``, ``voltage_v``, ``v_h_v`` (no sensor noise). ``plant`` replaces
+    plant values (keys of ``[plant]``, ``[plant.hysteresis]`` and the amplifier's
+    ``time_constant_s``); ``sample_time_s`` the sample time (sub-steps scaled).
+    """
+
+class _RigRun(TypedDict, total=False):
+    error: Optional[str]
+    error_time_s: Optional[float]
+    ill_posed: bool
+    first_fault: Optional[str]
+    first_fault_time_s: Optional[float]
+
+def simulate_rigs(
+    config: Config, scenario: str, rigs: list[dict[str, float]], *, threads: Optional[int] = None
+) -> list[_RigRun]:
+    """Runs ``scenario`` once per rig variant ({rig key: value} over the configured rig;
+    the kernel keeps its nominal model), in parallel Rust threads with the GIL released.
+
+    Each result is as ``simulate`` (every record field as an array) with ``error`` None,
+    or ``error`` (the reason), ``error_time_s`` and ``ill_posed`` for a run that could
+    not be simulated. A failing run never stops the others.
+    """
+
+def rig_parameters(config: Config) -> dict[str, float]:
+    """The configured rig's value of every key ``simulate_rigs`` can set."""
 
 class Kernel:
     """The real-time kernel, one ``step`` per control period."""

@@ -37,7 +37,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 import numpy as np
 
 from . import experiments as ex
-from . import identification
+from . import identification, robustness
 from ._native import Config, ConfigError, SimulationError, simulate
 
 if sys.version_info >= (3, 11):
@@ -499,8 +499,8 @@ def _design_text(text: str, data: Mapping[str, Any]) -> str:
     """The configuration with its [plant] replaced by the nominal model (the
     analysis then runs on the nominal and its small-signal plant)."""
     n = data["nominal"]
-    values: Dict[str, Value] = {f"plant.{k}": float(n[k]) for k in ex.MECHANICAL_KEYS + ("capacitance_f",)}
-    values.update({f"plant.hysteresis.{k}": float(n["hysteresis"][k]) for k in ex.HYSTERESIS_KEYS})
+    values: Dict[str, Value] = {f"plant.{k}": float(n[k]) for k in robustness.MECHANICAL_KEYS + ("capacitance_f",)}
+    values.update({f"plant.hysteresis.{k}": float(n["hysteresis"][k]) for k in robustness.HYSTERESIS_KEYS})
     return set_values(text, values)
 
 
@@ -667,6 +667,8 @@ class TuneReport:
     stage1_errors: Dict[str, float] = field(default_factory=dict)
     stage2_errors: Dict[str, float] = field(default_factory=dict)
     analyses: int = 0
+    #: The keys and values after stage 1 (analysis only).
+    stage1_values: Dict[str, float] = field(default_factory=dict)
     #: First fault of each scenario of the result at full length (none expected).
     faults: Dict[str, str] = field(default_factory=dict)
     simulations: int = 0
@@ -805,6 +807,7 @@ def tune_toml(
                 )
     margins = trial_margins
     report = TuneReport(margins, ev.radius, {}, {})
+    report.stage1_values = {k: float(v) for k, v in values.items()}  # type: ignore[arg-type]
     if simulation and data.get("scenario"):
         if max_evaluations is None:
             max_evaluations = default_evaluations(text)
