@@ -1,7 +1,10 @@
 """The ``piezo`` command line.
 
 Exit codes: 0 success (for ``experiments``: every paper bound met), 1 some
-paper bound not met (for ``tune``: no gains within the margins), 2 usage or configuration error.
+paper bound not met (for ``tune``: no gains within the margins), 2 usage or configuration
+error, 3 a simulation failed (the simulated rig stopped, e.g. an ill-posed hysteresis
+state; ``experiments`` still runs and writes the others), 4 the kernel latched a fault
+during a ``simulate`` run (the run is complete and saved), 130 interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -15,7 +18,8 @@ from typing import Any, Dict, List, Optional
 from . import experiments as ex
 from ._native import Config, ConfigError, SimulationError, simulate
 
-EXIT_OK, EXIT_BOUND_FAILED, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_BOUND_FAILED, EXIT_USAGE, EXIT_SIMULATION_FAILED, EXIT_FAULT = 0, 1, 2, 3, 4
+EXIT_INTERRUPTED = 130
 
 
 def _load(path: Optional[str]) -> Config:
@@ -26,7 +30,7 @@ def _format_analysis(cfg: Config, poles: bool) -> str:
     lines = [f"{'loop':<24} {'spectral radius':>15} {'modulus margin':>15} {'gain margin':>12}  stable"]
     for name, r in cfg.analysis().items():
         lines.append(
-            f"{name:<24} {r['spectral_radius']:>15.4f} {r['modulus_margin']:>15.4f} "
+            f"{name:<24} {r['spectral_radius']:>15.4g} {r['modulus_margin']:>15.4g} "
             f"{r['gain_margin']:>12.4g}  {'yes' if r['stable'] else 'NO'}"
         )
         if poles:
@@ -39,6 +43,7 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     results = ex.run_experiments(cfg, out_dir=out, progress=ex.stderr_progress)
     rows = ex.bounds(results)
+    sim_failed = ex.failed(results)
     robustness = ex.run_robustness(cfg, progress=ex.stderr_progress) if args.robustness else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -57,19 +62,40 @@ def cmd_experiments(args: argparse.Namespace) -> int:
                     print(f"  {label}: configuration rejected: {case['error']}")
                     continue
                 r = case["results"]
+
+                def show(name: str, metric: str, r: Dict[str, Any] = r) -> str:
+                    return "failed" if "error" in r[name] else f"{r[name][metric]:.3g}"
+
                 print(
-                    f"  {label}: e1 max {r[ex.E1]['max_error_m']:.3g} m, e2 max {r[ex.E2]['max_error_m']:.3g} m, "
-                    f"e3 rms {r[ex.E3]['rms_error_m']:.3g} m, e4 rms {r[ex.E4]['rms_error_m']:.3g} m, "
-                    f"e5 rel {r[ex.E5]['rms_error_relative']:.3g}; bounds met: "
+                    f"  {label}: e1 max {show(ex.E1, 'max_error_m')} m, e2 max {show(ex.E2, 'max_error_m')} m, "
+                    f"e3 rms {show(ex.E3, 'rms_error_m')} m, e4 rms {show(ex.E4, 'rms_error_m')} m, "
+                    f"e5 rel {show(ex.E5, 'rms_error_relative')}; bounds met: "
                     f"{sum(case['bounds'].values())}/{len(case['bounds'])}"
                 )
         if out is not None:
             print(f"\nfigures and JSON in {out}/")
+    if sim_failed:
+        print(f"simulation failed: {', '.join(sim_failed)} (results.json has the reasons)", file=sys.stderr)
+        return EXIT_SIMULATION_FAILED
     failed = [r["experiment"] for r in rows if not r["pass"]]
     if failed:
         print(f"paper bounds not met: {', '.join(failed)}", file=sys.stderr)
         return EXIT_BOUND_FAILED
     return EXIT_OK
+
+
+def _summary(mode: str, run: Dict[str, Any]) -> str:
+    """The error that matters in ``mode``, in the unit of the reference."""
+    if mode == "position":
+        return f"max |reference - x| = {abs(run['reference'] - run['x_m']).max():.4g} m"
+    if mode == "force":
+        return f"max |reference - F_ext| = {abs(run['reference'] - run['f_ext_n']).max():.4g} N"
+    # open loop: the reference is the control voltage, not a position
+    return (
+        f"reference (v_ctr) {run['reference'].min():.4g} .. {run['reference'].max():.4g} V, "
+        f"x {run['x_m'].min():.4g} .. {run['x_m'].max():.4g} m, "
+        f"max |x - x_hat| = {abs(run['x_m'] - run['x_hat_m']).max():.4g} m"
+    )
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -80,16 +106,27 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if not names:
         print("error: the configuration has no scenarios", file=sys.stderr)
         return EXIT_USAGE
+    for name in names:  # an unknown name is a usage error before anything runs
+        cfg.scenario_info(name)
     arrays: Dict[str, Any] = {}
+    faulted: List[str] = []
+    sim_failed: List[str] = []
     for i, name in enumerate(names, 1):
         if len(names) > 1:
             ex.stderr_progress(f"[{i}/{len(names)}] {name}")
-        run = simulate(cfg, name)
-        err = run["reference"] - run["x_m"]
-        print(
-            f"{name}: {len(run['time_s'])} periods, first fault: {run['first_fault'] or 'none'}, "
-            f"max |reference - x| = {abs(err).max():.4g}"
-        )
+        try:
+            run = simulate(cfg, name)
+        except SimulationError as e:
+            print(f"{name}: simulation failed: {e}", file=sys.stderr)
+            sim_failed.append(name)
+            continue
+        mode = cfg.scenario_info(name)["mode"]
+        fault = run["first_fault"]
+        if fault is not None:
+            faulted.append(name)
+            fault = f"{fault} at t = {run['first_fault_time_s']:g} s"
+        periods = len(run["time_s"])
+        print(f"{name}: {periods} periods, mode {mode}, first fault: {fault or 'none'}, {_summary(mode, run)}")
         prefix = "" if len(names) == 1 else f"{name}."
         for k, v in run.items():
             if isinstance(v, np.ndarray):
@@ -99,8 +136,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             if len(names) > 1:
                 plot = plot.with_name(f"{plot.stem}_{name}{plot.suffix or '.png'}")
             ex.plot_run(run, plot, title=name)
-    if args.out:
+    if args.out and arrays:
         np.savez_compressed(args.out, **arrays)
+    if sim_failed:
+        return EXIT_SIMULATION_FAILED
+    if faulted:
+        print(f"the kernel latched a fault in: {', '.join(faulted)}", file=sys.stderr)
+        return EXIT_FAULT
     return EXIT_OK
 
 
@@ -212,12 +254,18 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ConfigError as e:
         print(f"error: invalid configuration: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except MemoryError as e:
+        print(f"error: out of memory: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except SimulationError as e:
         print(f"error: simulation failed: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_SIMULATION_FAILED
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
-from ._native import Config, simulate
+from ._native import Config, SimulationError, simulate
 
 E1 = "e1_observer_trapezoid"
 E2 = "e2_compensated_open_loop"
@@ -67,22 +67,40 @@ def metrics(name: str, run: Dict[str, Any], metric_from_s: float) -> Dict[str, f
     raise ValueError(f"unknown experiment `{name}` (expected one of: {', '.join(EXPERIMENTS)})")
 
 
+def failed(results: Dict[str, Dict[str, Any]]) -> List[str]:
+    """The experiments of ``results`` whose simulation failed (they hold ``{"error": reason}``)."""
+    return [name for name, r in results.items() if "error" in r]
+
+
 def run_experiments(
     config: Optional[Config] = None,
     out_dir: Optional[Path] = None,
     progress: Optional[Progress] = None,
     label: str = "",
-) -> Dict[str, Dict[str, float]]:
+) -> Dict[str, Dict[str, Any]]:
     """Runs e1..e5; returns ``{experiment: {metric: value}}``; writes one PNG per
-    experiment into ``out_dir`` when given."""
+    experiment into ``out_dir`` when given.
+
+    An experiment whose simulation fails (``SimulationError``) does not stop the
+    others: its entry is ``{"error": reason}`` (see :func:`failed`). A run in
+    which the kernel latched a fault keeps its metrics and gets
+    ``"fault": "name: reason at t = ... s"``."""
     cfg = config if config is not None else Config.default()
-    results: Dict[str, Dict[str, float]] = {}
+    results: Dict[str, Dict[str, Any]] = {}
     for i, name in enumerate(EXPERIMENTS, 1):
         if progress:
             progress(f"[{i}/{len(EXPERIMENTS)}]{label} {name}")
         info = cfg.scenario_info(name)
-        run = simulate(cfg, name)
+        try:
+            run = simulate(cfg, name)
+        except SimulationError as e:
+            results[name] = {"error": str(e)}
+            if progress:
+                progress(f"  {name}: simulation failed: {e}")
+            continue
         results[name] = metrics(name, run, info["metric_from_s"])
+        if run["first_fault"] is not None:
+            results[name]["fault"] = f"{run['first_fault']} at t = {run['first_fault_time_s']:g} s"
         if out_dir is not None:
             plot_experiment(name, run, info["metric_from_s"], Path(out_dir) / f"{name.split('_')[0]}.png")
     return results
@@ -102,36 +120,43 @@ def bounds(results: Dict[str, Dict[str, float]]) -> List[Dict[str, Any]]:
     """The paper-bounds table: one row per bound with value, bound and pass/fail."""
     rows = []
     for name, metric, bound, text in PAPER_BOUNDS:
-        value = results[name][metric]
+        value = results[name].get(metric)
         if bound is None:  # e4 must be worse than e3
-            bound = results[E3]["rms_error_m"]
-            ok = math.isfinite(value) and value > bound
+            bound = results[E3].get("rms_error_m")
             relation = ">"
+            ok = value is not None and bound is not None and math.isfinite(value) and value > bound
         else:
-            ok = math.isfinite(value) and value <= bound
             relation = "<="
-        rows.append(
-            {
-                "experiment": name,
-                "metric": metric,
-                "value": value,
-                "relation": relation,
-                "bound": bound,
-                "paper": text,
-                "pass": bool(ok),
-            }
-        )
+            ok = value is not None and math.isfinite(value) and value <= bound
+        row = {
+            "experiment": name,
+            "metric": metric,
+            "value": value,
+            "relation": relation,
+            "bound": bound,
+            "paper": text,
+            "pass": bool(ok),
+        }
+        if "error" in results[name]:
+            row["error"] = results[name]["error"]
+        rows.append(row)
     return rows
 
 
 def format_table(rows: List[Dict[str, Any]]) -> str:
     """The bounds table as text."""
     lines = [f"{'experiment':<30} {'metric':<20} {'value':>12} {'':2} {'bound':>10}  {'':4}  paper"]
+
+    def num(v: Optional[float], width: int) -> str:
+        return f"{'n/a':>{width}}" if v is None else f"{v:>{width}.4g}"
+
     for r in rows:
         lines.append(
-            f"{r['experiment']:<30} {r['metric']:<20} {r['value']:>12.4g} {r['relation']:>2} "
-            f"{r['bound']:>10.4g}  {'PASS' if r['pass'] else 'FAIL':4}  {r['paper']}"
+            f"{r['experiment']:<30} {r['metric']:<20} {num(r['value'], 12)} {r['relation']:>2} "
+            f"{num(r['bound'], 10)}  {'PASS' if r['pass'] else 'FAIL':4}  {r['paper']}"
         )
+        if "error" in r:
+            lines.append(f"{'':<30} simulation failed: {r['error']}")
     return "\n".join(lines)
 
 
@@ -198,7 +223,8 @@ ROBUSTNESS_CASES = tuple(
 
 def run_robustness(config: Optional[Config] = None, progress: Optional[Progress] = None) -> Dict[str, Any]:
     """e1..e5 with a mismatched nominal model. Reported, not gated; a case whose
-    configuration is rejected (e.g. an unstable loop) reports the error."""
+    configuration is rejected (e.g. an unstable loop) reports the error; an
+    experiment whose simulation fails has ``{"error": reason}`` in its results."""
     cfg = config if config is not None else Config.default()
     report: Dict[str, Any] = {}
     for label, mech, hyst, factors in ROBUSTNESS_CASES:

@@ -22,7 +22,7 @@
 //! which splits into the two separate loops when the nominal model matches the
 //! rig. The hysteresis enters as a disturbance and does not change stability.
 
-use nalgebra::{Complex, SMatrix};
+use nalgebra::{Complex, SMatrix, Schur};
 
 use crate::discrete::{AmplifiedMechanics, Mechanics};
 use crate::filter::LowPass;
@@ -112,34 +112,40 @@ impl Poly {
         self.c.iter().rev().fold(Complex::new(0.0, 0.0), |acc, a| acc * z + *a)
     }
 
-    /// The roots, by the eigenvalues of the companion matrix.
-    fn roots(&self, out: &mut [Complex<f64>; N]) -> usize {
+    /// The roots, by the eigenvalues of the companion matrix; `None` when a
+    /// coefficient is not finite or the eigenvalue iteration does not converge
+    /// within its bound ([`MAX_SCHUR_ITERATIONS`]).
+    fn roots(&self, out: &mut [Complex<f64>; N]) -> Option<usize> {
+        if self.c.iter().any(|c| !c.is_finite()) {
+            return None;
+        }
         let n = self.degree();
         if n == 0 {
-            return 0;
+            return Some(0);
         }
         let lead = self.c[n];
-        let mut m = SMatrix::<f64, N, N>::zeros();
-        // Companion of the monic polynomial, padded with zero roots.
-        for i in 1..N {
-            m[(i, i - 1)] = 1.0;
+        // Companion of the monic polynomial in the block [0..n), padded with zeros.
+        let mut sub = SMatrix::<f64, N, N>::zeros();
+        for i in 1..n {
+            sub[(i, i - 1)] = 1.0;
         }
         for k in 0..n {
-            m[(k, n - 1)] = -self.c[k] / lead;
-        }
-        // Block [0..n) holds the polynomial; the rest are zero roots we drop.
-        let mut sub = SMatrix::<f64, N, N>::zeros();
-        for i in 0..n {
-            for j in 0..n {
-                sub[(i, j)] = m[(i, j)];
+            let v = -self.c[k] / lead;
+            if !v.is_finite() {
+                return None;
             }
+            sub[(k, n - 1)] = v;
         }
-        let ev = sub.complex_eigenvalues();
-        // `sub` has N - n extra zero eigenvalues; keep the n of largest modulus
-        // and fill the rest by trailing zeros of the polynomial.
+        // `sub` has N - n extra zero eigenvalues (its padding); keep the n of
+        // largest modulus. A polynomial with zero roots keeps them as zeros too.
+        let schur = Schur::try_new(sub, f64::EPSILON, MAX_SCHUR_ITERATIONS)?;
+        let ev = schur.complex_eigenvalues();
         let mut all = [Complex::new(0.0, 0.0); N];
-        for (d, s) in all.iter_mut().zip(ev.iter()) {
-            *d = *s;
+        for (d, v) in all.iter_mut().zip(ev.iter()) {
+            *d = *v;
+            if !(d.re.is_finite() && d.im.is_finite()) {
+                return None;
+            }
         }
         // Insertion sort by descending modulus (no_std: no slice::sort_by on arrays of this type).
         for i in 1..N {
@@ -149,12 +155,16 @@ impl Poly {
                 j -= 1;
             }
         }
-        for (d, s) in out.iter_mut().zip(all.iter()).take(n) {
-            *d = *s;
+        for (d, v) in out.iter_mut().zip(all.iter()).take(n) {
+            *d = *v;
         }
-        n
+        Some(n)
     }
 }
+
+/// The bound on the Schur (QR) iterations of one eigenvalue problem: LAPACK
+/// allows 30 per eigenvalue; this is 30 per row of the 16 x 16 companion matrix.
+const MAX_SCHUR_ITERATIONS: usize = 30 * N;
 
 /// A rational transfer function in z.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -247,7 +257,16 @@ impl LoopReport {
 
 fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
     let mut poles = [Complex::new(0.0, 0.0); N];
-    let n = char_poly.roots(&mut poles);
+    let Some(n) = char_poly.roots(&mut poles) else {
+        // Not computable: reported as NaN, which is neither stable nor unstable.
+        return LoopReport {
+            poles,
+            pole_count: 0,
+            spectral_radius: f64::NAN,
+            modulus_margin: f64::NAN,
+            gain_margin: f64::NAN,
+        };
+    };
     let spectral_radius = poles[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
     let (mut modulus_margin, mut gain_margin) = (f64::NAN, f64::NAN);
     if let Some(l) = open_loop {
@@ -407,14 +426,33 @@ impl Analysis {
     }
 }
 
-/// A gain set whose sampled loop is unstable.
+/// A gain set whose sampled loop is unstable, or a loop that cannot be
+/// analysed (its characteristic polynomial is not finite or its roots do not
+/// converge: `spectral_radius` is then NaN).
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
-#[error("the {loop_name} loop is unstable with these gains: largest closed-loop pole |z| = {spectral_radius:.4} (must be < 1); lower k_u or the velocity filter cut-off (see docs/gains.md)")]
 pub struct UnstableLoop {
     /// Which loop.
     pub loop_name: &'static str,
-    /// Its largest pole modulus.
+    /// Its largest pole modulus (NaN: not computable).
     pub spectral_radius: f64,
+}
+
+impl core::fmt::Display for UnstableLoop {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        if self.spectral_radius.is_nan() {
+            write!(
+                f,
+                "the {} loop cannot be analysed: its characteristic polynomial is not finite or its roots do not converge; the gains, the nominal model, the rig and the filters together are far outside a usable range (see docs/gains.md)",
+                self.loop_name
+            )
+        } else {
+            write!(
+                f,
+                "the {} loop is unstable with these gains: largest closed-loop pole |z| = {:.4} (must be < 1); lower k_u or the velocity filter cut-off (see docs/gains.md)",
+                self.loop_name, self.spectral_radius
+            )
+        }
+    }
 }
 
 #[cfg(test)]
@@ -427,7 +465,7 @@ mod tests {
         let p = Poly::from_desc(&[1.0, -2.25, 0.375, 0.25]);
         let mut r = [Complex::new(0.0, 0.0); N];
         let n = p.roots(&mut r);
-        assert_eq!(n, 3);
+        assert_eq!(n, Some(3));
         let mut mods: [f64; 3] = [modulus(r[0]), modulus(r[1]), modulus(r[2])];
         mods.sort_by(|a, b| a.partial_cmp(b).unwrap_or(core::cmp::Ordering::Equal));
         assert!(

@@ -30,8 +30,9 @@ pub enum ConfigError {
     /// A value outside its valid range.
     #[error(transparent)]
     Invalid(#[from] ParamError),
-    /// A scenario's value outside its valid range.
-    #[error("scenario `{name}`: {error}")]
+    /// A scenario's value outside its valid range; shown with the key in the
+    /// file (`scenario.NAME.reference.rise_s`).
+    #[error("invalid parameter `scenario.{name}.{key}`: {reason} (got {value})", key = error.field.strip_prefix("scenario.").unwrap_or(error.field), reason = error.reason, value = crate::params::Shown(error.value))]
     Scenario {
         /// Scenario name.
         name: String,
@@ -99,8 +100,81 @@ fn default_force_controller() -> SmcGains {
     crate::defaults::FORCE_CONTROLLER
 }
 
-fn default_filter() -> FilterParams {
-    crate::defaults::FILTER
+/// `[force_controller]` with the documented default for each key it omits.
+fn force_controller_keys<'de, D: serde::Deserializer<'de>>(d: D) -> Result<SmcGains, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Keys {
+        c: Option<f64>,
+        d: Option<f64>,
+        k_u: Option<f64>,
+    }
+    let keys = Keys::deserialize(d)?;
+    let mut g = default_force_controller();
+    if let Some(c) = keys.c {
+        g.c = c;
+    }
+    if let Some(d) = keys.d {
+        g.d = d;
+    }
+    if let Some(k_u) = keys.k_u {
+        g.k_u = k_u;
+    }
+    Ok(g)
+}
+
+/// A parse error as `` `key.path`: reason (line L, column C) ``: the dotted key
+/// of the value or table that failed, the reason in the words of the format
+/// (no Rust type names), where in the text.
+fn parse_error(text: &str, path: &str, error: &toml::de::Error) -> ConfigError {
+    let message = plain_words(error.message().trim());
+    let at = error.span().map(|span| {
+        let before = text.get(..span.start).unwrap_or(text);
+        let line = before.matches('\n').count() + 1;
+        let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+        alloc::format!(" (line {line}, column {column})")
+    });
+    let at = at.unwrap_or_default();
+    // `missing field `x`` at table `t` is key `t.x`.
+    if let Some(rest) = message.strip_prefix("missing field `") {
+        if let Some(name) = rest.strip_suffix('`') {
+            let key = if path.is_empty() || path == "." { name.to_string() } else { alloc::format!("{path}.{name}") };
+            return ConfigError::Parse(alloc::format!("`{key}`: required key is missing{at}"));
+        }
+    }
+    if path.is_empty() || path == "." {
+        ConfigError::Parse(alloc::format!("{message}{at}"))
+    } else {
+        ConfigError::Parse(alloc::format!("`{path}`: {message}{at}"))
+    }
+}
+
+/// serde's messages name Rust types (`expected u8`); these are the words of
+/// the configuration format instead.
+fn plain_words(message: &str) -> String {
+    const TYPES: [(&str, &str); 10] = [
+        ("expected u8", "expected an integer from 0 to 255"),
+        ("expected u16", "expected an integer from 0 to 65535"),
+        ("expected u32", "expected an integer from 0 to 4294967295"),
+        ("expected u64", "expected an integer from 0 to 18446744073709551615"),
+        ("expected usize", "expected an integer >= 0"),
+        ("expected i64", "expected an integer"),
+        ("expected i32", "expected an integer"),
+        ("expected f64", "expected a number"),
+        ("expected f32", "expected a number"),
+        ("expected a borrowed string", "expected a string"),
+    ];
+    let mut out = message.to_string();
+    for (rust, words) in TYPES {
+        if let Some(i) = out.find(rust) {
+            let end = i + rust.len();
+            // whole words only: `expected u8` but not `expected u80`
+            if !out[end..].starts_with(|c: char| c.is_ascii_alphanumeric()) {
+                out.replace_range(i..end, words);
+            }
+        }
+    }
+    out.replace("`f64`", "a number").replace("`u8`", "an integer")
 }
 
 impl ScenarioConfig {
@@ -136,13 +210,13 @@ pub struct Config {
     pub observer: SmcGains,
     /// Position controller gains.
     pub controller: SmcGains,
-    /// Force controller gains.
-    #[serde(default = "default_force_controller")]
+    /// Force controller gains (each key defaults to [`crate::defaults::FORCE_CONTROLLER`]).
+    #[serde(default = "default_force_controller", deserialize_with = "force_controller_keys")]
     pub force_controller: SmcGains,
     /// The nominal model.
     pub nominal: PlantParams,
     /// Filters.
-    #[serde(default = "default_filter")]
+    #[serde(default)]
     pub filter: FilterParams,
     /// Limits.
     #[serde(default)]
@@ -161,7 +235,10 @@ impl Config {
     /// # Errors
     /// The first problem found, naming the key and the reason.
     pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        let de =
+            toml::Deserializer::parse(text).map_err(|e| ConfigError::Parse(e.to_string().trim_end().to_string()))?;
+        let cfg: Config =
+            serde_path_to_error::deserialize(de).map_err(|e| parse_error(text, &e.path().to_string(), e.inner()))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -183,7 +260,9 @@ impl Config {
         self.rig_params().validate()?;
         self.kernel_params().validate()?;
         for (name, s) in &self.scenario {
-            s.scenario().validate().map_err(|error| ConfigError::Scenario { name: name.clone(), error })?;
+            s.scenario()
+                .validate_for(self.loop_.sample_time_s)
+                .map_err(|error| ConfigError::Scenario { name: name.clone(), error })?;
         }
         self.analysis().check()?;
         Ok(())

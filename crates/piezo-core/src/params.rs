@@ -10,7 +10,7 @@ use serde::Deserialize;
 
 /// A parameter that failed validation: which field, why, and the value seen.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
-#[error("invalid parameter `{field}`: {reason} (got {value})")]
+#[error("invalid parameter `{field}`: {reason} (got {})", Shown(*value))]
 pub struct ParamError {
     /// Dotted path of the field, as in the TOML configuration (`plant.mass_kg`).
     pub field: &'static str,
@@ -18,6 +18,22 @@ pub struct ParamError {
     pub reason: &'static str,
     /// The rejected value.
     pub value: f64,
+}
+
+/// A value as a person writes it: `0.0034`, `150`, `1e300`, `1e-300`, `NaN`, `inf`
+/// (`{}` of an `f64` writes every digit of 1e300).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Shown(pub(crate) f64);
+
+impl core::fmt::Display for Shown {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let v = self.0;
+        if !v.is_finite() || v == 0.0 || (1e-4..1e6).contains(&v.abs()) {
+            write!(f, "{v}")
+        } else {
+            write!(f, "{v:e}")
+        }
+    }
 }
 
 pub(crate) fn positive(field: &'static str, value: f64) -> Result<(), ParamError> {
@@ -28,30 +44,86 @@ pub(crate) fn positive(field: &'static str, value: f64) -> Result<(), ParamError
     }
 }
 
-pub(crate) fn non_negative(field: &'static str, value: f64) -> Result<(), ParamError> {
-    if value.is_finite() && value >= 0.0 {
-        Ok(())
-    } else {
-        Err(ParamError { field, reason: "must be finite and >= 0", value })
-    }
-}
-
-pub(crate) fn finite(field: &'static str, value: f64) -> Result<(), ParamError> {
-    if value.is_finite() {
-        Ok(())
-    } else {
-        Err(ParamError { field, reason: "must be finite", value })
-    }
-}
-
-fn range(field: &'static str, r: [f64; 2]) -> Result<(), ParamError> {
-    finite(field, r[0])?;
-    finite(field, r[1])?;
+/// A range `[min, max]` of two values, checked each against `limit` and in order.
+fn range(fields: [&'static str; 2], r: [f64; 2], limit: Limit) -> Result<(), ParamError> {
+    limit.check(fields[0], r[0])?;
+    limit.check(fields[1], r[1])?;
     if r[1] > r[0] {
         Ok(())
     } else {
-        Err(ParamError { field, reason: "upper bound must exceed lower bound", value: r[1] })
+        Err(ParamError { field: fields[0], reason: "the lower bound must be below the upper bound", value: r[0] })
     }
+}
+
+/// The valid interval of a value: finite, `>= min` (`> min` when `min_open`) and
+/// `<= max`. The bounds are physical limits wide enough for any piezo stack
+/// actuator from micro-positioners to large stacks; they also keep every
+/// computation finite (docs/config.md, "Valid ranges").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Limit {
+    pub(crate) min: f64,
+    pub(crate) min_open: bool,
+    pub(crate) max: f64,
+    /// The rule in words, with the unit.
+    pub(crate) reason: &'static str,
+}
+
+impl Limit {
+    pub(crate) const fn closed(min: f64, max: f64, reason: &'static str) -> Self {
+        Self { min, min_open: false, max, reason }
+    }
+
+    pub(crate) const fn open(min: f64, max: f64, reason: &'static str) -> Self {
+        Self { min, min_open: true, max, reason }
+    }
+
+    /// `Ok` when `value` lies in the interval, else the error naming `field`.
+    pub(crate) fn check(&self, field: &'static str, value: f64) -> Result<(), ParamError> {
+        let low_ok = if self.min_open { value > self.min } else { value >= self.min };
+        if value.is_finite() && low_ok && value <= self.max {
+            Ok(())
+        } else {
+            Err(ParamError { field, reason: self.reason, value })
+        }
+    }
+}
+
+/// The documented limits of every value (docs/config.md, "Valid ranges").
+pub(crate) mod limit {
+    use super::Limit;
+
+    pub(crate) const MASS_KG: Limit = Limit::closed(1e-9, 1e3, "must be finite, between 1e-9 and 1e3 kg");
+    pub(crate) const DAMPING: Limit = Limit::closed(0.0, 1e9, "must be finite, between 0 and 1e9 N s/m");
+    pub(crate) const STIFFNESS: Limit = Limit::closed(1.0, 1e12, "must be finite, between 1 and 1e12 N/m");
+    pub(crate) const TRANSFORMER: Limit = Limit::closed(1e-6, 1e4, "must be finite, between 1e-6 and 1e4 N/V");
+    pub(crate) const CAPACITANCE: Limit = Limit::closed(1e-12, 1.0, "must be finite, between 1e-12 and 1 F");
+    pub(crate) const ALPHA: Limit = Limit::closed(1e-9, 1e3, "must be finite, between 1e-9 and 1e3 1/V");
+    pub(crate) const HYSTERESIS_F: Limit = Limit::closed(1e-15, 1.0, "must be finite, between 1e-15 and 1 F");
+    pub(crate) const STEP_RELAXATION: Limit = Limit::closed(0.0, 1e3, "must be finite, between 0 and 1e3 1/V");
+    pub(crate) const TIME_CONSTANT_S: Limit = Limit::closed(1e-9, 1.0, "must be finite, between 1e-9 and 1 s");
+    pub(crate) const VOLTAGE_V: Limit = Limit::closed(-1e5, 1e5, "must be finite, between -1e5 and 1e5 V");
+    pub(crate) const POSITION_M: Limit = Limit::closed(-1.0, 1.0, "must be finite, between -1 and 1 m");
+    pub(crate) const FORCE_N: Limit = Limit::closed(-1e7, 1e7, "must be finite, between -1e7 and 1e7 N");
+    pub(crate) const NOISE_M: Limit = Limit::closed(0.0, 1.0, "must be finite, between 0 and 1 m");
+    pub(crate) const NOISE_N: Limit = Limit::closed(0.0, 1e7, "must be finite, between 0 and 1e7 N");
+    pub(crate) const NOISE_V: Limit = Limit::closed(0.0, 1e5, "must be finite, between 0 and 1e5 V");
+    pub(crate) const SAMPLE_TIME_S: Limit = Limit::closed(1e-7, 0.1, "must be finite, between 1e-7 and 0.1 s");
+    pub(crate) const RATE_PER_S: Limit = Limit::closed(0.0, 1e9, "must be finite, between 0 and 1e9 1/s");
+    pub(crate) const GAIN_K_U: Limit = Limit::open(0.0, 1e9, "must be finite, > 0 and at most 1e9");
+    pub(crate) const SLEW_V_PER_S: Limit = Limit::open(0.0, 1e12, "must be finite, > 0 and at most 1e12 V/s");
+    pub(crate) const ERROR_MAX_M: Limit = Limit::open(0.0, 1.0, "must be finite, > 0 and at most 1 m");
+    pub(crate) const ERROR_MAX_N: Limit = Limit::open(0.0, 1e8, "must be finite, > 0 and at most 1e8 N");
+    pub(crate) const CUTOFF_HZ: Limit = Limit::open(0.0, f64::MAX, "must be finite and > 0");
+    pub(crate) const LEAD_S: Limit = Limit::closed(0.0, f64::MAX, "must be finite and >= 0");
+    pub(crate) const STIFFNESS_ENV: Limit = Limit::open(0.0, 1e12, "must be finite, > 0 and at most 1e12 N/m");
+    /// Times inside a reference (delays, holds, step times, periods), in s.
+    pub(crate) const TIME_S: Limit = Limit::closed(0.0, 1e9, "must be finite, between 0 and 1e9 s");
+    /// Durations of a ramp or sweep, in s.
+    pub(crate) const SPAN_S: Limit = Limit::open(0.0, 1e9, "must be finite, > 0 and at most 1e9 s");
+    pub(crate) const FREQUENCY_HZ: Limit = Limit::closed(0.0, 1e9, "must be finite, between 0 and 1e9 Hz");
+    pub(crate) const PHASE_RAD: Limit = Limit::closed(-1e6, 1e6, "must be finite, between -1e6 and 1e6 rad");
+    /// A level in V (open loop), m (position) or N (force); the widest of the three.
+    pub(crate) const LEVEL: Limit = Limit::closed(-1e7, 1e7, "must be finite, between -1e7 and 1e7");
 }
 
 fn bits(field: &'static str, b: u8) -> Result<(), ParamError> {
@@ -94,11 +166,14 @@ impl HysteresisParams {
                     value: self.step_relaxation_per_v,
                 });
             }
-            _ => non_negative("nominal.hysteresis.step_relaxation_per_v", self.step_relaxation_per_v)?,
+            _ => {
+                limit::STEP_RELAXATION.check("nominal.hysteresis.step_relaxation_per_v", self.step_relaxation_per_v)?
+            }
         }
-        positive(prefix.pick("plant.hysteresis.alpha_per_v", "nominal.hysteresis.alpha_per_v"), self.alpha_per_v)?;
-        positive(prefix.pick("plant.hysteresis.a_f", "nominal.hysteresis.a_f"), self.a_f)?;
-        positive(prefix.pick("plant.hysteresis.b_f", "nominal.hysteresis.b_f"), self.b_f)
+        limit::ALPHA
+            .check(prefix.pick("plant.hysteresis.alpha_per_v", "nominal.hysteresis.alpha_per_v"), self.alpha_per_v)?;
+        limit::HYSTERESIS_F.check(prefix.pick("plant.hysteresis.a_f", "nominal.hysteresis.a_f"), self.a_f)?;
+        limit::HYSTERESIS_F.check(prefix.pick("plant.hysteresis.b_f", "nominal.hysteresis.b_f"), self.b_f)
     }
 }
 
@@ -145,14 +220,16 @@ pub struct PlantParams {
 impl PlantParams {
     /// Checks each field; `prefix` is the table the set was read from.
     pub fn validate(&self, prefix: Prefix) -> Result<(), ParamError> {
-        positive(prefix.pick("plant.mass_kg", "nominal.mass_kg"), self.mass_kg)?;
-        non_negative(prefix.pick("plant.damping_n_s_per_m", "nominal.damping_n_s_per_m"), self.damping_n_s_per_m)?;
-        positive(prefix.pick("plant.stiffness_n_per_m", "nominal.stiffness_n_per_m"), self.stiffness_n_per_m)?;
-        positive(
+        limit::MASS_KG.check(prefix.pick("plant.mass_kg", "nominal.mass_kg"), self.mass_kg)?;
+        limit::DAMPING
+            .check(prefix.pick("plant.damping_n_s_per_m", "nominal.damping_n_s_per_m"), self.damping_n_s_per_m)?;
+        limit::STIFFNESS
+            .check(prefix.pick("plant.stiffness_n_per_m", "nominal.stiffness_n_per_m"), self.stiffness_n_per_m)?;
+        limit::TRANSFORMER.check(
             prefix.pick("plant.transformer_ratio_n_per_v", "nominal.transformer_ratio_n_per_v"),
             self.transformer_ratio_n_per_v,
         )?;
-        positive(prefix.pick("plant.capacitance_f", "nominal.capacitance_f"), self.capacitance_f)?;
+        limit::CAPACITANCE.check(prefix.pick("plant.capacitance_f", "nominal.capacitance_f"), self.capacitance_f)?;
         self.hysteresis.validate(prefix)
     }
 
@@ -179,8 +256,16 @@ pub struct AmplifierParams {
 impl AmplifierParams {
     /// Checks each field.
     pub fn validate(&self) -> Result<(), ParamError> {
-        positive("amplifier.time_constant_s", self.time_constant_s)?;
-        range("amplifier.voltage_max_v", [self.voltage_min_v, self.voltage_max_v])?;
+        limit::TIME_CONSTANT_S.check("amplifier.time_constant_s", self.time_constant_s)?;
+        limit::VOLTAGE_V.check("amplifier.voltage_min_v", self.voltage_min_v)?;
+        limit::VOLTAGE_V.check("amplifier.voltage_max_v", self.voltage_max_v)?;
+        if self.voltage_min_v >= self.voltage_max_v {
+            return Err(ParamError {
+                field: "amplifier.voltage_min_v",
+                reason: "must be below amplifier.voltage_max_v",
+                value: self.voltage_min_v,
+            });
+        }
         bits("amplifier.dac_bits", self.dac_bits)
     }
 }
@@ -211,7 +296,7 @@ pub struct ForceSensorParams {
 
 /// The monitor of the amplifier's output voltage.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
 pub struct VoltageSensorParams {
     /// White noise, rms per sample, in V.
     pub noise_rms_v: f64,
@@ -241,13 +326,17 @@ pub struct SensorParams {
 impl SensorParams {
     /// Checks each field.
     pub fn validate(&self) -> Result<(), ParamError> {
-        non_negative("sensors.position.noise_rms_m", self.position.noise_rms_m)?;
-        range("sensors.position.range_m", self.position.range_m)?;
+        limit::NOISE_M.check("sensors.position.noise_rms_m", self.position.noise_rms_m)?;
+        range(
+            ["sensors.position.range_m[0]", "sensors.position.range_m[1]"],
+            self.position.range_m,
+            limit::POSITION_M,
+        )?;
         bits("sensors.position.adc_bits", self.position.adc_bits)?;
-        non_negative("sensors.force.noise_rms_n", self.force.noise_rms_n)?;
-        range("sensors.force.range_n", self.force.range_n)?;
+        limit::NOISE_N.check("sensors.force.noise_rms_n", self.force.noise_rms_n)?;
+        range(["sensors.force.range_n[0]", "sensors.force.range_n[1]"], self.force.range_n, limit::FORCE_N)?;
         bits("sensors.force.adc_bits", self.force.adc_bits)?;
-        non_negative("sensors.voltage.noise_rms_v", self.voltage.noise_rms_v)?;
+        limit::NOISE_V.check("sensors.voltage.noise_rms_v", self.voltage.noise_rms_v)?;
         bits("sensors.voltage.adc_bits", self.voltage.adc_bits)
     }
 }
@@ -275,9 +364,9 @@ impl SmcGains {
             GainTable::Controller => ("controller.c", "controller.d", "controller.k_u"),
             GainTable::ForceController => ("force_controller.c", "force_controller.d", "force_controller.k_u"),
         };
-        non_negative(c, self.c)?;
-        non_negative(d, self.d)?;
-        positive(k, self.k_u)
+        limit::RATE_PER_S.check(c, self.c)?;
+        limit::RATE_PER_S.check(d, self.d)?;
+        limit::GAIN_K_U.check(k, self.k_u)
     }
 }
 
@@ -294,7 +383,7 @@ pub enum GainTable {
 
 /// Measurement filtering: the paper's "cut-off filter" and the velocity estimate.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
 pub struct FilterParams {
     /// Cut-off of the first-order low-pass on the velocity estimate, in Hz
     /// (the velocity is the backward difference of the signal, then low-passed).
@@ -319,14 +408,22 @@ pub struct FilterParams {
     pub compensation_lead_cutoff_hz: f64,
 }
 
+impl Default for FilterParams {
+    /// The documented defaults ([`crate::defaults::FILTER`]).
+    fn default() -> Self {
+        crate::defaults::FILTER
+    }
+}
+
 impl FilterParams {
     /// Checks each field against the sampling rate.
     pub fn validate(&self, sample_time_s: f64) -> Result<(), ParamError> {
-        positive("filter.velocity_cutoff_hz", self.velocity_cutoff_hz)?;
-        positive("filter.hysteresis_input_cutoff_hz", self.hysteresis_input_cutoff_hz)?;
-        positive("filter.position_compensation_cutoff_hz", self.position_compensation_cutoff_hz)?;
-        positive("filter.compensation_lead_cutoff_hz", self.compensation_lead_cutoff_hz)?;
-        non_negative("filter.compensation_lead_s", self.compensation_lead_s)?;
+        limit::CUTOFF_HZ.check("filter.velocity_cutoff_hz", self.velocity_cutoff_hz)?;
+        limit::CUTOFF_HZ.check("filter.hysteresis_input_cutoff_hz", self.hysteresis_input_cutoff_hz)?;
+        limit::CUTOFF_HZ.check("filter.compensation_cutoff_hz", self.compensation_cutoff_hz)?;
+        limit::CUTOFF_HZ.check("filter.position_compensation_cutoff_hz", self.position_compensation_cutoff_hz)?;
+        limit::CUTOFF_HZ.check("filter.compensation_lead_cutoff_hz", self.compensation_lead_cutoff_hz)?;
+        limit::LEAD_S.check("filter.compensation_lead_s", self.compensation_lead_s)?;
         if self.compensation_lead_s > sample_time_s * 100.0 {
             return Err(ParamError {
                 field: "filter.compensation_lead_s",
@@ -374,7 +471,7 @@ impl FilterParams {
 
 /// Limits and safety checks applied inside every step.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
 pub struct LimitsParams {
     /// Largest change of the commanded voltage, in V/s.
     pub slew_rate_v_per_s: f64,
@@ -392,10 +489,10 @@ pub struct LimitsParams {
 impl LimitsParams {
     /// Checks each field against the amplifier range.
     pub fn validate(&self, amp: &AmplifierParams) -> Result<(), ParamError> {
-        positive("limits.slew_rate_v_per_s", self.slew_rate_v_per_s)?;
-        positive("limits.following_error_max_m", self.following_error_max_m)?;
-        positive("limits.force_error_max_n", self.force_error_max_n)?;
-        finite("limits.safe_voltage_v", self.safe_voltage_v)?;
+        limit::SLEW_V_PER_S.check("limits.slew_rate_v_per_s", self.slew_rate_v_per_s)?;
+        limit::ERROR_MAX_M.check("limits.following_error_max_m", self.following_error_max_m)?;
+        limit::ERROR_MAX_N.check("limits.force_error_max_n", self.force_error_max_n)?;
+        limit::VOLTAGE_V.check("limits.safe_voltage_v", self.safe_voltage_v)?;
         if self.safe_voltage_v < amp.voltage_min_v || self.safe_voltage_v > amp.voltage_max_v {
             return Err(ParamError {
                 field: "limits.safe_voltage_v",
@@ -424,7 +521,7 @@ impl Default for LimitsParams {
 
 /// Settings of the plant simulator.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
 pub struct SimulatorParams {
     /// Runge-Kutta sub-steps per control period.
     pub substeps: u32,
@@ -465,15 +562,7 @@ pub struct LoopParams {
 impl LoopParams {
     /// Checks each field.
     pub fn validate(&self) -> Result<(), ParamError> {
-        positive("loop.sample_time_s", self.sample_time_s)?;
-        if self.sample_time_s > 0.1 {
-            return Err(ParamError {
-                field: "loop.sample_time_s",
-                reason: "must be at most 0.1 s",
-                value: self.sample_time_s,
-            });
-        }
-        Ok(())
+        limit::SAMPLE_TIME_S.check("loop.sample_time_s", self.sample_time_s)
     }
 }
 

@@ -81,10 +81,13 @@ impl ExternalForce {
     pub fn validate(&self) -> Result<(), ParamError> {
         match self {
             ExternalForce::None => Ok(()),
-            ExternalForce::Prescribed { force_n } => force_n.validate("scenario.external_force.force_n"),
+            ExternalForce::Prescribed { force_n } => {
+                force_n.validate_levels("scenario.external_force.force_n", crate::params::limit::FORCE_N)
+            }
             ExternalForce::Contact { stiffness_n_per_m, position_m } => {
-                crate::params::positive("scenario.external_force.stiffness_n_per_m", *stiffness_n_per_m)?;
-                crate::params::finite("scenario.external_force.position_m", *position_m)
+                crate::params::limit::STIFFNESS_ENV
+                    .check("scenario.external_force.stiffness_n_per_m", *stiffness_n_per_m)?;
+                crate::params::limit::POSITION_M.check("scenario.external_force.position_m", *position_m)
             }
         }
     }

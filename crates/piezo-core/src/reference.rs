@@ -9,7 +9,7 @@ use core::f64::consts::PI;
 #[cfg(feature = "serde")]
 use serde::Deserialize;
 
-use crate::params::ParamError;
+use crate::params::{limit, Limit, ParamError};
 
 /// One sample of a reference: value and its first two time derivatives.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -180,26 +180,30 @@ impl Segment {
         }
     }
 
-    fn validate(&self, field: &'static str) -> Result<(), ParamError> {
-        use crate::params::{finite, non_negative, positive};
-        positive(field, self.duration_s())?;
+    /// Checks the segment of a sequence read from table `field`, its levels
+    /// against `level`; errors name `field.segments.KEY`.
+    fn validate(&self, field: &'static str, level: Limit) -> Result<(), ParamError> {
+        let f = |name| key(field, name);
+        limit::SPAN_S.check(f("segments.duration_s"), self.duration_s())?;
         match *self {
-            Segment::Constant { value, .. } => finite(field, value),
+            Segment::Constant { value, .. } => level.check(f("segments.value"), value),
             Segment::Ramp { from, to, .. } => {
-                finite(field, from)?;
-                finite(field, to)
+                level.check(f("segments.from"), from)?;
+                level.check(f("segments.to"), to)
             }
             Segment::Sine { offset, amplitude, frequency_hz, phase_rad, .. } => {
-                finite(field, offset)?;
-                finite(field, amplitude)?;
-                non_negative(field, frequency_hz)?;
-                finite(field, phase_rad)
+                level.check(f("segments.offset"), offset)?;
+                level.check(f("segments.amplitude"), amplitude)?;
+                limit::FREQUENCY_HZ.check(f("segments.frequency_hz"), frequency_hz)?;
+                limit::PHASE_RAD.check(f("segments.phase_rad"), phase_rad)?;
+                swing(f("segments.amplitude"), offset, amplitude, level)
             }
             Segment::Chirp { offset, amplitude, start_hz, end_hz, .. } => {
-                finite(field, offset)?;
-                finite(field, amplitude)?;
-                non_negative(field, start_hz)?;
-                non_negative(field, end_hz)
+                level.check(f("segments.offset"), offset)?;
+                level.check(f("segments.amplitude"), amplitude)?;
+                limit::FREQUENCY_HZ.check(f("segments.start_hz"), start_hz)?;
+                limit::FREQUENCY_HZ.check(f("segments.end_hz"), end_hz)?;
+                swing(f("segments.amplitude"), offset, amplitude, level)
             }
         }
     }
@@ -322,50 +326,112 @@ fn chirp(offset: f64, amplitude: f64, start_hz: f64, end_hz: f64, duration_s: f6
     Setpoint { value: offset + amplitude * s, rate: amplitude * w * c, accel: amplitude * (dw * c - w * w * s) }
 }
 
+/// The full key of field `name` of a reference read from the table `prefix`
+/// (`scenario.reference` + `rise_s` -> `scenario.reference.rise_s`); `prefix`
+/// itself for a table not listed.
+fn key(prefix: &'static str, name: &'static str) -> &'static str {
+    macro_rules! keyed {
+        ($p:literal) => {
+            keyed!(@ $p, [
+                "value", "initial", "final", "time_s", "low", "high", "delay_s", "rise_s", "hold_s", "fall_s",
+                "period_s", "offset", "amplitude", "frequency_hz", "phase_rad", "start_hz", "end_hz", "duration_s",
+                "segments", "segments.duration_s", "segments.value", "segments.from", "segments.to",
+                "segments.offset", "segments.amplitude", "segments.frequency_hz", "segments.phase_rad",
+                "segments.start_hz", "segments.end_hz"
+            ])
+        };
+        (@ $p:literal, [$($n:literal),*]) => {
+            match name {
+                $($n => Some(concat!($p, ".", $n)),)*
+                _ => None,
+            }
+        };
+    }
+    let found = match prefix {
+        "scenario.reference" => keyed!("scenario.reference"),
+        "scenario.external_force.force_n" => keyed!("scenario.external_force.force_n"),
+        _ => None,
+    };
+    found.unwrap_or(prefix)
+}
+
 impl Reference {
-    /// Checks the parameters; `field` names the configuration key.
+    /// Checks the parameters; `field` names the configuration table
+    /// (`scenario.reference`), errors name the key in it
+    /// (`scenario.reference.rise_s`). Levels (V, m or N) are checked against the
+    /// widest of the three (+/-1e7); [`crate::Scenario::validate`] checks them
+    /// against the range of the scenario's mode.
     pub fn validate(&self, field: &'static str) -> Result<(), ParamError> {
-        use crate::params::{finite, non_negative, positive};
+        self.validate_levels(field, limit::LEVEL)
+    }
+
+    /// As [`Reference::validate`], with the levels checked against `level`.
+    pub(crate) fn validate_levels(&self, field: &'static str, level: Limit) -> Result<(), ParamError> {
+        let f = |name| key(field, name);
         match *self {
-            Reference::Constant { value } => finite(field, value),
+            Reference::Constant { value } => level.check(f("value"), value),
             Reference::Step { initial, final_, time_s } => {
-                finite(field, initial)?;
-                finite(field, final_)?;
-                finite(field, time_s)
+                level.check(f("initial"), initial)?;
+                level.check(f("final"), final_)?;
+                limit::TIME_S.check(f("time_s"), time_s)
             }
             Reference::Trapezoid { low, high, delay_s, rise_s, hold_s, fall_s, period_s } => {
-                finite(field, low)?;
-                finite(field, high)?;
-                non_negative(field, delay_s)?;
-                positive(field, rise_s)?;
-                non_negative(field, hold_s)?;
-                positive(field, fall_s)?;
-                positive(field, period_s)?;
+                level.check(f("low"), low)?;
+                level.check(f("high"), high)?;
+                limit::TIME_S.check(f("delay_s"), delay_s)?;
+                limit::SPAN_S.check(f("rise_s"), rise_s)?;
+                limit::TIME_S.check(f("hold_s"), hold_s)?;
+                limit::SPAN_S.check(f("fall_s"), fall_s)?;
+                limit::SPAN_S.check(f("period_s"), period_s)?;
                 if delay_s + rise_s + hold_s + fall_s > period_s * (1.0 + 1e-12) {
-                    return Err(ParamError { field, reason: "trapezoid phases exceed period_s", value: period_s });
+                    return Err(ParamError {
+                        field: f("period_s"),
+                        reason: "must be at least delay_s + rise_s + hold_s + fall_s",
+                        value: period_s,
+                    });
                 }
                 Ok(())
             }
             Reference::Sine { offset, amplitude, frequency_hz, phase_rad } => {
-                finite(field, offset)?;
-                finite(field, amplitude)?;
-                non_negative(field, frequency_hz)?;
-                finite(field, phase_rad)
+                level.check(f("offset"), offset)?;
+                level.check(f("amplitude"), amplitude)?;
+                limit::FREQUENCY_HZ.check(f("frequency_hz"), frequency_hz)?;
+                limit::PHASE_RAD.check(f("phase_rad"), phase_rad)?;
+                swing(f("amplitude"), offset, amplitude, level)
             }
             Reference::Chirp { offset, amplitude, start_hz, end_hz, duration_s } => {
-                finite(field, offset)?;
-                finite(field, amplitude)?;
-                non_negative(field, start_hz)?;
-                non_negative(field, end_hz)?;
-                positive(field, duration_s)
+                level.check(f("offset"), offset)?;
+                level.check(f("amplitude"), amplitude)?;
+                limit::FREQUENCY_HZ.check(f("start_hz"), start_hz)?;
+                limit::FREQUENCY_HZ.check(f("end_hz"), end_hz)?;
+                limit::SPAN_S.check(f("duration_s"), duration_s)?;
+                swing(f("amplitude"), offset, amplitude, level)
             }
             Reference::Sequence { ref segments } => {
                 if segments.as_slice().is_empty() {
-                    return Err(ParamError { field, reason: "a sequence needs at least one segment", value: 0.0 });
+                    return Err(ParamError {
+                        field: f("segments"),
+                        reason: "a sequence needs at least one segment",
+                        value: 0.0,
+                    });
                 }
-                segments.as_slice().iter().try_for_each(|s| s.validate(field))
+                segments.as_slice().iter().try_for_each(|s| s.validate(field, level))
             }
         }
+    }
+}
+
+/// `offset +/- amplitude` must stay inside `level` too.
+fn swing(field: &'static str, offset: f64, amplitude: f64, level: Limit) -> Result<(), ParamError> {
+    let a = amplitude.abs();
+    if level.check(field, offset + a).is_ok() && level.check(field, offset - a).is_ok() {
+        Ok(())
+    } else {
+        Err(ParamError {
+            field,
+            reason: "offset +/- amplitude must stay inside the range of the level",
+            value: amplitude,
+        })
     }
 }
 
@@ -568,7 +634,7 @@ mod tests {
         assert!(Segments::new(&many[..MAX_SEGMENTS]).is_ok());
         let zero = Segments::new(&[Segment::Ramp { duration_s: 0.0, from: 0.0, to: 1.0 }]).expect("stored");
         let e = Reference::Sequence { segments: zero }.validate("scenario.reference").expect_err("zero length");
-        assert_eq!(e.field, "scenario.reference");
+        assert_eq!(e.field, "scenario.reference.segments.duration_s");
         let nan = Segments::new(&[Segment::Constant { duration_s: 1.0, value: f64::NAN }]).expect("stored");
         assert!(Reference::Sequence { segments: nan }.validate("r").is_err());
     }

@@ -11,6 +11,12 @@ use crate::reference::{Reference, Setpoint, Signal};
 use crate::safety::Fault;
 use nalgebra::Vector2;
 
+/// The longest scenario of a configuration, in control periods (1000 s at
+/// 10 kHz). A whole run's records take 146 bytes per period (18 `f64` and a
+/// `u16`), so 1.5 GB at this length. [`Simulation`] itself stores nothing and
+/// runs any length.
+pub const MAX_PERIODS: usize = 10_000_000;
+
 /// What to run: mode, compensation, reference, environment, length, seed.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scenario {
@@ -33,19 +39,47 @@ pub struct Scenario {
 }
 
 impl Scenario {
-    /// Checks the parameters.
+    /// Checks the parameters; durations against no sample time (see
+    /// [`Scenario::validate_for`]).
     pub fn validate(&self) -> Result<(), ParamError> {
-        crate::params::positive("scenario.duration_s", self.duration_s)?;
-        crate::params::non_negative("scenario.metric_from_s", self.metric_from_s)?;
+        crate::params::limit::SPAN_S.check("scenario.duration_s", self.duration_s)?;
+        crate::params::limit::TIME_S.check("scenario.metric_from_s", self.metric_from_s)?;
         if self.metric_from_s >= self.duration_s {
             return Err(ParamError {
                 field: "scenario.metric_from_s",
-                reason: "must be before scenario.duration_s",
+                reason: "must be before duration_s",
                 value: self.metric_from_s,
             });
         }
-        self.reference.validate("scenario.reference")?;
+        let level = match self.mode {
+            Mode::OpenLoop => crate::params::limit::VOLTAGE_V,
+            Mode::Position => crate::params::limit::POSITION_M,
+            Mode::Force => crate::params::limit::FORCE_N,
+        };
+        self.reference.validate_levels("scenario.reference", level)?;
         self.external_force.validate()
+    }
+
+    /// [`Scenario::validate`], and the run length in periods of `sample_time_s`:
+    /// at least one and at most [`MAX_PERIODS`].
+    pub fn validate_for(&self, sample_time_s: f64) -> Result<(), ParamError> {
+        self.validate()?;
+        let periods = self.duration_s / sample_time_s;
+        if !(periods >= 0.5) {
+            return Err(ParamError {
+                field: "scenario.duration_s",
+                reason: "must be at least one period of loop.sample_time_s",
+                value: self.duration_s,
+            });
+        }
+        if periods > MAX_PERIODS as f64 {
+            return Err(ParamError {
+                field: "scenario.duration_s",
+                reason: "must be at most 1e7 periods of loop.sample_time_s (1000 s at 10 kHz; the records of a whole run take 146 bytes per period)",
+                value: self.duration_s,
+            });
+        }
+        Ok(())
     }
 
     /// Number of control periods in the run.

@@ -40,7 +40,7 @@ fn invalid_value_names_the_field_and_reason() {
     let text = DEFAULT_CONFIG_TOML.replacen("mass_kg = 3.4e-3", "mass_kg = -3.4e-3", 1);
     let err = Config::from_toml_str(&text).expect_err("negative mass");
     let msg = err.to_string();
-    assert!(msg.contains("plant.mass_kg") && msg.contains("> 0"), "{msg}");
+    assert!(msg.contains("plant.mass_kg") && msg.contains("between 1e-9 and 1e3 kg"), "{msg}");
     let text = DEFAULT_CONFIG_TOML.replace("metric_from_s = 0.02", "metric_from_s = 2.0");
     let msg = Config::from_toml_str(&text).expect_err("metric after end").to_string();
     assert!(msg.contains("e1_observer_trapezoid") && msg.contains("metric_from_s"), "{msg}");

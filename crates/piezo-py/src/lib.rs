@@ -7,7 +7,9 @@
 
 use numpy::IntoPyArray;
 use pyo3::create_exception;
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::{
+    PyFileNotFoundError, PyMemoryError, PyOSError, PyPermissionError, PyRuntimeError, PyValueError,
+};
 use pyo3::prelude::*;
 use pyo3::types::{PyComplex, PyDict, PyList};
 
@@ -27,6 +29,25 @@ create_exception!(_native, SimulationError, PyRuntimeError, "The simulated rig f
 
 fn config_err(e: impl std::fmt::Display) -> PyErr {
     ConfigError::new_err(e.to_string())
+}
+
+/// An OSError of the errno's subclass (FileNotFoundError, ...) that names the path.
+fn os_err(e: &std::io::Error, path: &std::path::Path) -> PyErr {
+    let reason = match e.kind() {
+        std::io::ErrorKind::NotFound => "no such file".to_string(),
+        std::io::ErrorKind::PermissionDenied => "permission denied".to_string(),
+        std::io::ErrorKind::InvalidData => "not UTF-8 text".to_string(),
+        _ => e.to_string(),
+    };
+    let args = (e.raw_os_error().unwrap_or(0), reason, path.display().to_string());
+    match e.kind() {
+        std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(args),
+        std::io::ErrorKind::PermissionDenied => PyPermissionError::new_err(args),
+        std::io::ErrorKind::InvalidData => {
+            ConfigError::new_err(format!("{}: not a text file (not UTF-8)", path.display()))
+        }
+        _ => PyOSError::new_err(args),
+    }
 }
 
 fn run_err(e: &RunError) -> PyErr {
@@ -95,7 +116,7 @@ impl PyConfig {
     /// Reads, parses and validates a TOML file. Raises OSError or ConfigError.
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<Self> {
-        let text = std::fs::read_to_string(&path)?;
+        let text = std::fs::read_to_string(&path).map_err(|e| os_err(&e, &path))?;
         let inner =
             Config::from_toml_str(&text).map_err(|e| ConfigError::new_err(format!("{}: {e}", path.display())))?;
         Ok(Self { inner, text })
@@ -196,8 +217,12 @@ macro_rules! columns_struct {
             fault_code: Vec<u16>,
         }
         impl Columns {
-            fn with_capacity(n: usize) -> Self {
-                Self { $($f: Vec::with_capacity(n),)* fault_code: Vec::with_capacity(n) }
+            /// Room for `n` records, or `Err` if the memory cannot be had.
+            fn try_with_capacity(n: usize) -> Result<Self, ()> {
+                let mut c = Self::default();
+                $(c.$f.try_reserve_exact(n).map_err(|_| ())?;)*
+                c.fault_code.try_reserve_exact(n).map_err(|_| ())?;
+                Ok(c)
             }
             fn push(&mut self, r: &Record) {
                 $(self.$f.push(r.$f);)*
@@ -211,6 +236,8 @@ macro_rules! columns_struct {
         }
         /// The record field names, in order.
         const RECORD_FIELDS: &[&str] = &[$(stringify!($f),)* "fault_code"];
+        /// Bytes of one record in [`Columns`].
+        const RECORD_BYTES: usize = [$(stringify!($f),)*].len() * 8 + 2;
         fn record_dict<'py>(py: Python<'py>, r: &Record) -> PyResult<Bound<'py, PyDict>> {
             let d = PyDict::new(py);
             $(d.set_item(stringify!($f), r.$f)?;)*
@@ -221,24 +248,45 @@ macro_rules! columns_struct {
 }
 record_columns!(columns_struct);
 
+/// Periods simulated per release of the GIL in [`simulate`]: between two
+/// chunks the run checks for signals, so Ctrl-C stops it within one chunk
+/// (about 2 ms of simulation at 1-2 us per period).
+const CHUNK_PERIODS: usize = 1000;
+
 /// Runs scenario `scenario_name` of `config` to its end in Rust, with the GIL
 /// released, and returns {field: numpy array} for every record field plus
 /// `first_fault` (str or None) and `first_fault_time_s` (float or None).
+/// The run goes in chunks of [`CHUNK_PERIODS`] and checks for signals between
+/// them: Ctrl-C raises KeyboardInterrupt at once. The records are allocated up
+/// front (MemoryError, with the size, if they do not fit).
 #[pyfunction]
 fn simulate<'py>(py: Python<'py>, config: PyRef<'py, PyConfig>, scenario_name: &str) -> PyResult<Bound<'py, PyDict>> {
     let scenario = config.scenario_of(scenario_name)?;
     let rig = config.inner.rig_params();
     let kp = config.inner.kernel_params();
     drop(config);
-    let result = py.detach(move || {
-        let mut cols = Columns::with_capacity(scenario.periods(kp.sample_time_s));
-        let summary = piezo_core::scenario::run(rig, kp, &scenario, |r| cols.push(r));
-        summary.map(|s| (cols, s))
-    });
-    let (cols, summary) = result.map_err(|e| run_err(&e))?;
+    let periods = scenario.periods(kp.sample_time_s);
+    let mut cols = Columns::try_with_capacity(periods).map_err(|()| {
+        PyMemoryError::new_err(format!(
+            "simulate `{scenario_name}`: {periods} periods need {:.1} MB for the records, which cannot be allocated",
+            (periods as f64) * RECORD_BYTES as f64 / 1e6
+        ))
+    })?;
+    let mut sim = Simulation::new(rig, kp, &scenario).map_err(config_err)?;
+    let mut first_fault = None;
+    let mut done = 0;
+    while done < periods {
+        let n = CHUNK_PERIODS.min(periods - done);
+        let summary = py.detach(|| sim.run(&scenario.reference, n, |r| cols.push(r))).map_err(|e| run_err(&e))?;
+        if first_fault.is_none() {
+            first_fault = summary.first_fault;
+        }
+        done += n;
+        py.check_signals()?;
+    }
     let d = PyDict::new(py);
     cols.into_dict(py, &d)?;
-    match summary.first_fault {
+    match first_fault {
         Some((t, f)) => {
             d.set_item("first_fault", format!("{}: {f}", f.name()))?;
             d.set_item("first_fault_time_s", t)?;
