@@ -174,6 +174,29 @@ fn plain_words(message: &str) -> String {
             }
         }
     }
+    // `expected struct ScenarioConfig`, `expected internally tagged enum Reference`: a table.
+    for kind in ["internally tagged enum ", "tuple struct ", "struct ", "enum "] {
+        let pattern = alloc::format!("expected {kind}");
+        while let Some(i) = out.find(&pattern) {
+            let start = i + pattern.len();
+            let len =
+                out[start..].find(|c: char| !(c.is_ascii_alphanumeric() || c == '_')).unwrap_or(out.len() - start);
+            out.replace_range(i..start + len, "expected a table");
+        }
+    }
+    // serde writes floats with every digit (`0.000...01` for 1e-300).
+    let mut rest = 0;
+    while let Some(i) = out[rest..].find("floating point `") {
+        let start = rest + i + "floating point `".len();
+        let Some(len) = out[start..].find('`') else { break };
+        let shown = out[start..start + len].parse::<f64>().map(|v| alloc::format!("{}", crate::params::Shown(v)));
+        if let Ok(shown) = shown {
+            out.replace_range(start..start + len, &shown);
+            rest = start + shown.len();
+        } else {
+            rest = start + len;
+        }
+    }
     out.replace("`f64`", "a number").replace("`u8`", "an integer")
 }
 
@@ -262,6 +285,12 @@ impl Config {
         for (name, s) in &self.scenario {
             s.scenario()
                 .validate_for(self.loop_.sample_time_s)
+                .and_then(|()| match s.paper_value {
+                    Some(v) if !v.is_finite() => {
+                        Err(ParamError { field: "scenario.paper_value", reason: "must be finite", value: v })
+                    }
+                    _ => Ok(()),
+                })
                 .map_err(|error| ConfigError::Scenario { name: name.clone(), error })?;
         }
         self.analysis().check()?;

@@ -65,7 +65,7 @@ impl Scenario {
     pub fn validate_for(&self, sample_time_s: f64) -> Result<(), ParamError> {
         self.validate()?;
         let periods = self.duration_s / sample_time_s;
-        if !(periods >= 0.5) {
+        if !(periods >= 1.0 - 1e-9) {
             return Err(ParamError {
                 field: "scenario.duration_s",
                 reason: "must be at least one period of loop.sample_time_s",
