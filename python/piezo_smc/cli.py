@@ -22,6 +22,13 @@ EXIT_OK, EXIT_BOUND_FAILED, EXIT_USAGE, EXIT_SIMULATION_FAILED, EXIT_FAULT = 0, 
 EXIT_INTERRUPTED = 130
 
 
+def _seed(text: str) -> int:
+    k = int(text)
+    if not 0 <= k < 2**64:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**64), got {k}")
+    return k
+
+
 def _load(path: Optional[str]) -> Config:
     return Config.default() if path is None else Config.load(path)
 
@@ -98,46 +105,61 @@ def _summary(mode: str, run: Dict[str, Any]) -> str:
     )
 
 
+def _run_path(out: Path, name: Optional[str], several: bool) -> Path:
+    """The run file for scenario ``name``: ``out`` itself, or ``out_<name>.npz`` when several run."""
+    if not several or name is None:
+        return out
+    return out.with_name(f"{out.stem}_{name}{out.suffix or '.npz'}")
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
-    import numpy as np
+    from .runs import load_samples, save_run
 
     cfg = Config.load(args.config)
-    names: List[str] = [args.scenario] if args.scenario else cfg.scenario_names()
-    if not names:
-        print("error: the configuration has no scenarios", file=sys.stderr)
-        return EXIT_USAGE
+    reference = force = None
+    if args.reference:
+        reference, force = load_samples(args.reference, cfg.sample_time_s)
+        names: List[Optional[str]] = [args.scenario]
+    else:
+        names = [args.scenario] if args.scenario else list(cfg.scenario_names())
+        if not names:
+            print("error: the configuration has no scenarios (give --scenario or --reference)", file=sys.stderr)
+            return EXIT_USAGE
     for name in names:  # an unknown name is a usage error before anything runs
-        cfg.scenario_info(name)
-    arrays: Dict[str, Any] = {}
+        if name is not None:
+            cfg.scenario_info(name)
+    several = len(names) > 1
+    options = {"mode": args.mode, "compensation": args.compensation, "seed": args.seed}
     faulted: List[str] = []
     sim_failed: List[str] = []
     for i, name in enumerate(names, 1):
-        if len(names) > 1:
+        if several:
             ex.stderr_progress(f"[{i}/{len(names)}] {name}")
+        label = name or str(args.reference)
         try:
-            run = simulate(cfg, name)
+            run = simulate(cfg, name, reference=reference, external_force=force, **options)
         except SimulationError as e:
-            print(f"{name}: simulation failed: {e}", file=sys.stderr)
-            sim_failed.append(name)
+            print(f"{label}: simulation failed: {e}", file=sys.stderr)
+            sim_failed.append(label)
             continue
-        mode = cfg.scenario_info(name)["mode"]
+        if name is None:
+            label = f"{args.reference} ({run['mode']}, compensation {'on' if run['compensation'] else 'off'})"
         fault = run["first_fault"]
         if fault is not None:
-            faulted.append(name)
+            faulted.append(label)
             fault = f"{fault} at t = {run['first_fault_time_s']:g} s"
         periods = len(run["time_s"])
-        print(f"{name}: {periods} periods, mode {mode}, first fault: {fault or 'none'}, {_summary(mode, run)}")
-        prefix = "" if len(names) == 1 else f"{name}."
-        for k, v in run.items():
-            if isinstance(v, np.ndarray):
-                arrays[prefix + k] = v
+        print(
+            f"{label}: {periods} periods, mode {run['mode']}, first fault: {fault or 'none'}, "
+            f"{_summary(run['mode'], run)}"
+        )
+        if args.out:
+            save_run(_run_path(Path(args.out), name, several), run, cfg)
         if args.plot:
             plot = Path(args.plot)
-            if len(names) > 1:
+            if several:
                 plot = plot.with_name(f"{plot.stem}_{name}{plot.suffix or '.png'}")
-            ex.plot_run(run, plot, title=name)
-    if args.out and arrays:
-        np.savez_compressed(args.out, **arrays)
+            ex.plot_run(run, plot, title=name or str(args.reference))
     if sim_failed:
         return EXIT_SIMULATION_FAILED
     if faulted:
@@ -192,6 +214,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     Path(args.out).write_text(tuned)
     print(report.summary())
     print(f"wrote {args.out}")
+    if report.faults:
+        print(f"error: scenarios fault with the tuned gains: {', '.join(report.faults)}", file=sys.stderr)
+        return EXIT_BOUND_FAILED
     return EXIT_OK
 
 
@@ -206,10 +231,34 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--robustness", action="store_true", help="also run with a mismatched nominal model")
     e.set_defaults(func=cmd_experiments)
 
-    s = sub.add_parser("simulate", help="run a scenario of a configuration")
+    s = sub.add_parser(
+        "simulate",
+        help="run a scenario of a configuration, or a reference of your own",
+        description="Runs scenarios of CONFIG on the simulated rig, or a reference sampled at the control "
+        "period from FILE (--reference; docs/run-files.md). With several scenarios, --out FILE.npz and "
+        "--plot FILE.png write FILE_<scenario>.npz / .png.",
+    )
     s.add_argument("config", metavar="CONFIG")
-    s.add_argument("--scenario", metavar="NAME", help="scenario to run (default: all)")
-    s.add_argument("--out", metavar="FILE.npz", help="save every recorded signal")
+    s.add_argument("--scenario", metavar="NAME", help="scenario to run (default: all; with --reference: its settings)")
+    s.add_argument(
+        "--reference",
+        metavar="FILE",
+        help="a .csv or .npz with a `reference` column (and optionally `external_force_n`, `time_s`) "
+        "sampled at the control period",
+    )
+    s.add_argument(
+        "--mode",
+        choices=["open_loop", "position", "force"],
+        help="control mode (default: the scenario's, else position)",
+    )
+    s.add_argument(
+        "--compensation",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="disturbance compensation (default: the scenario's, else on)",
+    )
+    s.add_argument("--seed", type=_seed, help="noise seed (default: the scenario's, else 1)")
+    s.add_argument("--out", metavar="FILE.npz", help="save the run with its configuration and metadata")
     s.add_argument("--plot", metavar="FILE.png", help="save a figure")
     s.set_defaults(func=cmd_simulate)
 
