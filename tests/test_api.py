@@ -178,7 +178,7 @@ def test_config_replace():
 @pytest.mark.parametrize(
     ("changes", "exc", "match"),
     [
-        ({"plant.mass_kg": -1.0}, ConfigError, r"plant\.mass_kg.*must be finite and > 0"),
+        ({"plant.mass_kg": -1.0}, ConfigError, r"plant\.mass_kg.*must be finite, between 1e-9 and 1e3 kg"),
         ({"plant.masss_kg": 1.0}, ConfigError, "masss_kg"),
         ({"plant.mass_kg": "heavy"}, ConfigError, "mass_kg"),
         ({"plant.mass_kg.x": 1.0}, ValueError, r"`plant\.mass_kg` is not a table"),
