@@ -37,7 +37,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 import numpy as np
 
 from . import experiments as ex
-from . import identification
+from . import identification, robustness
 from ._native import Config, ConfigError, SimulationError, simulate
 
 if sys.version_info >= (3, 11):
@@ -499,8 +499,8 @@ def _design_text(text: str, data: Mapping[str, Any]) -> str:
     """The configuration with its [plant] replaced by the nominal model (the
     analysis then runs on the nominal and its small-signal plant)."""
     n = data["nominal"]
-    values: Dict[str, Value] = {f"plant.{k}": float(n[k]) for k in ex.MECHANICAL_KEYS + ("capacitance_f",)}
-    values.update({f"plant.hysteresis.{k}": float(n["hysteresis"][k]) for k in ex.HYSTERESIS_KEYS})
+    values: Dict[str, Value] = {f"plant.{k}": float(n[k]) for k in robustness.MECHANICAL_KEYS + ("capacitance_f",)}
+    values.update({f"plant.hysteresis.{k}": float(n["hysteresis"][k]) for k in robustness.HYSTERESIS_KEYS})
     return set_values(text, values)
 
 
@@ -811,12 +811,15 @@ def tune(
     config: Config,
     margins: Optional[Margins] = None,
     simulation: bool = True,
+    max_evaluations: Optional[int] = None,
     progress: Optional[Progress] = None,
 ) -> Config:
     """The configuration with every loop's gains and filters tuned (see the module
     docstring). For a configuration that does not validate as it is (unstable
     gains), pass its text to :func:`tune_toml`."""
-    text, _ = tune_toml(config.text, margins=margins, simulation=simulation, progress=progress)
+    text, _ = tune_toml(
+        config.text, margins=margins, simulation=simulation, max_evaluations=max_evaluations, progress=progress
+    )
     return Config.from_toml(text)
 
 
