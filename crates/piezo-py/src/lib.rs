@@ -263,6 +263,9 @@ macro_rules! columns_struct {
             fault_code: Vec<u16>,
         }
         impl Columns {
+            fn with_capacity(n: usize) -> Self {
+                Self { $($f: Vec::with_capacity(n),)* fault_code: Vec::with_capacity(n) }
+            }
             /// Room for `n` records, or `Err` if the memory cannot be had.
             fn try_with_capacity(n: usize) -> Result<Self, ()> {
                 let mut c = Self::default();
