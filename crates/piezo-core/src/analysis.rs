@@ -311,6 +311,13 @@ fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
             spectral_radius: f64::NAN,
             modulus_margin: f64::NAN,
             gain_margin: f64::NAN,
+            phase_margin_deg: f64::NAN,
+            crossover_hz: f64::NAN,
+            bandwidth_hz: f64::NAN,
+            sensitivity_peak: f64::NAN,
+            sensitivity_peak_hz: f64::NAN,
+            open_loop: open_loop.copied(),
+            sample_time_s: ts,
         };
     };
     let spectral_radius = poles[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
@@ -624,7 +631,7 @@ mod tests {
             // 1 + L = (num + den) / den: num + den is the characteristic polynomial,
             // so its roots are the closed-loop poles.
             let mut roots = [Complex::new(0.0, 0.0); N];
-            let n = l.num.add(&l.den).roots(&mut roots);
+            let n = l.num.add(&l.den).roots(&mut roots).expect("finite, converged");
             assert_eq!(n, r.pole_count);
             let radius = roots[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
             assert!((radius - r.spectral_radius).abs() < 1e-4, "{radius} vs {}", r.spectral_radius);
