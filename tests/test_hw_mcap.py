@@ -1,18 +1,22 @@
 """Read a piezo-rt MCAP log with the ``mcap`` package (piezo_smc.mcaplog).
 
-Runs piezo-rt against piezo-rig-emu for 1 s at 1 kHz; skips without the
-``mcap`` package or the built binaries.
+Runs piezo-rt against piezo-rig-emu at 1 kHz; skips without the ``mcap``
+package or the built binaries. What is asserted are counts and orderings, not
+how fast this machine is: a killed run is killed after the log holds a given
+number of samples, and compared with what the rig received.
 """
 
 import importlib.util
 import json
 import pathlib
 import subprocess
+import time
 
 import numpy as np
 import pytest
 
 pytest.importorskip("mcap")
+from mcap.reader import make_reader  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("_piezo_mcaplog", ROOT / "python" / "piezo_smc" / "mcaplog.py")
@@ -22,54 +26,85 @@ _spec.loader.exec_module(mcaplog)
 from test_hw_slcan import _binary, config_at  # noqa: E402
 
 
-def _run(tmp_path, kill_after=None):
-    cfg = config_at(1000.0, tmp_path)
+def _emu(cfg):
     emu = subprocess.Popen(
-        [str(_binary("piezo-rig-emu")), "--listen", "127.0.0.1:0", "--once", "--config", str(cfg)],
+        [str(_binary("piezo-rig-emu")), "--listen", "127.0.0.1:0", "--once", "--config", str(cfg), "--watchdog", "50"],
         stdout=subprocess.PIPE,
         text=True,
     )
     addr = emu.stdout.readline().strip().split(" ", 1)[1]
-    log = tmp_path / "run.mcap"
-    cmd = [
+    return emu, addr
+
+
+def _rt(cfg, addr, log, duration):
+    return [
         str(_binary("piezo-rt")),
         "--config",
         str(cfg),
         "--link",
         f"tcp://{addr}",
         "--duration",
-        "1",
+        str(duration),
         "--log",
         str(log),
     ]
-    try:
-        if kill_after is None:
-            r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-            assert r.returncode == 0, r.stderr
-            summary = json.loads(r.stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
-        else:
-            p = subprocess.Popen(
-                cmd[:-4] + ["--duration", "30", "--log", str(log)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-            )
-            import time
 
-            time.sleep(kill_after)
-            p.kill()
-            p.wait()
-            summary = None
+
+def _run(tmp_path):
+    cfg = config_at(1000.0, tmp_path)
+    emu, addr = _emu(cfg)
+    log = tmp_path / "run.mcap"
+    try:
+        r = subprocess.run(_rt(cfg, addr, log, 1), capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        summary = json.loads(r.stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
     finally:
         emu.kill()
         emu.wait()
     return log, summary
 
 
+def _samples(log):
+    try:
+        d = mcaplog.load(log)
+    except OSError:
+        return 0
+    return len(d.get("t_s", []))
+
+
+def _killed_run(tmp_path, hz, wait_for):
+    """A run killed (SIGKILL) once its log holds ``wait_for`` samples: the log
+    and the number of commands the rig received (the periods the target ran)."""
+    cfg = config_at(hz, tmp_path)
+    emu, addr = _emu(cfg)
+    log = tmp_path / f"killed_{hz:g}.mcap"
+    p = subprocess.Popen(_rt(cfg, addr, log, 60), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while _samples(log) < wait_for:
+            assert p.poll() is None, "piezo-rt ended before it was killed"
+            assert time.monotonic() - t0 < 60, f"the log did not reach {wait_for} samples"
+            time.sleep(0.02)
+        p.kill()
+        p.wait()
+        out, _ = emu.communicate(timeout=30)
+        stats = json.loads(out.strip().splitlines()[-1])
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        emu.kill()
+        emu.wait()
+    return log, stats["commands"]
+
+
 def test_load_full_run(tmp_path):
     log, s = _run(tmp_path)
     d = mcaplog.load(log)
-    n = s["periods"]
-    assert len(d["t_s"]) == n
-    assert np.array_equal(d["period"], np.arange(n))
-    assert np.allclose(np.diff(d["t_s"]), 1e-3)
+    n = len(d["t_s"])
+    assert n + s["skipped_periods"] == s["periods"]
+    assert np.all(np.diff(d["period"]) >= 1)
+    assert np.allclose(d["t_s"], d["period"] * 1e-3)
     assert d["meta"][0]["rate_hz"] == 1000
     assert "[scenario.e3_closed_loop_compensated]" in d["meta"][0]["config_toml"]
     kinds = {e["kind"] for e in d["events"]}
@@ -83,8 +118,78 @@ def test_load_full_run(tmp_path):
     assert d["command_v"][-1] == 0.0 and d["state"][-1] == 2
 
 
+def test_log_times_follow_the_documented_formula(tmp_path):
+    # docs/mcap-log.md: log_time = start_unix_ns + t_s * 1e9 (truncated to ns).
+    log, _ = _run(tmp_path)
+    with open(log, "rb") as f:
+        reader = make_reader(f)
+        start = None
+        checked = 0
+        for _schema, channel, msg in reader.iter_messages():
+            if channel.topic == "/piezo/meta":
+                start = json.loads(msg.data)["start_unix_ns"]
+                assert msg.log_time == start
+            elif channel.topic == "/piezo/sample":
+                t_s = json.loads(msg.data)["t_s"]
+                assert abs(msg.log_time - (start + int(t_s * 1e9))) <= 1, (msg.log_time, start, t_s)
+                assert msg.publish_time == msg.log_time
+                checked += 1
+            elif channel.topic == "/piezo/batch":
+                first = int.from_bytes(msg.data[0:8], "little")
+                assert abs(msg.log_time - (start + int(first * 1e-3 * 1e9))) <= 1
+    assert checked >= 900
+
+
 def test_load_killed_run(tmp_path):
-    log, _ = _run(tmp_path, kill_after=1.2)
+    log, received = _killed_run(tmp_path, 1000.0, wait_for=500)
     d = mcaplog.load(log)
-    assert len(d["t_s"]) >= 700
-    assert np.array_equal(d["period"], np.arange(len(d["t_s"])))
+    n = len(d["t_s"])
+    # What was in the log when the kill was decided is still there ...
+    assert n >= 500
+    assert np.all(np.diff(d["period"]) >= 1)
+    # ... and the standard reader opens the killed run's file as it is.
+    with open(log, "rb") as f:
+        batch = sum(
+            int.from_bytes(m.data[8:12], "little")
+            for _s, c, m in make_reader(f).iter_messages()
+            if c.topic == "/piezo/batch"
+        )
+    assert batch == n
+    # The loss: periods the rig answered that are not in the log. Bounded by the
+    # 100 ms flush interval on a machine that runs the logger thread in time;
+    # asserted with a margin for a loaded 2-core CI machine.
+    assert received - 1 <= d["period"][-1] + 1 + 500, (received, d["period"][-1])
+
+
+def test_recover_a_cut_log(tmp_path):
+    log, _ = _killed_run(tmp_path, 1000.0, wait_for=300)
+    n = len(mcaplog.load(log)["t_s"])
+    # Cut it in the middle of a record, as a kill inside a write could.
+    cut = tmp_path / "cut.mcap"
+    data = log.read_bytes()
+    cut.write_bytes(data[: len(data) - 300])
+    with open(cut, "rb") as f, pytest.raises(Exception):  # noqa: B017 - whatever the reader raises
+        list(make_reader(f).iter_messages())
+    fixed = tmp_path / "fixed.mcap"
+    r = mcaplog.recover(cut, fixed)
+    assert not r["complete"] and r["messages"] > 0
+    with open(fixed, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        topics = [c.topic for _s, c, _m in reader.iter_messages()]
+    assert topics[0] == "/piezo/meta" and "/piezo/batch" in topics
+    m = len(mcaplog.load(fixed)["t_s"])
+    assert 0 < m <= n
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        (tmp_path / "junk.mcap").write_bytes(b"not mcap at all")
+        mcaplog.recover(tmp_path / "junk.mcap", tmp_path / "out.mcap")
+
+
+def test_piezo_log_recover_cli(tmp_path):
+    cli = pytest.importorskip("piezo_smc.cli")
+    log, _ = _killed_run(tmp_path, 1000.0, wait_for=200)
+    fixed = tmp_path / "fixed.mcap"
+    assert cli.main(["log", "recover", str(log), "--out", str(fixed)]) == 0
+    assert len(mcaplog.load(fixed)["t_s"]) == len(mcaplog.load(log)["t_s"])
+    assert cli.main(["log", "recover", str(log), "--out", str(log)]) == 2
+    assert cli.main(["log", "recover", str(tmp_path / "missing.mcap"), "--out", str(fixed)]) == 2

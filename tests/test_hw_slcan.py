@@ -45,6 +45,8 @@ def config_at(hz, tmp_path):
         repl = {
             "sample_time_s": f"sample_time_s = {1.0 / hz:e}",
             "substeps": f"substeps = {int(80_000 / hz)}",
+            # A shared 2-core CI machine can hold a process off the CPU for a few ms.
+            "stale_after_periods": "stale_after_periods = 20",
         }
         if key.endswith("_cutoff_hz"):
             value = float(line.split("=")[1].split("#")[0])

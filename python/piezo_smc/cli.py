@@ -272,6 +272,17 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     if failures:
         print(f"{failures} run(s) failed (see `failed`)", file=sys.stderr)
         return EXIT_BOUND_FAILED
+
+
+def cmd_log_recover(args: argparse.Namespace) -> int:
+    from . import mcaplog
+
+    if Path(args.out).resolve() == Path(args.log).resolve():
+        print("error: --out must be another file than RUN.mcap", file=sys.stderr)
+        return EXIT_USAGE
+    r = mcaplog.recover(args.log, args.out)
+    state = "complete" if r["complete"] else "cut short or damaged; kept every complete message"
+    print(f"{args.log}: {state}; {r['messages']} messages written to {args.out}")
     return EXIT_OK
 
 
@@ -385,6 +396,13 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("config", metavar="CONFIG", nargs="?")
     a.add_argument("--plot", metavar="FILE", help="draw the Bode and sensitivity figure (docs/analysis.md)")
     a.set_defaults(func=cmd_analyze)
+
+    lg = sub.add_parser("log", help="piezo-rt MCAP logs (docs/mcap-log.md)")
+    lsub = lg.add_subparsers(dest="log_command", required=True)
+    lr = lsub.add_parser("recover", help="copy the complete messages of a killed run's log into a complete MCAP file")
+    lr.add_argument("log", metavar="RUN.mcap")
+    lr.add_argument("--out", metavar="FIXED.mcap", required=True)
+    lr.set_defaults(func=cmd_log_recover)
     return p
 
 

@@ -4,6 +4,10 @@
 ``/piezo/batch`` channel (``t_s``, ``position_m``, ``command_v``, ...), plus
 ``events`` and ``meta`` (lists of dicts, as object arrays). A file cut short
 by a crash (SIGKILL) loads up to its last complete chunk.
+
+``recover(src, dst)`` (``piezo log recover RUN.mcap --out FIXED.mcap``)
+copies every complete message of a damaged or truncated MCAP file into a new,
+complete one, with a summary.
 """
 
 from __future__ import annotations
@@ -73,3 +77,54 @@ def load(path) -> dict[str, np.ndarray]:
     out["meta"] = np.array(meta, dtype=object)
     out["json_samples"] = np.array([len(samples_json)])
     return out
+
+
+def recover(src, dst) -> dict:
+    """Copy every complete message of ``src`` (an MCAP file cut short or damaged,
+    e.g. by a kill during a write) into a new, complete MCAP file ``dst``.
+
+    Returns ``{"messages": n, "complete": bool}``: ``complete`` is False when
+    reading ``src`` stopped at a damaged or truncated record. Raises
+    ``ValueError`` if ``src`` is not an MCAP file at all.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Header, Message, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import CompressionType, Writer
+
+    schemas, channels, ids = {}, {}, {}
+    n, complete, header = 0, True, None
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        w = None
+        try:
+            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+                if isinstance(rec, Header):
+                    header = rec
+                elif isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    if w is None:
+                        w = Writer(out, compression=CompressionType.ZSTD)
+                        w.start(profile=header.profile if header else "", library=header.library if header else "")
+                    if rec.channel_id not in ids:
+                        ch = channels[rec.channel_id]
+                        sid = 0
+                        if ch.schema_id in schemas:
+                            sc = schemas[ch.schema_id]
+                            sid = w.register_schema(sc.name, sc.encoding, sc.data)
+                        ids[rec.channel_id] = w.register_channel(ch.topic, ch.message_encoding, sid, ch.metadata)
+                    w.add_message(ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                    n += 1
+        except (McapError, EOFError, struct.error, ValueError) as e:
+            if header is None:
+                raise ValueError(f"{src}: not an MCAP file ({e})") from e
+            complete = False
+        if header is None:
+            raise ValueError(f"{src}: not an MCAP file")
+        if w is None:
+            w = Writer(out, compression=CompressionType.ZSTD)
+            w.start(profile=header.profile, library=header.library)
+        w.finish()
+    return {"messages": n, "complete": complete}

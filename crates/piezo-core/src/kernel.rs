@@ -348,7 +348,8 @@ impl Kernel {
             }
             Mode::Position => {
                 let out = self.position.update(setpoint, x);
-                if out.error.abs() > limits.following_error_max_m {
+                // A commanded stop leaves the setpoint on purpose: not a fault.
+                if self.state == State::Running && out.error.abs() > limits.following_error_max_m {
                     return self.safe(
                         Fault::FollowingError { error_m: out.error.abs(), limit_m: limits.following_error_max_m },
                         telemetry,
@@ -358,7 +359,7 @@ impl Kernel {
             }
             Mode::Force => {
                 let out = self.force.update(setpoint, telemetry.f_ext_hat_n);
-                if out.error.abs() > limits.force_error_max_n {
+                if self.state == State::Running && out.error.abs() > limits.force_error_max_n {
                     return self.safe(
                         Fault::ForceError { error_n: out.error.abs(), limit_n: limits.force_error_max_n },
                         telemetry,
@@ -466,6 +467,30 @@ mod tests {
         let mut k = kernel(Mode::Position, false);
         let out = k.step(&m(0, 0.0, 0.0), &Setpoint::constant(f64::NAN));
         assert_eq!(out.state.fault(), Some(Fault::NonFiniteSetpoint));
+    }
+
+    #[test]
+    fn a_stop_far_from_the_setpoint_is_not_a_following_error() {
+        // Stopped at the reference's peak: the ramp to the safe voltage leaves
+        // the setpoint by more than the following-error limit, on purpose.
+        let mut k = kernel(Mode::Position, false);
+        let limit = k.params().limits.following_error_max_m;
+        let peak = 50e-6;
+        let out = k.step(&m(0, peak, 100.0), &Setpoint::constant(peak));
+        assert_eq!(out.state, State::Running);
+        k.request_stop();
+        let mut x = peak;
+        let mut state = State::Running;
+        for i in 1..400u32 {
+            x = (x - 2e-6).max(0.0); // the stack follows the ramp down
+            let out = k.step(&m(i, x, out.voltage_v), &Setpoint::constant(peak));
+            state = out.state;
+            if state == State::Stopped {
+                break;
+            }
+        }
+        assert!(peak - x > limit, "the test must leave the setpoint: {x:e} vs {limit:e}");
+        assert_eq!(state, State::Stopped);
     }
 
     #[test]

@@ -59,6 +59,20 @@ pub struct FaultPlan {
     pub bus_off_after_s: Option<f64>,
     /// The amplifier fault flag is set (output disabled) after this plant time, s.
     pub amplifier_fault_after_s: Option<f64>,
+    /// The position reads code 0 (a gauge failed low), no status bit, after this plant time, s.
+    pub position_zero_after_s: Option<f64>,
+    /// The rig goes to its safe state without a fault code (output disabled,
+    /// `SAFE_STATE` status, heartbeat state 3 with fault 0) after this plant time, s.
+    pub safe_state_after_s: Option<f64>,
+    /// Only the heartbeat says state 3 with fault 0 after this plant time, s
+    /// (the measurements stay as they are: an inconsistent rig).
+    pub heartbeat_safe_after_s: Option<f64>,
+    /// The SLCAN adapter answers one BEL (error) after this plant time, s.
+    pub adapter_error_after_s: Option<f64>,
+    /// The rig closes the connection after this plant time, s.
+    pub close_after_s: Option<f64>,
+    /// Grant at most this sample rate, Hz (a lower rate than asked for).
+    pub max_rate_hz: Option<u32>,
 }
 
 /// Settings of the emulator.
@@ -130,13 +144,19 @@ pub struct EmuStats {
     pub fault: u8,
     /// Fault reason of that heartbeat (watchdog: periods without a command).
     pub fault_reason: u16,
+    /// Decode errors reported in the target's last heartbeat.
+    pub peer_decode_errors: u16,
+    /// Target heartbeats received.
+    pub peer_heartbeats: u64,
+    /// The rig closed the connection (`FaultPlan::close_after_s`).
+    pub closed_by_rig: bool,
 }
 
 impl EmuStats {
     /// One JSON line.
     pub fn to_json(&self) -> String {
         format!(
-            "{{\"commands\":{},\"measurements\":{},\"dropped\":{},\"late\":{},\"corrupted\":{},\"free_periods\":{},\"bad_frames\":{},\"watchdog\":{},\"plant_time_s\":{},\"last_command_v\":{},\"last_safe_request\":{},\"output_v\":{},\"peer_lost\":{},\"fault\":{},\"fault_reason\":{}}}",
+            "{{\"commands\":{},\"measurements\":{},\"dropped\":{},\"late\":{},\"corrupted\":{},\"free_periods\":{},\"bad_frames\":{},\"watchdog\":{},\"plant_time_s\":{},\"last_command_v\":{},\"last_safe_request\":{},\"output_v\":{},\"peer_lost\":{},\"fault\":{},\"fault_reason\":{},\"peer_decode_errors\":{},\"peer_heartbeats\":{},\"closed_by_rig\":{}}}",
             self.commands,
             self.measurements,
             self.dropped,
@@ -151,7 +171,10 @@ impl EmuStats {
             self.output_v,
             self.peer_lost,
             self.fault,
-            self.fault_reason
+            self.fault_reason,
+            self.peer_decode_errors,
+            self.peer_heartbeats,
+            self.closed_by_rig
         )
     }
 }
@@ -178,6 +201,8 @@ struct Session {
     amp_fault: bool,
     internal_fault: bool,
     stuck_counts: Option<u16>,
+    /// Safe state without a fault code (`FaultPlan::safe_state_after_s`).
+    safe_no_fault: bool,
     last_command: Instant,
     free_periods: u32,
     commanded: bool,
@@ -234,6 +259,8 @@ pub struct Emulator<S: TimeoutStream> {
     started: Instant,
     stats: EmuStats,
     bus_off: bool,
+    adapter_error_sent: bool,
+    closed: bool,
 }
 
 fn counts(value: f64, info: &SensorInfo) -> u16 {
@@ -260,6 +287,8 @@ impl<S: TimeoutStream> Emulator<S> {
             started: now,
             stats: EmuStats::default(),
             bus_off: false,
+            adapter_error_sent: false,
+            closed: false,
         }
     }
 
@@ -337,10 +366,9 @@ impl<S: TimeoutStream> Emulator<S> {
             if let Some(s) = self.session.as_ref().filter(|s| s.commanded) {
                 wake = wake.min(s.last_command + s.period.mul_f64(1.5));
             }
-            let wait = wake.saturating_duration_since(now).max(Duration::from_micros(50));
-            self.stream.set_read_timeout(Some(wait))?;
+            let wait = wake.saturating_duration_since(now).max(Duration::from_micros(20));
             let mut idle = false;
-            match self.stream.read(&mut buf) {
+            match self.stream.read_within(&mut buf, wait) {
                 Ok(0) => return Ok(()),
                 Ok(n) => {
                     for &b in &buf[..n] {
@@ -360,8 +388,7 @@ impl<S: TimeoutStream> Emulator<S> {
             if idle {
                 // A read that timed out long ago (the process was preempted)
                 // may have commands queued behind it: look once more.
-                self.stream.set_read_timeout(Some(Duration::from_micros(20)))?;
-                if let Ok(n) = self.stream.read(&mut buf) {
+                if let Ok(n) = self.stream.read_within(&mut buf, Duration::from_micros(20)) {
                     if n == 0 {
                         return Ok(());
                     }
@@ -372,6 +399,9 @@ impl<S: TimeoutStream> Emulator<S> {
                 }
             }
             self.on_timers(idle)?;
+            if self.closed {
+                return Ok(());
+            }
         }
     }
 
@@ -471,12 +501,18 @@ impl<S: TimeoutStream> Emulator<S> {
         match msg {
             Msg::Hello(h) => self.on_hello(&h),
             Msg::Command(c) => self.on_command(&c),
+            Msg::Heartbeat(h) if h.origin == Origin::Target => {
+                self.stats.peer_heartbeats += 1;
+                self.stats.peer_decode_errors = h.crc_errors;
+                Ok(())
+            }
             _ => Ok(()),
         }
     }
 
     fn on_hello(&mut self, h: &Hello) -> Result<(), TransportError> {
-        let rate = if (1..=MAX_RATE_HZ).contains(&h.sample_rate_hz) { h.sample_rate_hz } else { 0 };
+        let max = self.opts.faults.max_rate_hz.unwrap_or(MAX_RATE_HZ).min(MAX_RATE_HZ);
+        let rate = if (1..=MAX_RATE_HZ).contains(&h.sample_rate_hz) { h.sample_rate_hz.min(max) } else { 0 };
         let ack = negotiate(h, Capabilities(SUPPORTED), rate);
         self.send(&Msg::HelloAck(ack))?;
         if ack.sample_rate_hz == 0 {
@@ -513,6 +549,7 @@ impl<S: TimeoutStream> Emulator<S> {
             amp_fault: false,
             internal_fault: false,
             stuck_counts: None,
+            safe_no_fault: false,
             last_command: Instant::now(),
             free_periods: 0,
             commanded: false,
@@ -528,6 +565,18 @@ impl<S: TimeoutStream> Emulator<S> {
         let amp_fault_now = self.after(faults.amplifier_fault_after_s);
         let stuck_now = self.after(faults.stuck_position_after_s);
         let nan_now = self.after(faults.nan_position_after_s);
+        let zero_now = self.after(faults.position_zero_after_s);
+        let safe_now = self.after(faults.safe_state_after_s);
+        if self.opts.protocol == Protocol::Slcan && !self.adapter_error_sent && self.after(faults.adapter_error_after_s)
+        {
+            self.adapter_error_sent = true;
+            self.write_now(b"\x07")?;
+        }
+        if !self.closed && self.after(faults.close_after_s) {
+            self.closed = true;
+            self.stats.closed_by_rig = true;
+            return Ok(());
+        }
         let safe = self.opts.config.limits.safe_voltage_v;
         let Some(s) = self.session.as_mut() else {
             return Ok(());
@@ -543,7 +592,10 @@ impl<S: TimeoutStream> Emulator<S> {
                 amp.voltage_min_v + (amp.voltage_max_v - amp.voltage_min_v) * f64::from(code) / 65535.0
             }
         };
-        let latched = s.watchdog || s.amp_fault || s.internal_fault;
+        if safe_now {
+            s.safe_no_fault = true;
+        }
+        let latched = s.watchdog || s.amp_fault || s.internal_fault || s.safe_no_fault;
         if c.safe_state || !c.enable || latched {
             s.held_v = safe;
             s.enabled = false;
@@ -568,6 +620,9 @@ impl<S: TimeoutStream> Emulator<S> {
         let mut pos = counts(m.position_m, &s.infos[0]);
         if stuck_now {
             pos = *s.stuck_counts.get_or_insert(pos);
+        }
+        if zero_now {
+            pos = 0;
         }
         if nan_now {
             pos = u16::MAX >> (16 - u32::from(s.infos[0].bits));
@@ -665,6 +720,8 @@ impl<S: TimeoutStream> Emulator<S> {
             Some(s) if s.amp_fault => (State::Fault, FaultCode::AMPLIFIER, 1),
             Some(s) if s.internal_fault => (State::Fault, FaultCode::INTERNAL, 1),
             Some(s) if s.watchdog => (State::SafeState, FaultCode::WATCHDOG, sat(u64::from(s.free_periods))),
+            Some(s) if s.safe_no_fault => (State::SafeState, FaultCode::NONE, 0),
+            Some(_) if self.after(self.opts.faults.heartbeat_safe_after_s) => (State::SafeState, FaultCode::NONE, 0),
             Some(s) if s.stuck_counts.is_some() => (State::Running, FaultCode::NONE, 0),
             Some(s) if s.enabled => (State::Running, FaultCode::NONE, 0),
             Some(_) => (State::Idle, FaultCode::NONE, 0),
@@ -687,14 +744,12 @@ fn corrupt(bytes: &mut [u8], protocol: Protocol) {
     let n = bytes.len();
     match protocol {
         Protocol::Slcan if n > 6 => bytes[6] = b'G',
-        Protocol::Serial if n > 3 => bytes[n / 2] ^= 0x10,
-        _ => {}
-    }
-    // A flipped bit can make a zero byte, which would end the frame early:
-    // the receiver then drops two short frames instead of one, still no panic.
-    if let (Protocol::Serial, true) = (protocol, n > 3) {
-        if bytes[n / 2] == 0 {
-            bytes[n / 2] = 0x10;
+        Protocol::Serial if n > 3 => {
+            // One flipped bit, never to a zero byte (that would end the frame
+            // early and make two bad frames of one).
+            let b = bytes[n / 2];
+            bytes[n / 2] = if b ^ 0x10 == 0 { b ^ 0x20 } else { b ^ 0x10 };
         }
+        _ => {}
     }
 }

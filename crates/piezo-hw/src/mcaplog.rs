@@ -12,16 +12,19 @@
 //! * `/piezo/meta` — one JSON message at the start (config, versions, start time);
 //! * `/piezo/events` — JSON: faults, deadline misses, stops, link events.
 //!
-//! The writer closes a chunk and flushes the file at least every
-//! [`FLUSH_INTERVAL`], so a run killed with SIGKILL keeps everything up to
-//! the last finished chunk.
+//! The writer closes a chunk (with the partial batch in it) and flushes the
+//! file at least every [`FLUSH_INTERVAL`]; after every flush the file is a
+//! complete MCAP file (a footer without a summary follows the last chunk, and
+//! is overwritten by the next one), so a run killed with SIGKILL leaves a
+//! file that standard MCAP readers open, with everything up to the last flush.
 
 use mcap::records::MessageHeader;
 use mcap::{Compression, WriteOptions, Writer};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{Seek, SeekFrom, Write};
+use std::os::unix::fs::FileExt;
 use std::path::Path;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -241,6 +244,19 @@ pub enum EventKind {
         /// Periods of identical readings.
         periods: u32,
     },
+    /// The position gauge sat at its lower rail (code 0) while the drive
+    /// rose enough to lift the stack off it.
+    SensorFailedLow {
+        /// The least rise the nominal model allows, m.
+        expected_rise_m: f64,
+    },
+    /// The rig reported its safe state without a fault code (status bit
+    /// `SAFE_STATE` in answer to an enabling command: `heartbeat_state` 0;
+    /// else its heartbeat's state, 3 or 4).
+    RigSafeState {
+        /// The heartbeat state (3 safe state, 4 fault), or 0 for the status bit.
+        heartbeat_state: u8,
+    },
     /// The link died (timeouts or closed).
     LinkDead {
         /// Consecutive periods without a measurement.
@@ -287,6 +303,13 @@ impl Event {
             EventKind::SensorStuck { periods } => {
                 write!(out, "\"kind\":\"sensor_stuck\",\"channel\":\"position\",\"periods\":{periods}}}")
             }
+            EventKind::SensorFailedLow { expected_rise_m } => write!(
+                out,
+                "\"kind\":\"sensor_failed_low\",\"channel\":\"position\",\"expected_rise_m\":{expected_rise_m:e}}}"
+            ),
+            EventKind::RigSafeState { heartbeat_state } => {
+                write!(out, "\"kind\":\"rig_safe_state\",\"heartbeat_state\":{heartbeat_state}}}")
+            }
             EventKind::LinkDead { periods } => {
                 write!(out, "\"kind\":\"link_dead\",\"periods\":{periods}}}")
             }
@@ -332,6 +355,9 @@ pub struct LoggerConfig {
     pub compression: Option<Compression>,
     /// The `/piezo/meta` JSON object (written first, then flushed).
     pub meta_json: String,
+    /// Wall-clock time of `t_s = 0`, ns since the Unix epoch: message log
+    /// times are `start_unix_ns + t_s * 1e9` (default: when the logger starts).
+    pub start_unix_ns: Option<u64>,
 }
 
 impl Default for LoggerConfig {
@@ -342,6 +368,7 @@ impl Default for LoggerConfig {
             decimation: 10,
             compression: Some(Compression::Zstd),
             meta_json: "{}".to_string(),
+            start_unix_ns: None,
         }
     }
 }
@@ -432,10 +459,13 @@ impl Logger {
         let mut writer = WriteOptions::new()
             .compression(config.compression)
             .chunk_size(None)
+            // Chunks are built in memory and written whole (no seek back to
+            // patch a chunk's length): a killed run leaves complete records.
+            .disable_seeking(true)
             .compression_threads(0)
             .profile("")
             .library(format!("piezo-hw {}", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::with_capacity(1 << 16, file))?;
+            .create(ValidFile::new(file))?;
         let channels = Channels::add(&mut writer)?;
         let (sp, sc) = rtrb::RingBuffer::new(config.sample_queue.max(BATCH_LEN));
         let (ep, ec) = rtrb::RingBuffer::new(config.event_queue.max(16));
@@ -499,6 +529,90 @@ impl Channels {
     }
 }
 
+/// The MCAP file as the writer sees it, kept a complete MCAP file after
+/// every flush: the bytes written since the last flush are held in memory,
+/// and a flush writes them, followed by a `DataEnd` and a `Footer` without
+/// a summary and the closing magic, in one positioned write at the end of
+/// the records so far; the next flush overwrites that trailer with the next
+/// records. A run killed at any moment leaves the file as of its last flush
+/// (a valid MCAP file: standard readers open it), unless the kill lands
+/// inside that one write (then `piezo log recover` keeps the complete records).
+struct ValidFile {
+    file: File,
+    /// End of the records written so far (where the trailer starts).
+    committed: u64,
+    pending: Vec<u8>,
+    buf: Vec<u8>,
+}
+
+/// `DataEnd` (crc 0: not computed), `Footer` (no summary), magic.
+const MCAP_TRAILER: [u8; 13 + 29 + 8] = {
+    let mut t = [0u8; 50];
+    t[0] = 0x0F; // DataEnd
+    t[1] = 4; // length u64 = 4, data_section_crc u32 = 0
+    t[13] = 0x02; // Footer
+    t[14] = 20; // length u64 = 20: summary_start, summary_offset_start (u64), summary_crc (u32), all 0
+    let magic = *b"\x89MCAP0\r\n";
+    let mut i = 0;
+    while i < 8 {
+        t[42 + i] = magic[i];
+        i += 1;
+    }
+    t
+};
+
+impl ValidFile {
+    fn new(file: File) -> ValidFile {
+        ValidFile { file, committed: 0, pending: Vec::with_capacity(1 << 16), buf: Vec::with_capacity(1 << 16) }
+    }
+
+    /// Write what is pending at the end of the records, with or without the trailer.
+    fn commit(&mut self, trailer: bool) -> std::io::Result<()> {
+        self.buf.clear();
+        self.buf.extend_from_slice(&self.pending);
+        if trailer {
+            self.buf.extend_from_slice(&MCAP_TRAILER);
+        }
+        if !self.buf.is_empty() {
+            self.file.write_all_at(&self.buf, self.committed)?;
+        }
+        self.committed += self.pending.len() as u64;
+        self.pending.clear();
+        Ok(())
+    }
+
+    /// The writer has finished (its own summary and footer are pending):
+    /// write them, cut off any trailer, sync. Returns the file's length.
+    fn close(mut self) -> std::io::Result<u64> {
+        self.commit(false)?;
+        self.file.set_len(self.committed)?;
+        self.file.sync_data()?;
+        Ok(self.committed)
+    }
+}
+
+impl Write for ValidFile {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.pending.extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.commit(true)
+    }
+}
+
+impl Seek for ValidFile {
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        // The writer only asks where it is (seeking is disabled in its options).
+        let here = self.committed + self.pending.len() as u64;
+        match pos {
+            SeekFrom::Current(0) => Ok(here),
+            SeekFrom::Start(p) if p == here => Ok(here),
+            _ => Err(std::io::Error::new(std::io::ErrorKind::Unsupported, "the MCAP log is written sequentially")),
+        }
+    }
+}
+
 fn now_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
@@ -516,8 +630,8 @@ pub fn thread_cpu_s() -> f64 {
     }
 }
 
-fn logger_main<W: std::io::Write + std::io::Seek>(
-    mut w: Writer<W>,
+fn logger_main(
+    mut w: Writer<ValidFile>,
     ch: Channels,
     mut samples: rtrb::Consumer<Sample>,
     mut events: rtrb::Consumer<Event>,
@@ -532,10 +646,10 @@ fn logger_main<W: std::io::Write + std::io::Seek>(
     }
     let t0 = Instant::now();
     let cpu0 = thread_cpu_s();
-    let start_ns = now_ns();
+    let start_ns = config.start_unix_ns.unwrap_or_else(now_ns);
     let mut stats = LoggerStats::default();
     let mut seq = 0u32;
-    let mut write = |w: &mut Writer<W>, channel_id: u16, log_time: u64, data: &[u8]| {
+    let mut write = |w: &mut Writer<ValidFile>, channel_id: u16, log_time: u64, data: &[u8]| {
         seq = seq.wrapping_add(1);
         w.write_to_known_channel(&MessageHeader { channel_id, sequence: seq, log_time, publish_time: log_time }, data)
     };
@@ -584,7 +698,9 @@ fn logger_main<W: std::io::Write + std::io::Seek>(
             break;
         }
         if dirty && last_flush.elapsed() >= FLUSH_INTERVAL {
-            // A partial batch waits for the next chunk; chunks close on time.
+            // Chunks close on time, with the partial batch in them: what a
+            // crash loses is bounded by FLUSH_INTERVAL at every loop rate.
+            flush_batch(&mut w, &mut write, ch.batch, &mut batch, &mut batch_first, &mut batch_count, &time_ns)?;
             w.flush()?;
             stats.flushes += 1;
             last_flush = Instant::now();
@@ -595,10 +711,7 @@ fn logger_main<W: std::io::Write + std::io::Seek>(
         }
     }
     w.finish()?;
-    let mut inner = w.into_inner();
-    use std::io::SeekFrom;
-    stats.bytes = inner.seek(SeekFrom::End(0)).unwrap_or(0);
-    std::io::Write::flush(&mut inner)?;
+    stats.bytes = w.into_inner().close()?;
     stats.cpu_s = thread_cpu_s() - cpu0;
     stats.wall_s = t0.elapsed().as_secs_f64();
     Ok(stats)

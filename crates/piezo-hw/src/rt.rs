@@ -3,14 +3,30 @@
 //!
 //! Per period: send the `Command` computed in the previous period, wait
 //! for the rig's `Measurement` until a deadline (`timeout_fraction` of the
-//! period after the period started), step the kernel, log. A measurement
-//! that does not arrive in time is *missing*: the kernel sees the previous
-//! one again (its sequence does not advance), so after
-//! `limits.stale_after_periods` missing ones it faults. A measurement of an
-//! earlier period that arrives late is discarded and counted.
+//! period after the period's scheduled start), step the kernel, log.
+//!
+//! **Deadlines are wall-clock deadlines.** Periods start on an absolute
+//! schedule (`clock_nanosleep` with `TIMER_ABSTIME` on `CLOCK_MONOTONIC`,
+//! [`crate::sys::sleep_until_ns`]); the wait for the measurement is a
+//! high-resolution `ppoll` that ends at the deadline (not at the kernel's
+//! next tick). A measurement that does not arrive by its deadline is
+//! *missing*, whether it never comes or comes late: a late answer (to this
+//! or an earlier command) is discarded and counted, never used as fresh. A
+//! missing measurement costs its period and nothing more: the next command
+//! goes out on schedule, so a rig's command watchdog never sees a gap. The
+//! kernel sees the previous measurement again (its sequence does not
+//! advance), so after `limits.stale_after_periods` consecutive missing ones
+//! it faults: in the period of the last of them, `stale_after_periods`
+//! periods of wall time after the last fresh measurement. A loop that falls
+//! more than a period behind (the target process was not scheduled) skips
+//! the lost periods of the schedule instead of bursting: an overrun of the
+//! target, counted in `skipped_periods` (no command goes out in them, so a
+//! stall longer than the rig's command watchdog trips that watchdog, which
+//! the target then sees as the rig's `WATCHDOG` fault).
 //!
 //! Accounting: `commands_sent == measurements_received + measurements_missing`,
-//! where the safe-state command sent on a fault counts like any other.
+//! where the safe-state command sent on a fault counts like any other, also
+//! when the link fails while a command is outstanding.
 //!
 //! Exit codes ([`ExitCode`]): 0 clean stop, 1 I/O or internal error, 2 bad
 //! configuration or usage, 3 bus load too high, 4 kernel or rig fault,
@@ -23,6 +39,7 @@ use crate::protocol::{
     check_ack, Capabilities, Channel, Command, FaultCode, Heartbeat, Hello, Msg, Origin, SensorInfo,
     Setpoint as WireSetpoint, State as WireState, Status, VersionError, HEARTBEAT_PERIOD,
 };
+use crate::sys::monotonic_ns;
 use crate::transport::{Transport, TransportError};
 use piezo_core::config::Config;
 use piezo_core::{Fault, Kernel, Measurement, Signal, State};
@@ -100,6 +117,24 @@ pub const STUCK_SENSOR_CODE: u16 = 0x101;
 /// Command span that must be seen during a run of identical position
 /// readings before the sensor counts as stuck, V.
 pub const STUCK_COMMAND_SPAN_V: f64 = 5.0;
+
+/// `Fault::External` code of a rig that reports its safe state (the `SAFE_STATE`
+/// status bit in answer to an enabling command, or heartbeat state 3 or 4)
+/// without a fault code: 0x100 + the wire's "no fault", 0.
+pub const RIG_SAFE_STATE_CODE: u16 = 0x100;
+
+/// Expected motion above the gauge's lower rail after which a gauge still at
+/// code 0 has failed low, m (see [`failed_low_rise_m`]).
+pub const FAILED_LOW_RISE_M: f64 = 1.0e-6;
+
+/// The least rise of the stack, m, that the nominal model allows between two
+/// measurements `(voltage_v, force_n)`: half of `(T (v1 - v0) - (F1 - F0)) / k`
+/// (the half covers the hysteresis, which takes at most ~20 % of the drive on
+/// the stacks this is for). A gauge that stays at its lower rail (code 0)
+/// while this exceeds [`FAILED_LOW_RISE_M`] has failed low.
+pub fn failed_low_rise_m(t_n_per_v: f64, k_n_per_m: f64, from: (f64, f64), to: (f64, f64)) -> f64 {
+    0.5 * (t_n_per_v * (to.0 - from.0) - (to.1 - from.1)) / k_n_per_m
+}
 
 impl RtOptions {
     /// Defaults for a config text and a link.
@@ -208,12 +243,26 @@ pub struct RunStats {
     pub commands_sent: u64,
     /// Measurements received in time.
     pub measurements_received: u64,
-    /// Measurements missing at their deadline.
+    /// Measurements missing at their deadline (never came, or came late).
     pub measurements_missing: u64,
-    /// Late measurements of earlier periods, discarded.
+    /// Measurements that arrived after their deadline (of this or an earlier
+    /// period), discarded.
     pub late_discarded: u64,
     /// Periods that ended after their deadline.
     pub overruns: u64,
+    /// Periods of the schedule skipped because the loop fell more than a
+    /// period behind (no command sent in them).
+    pub skipped_periods: u64,
+    /// Loop rate asked of the rig in `Hello`, Hz (`rate_hz` is the granted one).
+    pub requested_rate_hz: f64,
+    /// Received frames that did not decode (what the target heartbeat reports).
+    pub decode_errors: u64,
+    /// Wall time from the start of the first period to the start of the
+    /// fault's period, s (with `fault_period`).
+    pub fault_wall_s: Option<f64>,
+    /// Wall time from the start of the period of the last fresh measurement
+    /// before the fault to the start of the fault's period, s.
+    pub fault_after_fresh_s: Option<f64>,
     /// Start of period minus schedule, us.
     pub jitter_us: Quantiles,
     /// Command to measurement, us.
@@ -250,14 +299,17 @@ impl RunStats {
         };
         let (lb, lcpu, lsamples) = self.logger.map_or((0, 0.0, 0), |l| (l.bytes, l.cpu_s, l.samples));
         format!(
-            "{{\"rate_hz\":{},\"periods\":{},\"commands_sent\":{},\"measurements_received\":{},\"measurements_missing\":{},\"late_discarded\":{},\"overruns\":{},\"jitter_us\":{},\"rtt_us\":{},\"compute_us\":{},\"rms_error\":{},\"max_error\":{},\"log_dropped\":{},\"log_bytes\":{},\"log_samples\":{},\"logger_cpu_s\":{},\"fault_period\":{},\"command_after_fault_v\":{}}}",
+            "{{\"rate_hz\":{},\"requested_rate_hz\":{},\"periods\":{},\"commands_sent\":{},\"measurements_received\":{},\"measurements_missing\":{},\"late_discarded\":{},\"overruns\":{},\"skipped_periods\":{},\"decode_errors\":{},\"jitter_us\":{},\"rtt_us\":{},\"compute_us\":{},\"rms_error\":{},\"max_error\":{},\"log_dropped\":{},\"log_bytes\":{},\"log_samples\":{},\"logger_cpu_s\":{},\"fault_period\":{},\"fault_wall_s\":{},\"fault_after_fresh_s\":{},\"command_after_fault_v\":{}}}",
             self.rate_hz,
+            num(self.requested_rate_hz),
             self.periods,
             self.commands_sent,
             self.measurements_received,
             self.measurements_missing,
             self.late_discarded,
             self.overruns,
+            self.skipped_periods,
+            self.decode_errors,
             q(&self.jitter_us),
             q(&self.rtt_us),
             q(&self.compute_us),
@@ -268,6 +320,8 @@ impl RunStats {
             lsamples,
             num(lcpu),
             self.fault_period.map_or("null".to_string(), |p| p.to_string()),
+            self.fault_wall_s.map_or("null".to_string(), num),
+            self.fault_after_fresh_s.map_or("null".to_string(), num),
             self.command_after_fault_v.map_or("null".to_string(), |v| v.to_string()),
         )
     }
@@ -341,6 +395,20 @@ enum Got {
     Missing,
 }
 
+/// What the rig reported that ends the run: the kernel's `Fault::External`
+/// code, and what the rig said.
+#[derive(Debug, Clone, Copy)]
+struct RigReport {
+    /// Code for `Fault::External` (the wire code, or [`RIG_SAFE_STATE_CODE`]).
+    code: u16,
+    /// Wire fault code (0 for a safe state without a fault code).
+    wire_code: u8,
+    /// Wire fault reason, or the heartbeat state of a safe state without a code.
+    reason: u16,
+    /// Where the safe state without a fault code was seen, if that is what it is.
+    safe_state: Option<&'static str>,
+}
+
 struct Link {
     t: Box<dyn Transport + Send>,
     seq: u16,
@@ -349,10 +417,14 @@ struct Link {
     received: u64,
     missing: u64,
     late: u64,
-    rig_fault: Option<(u8, u16)>,
+    /// An enabling command went out: from now on a rig in its safe state is a fault.
+    enabled_sent: bool,
+    rig_fault: Option<RigReport>,
     t0: Instant,
-    next_heartbeat: Instant,
+    next_heartbeat_ns: u64,
 }
+
+const HEARTBEAT_PERIOD_NS: u64 = HEARTBEAT_PERIOD.as_nanos() as u64;
 
 impl Link {
     fn send_command(&mut self, v: f64, safe: bool) -> Result<u16, TransportError> {
@@ -366,61 +438,97 @@ impl Link {
             target_timestamp_us: self.t0.elapsed().as_micros() as u32,
         }))?;
         self.sent += 1;
+        self.enabled_sent |= !safe;
         Ok(self.seq)
     }
 
-    fn heartbeat(&mut self, state: WireState, fault: u8) -> Result<(), TransportError> {
-        let now = Instant::now();
-        if now >= self.next_heartbeat {
-            self.next_heartbeat = now + HEARTBEAT_PERIOD;
+    /// A heartbeat if one is due (or `now`).
+    fn heartbeat(&mut self, state: WireState, fault: u8, now: bool) -> Result<(), TransportError> {
+        let t = monotonic_ns();
+        if now || t >= self.next_heartbeat_ns {
+            self.next_heartbeat_ns = t + HEARTBEAT_PERIOD_NS;
+            let sat = |v: u64| v.min(u64::from(u16::MAX)) as u16;
             self.t.send(&Msg::Heartbeat(Heartbeat {
                 origin: Origin::Target,
                 state,
                 fault: FaultCode(fault),
                 fault_reason: 0,
-                frames_dropped: self.missing.min(u64::from(u16::MAX)) as u16,
-                crc_errors: 0,
+                frames_dropped: sat(self.missing),
+                crc_errors: sat(self.t.decode_errors()),
             }))?;
         }
         Ok(())
     }
 
-    /// Wait for the answer to command `seq` until `deadline`.
-    fn await_measurement(&mut self, seq: u16, deadline: Instant) -> Result<(Got, bool), TransportError> {
+    fn on_rig_heartbeat(&mut self, h: &Heartbeat) {
+        if self.rig_fault.is_some() {
+            return;
+        }
+        if h.fault != FaultCode::NONE {
+            self.rig_fault = Some(RigReport {
+                code: u16::from(h.fault.0),
+                wire_code: h.fault.0,
+                reason: h.fault_reason,
+                safe_state: None,
+            });
+        } else if self.enabled_sent && matches!(h.state, WireState::SafeState | WireState::Fault) {
+            let what = if h.state == WireState::SafeState {
+                "heartbeat state 3 (safe state)"
+            } else {
+                "heartbeat state 4 (fault)"
+            };
+            self.rig_fault = Some(RigReport {
+                code: RIG_SAFE_STATE_CODE,
+                wire_code: 0,
+                reason: h.state as u16,
+                safe_state: Some(what),
+            });
+        }
+    }
+
+    /// Wait for the answer to command `seq` until `deadline_ns` (monotonic).
+    /// Returns whether a late measurement was discarded meanwhile. A missing
+    /// answer is counted, also when the link fails.
+    fn await_measurement(&mut self, seq: u16, deadline_ns: u64) -> Result<(Got, bool), TransportError> {
         let mut late = false;
         loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() {
+            let now = monotonic_ns();
+            if now >= deadline_ns {
                 self.missing += 1;
                 return Ok((Got::Missing, late));
             }
-            match self.t.recv(left) {
+            match self.t.recv(Duration::from_nanos(deadline_ns - now)) {
                 Ok(Msg::Measurement(m)) => {
-                    if (m.cmd_seq & self.seq_mask) == (seq & self.seq_mask) {
+                    let ours = (m.cmd_seq & self.seq_mask) == (seq & self.seq_mask);
+                    if ours && monotonic_ns() <= deadline_ns {
                         self.received += 1;
                         return Ok((Got::Fresh(m), late));
                     }
+                    // Late: of an earlier period, or this one's after its deadline.
                     self.late += 1;
                     late = true;
-                }
-                Ok(Msg::Heartbeat(h)) if h.origin == Origin::Rig => {
-                    if h.fault != FaultCode::NONE && self.rig_fault.is_none() {
-                        self.rig_fault = Some((h.fault.0, h.fault_reason));
+                    if ours {
+                        self.missing += 1;
+                        return Ok((Got::Missing, late));
                     }
                 }
+                Ok(Msg::Heartbeat(h)) if h.origin == Origin::Rig => self.on_rig_heartbeat(&h),
                 Ok(_) => {}
                 Err(TransportError::Timeout(_)) => {
                     self.missing += 1;
                     return Ok((Got::Missing, late));
                 }
-                Err(e) => return Err(e),
+                Err(e) => {
+                    self.missing += 1;
+                    return Err(e);
+                }
             }
         }
     }
 }
 
-#[allow(clippy::result_large_err)]
-fn session(link: &mut Link, rate_hz: f64) -> Result<[SensorInfo; 3], RunReport> {
+/// Open the session: the sensors and the granted sample rate.
+fn session(link: &mut Link, rate_hz: f64) -> Result<([SensorInfo; 3], u32), RunReport> {
     let caps = Capabilities(
         Capabilities::VOLTAGE_SETPOINT
             | Capabilities::FORCE_SENSOR
@@ -433,8 +541,8 @@ fn session(link: &mut Link, rate_hz: f64) -> Result<[SensorInfo; 3], RunReport> 
         .map_err(|e| dead(format!("cannot send Hello: {e}")))?;
     let deadline = Instant::now() + Duration::from_secs(2);
     let mut infos: [Option<SensorInfo>; 3] = [None; 3];
-    let mut acked = false;
-    while !(acked && infos.iter().all(Option::is_some)) {
+    let mut granted = None;
+    while !(granted.is_some() && infos.iter().all(Option::is_some)) {
         let left = deadline.saturating_duration_since(Instant::now());
         match link.t.recv(left.max(Duration::from_millis(1))) {
             Ok(Msg::HelloAck(a)) => {
@@ -444,7 +552,7 @@ fn session(link: &mut Link, rate_hz: f64) -> Result<[SensorInfo; 3], RunReport> 
                 if a.sample_rate_hz == 0 {
                     return Err(dead(format!("rig refused the loop rate {rate_hz} Hz")));
                 }
-                acked = true;
+                granted = Some(a.sample_rate_hz);
             }
             Ok(Msg::SensorInfo(i)) => {
                 let k = match i.channel {
@@ -461,8 +569,8 @@ fn session(link: &mut Link, rate_hz: f64) -> Result<[SensorInfo; 3], RunReport> 
             Err(e) => return Err(dead(format!("link failed during the session set-up: {e}"))),
         }
     }
-    match infos {
-        [Some(p), Some(f), Some(v)] => Ok([p, f, v]),
+    match (infos, granted) {
+        ([Some(p), Some(f), Some(v)], Some(g)) => Ok(([p, f, v], g)),
         _ => Err(dead("incomplete SensorInfo".to_string())),
     }
 }
@@ -488,29 +596,16 @@ fn state_code(s: State) -> u8 {
     }
 }
 
-fn sleep_until(t: Instant) {
-    let now = Instant::now();
-    if t > now {
-        let d = t - now;
-        if d > Duration::from_micros(200) {
-            std::thread::sleep(d - Duration::from_micros(150));
-        }
-        while Instant::now() < t {
-            std::hint::spin_loop();
-        }
-    }
-}
-
-fn meta_json(opts: &RtOptions, p: &Prepared, rt: &crate::sys::RtSetup) -> String {
-    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+fn meta_json(opts: &RtOptions, p: &Prepared, rt: &crate::sys::RtSetup, start_unix_ns: u64, asked_hz: f64) -> String {
     format!(
-        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"batch_len\":{},\"record_len\":{},\"config_toml\":{}}}",
+        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"requested_rate_hz\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"batch_len\":{},\"record_len\":{},\"config_toml\":{}}}",
         env!("CARGO_PKG_VERSION"),
         crate::protocol::PROTOCOL_MAJOR,
         crate::protocol::PROTOCOL_MINOR,
-        now,
+        start_unix_ns,
         mcaplog::json_str(&opts.scenario),
         p.rate_hz,
+        asked_hz,
         mcaplog::json_str(&format!("{:?}", opts.link)),
         opts.protocol.name(),
         mcaplog::json_str(&p.link.to_string()),
@@ -523,29 +618,24 @@ fn meta_json(opts: &RtOptions, p: &Prepared, rt: &crate::sys::RtSetup) -> String
     )
 }
 
+/// Time from the session to the first period, ns (the logger starts meanwhile).
+const START_DELAY_NS: u64 = 20_000_000;
+
+/// Why a position-sensor fault (`STUCK_SENSOR_CODE`) was declared.
+#[derive(Debug, Clone, Copy)]
+enum SensorWhy {
+    Stuck,
+    FailedLow { rise_m: f64 },
+}
+
 /// Run the loop until the end of the run, a stop request (`stop` set by a
 /// signal handler), a fault or a dead link.
 pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
-    let p = match prepare(opts) {
+    let mut p = match prepare(opts) {
         Ok(p) => p,
         Err(r) => return r,
     };
-    let cfg = &p.config;
-    let sc = match cfg.scenario(&opts.scenario) {
-        Ok(s) => s.scenario(),
-        Err(e) => return RunReport::early(ExitCode::Usage, e.to_string()),
-    };
-    let mut kernel = match Kernel::new(cfg.kernel_params(), sc.mode, sc.compensation) {
-        Ok(k) => k,
-        Err(e) => return RunReport::early(ExitCode::Usage, format!("kernel parameters: {e}")),
-    };
-    kernel.set_feedforward(sc.feedforward);
-    let ts = cfg.loop_.sample_time_s;
-    let period = Duration::from_secs_f64(ts);
-    let duration = opts.duration_s.unwrap_or(sc.duration_s);
-    let n_periods = (duration / ts).round().max(1.0) as u64;
-    let safe_v = cfg.limits.safe_voltage_v;
-
+    let asked_hz = p.rate_hz;
     let rt = if opts.realtime {
         crate::sys::realtime_setup(opts.priority, opts.cpu)
     } else {
@@ -557,6 +647,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
     };
     let mut stats = RunStats {
         rate_hz: p.rate_hz,
+        requested_rate_hz: asked_hz,
         rt_warnings: if opts.realtime { rt.warnings() } else { Vec::new() },
         ..RunStats::default()
     };
@@ -565,7 +656,6 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         Ok(t) => t,
         Err(e) => return RunReport::early(ExitCode::DeadLink, format!("cannot open the link: {e}")),
     };
-    let now = Instant::now();
     let mut link = Link {
         t,
         seq: 0,
@@ -578,23 +668,76 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         received: 0,
         missing: 0,
         late: 0,
+        enabled_sent: false,
         rig_fault: None,
-        t0: now,
-        next_heartbeat: now,
+        t0: Instant::now(),
+        next_heartbeat_ns: 0,
     };
-    let infos = match session(&mut link, p.rate_hz) {
+    let (infos, granted) = match session(&mut link, p.rate_hz) {
         Ok(i) => i,
         Err(mut r) => {
             r.stats = stats;
             return r;
         }
     };
+    // The rig samples at the rate it granted: run at that rate, or refuse.
+    if f64::from(granted) != p.rate_hz.round() {
+        let mut at = opts.clone();
+        at.rate_hz = Some(f64::from(granted));
+        match prepare(&at) {
+            Ok(q) => {
+                stats.rt_warnings.push(format!(
+                    "warning: the rig granted {granted} Hz instead of the {asked_hz} Hz asked for: running at {granted} Hz"
+                ));
+                p = q;
+                stats.rate_hz = p.rate_hz;
+            }
+            Err(mut r) => {
+                r.message = format!(
+                    "refused: the rig granted {granted} Hz instead of the {asked_hz} Hz asked for, and the loop cannot run at {granted} Hz: {}",
+                    r.message
+                );
+                r.stats = stats;
+                return r;
+            }
+        }
+    }
+    let cfg = &p.config;
+    let sc = match cfg.scenario(&opts.scenario) {
+        Ok(s) => s.scenario(),
+        Err(e) => return RunReport::early(ExitCode::Usage, e.to_string()),
+    };
+    let mut kernel = match Kernel::new(cfg.kernel_params(), sc.mode, sc.compensation) {
+        Ok(k) => k,
+        Err(e) => return RunReport::early(ExitCode::Usage, format!("kernel parameters: {e}")),
+    };
+    kernel.set_feedforward(sc.feedforward);
+    let ts = cfg.loop_.sample_time_s;
+    let period_ns = (ts * 1e9).round().max(1.0) as u64;
+    let wait_ns = (period_ns as f64 * opts.timeout_fraction) as u64;
+    let duration = opts.duration_s.unwrap_or(sc.duration_s);
+    let n_periods = (duration / ts).round().max(1.0) as u64;
+    let safe_v = cfg.limits.safe_voltage_v;
+    let (t_n, k_n) = (cfg.nominal.transformer_ratio_n_per_v, cfg.nominal.stiffness_n_per_m);
+
+    // The schedule: period k starts at t0_ns + k T (CLOCK_MONOTONIC); the log's
+    // times are start_unix_ns + k T, the same instants on the wall clock.
+    let mono_now = monotonic_ns();
+    let unix_now =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    let t0_ns = mono_now + START_DELAY_NS;
+    let start_unix_ns = unix_now + START_DELAY_NS;
 
     let mut logger: Option<(LogProducer, Logger)> = None;
     if let Some(path) = &opts.log {
         let dec =
             if opts.json_decimation > 0 { opts.json_decimation } else { ((p.rate_hz / 1000.0).round() as u32).max(1) };
-        let lc = LoggerConfig { decimation: dec, meta_json: meta_json(opts, &p, &rt), ..LoggerConfig::default() };
+        let lc = LoggerConfig {
+            decimation: dec,
+            meta_json: meta_json(opts, &p, &rt, start_unix_ns, asked_hz),
+            start_unix_ns: Some(start_unix_ns),
+            ..LoggerConfig::default()
+        };
         match Logger::start(path, lc) {
             Ok(l) => logger = Some(l),
             Err(e) => return RunReport::early(ExitCode::Internal, format!("cannot start the log: {e}")),
@@ -615,10 +758,11 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
     let mut fault: Option<(Fault, u64)> = None;
     let mut rig_fault_reported = false;
     let mut stuck = (u16::MAX, 0u32, f64::INFINITY, f64::NEG_INFINITY);
-    let mut stuck_reported = false;
+    let mut sensor_why: Option<SensorWhy> = None;
+    // Lowest drive T v - F seen while the gauge sat at code 0.
+    let mut rail_drive_min: Option<f64> = None;
+    let mut last_fresh: Option<(u64, u64)> = None;
     let mut exit: Option<(ExitCode, String)> = None;
-    let t0 = Instant::now();
-    let mut next = t0;
     let mut k: u64 = 0;
 
     let push_event = |lg: &mut Option<(LogProducer, Logger)>, k: u64, kind: EventKind| {
@@ -628,9 +772,10 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
     };
 
     while exit.is_none() {
-        sleep_until(next);
-        let start = Instant::now();
-        let jit = (start - next).as_secs_f64() * 1e6;
+        let sched = t0_ns + k * period_ns;
+        crate::sys::sleep_until_ns(sched);
+        let start = monotonic_ns();
+        let jit = start.saturating_sub(sched) as f64 * 1e-3;
         jitter.record(jit);
         let t_s = k as f64 * ts;
         let mut flags = 0u8;
@@ -648,9 +793,10 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             State::Stopping | State::Stopped => WireState::SafeState,
             State::Running => WireState::Running,
         };
+        let enabling = fault.is_none();
         let io = link
-            .heartbeat(wire_state, u8::from(fault.is_some()) * FaultCode::INTERNAL.0)
-            .and_then(|()| link.send_command(u, fault.is_some()));
+            .heartbeat(wire_state, u8::from(fault.is_some()) * FaultCode::INTERNAL.0, false)
+            .and_then(|()| link.send_command(u, !enabling));
         let seq = match io {
             Ok(s) => s,
             Err(e) => {
@@ -659,9 +805,8 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 break;
             }
         };
-        let sent_at = Instant::now();
-        let deadline = start + period.mul_f64(opts.timeout_fraction);
-        let got = link.await_measurement(seq, deadline);
+        let sent_at = monotonic_ns();
+        let got = link.await_measurement(seq, sched + wait_ns);
         let (got, late) = match got {
             Ok(g) => g,
             Err(e) => {
@@ -670,7 +815,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 break;
             }
         };
-        let c0 = Instant::now();
+        let c0 = monotonic_ns();
         if late {
             flags |= mcaplog::FLAG_LATE_DISCARDED;
         }
@@ -678,9 +823,10 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         let mut rtt_us = f32::NAN;
         match got {
             Got::Fresh(m) => {
-                rtt_us = (c0 - sent_at).as_secs_f64() as f32 * 1e6;
+                rtt_us = (c0.saturating_sub(sent_at) as f64 * 1e-3) as f32;
                 rtt.record(f64::from(rtt_us));
                 consecutive_missing = 0;
+                last_fresh = Some((k, start));
                 flags |= mcaplog::FLAG_FRESH;
                 kseq = kseq.wrapping_add(1);
                 last_m = to_si(&m, &infos, kseq);
@@ -692,11 +838,36 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 } else {
                     stuck = (m.position, 0, u, u);
                 }
-                if m.status.contains(Status::AMP_FAULT) && link.rig_fault.is_none() {
-                    link.rig_fault = Some((FaultCode::AMPLIFIER.0, 0));
+                // A gauge at its lower rail while the drive rose enough to lift
+                // the stack off it has failed low.
+                if m.position == 0 {
+                    let drive = t_n * last_m.voltage_v - last_m.force_n;
+                    let lo = rail_drive_min.map_or(drive, |d| d.min(drive));
+                    rail_drive_min = Some(lo);
+                    let rise = 0.5 * (drive - lo) / k_n;
+                    if sensor_why.is_none() && fault.is_none() && rise > FAILED_LOW_RISE_M {
+                        sensor_why = Some(SensorWhy::FailedLow { rise_m: rise });
+                        push_event(&mut logger, k, EventKind::SensorFailedLow { expected_rise_m: rise });
+                        kernel.inject_fault(Fault::External { code: STUCK_SENSOR_CODE });
+                    }
+                } else {
+                    rail_drive_min = None;
                 }
-                if m.status.contains(Status::WATCHDOG) && link.rig_fault.is_none() {
-                    link.rig_fault = Some((FaultCode::WATCHDOG.0, 0));
+                if link.rig_fault.is_none() {
+                    if m.status.contains(Status::AMP_FAULT) {
+                        link.rig_fault =
+                            Some(RigReport { code: 2, wire_code: FaultCode::AMPLIFIER.0, reason: 0, safe_state: None });
+                    } else if m.status.contains(Status::WATCHDOG) {
+                        link.rig_fault =
+                            Some(RigReport { code: 4, wire_code: FaultCode::WATCHDOG.0, reason: 0, safe_state: None });
+                    } else if enabling && m.status.contains(Status::SAFE_STATE) {
+                        link.rig_fault = Some(RigReport {
+                            code: RIG_SAFE_STATE_CODE,
+                            wire_code: 0,
+                            reason: 0,
+                            safe_state: Some("measurement status SAFE_STATE"),
+                        });
+                    }
                 }
             }
             Got::Missing => {
@@ -705,17 +876,21 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 push_event(&mut logger, k, EventKind::MissingMeasurement);
             }
         }
-        if let (Some((code, reason)), false) = (link.rig_fault, rig_fault_reported) {
+        if let (Some(r), false, true) = (link.rig_fault, rig_fault_reported, fault.is_none()) {
             rig_fault_reported = true;
-            push_event(&mut logger, k, EventKind::RigFault { code, reason });
-            kernel.inject_fault(Fault::External { code: u16::from(code) });
+            match r.safe_state {
+                Some(_) => push_event(&mut logger, k, EventKind::RigSafeState { heartbeat_state: r.reason as u8 }),
+                None => push_event(&mut logger, k, EventKind::RigFault { code: r.wire_code, reason: r.reason }),
+            }
+            kernel.inject_fault(Fault::External { code: r.code });
         }
         if opts.stuck_after_periods > 0
-            && !stuck_reported
+            && sensor_why.is_none()
+            && fault.is_none()
             && stuck.1 >= opts.stuck_after_periods
             && stuck.3 - stuck.2 > STUCK_COMMAND_SPAN_V
         {
-            stuck_reported = true;
+            sensor_why = Some(SensorWhy::Stuck);
             push_event(&mut logger, k, EventKind::SensorStuck { periods: stuck.1 });
             kernel.inject_fault(Fault::External { code: STUCK_SENSOR_CODE });
         }
@@ -736,10 +911,12 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 fault = Some((f, k));
                 stats.fault_period = Some(k);
                 stats.command_after_fault_v = Some(u);
+                stats.fault_wall_s = Some(start.saturating_sub(t0_ns) as f64 * 1e-9);
+                stats.fault_after_fresh_s = last_fresh.map(|(_, t)| start.saturating_sub(t) as f64 * 1e-9);
                 push_event(&mut logger, k, EventKind::Fault(f));
                 // The safe voltage goes out in this period, not the next.
                 let r = link.send_command(u, true).and_then(|s| {
-                    let d = (Instant::now() + period.mul_f64(opts.timeout_fraction)).min(next + period);
+                    let d = (monotonic_ns() + wait_ns).min(sched + period_ns);
                     link.await_measurement(s, d)
                 });
                 if let Err(e) = r {
@@ -753,18 +930,14 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             err_n += 1;
             err_max = err_max.max(e);
         }
-        let compute_us = (Instant::now() - c0).as_secs_f64() * 1e6;
+        let end = monotonic_ns();
+        let compute_us = end.saturating_sub(c0) as f64 * 1e-3;
         compute.record(compute_us);
-        let end = Instant::now();
-        let next_deadline = next + period;
-        if end > next_deadline {
+        let next_sched = sched + period_ns;
+        if end > next_sched {
             flags |= mcaplog::FLAG_OVERRUN;
             stats.overruns += 1;
-            push_event(
-                &mut logger,
-                k,
-                EventKind::Overrun { late_us: (end - next_deadline).as_secs_f64() as f32 * 1e6 },
-            );
+            push_event(&mut logger, k, EventKind::Overrun { late_us: ((end - next_sched) as f64 * 1e-3) as f32 });
         }
         if let Some((prod, _)) = logger.as_mut() {
             prod.push_sample(Sample {
@@ -796,36 +969,33 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 exit = Some((ExitCode::Ok, String::new()));
             } else if let Some((f, at)) = fault {
                 if k >= at + u64::from(opts.hold_periods) {
-                    let why = match f {
-                        Fault::External { code } if code == STUCK_SENSOR_CODE => format!(
-                            "fault external: position sensor stuck (identical readings for {} periods while the command moved)",
-                            opts.stuck_after_periods
-                        ),
-                        Fault::External { code } => {
-                            format!("fault external: rig reported {} (code {code})", FaultCode(code as u8).name())
-                        }
-                        f => format!("fault {}: {f}", f.name()),
-                    };
-                    exit = Some((ExitCode::Fault, why));
+                    exit = Some((ExitCode::Fault, fault_message(f, sensor_why, link.rig_fault, opts)));
                 }
             }
         }
-        next += period;
-        // More than a period behind: skip the lost periods instead of bursting.
-        let now = Instant::now();
-        if now > next + period {
-            next = now;
+        // More than a period behind: skip the lost periods of the schedule
+        // instead of bursting (they count as periods without a measurement).
+        let now = monotonic_ns();
+        let behind = now.saturating_sub(t0_ns + k * period_ns);
+        if exit.is_none() && behind >= period_ns {
+            let n = behind / period_ns;
+            k += n;
+            stats.skipped_periods += n;
         }
     }
-    // Leave the rig disabled at the safe voltage (best effort).
-    let _ = link.send_command(safe_v, true);
-    let _ = link.await_measurement(link.seq, Instant::now() + period);
+    // Leave the rig disabled at the safe voltage (best effort), and say so.
+    if link.send_command(safe_v, true).is_ok() {
+        let _ = link.await_measurement(link.seq, monotonic_ns() + period_ns);
+    }
+    let fault_byte = u8::from(fault.is_some()) * FaultCode::INTERNAL.0;
+    let _ = link.heartbeat(if fault.is_some() { WireState::Fault } else { WireState::SafeState }, fault_byte, true);
 
     stats.periods = k;
     stats.commands_sent = link.sent;
     stats.measurements_received = link.received;
     stats.measurements_missing = link.missing;
     stats.late_discarded = link.late;
+    stats.decode_errors = link.t.decode_errors();
     stats.jitter_us = jitter.summary();
     stats.rtt_us = rtt.summary();
     stats.compute_us = compute.summary();
@@ -846,4 +1016,28 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         }
     }
     RunReport { exit: code, message, stats }
+}
+
+/// The exit message of a fault.
+fn fault_message(f: Fault, why: Option<SensorWhy>, rig: Option<RigReport>, opts: &RtOptions) -> String {
+    match f {
+        Fault::External { code } if code == STUCK_SENSOR_CODE => match why {
+            Some(SensorWhy::FailedLow { rise_m }) => format!(
+                "fault external: position sensor failed low (code 0 while the drive rose enough to lift the stack {:.1} um off the rail)",
+                rise_m * 1e6
+            ),
+            _ => format!(
+                "fault external: position sensor stuck (identical readings for {} periods while the command moved)",
+                opts.stuck_after_periods
+            ),
+        },
+        Fault::External { code } if code == RIG_SAFE_STATE_CODE => format!(
+            "fault external: the rig entered its safe state without a fault code ({})",
+            rig.and_then(|r| r.safe_state).unwrap_or("safe state")
+        ),
+        Fault::External { code } => {
+            format!("fault external: rig reported {} (code {code})", FaultCode(code as u8).name())
+        }
+        f => format!("fault {}: {f}", f.name()),
+    }
 }

@@ -1,5 +1,10 @@
-//! Linux plumbing: pseudo-terminals as [`TimeoutStream`]s, and the
-//! real-time set-up of a thread (`SCHED_FIFO`, `mlockall`, CPU affinity).
+//! Linux plumbing: pseudo-terminals as [`TimeoutStream`]s, the real-time
+//! set-up of a thread (`SCHED_FIFO`, `mlockall`, CPU affinity), and the
+//! high-resolution waits of the loop: [`monotonic_ns`], [`sleep_until_ns`]
+//! (`clock_nanosleep` with `TIMER_ABSTIME` on `CLOCK_MONOTONIC`) and
+//! [`wait_readable`] (`ppoll`). None of them depends on the kernel's tick:
+//! socket timeouts (`SO_RCVTIMEO`) do, and on a 250 Hz kernel a 0.7 ms
+//! receive timeout returns after 4-8 ms.
 
 use crate::transport::TimeoutStream;
 use std::io::{self, Read, Write};
@@ -71,17 +76,77 @@ impl FdStream {
     }
 }
 
+/// The current time of `CLOCK_MONOTONIC`, ns (the clock `std::time::Instant` uses on Linux).
+pub fn monotonic_ns() -> u64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: t is a valid timespec to write into.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
+    (t.tv_sec as u64).saturating_mul(1_000_000_000).saturating_add(t.tv_nsec as u64)
+}
+
+/// Sleep until `CLOCK_MONOTONIC` reads `t_ns` (absolute: `clock_nanosleep`
+/// with `TIMER_ABSTIME`, so a periodic schedule does not drift and a wake-up
+/// is not rounded to the kernel's tick). Returns at once if `t_ns` has passed;
+/// a signal does not shorten the sleep.
+pub fn sleep_until_ns(t_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (t_ns % 1_000_000_000) as libc::c_long,
+    };
+    loop {
+        // SAFETY: ts is a valid timespec; the remainder pointer may be null with TIMER_ABSTIME.
+        let r = unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut()) };
+        if r != libc::EINTR {
+            return;
+        }
+    }
+}
+
+fn timespec(t: Duration) -> libc::timespec {
+    libc::timespec {
+        tv_sec: t.as_secs().min(i32::MAX as u64) as libc::time_t,
+        tv_nsec: libc::c_long::from(t.subsec_nanos() as i32),
+    }
+}
+
+/// Wait until `fd` is readable (or has hung up or failed: the next read
+/// says which), at most `timeout` (`None`: forever). `ppoll` with a
+/// high-resolution timeout: it returns within microseconds of the deadline,
+/// not at the next kernel tick. `Ok(false)`: the timeout passed.
+///
+/// # Errors
+/// `ppoll` failed (other than by a signal, which counts as a timeout).
+pub fn wait_readable(fd: RawFd, timeout: Option<Duration>) -> io::Result<bool> {
+    let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+    let ts = timeout.map(timespec);
+    let tsp = ts.as_ref().map_or(std::ptr::null(), |t| t as *const libc::timespec);
+    // SAFETY: pfd is a valid pollfd array of length 1; tsp is null or points to ts.
+    let r = unsafe { libc::ppoll(&mut pfd, 1, tsp, std::ptr::null()) };
+    if r < 0 {
+        let e = io::Error::last_os_error();
+        return if e.kind() == io::ErrorKind::Interrupted { Ok(false) } else { Err(e) };
+    }
+    Ok(r > 0)
+}
+
+/// Read what a socket holds without blocking (`recv` with `MSG_DONTWAIT`):
+/// `WouldBlock` if nothing is there.
+///
+/// # Errors
+/// The socket's error (`WouldBlock` when empty).
+pub fn recv_nonblocking(fd: RawFd, buf: &mut [u8]) -> io::Result<usize> {
+    // SAFETY: buf is valid for buf.len() bytes.
+    let n = unsafe { libc::recv(fd, buf.as_mut_ptr().cast(), buf.len(), libc::MSG_DONTWAIT) };
+    if n < 0 {
+        Err(io::Error::last_os_error())
+    } else {
+        Ok(n as usize)
+    }
+}
+
 impl Read for FdStream {
     fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        let mut pfd = libc::pollfd { fd: self.fd.as_raw_fd(), events: libc::POLLIN, revents: 0 };
-        let ts = self.read_timeout.map(|t| libc::timespec {
-            tv_sec: t.as_secs().min(i32::MAX as u64) as libc::time_t,
-            tv_nsec: libc::c_long::from(t.subsec_nanos() as i32),
-        });
-        let tsp = ts.as_ref().map_or(std::ptr::null(), |t| t as *const libc::timespec);
-        // SAFETY: pfd is a valid pollfd array of length 1; tsp is null or points to ts.
-        let r = cvt(unsafe { libc::ppoll(&mut pfd, 1, tsp, std::ptr::null()) })?;
-        if r == 0 {
+        if !wait_readable(self.fd.as_raw_fd(), self.read_timeout)? {
             return Err(io::Error::new(io::ErrorKind::TimedOut, "read timed out"));
         }
         // SAFETY: buf is valid for buf.len() bytes.
@@ -117,6 +182,10 @@ impl TimeoutStream for FdStream {
     fn set_read_timeout(&mut self, timeout: Option<Duration>) -> io::Result<()> {
         self.read_timeout = timeout;
         Ok(())
+    }
+    fn read_within(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
+        self.read_timeout = Some(timeout);
+        self.read(buf)
     }
     fn set_write_timeout(&mut self, _timeout: Option<Duration>) -> io::Result<()> {
         Ok(())

@@ -78,6 +78,30 @@ struct Cli {
     /// set the amplifier fault flag after S s
     #[arg(long, value_name = "S", allow_hyphen_values = true)]
     amplifier_fault_after: Option<f64>,
+    /// the position gauge fails low (reads code 0, no status bit) after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    position_zero_after: Option<f64>,
+    /// go to the safe state without a fault code (SAFE_STATE, heartbeat state 3, fault 0) after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    safe_state_after: Option<f64>,
+    /// only the heartbeat reports state 3 with fault 0 after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    heartbeat_safe_after: Option<f64>,
+    /// SLCAN: answer one BEL (adapter error) after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    adapter_error_after: Option<f64>,
+    /// close the connection after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    close_after: Option<f64>,
+    /// grant at most R Hz (default: any rate up to 100000 Hz)
+    #[arg(long, value_name = "R", allow_hyphen_values = true)]
+    max_rate_hz: Option<u32>,
+    /// SCHED_FIFO priority of the rig thread (default 70; a rig is real-time)
+    #[arg(long, value_name = "P", allow_hyphen_values = true)]
+    priority: Option<i32>,
+    /// do not try SCHED_FIFO / mlockall
+    #[arg(long)]
+    no_rt: bool,
 }
 
 fn parse_protocol(s: &str) -> Result<Protocol, String> {
@@ -125,6 +149,12 @@ impl Cli {
             nan_position_after_s: self.nan_position_after,
             bus_off_after_s: self.bus_off_after,
             amplifier_fault_after_s: self.amplifier_fault_after,
+            position_zero_after_s: self.position_zero_after,
+            safe_state_after_s: self.safe_state_after,
+            heartbeat_safe_after_s: self.heartbeat_safe_after,
+            adapter_error_after_s: self.adapter_error_after,
+            close_after_s: self.close_after,
+            max_rate_hz: self.max_rate_hz,
         };
         opts.protocol = self.protocol.unwrap_or(Protocol::Slcan);
         opts.node = self.node.unwrap_or(1);
@@ -150,6 +180,12 @@ fn main() {
     let cli = Cli::try_parse().unwrap_or_else(|e| exit_with(&e));
     let opts = cli.to_options();
     let once = cli.once;
+    if !cli.no_rt {
+        // Like a rig's firmware, the emulator runs real-time when it may.
+        for w in piezo_hw::sys::realtime_setup(cli.priority.unwrap_or(70), None).warnings() {
+            eprintln!("piezo-rig-emu: {w}");
+        }
+    }
     if cli.pty {
         let (master, _slave, path) = FdStream::openpty().unwrap_or_else(|e| {
             eprintln!("piezo-rig-emu: openpty failed: {e}");

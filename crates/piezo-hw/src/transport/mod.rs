@@ -2,9 +2,12 @@
 //!
 //! A [`Transport`] sends one message and receives one message with a
 //! timeout. Timeouts are errors ([`TransportError::Timeout`]), never hangs:
-//! byte-stream transports set the stream's read timeout to the time left
-//! before every read, so the stream must implement [`TimeoutStream`]
-//! (TCP and Unix sockets do; serial ports with the `serialport` feature).
+//! byte-stream transports read with [`TimeoutStream::read_within`] the time
+//! left before the deadline (TCP and Unix sockets and terminals wait with
+//! `ppoll`, a high-resolution timer: the wait ends within microseconds of
+//! the deadline, where a socket timeout, `SO_RCVTIMEO`, waits for the
+//! kernel's next tick; serial ports with the `serialport` feature use the
+//! port's own timeout).
 //!
 //! * [`SlcanTransport`] — CAN through an SLCAN adapter (or an emulator on
 //!   a TCP socket / pseudo-terminal), classic or FD frames.
@@ -58,6 +61,12 @@ pub trait Transport {
     fn send(&mut self, msg: &Msg) -> Result<(), TransportError>;
     /// Receive the next message, waiting at most `timeout`.
     fn recv(&mut self, timeout: Duration) -> Result<Msg, TransportError>;
+    /// Received frames or lines that did not decode (bad CRC, COBS, hex,
+    /// length, an unknown id of ours), saturating. What a `Heartbeat`
+    /// reports as its decode errors.
+    fn decode_errors(&self) -> u64 {
+        0
+    }
 }
 
 /// A byte stream whose reads and writes can time out.
@@ -66,6 +75,24 @@ pub trait TimeoutStream: Read + Write {
     fn set_read_timeout(&mut self, timeout: Option<Duration>) -> io::Result<()>;
     /// Set the write timeout (`None` = block).
     fn set_write_timeout(&mut self, timeout: Option<Duration>) -> io::Result<()>;
+    /// Read what is there, waiting at most `timeout` for something to
+    /// arrive: `Ok(n > 0)` bytes, `Ok(0)` the peer closed, an error of kind
+    /// `TimedOut` or `WouldBlock` when nothing came. The default sets the
+    /// read timeout and reads; sockets and terminals override it with a
+    /// high-resolution `ppoll` wait.
+    fn read_within(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
+        self.set_read_timeout(Some(timeout.max(Duration::from_micros(1))))?;
+        self.read(buf)
+    }
+}
+
+/// `ppoll` until readable, then a non-blocking `recv`.
+#[cfg(target_os = "linux")]
+fn socket_read_within(fd: std::os::fd::RawFd, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
+    if !crate::sys::wait_readable(fd, Some(timeout))? {
+        return Err(io::Error::new(io::ErrorKind::TimedOut, "read timed out"));
+    }
+    crate::sys::recv_nonblocking(fd, buf)
 }
 
 impl TimeoutStream for std::net::TcpStream {
@@ -74,6 +101,10 @@ impl TimeoutStream for std::net::TcpStream {
     }
     fn set_write_timeout(&mut self, timeout: Option<Duration>) -> io::Result<()> {
         std::net::TcpStream::set_write_timeout(self, timeout)
+    }
+    #[cfg(target_os = "linux")]
+    fn read_within(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
+        socket_read_within(std::os::fd::AsRawFd::as_raw_fd(self), buf, timeout)
     }
 }
 
@@ -84,6 +115,10 @@ impl TimeoutStream for std::os::unix::net::UnixStream {
     }
     fn set_write_timeout(&mut self, timeout: Option<Duration>) -> io::Result<()> {
         std::os::unix::net::UnixStream::set_write_timeout(self, timeout)
+    }
+    #[cfg(target_os = "linux")]
+    fn read_within(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
+        socket_read_within(std::os::fd::AsRawFd::as_raw_fd(self), buf, timeout)
     }
 }
 
@@ -138,11 +173,9 @@ impl RxBuffer {
             if now >= deadline {
                 return Ok(false);
             }
-            // Sub-millisecond timeouts matter to a 1-10 kHz loop; SO_RCVTIMEO and
-            // ppoll take microseconds.
-            let left = (deadline - now).max(Duration::from_micros(20));
-            stream.set_read_timeout(Some(left))?;
-            match stream.read(&mut self.buf) {
+            // Sub-millisecond timeouts matter to a 1-10 kHz loop: read_within
+            // waits on a high-resolution timer.
+            match stream.read_within(&mut self.buf, deadline - now) {
                 Ok(0) => return Err(TransportError::Closed),
                 Ok(n) => {
                     self.pos = 0;

@@ -71,4 +71,8 @@ impl<S: TimeoutStream> Transport for SerialTransport<S> {
             }
         }
     }
+
+    fn decode_errors(&self) -> u64 {
+        self.decoder.stats().frames_bad
+    }
 }

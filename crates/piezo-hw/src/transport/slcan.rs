@@ -184,4 +184,8 @@ impl<S: TimeoutStream> Transport for SlcanTransport<S> {
             }
         }
     }
+
+    fn decode_errors(&self) -> u64 {
+        self.stats.bad_lines.saturating_add(self.stats.bad_frames)
+    }
 }

@@ -63,7 +63,10 @@ impl Transport for SocketCanTransport {
             if now >= deadline {
                 return Err(TransportError::Timeout(timeout));
             }
-            self.socket.set_read_timeout((deadline - now).max(Duration::from_micros(20)))?;
+            // ppoll: a high-resolution wait (a socket timeout waits for the kernel's tick).
+            if !crate::sys::wait_readable(std::os::fd::AsRawFd::as_raw_fd(&self.socket), Some(deadline - now))? {
+                continue;
+            }
             let frame = match self.socket.read_frame() {
                 Ok(f) => f,
                 Err(e)
