@@ -889,7 +889,8 @@ fn accounting_holds_when_the_rig_closes_the_link() {
             &config_1khz(),
         );
         assert_eq!(r.code, 5, "{proto}: {}\n{}", r.stdout, r.stderr);
-        assert!(r.stderr.contains("closed"), "{}", r.stderr);
+        // The close itself, or the silence before it (the rig ramps down first).
+        assert!(["closed", "link failed", "dead link"].iter().any(|w| r.stderr.contains(w)), "{}", r.stderr);
         accounted(&r.summary);
         assert!(es["closed_by_rig"].as_bool().unwrap(), "{es}");
     }
