@@ -78,11 +78,13 @@ def _killed_run(tmp_path, hz, wait_for):
     cfg = config_at(hz, tmp_path)
     emu, addr = _emu(cfg)
     log = tmp_path / f"killed_{hz:g}.mcap"
-    p = subprocess.Popen(_rt(cfg, addr, log, 60), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    err = tmp_path / f"killed_{hz:g}.stderr"
+    with open(err, "w") as ef:
+        p = subprocess.Popen(_rt(cfg, addr, log, 60), stdout=subprocess.DEVNULL, stderr=ef)
     try:
         t0 = time.monotonic()
         while _samples(log) < wait_for:
-            assert p.poll() is None, "piezo-rt ended before it was killed"
+            assert p.poll() is None, f"piezo-rt ended before it was killed: {err.read_text()}"
             assert time.monotonic() - t0 < 60, f"the log did not reach {wait_for} samples"
             time.sleep(0.02)
         p.kill()
