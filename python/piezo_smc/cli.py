@@ -1,7 +1,10 @@
 """The ``piezo`` command line.
 
 Exit codes: 0 success (for ``experiments``: every paper bound met), 1 some
-paper bound not met (for ``tune``: no gains within the margins), 2 usage or configuration error.
+paper bound not met (for ``tune``: no gains within the margins), 2 usage or configuration
+error, 3 a simulation failed (the simulated rig stopped, e.g. an ill-posed hysteresis
+state; ``experiments`` still runs and writes the others), 4 the kernel latched a fault
+during a ``simulate`` run (the run is complete and saved), 130 interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -10,12 +13,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import List, Optional
+from typing import Any, Dict, List, Optional
 
 from . import experiments as ex
 from ._native import Config, ConfigError, SimulationError, simulate
 
-EXIT_OK, EXIT_BOUND_FAILED, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_BOUND_FAILED, EXIT_USAGE, EXIT_SIMULATION_FAILED, EXIT_FAULT = 0, 1, 2, 3, 4
+EXIT_INTERRUPTED = 130
 
 
 def _seed(text: str) -> int:
@@ -33,7 +37,7 @@ def _format_analysis(cfg: Config, poles: bool) -> str:
     lines = [f"{'loop':<24} {'spectral radius':>15} {'modulus margin':>15} {'gain margin':>12}  stable"]
     for name, r in cfg.analysis().items():
         lines.append(
-            f"{name:<24} {r['spectral_radius']:>15.4f} {r['modulus_margin']:>15.4f} "
+            f"{name:<24} {r['spectral_radius']:>15.4g} {r['modulus_margin']:>15.4g} "
             f"{r['gain_margin']:>12.4g}  {'yes' if r['stable'] else 'NO'}"
         )
         if poles:
@@ -46,6 +50,7 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     results = ex.run_experiments(cfg, out_dir=out, progress=ex.stderr_progress)
     rows = ex.bounds(results)
+    sim_failed = ex.failed(results)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
@@ -62,11 +67,28 @@ def cmd_experiments(args: argparse.Namespace) -> int:
             )
         if out is not None:
             print(f"\nfigures and JSON in {out}/")
+    if sim_failed:
+        print(f"simulation failed: {', '.join(sim_failed)} (results.json has the reasons)", file=sys.stderr)
+        return EXIT_SIMULATION_FAILED
     failed = [r["experiment"] for r in rows if not r["pass"]]
     if failed:
         print(f"paper bounds not met: {', '.join(failed)}", file=sys.stderr)
         return EXIT_BOUND_FAILED
     return EXIT_OK
+
+
+def _summary(mode: str, run: Dict[str, Any]) -> str:
+    """The error that matters in ``mode``, in the unit of the reference."""
+    if mode == "position":
+        return f"max |reference - x| = {abs(run['reference'] - run['x_m']).max():.4g} m"
+    if mode == "force":
+        return f"max |reference - F_ext| = {abs(run['reference'] - run['f_ext_n']).max():.4g} N"
+    # open loop: the reference is the control voltage, not a position
+    return (
+        f"reference (v_ctr) {run['reference'].min():.4g} .. {run['reference'].max():.4g} V, "
+        f"x {run['x_m'].min():.4g} .. {run['x_m'].max():.4g} m, "
+        f"max |x - x_hat| = {abs(run['x_m'] - run['x_hat_m']).max():.4g} m"
+    )
 
 
 def _run_path(out: Path, name: Optional[str], several: bool) -> Path:
@@ -89,17 +111,33 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if not names:
             print("error: the configuration has no scenarios (give --scenario or --reference)", file=sys.stderr)
             return EXIT_USAGE
+    for name in names:  # an unknown name is a usage error before anything runs
+        if name is not None:
+            cfg.scenario_info(name)
     several = len(names) > 1
     options = {"mode": args.mode, "compensation": args.compensation, "seed": args.seed}
+    faulted: List[str] = []
+    sim_failed: List[str] = []
     for i, name in enumerate(names, 1):
         if several:
             ex.stderr_progress(f"[{i}/{len(names)}] {name}")
-        run = simulate(cfg, name, reference=reference, external_force=force, **options)
-        label = name or f"{args.reference} ({run['mode']}, compensation {'on' if run['compensation'] else 'off'})"
-        err = run["reference"] - run["x_m"]
+        label = name or str(args.reference)
+        try:
+            run = simulate(cfg, name, reference=reference, external_force=force, **options)
+        except SimulationError as e:
+            print(f"{label}: simulation failed: {e}", file=sys.stderr)
+            sim_failed.append(label)
+            continue
+        if name is None:
+            label = f"{args.reference} ({run['mode']}, compensation {'on' if run['compensation'] else 'off'})"
+        fault = run["first_fault"]
+        if fault is not None:
+            faulted.append(label)
+            fault = f"{fault} at t = {run['first_fault_time_s']:g} s"
+        periods = len(run["time_s"])
         print(
-            f"{label}: {len(run['time_s'])} periods, first fault: {run['first_fault'] or 'none'}, "
-            f"max |reference - x| = {abs(err).max():.4g}"
+            f"{label}: {periods} periods, mode {run['mode']}, first fault: {fault or 'none'}, "
+            f"{_summary(run['mode'], run)}"
         )
         if args.out:
             save_run(_run_path(Path(args.out), name, several), run, cfg)
@@ -108,6 +146,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             if several:
                 plot = plot.with_name(f"{plot.stem}_{name}{plot.suffix or '.png'}")
             ex.plot_run(run, plot, title=name or str(args.reference))
+    if sim_failed:
+        return EXIT_SIMULATION_FAILED
+    if faulted:
+        print(f"the kernel latched a fault in: {', '.join(faulted)}", file=sys.stderr)
+        return EXIT_FAULT
     return EXIT_OK
 
 
@@ -235,6 +278,17 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     if failures:
         print(f"{failures} run(s) failed (see `failed`)", file=sys.stderr)
         return EXIT_BOUND_FAILED
+
+
+def cmd_log_recover(args: argparse.Namespace) -> int:
+    from . import mcaplog
+
+    if Path(args.out).resolve() == Path(args.log).resolve():
+        print("error: --out must be another file than RUN.mcap", file=sys.stderr)
+        return EXIT_USAGE
+    r = mcaplog.recover(args.log, args.out)
+    state = "complete" if r["complete"] else "cut short or damaged; kept every complete message"
+    print(f"{args.log}: {state}; {r['messages']} messages written to {args.out}")
     return EXIT_OK
 
 
@@ -348,6 +402,13 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("config", metavar="CONFIG", nargs="?")
     a.add_argument("--plot", metavar="FILE", help="draw the Bode and sensitivity figure (docs/analysis.md)")
     a.set_defaults(func=cmd_analyze)
+
+    lg = sub.add_parser("log", help="piezo-rt MCAP logs (docs/mcap-log.md)")
+    lsub = lg.add_subparsers(dest="log_command", required=True)
+    lr = lsub.add_parser("recover", help="copy the complete messages of a killed run's log into a complete MCAP file")
+    lr.add_argument("log", metavar="RUN.mcap")
+    lr.add_argument("--out", metavar="FIXED.mcap", required=True)
+    lr.set_defaults(func=cmd_log_recover)
     return p
 
 
@@ -358,12 +419,18 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ConfigError as e:
         print(f"error: invalid configuration: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except MemoryError as e:
+        print(f"error: out of memory: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except SimulationError as e:
         print(f"error: simulation failed: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_SIMULATION_FAILED
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

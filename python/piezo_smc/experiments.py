@@ -24,7 +24,7 @@ from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
-from ._native import Config, simulate
+from ._native import Config, SimulationError, simulate
 
 E1 = "e1_observer_trapezoid"
 E2 = "e2_compensated_open_loop"
@@ -78,16 +78,26 @@ def metrics(name: str, run: Dict[str, Any], metric_from_s: float, learning_cycle
     raise ValueError(f"unknown experiment `{name}` (expected one of: {', '.join(EXPERIMENTS + EXTRA_EXPERIMENTS)})")
 
 
+def failed(results: Dict[str, Dict[str, Any]]) -> List[str]:
+    """The experiments of ``results`` whose simulation failed (they hold ``{"error": reason}``)."""
+    return [name for name, r in results.items() if "error" in r]
+
+
 def run_experiments(
     config: Optional[Config] = None,
     out_dir: Optional[Path] = None,
     progress: Optional[Progress] = None,
     label: str = "",
-) -> Dict[str, Dict[str, float]]:
+) -> Dict[str, Dict[str, Any]]:
     """Runs e1..e5 and those of ``EXTRA_EXPERIMENTS`` the configuration has;
     returns ``{experiment: {metric: value}}``; writes one PNG per experiment into
     ``out_dir`` when given (``e1.png`` ... ``e5.png``, ``e3_learned.png``,
-    ``e3_pid_baseline.png``)."""
+    ``e3_pid_baseline.png``).
+
+    An experiment whose simulation fails (``SimulationError``) does not stop the
+    others: its entry is ``{"error": reason}`` (see :func:`failed`). A run in
+    which the kernel latched a fault keeps its metrics and gets
+    ``"fault": "name: reason at t = ... s"``."""
     cfg = config if config is not None else Config.default()
     present = set(cfg.scenario_names())
     names = list(EXPERIMENTS) + [n for n in EXTRA_EXPERIMENTS if n in present]
@@ -96,8 +106,16 @@ def run_experiments(
         if progress:
             progress(f"[{i}/{len(names)}]{label} {name}")
         info = cfg.scenario_info(name)
-        run = simulate(cfg, name)
+        try:
+            run = simulate(cfg, name)
+        except SimulationError as e:
+            results[name] = {"error": str(e)}
+            if progress:
+                progress(f"  {name}: simulation failed: {e}")
+            continue
         results[name] = metrics(name, run, info["metric_from_s"], info["learning_cycles"])
+        if run["first_fault"] is not None:
+            results[name]["fault"] = f"{run['first_fault']} at t = {run['first_fault_time_s']:g} s"
         if out_dir is not None:
             png = f"{name.split('_')[0]}.png" if name in EXPERIMENTS else f"{name}.png"
             plot_experiment(name, run, info["metric_from_s"], Path(out_dir) / png)
@@ -126,36 +144,43 @@ def bounds(results: Dict[str, Dict[str, Any]]) -> List[Dict[str, Any]]:
     rows = []
     extra = tuple(b for b in ISSUE_BOUNDS if b[0] in results)
     for name, metric, bound, text in PAPER_BOUNDS + extra:
-        value = results[name][metric]
+        value = results[name].get(metric)
         if bound is None:  # e4 must be worse than e3
-            bound = results[E3]["rms_error_m"]
-            ok = math.isfinite(value) and value > bound
+            bound = results[E3].get("rms_error_m")
             relation = ">"
+            ok = value is not None and bound is not None and math.isfinite(value) and value > bound
         else:
-            ok = math.isfinite(value) and value <= bound
             relation = "<="
-        rows.append(
-            {
-                "experiment": name,
-                "metric": metric,
-                "value": value,
-                "relation": relation,
-                "bound": bound,
-                "paper": text,
-                "pass": bool(ok),
-            }
-        )
+            ok = value is not None and math.isfinite(value) and value <= bound
+        row = {
+            "experiment": name,
+            "metric": metric,
+            "value": value,
+            "relation": relation,
+            "bound": bound,
+            "paper": text,
+            "pass": bool(ok),
+        }
+        if "error" in results[name]:
+            row["error"] = results[name]["error"]
+        rows.append(row)
     return rows
 
 
 def format_table(rows: List[Dict[str, Any]]) -> str:
     """The bounds table as text."""
     lines = [f"{'experiment':<30} {'metric':<20} {'value':>12} {'':2} {'bound':>10}  {'':4}  paper"]
+
+    def num(v: Optional[float], width: int) -> str:
+        return f"{'n/a':>{width}}" if v is None else f"{v:>{width}.4g}"
+
     for r in rows:
         lines.append(
-            f"{r['experiment']:<30} {r['metric']:<20} {r['value']:>12.4g} {r['relation']:>2} "
-            f"{r['bound']:>10.4g}  {'PASS' if r['pass'] else 'FAIL':4}  {r['paper']}"
+            f"{r['experiment']:<30} {r['metric']:<20} {num(r['value'], 12)} {r['relation']:>2} "
+            f"{num(r['bound'], 10)}  {'PASS' if r['pass'] else 'FAIL':4}  {r['paper']}"
         )
+        if "error" in r:
+            lines.append(f"{'':<30} simulation failed: {r['error']}")
     return "\n".join(lines)
 
 

@@ -8,7 +8,9 @@
 use numpy::{IntoPyArray, PyReadonlyArray1};
 use pyo3::basic::CompareOp;
 use pyo3::create_exception;
-use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
+use pyo3::exceptions::{
+    PyFileNotFoundError, PyMemoryError, PyOSError, PyPermissionError, PyRuntimeError, PyTypeError, PyValueError,
+};
 use pyo3::prelude::*;
 use pyo3::types::{PyComplex, PyDict, PyList, PyTuple};
 
@@ -32,6 +34,25 @@ create_exception!(_native, SimulationError, PyRuntimeError, "The simulated rig f
 
 fn config_err(e: impl std::fmt::Display) -> PyErr {
     ConfigError::new_err(e.to_string())
+}
+
+/// An OSError of the errno's subclass (FileNotFoundError, ...) that names the path.
+fn os_err(e: &std::io::Error, path: &std::path::Path) -> PyErr {
+    let reason = match e.kind() {
+        std::io::ErrorKind::NotFound => "no such file".to_string(),
+        std::io::ErrorKind::PermissionDenied => "permission denied".to_string(),
+        std::io::ErrorKind::InvalidData => "not UTF-8 text".to_string(),
+        _ => e.to_string(),
+    };
+    let args = (e.raw_os_error().unwrap_or(0), reason, path.display().to_string());
+    match e.kind() {
+        std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(args),
+        std::io::ErrorKind::PermissionDenied => PyPermissionError::new_err(args),
+        std::io::ErrorKind::InvalidData => {
+            ConfigError::new_err(format!("{}: not a text file (not UTF-8)", path.display()))
+        }
+        _ => PyOSError::new_err(args),
+    }
 }
 
 fn run_err(e: &RunError) -> PyErr {
@@ -125,7 +146,7 @@ impl PyConfig {
     /// Reads, parses and validates a TOML file. Raises OSError or ConfigError.
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<Self> {
-        let text = std::fs::read_to_string(&path)?;
+        let text = std::fs::read_to_string(&path).map_err(|e| os_err(&e, &path))?;
         let inner =
             Config::from_toml_str(&text).map_err(|e| ConfigError::new_err(format!("{}: {e}", path.display())))?;
         Ok(Self { inner, text })
@@ -334,6 +355,13 @@ macro_rules! columns_struct {
             fn with_capacity(n: usize) -> Self {
                 Self { $($f: Vec::with_capacity(n),)* fault_code: Vec::with_capacity(n) }
             }
+            /// Room for `n` records, or `Err` if the memory cannot be had.
+            fn try_with_capacity(n: usize) -> Result<Self, ()> {
+                let mut c = Self::default();
+                $(c.$f.try_reserve_exact(n).map_err(|_| ())?;)*
+                c.fault_code.try_reserve_exact(n).map_err(|_| ())?;
+                Ok(c)
+            }
             fn push(&mut self, r: &Record) {
                 $(self.$f.push(r.$f);)*
                 self.fault_code.push(r.fault_code);
@@ -346,6 +374,8 @@ macro_rules! columns_struct {
         }
         /// The record field names, in order.
         const RECORD_FIELDS: &[&str] = &[$(stringify!($f),)* "fault_code"];
+        /// Bytes of one record in [`Columns`].
+        const RECORD_BYTES: usize = [$(stringify!($f),)*].len() * 8 + 2;
         fn record_dict<'py>(py: Python<'py>, r: &Record) -> PyResult<Bound<'py, PyDict>> {
             let d = PyDict::new(py);
             $(d.set_item(stringify!($f), r.$f)?;)*
@@ -355,6 +385,10 @@ macro_rules! columns_struct {
     };
 }
 record_columns!(columns_struct);
+
+/// Periods between two checks for signals in [`simulate`] (about 2 ms of
+/// simulation at 1-2 us per period), so Ctrl-C stops a run at once.
+const CHECK_SIGNALS_PERIODS: usize = 1000;
 
 /// One sample array from Python: 1-D, real (float or integer dtype), not
 /// empty, every sample finite; `name` names it in errors.
@@ -464,6 +498,10 @@ impl PyConfig {
 /// as they have samples. Without a scenario a reference is required, and the
 /// run is in position mode with compensation and feed-forward on, seed 1,
 /// unless `mode`, `compensation`, `feedforward` or `seed` say otherwise.
+///
+/// Every [`CHECK_SIGNALS_PERIODS`] periods the run takes the GIL back for a
+/// moment to check for signals: Ctrl-C raises KeyboardInterrupt at once. The
+/// records are allocated up front (MemoryError, with the size, if they do not fit).
 #[pyfunction]
 #[pyo3(signature = (config, scenario = None, *, reference = None, external_force = None, mode = None,
     compensation = None, feedforward = None, seed = None))]
@@ -503,13 +541,32 @@ fn simulate<'py>(
     let rig = config.inner.rig_params();
     let kp = config.inner.kernel_params();
     drop(config);
-    let result = py.detach(move || {
-        let mut cols = Columns::with_capacity(periods);
-        let summary =
-            piezo_core::scenario::run_samples(rig, kp, &sc, reference.as_deref(), force.as_deref(), |r| cols.push(r));
-        summary.map(|s| (cols, s))
+    let mut cols = Columns::try_with_capacity(periods).map_err(|()| {
+        PyMemoryError::new_err(format!(
+            "simulate: {periods} periods need {:.1} MB for the records, which cannot be allocated",
+            (periods as f64) * RECORD_BYTES as f64 / 1e6
+        ))
+    })?;
+    let mut interrupt: Option<PyErr> = None;
+    let result = py.detach(|| {
+        let stop = |k: usize| {
+            k % CHECK_SIGNALS_PERIODS == 0
+                && Python::attach(|py| py.check_signals()).map_err(|e| interrupt = Some(e)).is_err()
+        };
+        piezo_core::scenario::run_samples_until(
+            rig,
+            kp,
+            &sc,
+            reference.as_deref(),
+            force.as_deref(),
+            |r| cols.push(r),
+            stop,
+        )
     });
-    let (cols, summary) = result.map_err(|e| run_err(&e))?;
+    if let Some(e) = interrupt {
+        return Err(e);
+    }
+    let summary = result.map_err(|e| run_err(&e))?;
     let d = PyDict::new(py);
     cols.into_dict(py, &d)?;
     set_first_fault(py, &d, &summary)?;
