@@ -303,8 +303,8 @@ fn e3_closed_loop_over_tcp_slcan_with_log() {
     assert_eq!(u(&es, "measurements"), u(s, "measurements_received") + u(s, "measurements_missing"));
     // Tracking: the 1 kHz simulation of e3 reaches ~0.7 um rms, 2.4 um max. Over a
     // real-time link on a shared machine a period can be late (counted, held, never
-    // used as fresh), which shows in the maximum: assert that the loop is closed (an
-    // open loop is ~17 um rms on this reference) and that the run stayed inside the
+    // used as fresh), which shows in the maximum: assert that the loop tracks (rms far
+    // below the 24 um amplitude) and that the run stayed inside the
     // following-error limit (exit 0), not the quality of this machine's timing.
     let rms = s["rms_error"].as_f64().unwrap();
     let max = s["max_error"].as_f64().unwrap();
@@ -552,7 +552,7 @@ fn closed_loop_over_a_pty() {
     let _ = child.wait();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     accounted(&r.summary);
-    // The loop is closed (an open loop is ~17 um rms on this reference); how well it
+    // The loop tracks (rms far below the 24 um amplitude); how well it
     // tracks depends on this machine's scheduling of the pty hops, not asserted.
     let rms = r.summary["rms_error"].as_f64().unwrap();
     assert!(rms < 5e-6, "rms {rms:e}\n{}", r.stderr);
