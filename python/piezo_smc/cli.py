@@ -272,6 +272,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     if failures:
         print(f"{failures} run(s) failed (see `failed`)", file=sys.stderr)
         return EXIT_BOUND_FAILED
+    return EXIT_OK
 
 
 def cmd_log_recover(args: argparse.Namespace) -> int:
