@@ -1,5 +1,6 @@
 //! Runs every scenario of the default configuration and prints its metrics.
-//! `cargo run --release -p piezo-core --example experiments`
+//! `cargo run --release -p piezo-core --example experiments [CONFIG]`; overrides from the
+//! environment (docs/gains.md): `SEED`, `DELAY_S`, the `OBS_*` and `CTL_*` gains, filters.
 use piezo_core::config::Config;
 use piezo_core::scenario::run;
 
@@ -69,6 +70,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     if let Some(v) = env("LEAD_FC") {
         cfg.filter.compensation_lead_cutoff_hz = v;
+    }
+    if let Some(v) = env("DELAY_S") {
+        cfg.loop_.delay_s = v;
     }
     if let Some(v) = env("SEED") {
         for sc in cfg.scenario.values_mut() {

@@ -21,6 +21,13 @@
 //!
 //! which splits into the two separate loops when the nominal model matches the
 //! rig. The hysteresis enters as a disturbance and does not change stability.
+//!
+//! A loop delay `delay` (`loop.delay_s`, up to one period) enters `F`, `A` and
+//! `P` as a zero-order hold with a fractional input delay: over each period the
+//! previous command acts for `delay`, the new one for the rest, and the previous
+//! command is an extra state (`F(z) = (z n(z) + n_d(z)) / (z d(z))`, see
+//! [`AmplifiedMechanics::zoh_delayed`]). The observer's own loop `1 + H G_N` has
+//! no delay: `u_c` never leaves the kernel.
 
 use nalgebra::{Complex, SMatrix};
 
@@ -34,8 +41,9 @@ fn modulus(z: Complex<f64>) -> f64 {
     libm::hypot(z.re, z.im)
 }
 
-/// Largest polynomial degree handled.
-const N: usize = 16;
+/// Largest polynomial degree handled (the compensated position loop with a
+/// loop delay has degree 16).
+const N: usize = 24;
 
 /// A polynomial in z, ascending powers, fixed capacity.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -464,20 +472,44 @@ impl Analysis {
         let h = law(&kernel.observer, ts, fg);
         let hc = law(&kernel.controller, ts, fg);
         let gn = nominal_tf(&kernel.nominal, ts);
-        let am = AmplifiedMechanics::zoh(plant, kernel.amplifier.time_constant_s, ts);
-        let (fnum, fden) = am.position_tf();
-        let f = Tf { num: Poly::from_desc(&fnum), den: Poly::from_desc(&fden) };
-        // The amplifier: v(k) = e v(k-1) + (1 - e) v_cmd(k-1), A(z) = (1 - e) / (z - e).
-        let e = libm::exp(-ts / kernel.amplifier.time_constant_s);
-        let (an, ad) = (Poly::from_asc(&[1.0 - e]), Poly::from_asc(&[-e, 1.0]));
+        let tau = kernel.amplifier.time_constant_s;
+        let delay = kernel.delay_s.clamp(0.0, ts);
+        let am = AmplifiedMechanics::zoh_delayed(plant, tau, ts, delay);
+        let f = if am.is_delayed() {
+            let (fnum, fden) = am.delayed_position_tf();
+            Tf { num: Poly::from_desc(&fnum), den: Poly::from_desc(&fden) }
+        } else {
+            let (fnum, fden) = am.position_tf();
+            Tf { num: Poly::from_desc(&fnum), den: Poly::from_desc(&fden) }
+        };
+        // The amplifier: v(k) = e v(k-1) + (1 - e) v_cmd(k-1), A(z) = (1 - e) / (z - e);
+        // with the delay, v(k) = e v(k-1) + b0 v_cmd(k-1) + b1 v_cmd(k-2),
+        // A(z) = (b0 z + b1) / (z (z - e)), b0 = 1 - e_l, b1 = e_l - e, e_l = exp(-(Ts - delay)/tau).
+        let e = libm::exp(-ts / tau);
+        let (an, ad) = if am.is_delayed() {
+            let e_late = libm::exp(-(ts - delay) / tau);
+            (Poly::from_asc(&[e_late - e, 1.0 - e_late]), Poly::from_asc(&[0.0, -e, 1.0]))
+        } else {
+            (Poly::from_asc(&[1.0 - e]), Poly::from_asc(&[-e, 1.0]))
+        };
         // The observer's prediction from the commands, with the nominal mechanics:
-        // P(z) = c (zI - phi)^-1 (phi_v A(z) + gamma_cmd).
-        let nom = AmplifiedMechanics::zoh(&kernel.nominal, kernel.amplifier.time_constant_s, ts);
+        // P(z) = c (zI - phi)^-1 (phi_v A(z) + gamma_cmd + gamma_delayed / z).
+        let nom = AmplifiedMechanics::zoh_delayed(&kernel.nominal, tau, ts, delay);
         let phi_v = nalgebra::Vector2::new(nom.phi[(0, 2)], nom.phi[(1, 2)]);
         let gamma_cmd = nalgebra::Vector2::new(nom.gamma[0], nom.gamma[1]);
         let nv = Poly::from_desc(&nom.mechanical_numerator(&phi_v));
         let nc = Poly::from_desc(&nom.mechanical_numerator(&gamma_cmd));
-        let p = Tf { num: nv.mul(&an).add(&nc.mul(&ad)), den: gn.den.mul(&ad) };
+        let p = if nom.is_delayed() {
+            // phi_v A + (gamma_cmd z + gamma_delayed) / z over the common denominator
+            // z (z - e) = ad.
+            let gamma_delayed = nalgebra::Vector2::new(nom.gamma_delayed[0], nom.gamma_delayed[1]);
+            let nd = Poly::from_desc(&nom.mechanical_numerator(&gamma_delayed));
+            let z = Poly::from_asc(&[0.0, 1.0]);
+            let commands = z.mul(&nc).add(&nd).mul(&Poly::from_asc(&[-e, 1.0]));
+            Tf { num: nv.mul(&an).add(&commands), den: gn.den.mul(&ad) }
+        } else {
+            Tf { num: nv.mul(&an).add(&nc.mul(&ad)), den: gn.den.mul(&ad) }
+        };
 
         let obs_char = h.den.mul(&gn.den).add(&h.num.mul(&gn.num));
         let pos_char = hc.den.mul(&f.den).add(&hc.num.mul(&f.num));

@@ -198,6 +198,7 @@ impl Config {
     pub fn rig_params(&self) -> RigParams {
         RigParams {
             sample_time_s: self.loop_.sample_time_s,
+            delay_s: self.loop_.delay_s,
             plant: self.plant,
             amplifier: self.amplifier,
             sensors: self.sensors,
@@ -209,6 +210,7 @@ impl Config {
     pub fn kernel_params(&self) -> KernelParams {
         KernelParams {
             sample_time_s: self.loop_.sample_time_s,
+            delay_s: self.loop_.delay_s,
             nominal: self.nominal,
             amplifier: self.amplifier,
             sensors: self.sensors,

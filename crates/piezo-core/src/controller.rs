@@ -4,7 +4,7 @@
 //! Both add the increment of (14) (their input raises their output). The
 //! position controller adds the nominal equivalent control of the reference,
 //! `v_ff = (m_N x_ref'' + c_N x_ref' + k_N x_ref) / T_N`, evaluated half a period
-//! plus the amplifier's lag ahead (the command is held over the period): on the compensated plant (15)
+//! plus the amplifier's lag and the loop delay ahead (the command is held over the period): on the compensated plant (15)
 //! that is the control that keeps `sigma_x = 0`, and (14) only has to correct
 //! what the nominal model misses. See `docs/gains.md`.
 
@@ -39,7 +39,7 @@ impl PositionController {
     /// A controller with `gains`, the nominal model for the feed-forward, period
     /// `sample_time_s`, velocity filter `velocity_cutoff_hz`, output bound
     /// `u_limit_v` on the law's accumulated output, and the feed-forward's lead
-    /// `lead_s` (half a period for the hold plus the amplifier's lag).
+    /// `lead_s` (half a period for the hold, the amplifier's lag and the loop delay).
     pub fn new(
         gains: SmcGains,
         nominal: PlantParams,

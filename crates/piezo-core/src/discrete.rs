@@ -61,18 +61,38 @@ pub fn dc_group_delay_s(num: &[f64], den: &[f64], ts: f64) -> f64 {
 }
 
 /// The amplifier (first-order lag `tau`) in series with the mechanics, sampled
-/// with a held command: state `[x, x', v]`.
+/// with a held command that takes effect `delay` after the sampling instant
+/// (zero-order hold with a fractional input delay, `0 <= delay <= Ts`): state
+/// `[x, x', v]`,
+///
+/// ```text
+/// s(k+1) = phi s(k) + gamma u(k) + gamma_delayed u(k-1)
+/// ```
+///
+/// with `gamma = int_0^{Ts-delay} e^{A t} B dt` (the new command, applied for
+/// `Ts - delay`) and `gamma_delayed = e^{A (Ts-delay)} int_0^delay e^{A t} B dt`
+/// (the previous command, still applied for the first `delay`). Augmenting the
+/// state with the previous command gives a fourth state; without delay
+/// `gamma_delayed` is zero.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AmplifiedMechanics {
     /// State transition over one period.
     pub phi: Matrix3<f64>,
-    /// Input gain over one period, per V of command.
+    /// Input gain over one period, per V of the new command.
     pub gamma: Vector3<f64>,
+    /// Input gain over one period, per V of the previous command (zero without delay).
+    pub gamma_delayed: Vector3<f64>,
 }
 
 impl AmplifiedMechanics {
-    /// Discretises amplifier and mechanics of `p` for a period `ts`.
+    /// Discretises amplifier and mechanics of `p` for a period `ts`, without delay.
     pub fn zoh(p: &PlantParams, tau_s: f64, ts: f64) -> Self {
+        Self::zoh_delayed(p, tau_s, ts, 0.0)
+    }
+
+    /// Discretises amplifier and mechanics of `p` for a period `ts`, the command
+    /// taking effect `delay_s` (clamped to `[0, ts]`) after the sampling instant.
+    pub fn zoh_delayed(p: &PlantParams, tau_s: f64, ts: f64, delay_s: f64) -> Self {
         let (m, c, k, t) = (p.mass_kg, p.damping_n_s_per_m, p.stiffness_n_per_m, p.transformer_ratio_n_per_v);
         #[rustfmt::skip]
         let aug = Matrix4::new(
@@ -80,9 +100,42 @@ impl AmplifiedMechanics {
             -k / m, -c / m, t / m,      0.0,
             0.0,    0.0,    -1.0 / tau_s, 1.0 / tau_s,
             0.0,    0.0,    0.0,        0.0,
-        ) * ts;
-        let e = expm(&aug);
-        Self { phi: Matrix3::from_fn(|i, j| e[(i, j)]), gamma: Vector3::new(e[(0, 3)], e[(1, 3)], e[(2, 3)]) }
+        );
+        let delay = delay_s.clamp(0.0, ts);
+        let e = expm(&(aug * ts));
+        let phi = Matrix3::from_fn(|i, j| e[(i, j)]);
+        if delay == 0.0 {
+            return Self { phi, gamma: Vector3::new(e[(0, 3)], e[(1, 3)], e[(2, 3)]), gamma_delayed: Vector3::zeros() };
+        }
+        let late = expm(&(aug * (ts - delay)));
+        let early = expm(&(aug * delay));
+        let late_phi = Matrix3::from_fn(|i, j| late[(i, j)]);
+        Self {
+            phi,
+            gamma: Vector3::new(late[(0, 3)], late[(1, 3)], late[(2, 3)]),
+            gamma_delayed: late_phi * Vector3::new(early[(0, 3)], early[(1, 3)], early[(2, 3)]),
+        }
+    }
+
+    /// Whether the command is delayed (`gamma_delayed` not zero).
+    pub fn is_delayed(&self) -> bool {
+        self.gamma_delayed.iter().any(|g| *g != 0.0)
+    }
+
+    /// Transfer function from command to position with the delay:
+    /// `(z n(z) + n_d(z)) / (z den(z))`, `n` and `n_d` the numerators of `gamma`
+    /// and `gamma_delayed` (den monic degree 4, num degree 3; descending powers).
+    /// Without delay it is [`AmplifiedMechanics::position_tf`] times `z / z`.
+    pub fn delayed_position_tf(&self) -> ([f64; 4], [f64; 5]) {
+        self.delayed_state_tf(0)
+    }
+
+    /// As [`AmplifiedMechanics::delayed_position_tf`], to state component `index`.
+    pub fn delayed_state_tf(&self, index: usize) -> ([f64; 4], [f64; 5]) {
+        let den = charpoly3(&self.phi);
+        let n = self.input_numerator(index, &self.gamma);
+        let nd = self.input_numerator(index, &self.gamma_delayed);
+        ([n[0], n[1] + nd[0], n[2] + nd[1], nd[2]], [den[0], den[1], den[2], den[3], 0.0])
     }
 
     /// Transfer function from command to position (den monic degree 3, num degree 2).
@@ -106,13 +159,19 @@ impl AmplifiedMechanics {
     /// Transfer function from command to state component `index`:
     /// num = det(zI - phi + gamma e_index^T) - det(zI - phi).
     fn state_tf(&self, index: usize) -> ([f64; 3], [f64; 4]) {
+        (self.input_numerator(index, &self.gamma), charpoly3(&self.phi))
+    }
+
+    /// Numerator of `e_index^T (zI - phi)^{-1} b` (descending powers, degree 2):
+    /// `det(zI - phi + b e_index^T) - det(zI - phi)`.
+    fn input_numerator(&self, index: usize, b: &Vector3<f64>) -> [f64; 3] {
         let den = charpoly3(&self.phi);
         let mut bc = Matrix3::zeros();
         for i in 0..3 {
-            bc[(i, index)] = self.gamma[i];
+            bc[(i, index)] = b[i];
         }
         let d2 = charpoly3(&(self.phi - bc));
-        ([d2[1] - den[1], d2[2] - den[2], d2[3] - den[3]], den)
+        [d2[1] - den[1], d2[2] - den[2], d2[3] - den[3]]
     }
 }
 

@@ -161,7 +161,9 @@ impl Kernel {
         // sampling instants. Sampled, the nominal mechanics lag the amplified ones
         // by the difference of their low-frequency group delays (189 us on the
         // reference rig), which the observer (it models the amplifier) does not
-        // put into u_c. See `docs/gains.md`.
+        // put into u_c. See `docs/gains.md`. A loop delay (`loop.delay_s`) delays
+        // both alike (e2's nominal model gets v_ctr with the rig's timing), so
+        // the matching does not depend on it.
         let (gn_num, gn_den) = Mechanics::zoh(&n, ts).position_tf();
         let (p_num, p_den) = AmplifiedMechanics::zoh(&n, amp.time_constant_s, ts).position_tf();
         let lag = dc_group_delay_s(&gn_num, &gn_den, ts) - dc_group_delay_s(&p_num, &p_den, ts);
@@ -176,7 +178,8 @@ impl Kernel {
                 params.observer,
                 ts,
                 params.filter.velocity_cutoff_hz,
-            ),
+            )
+            .with_delay(params.delay_s),
             hysteresis: HysteresisEstimator::new(Duhem {
                 params: n.hysteresis,
                 capacitance_f: n.capacitance_f,
@@ -193,7 +196,7 @@ impl Kernel {
                 ts,
                 params.filter.velocity_cutoff_hz,
                 span,
-                0.5 * ts + amp.time_constant_s,
+                0.5 * ts + amp.time_constant_s + params.delay_s,
             ),
             force: ForceController::new(
                 params.force_controller,

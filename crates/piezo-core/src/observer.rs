@@ -38,6 +38,16 @@
 //! updates `u_c(k)`. Feeding the model with the held end-of-period voltage
 //! instead leaves a mismatch of the order of `tau / Ts` of every voltage step,
 //! which the loop analysis shows destabilises the compensated loop.
+//!
+//! # Loop delay
+//!
+//! With a loop delay `delay` (`loop.delay_s`, set by
+//! [`DisturbanceObserver::with_delay`]) a command acts `delay` after the sample
+//! it answers, so over the period that just ended the rig had the command before
+//! last, `v_cmd(k-2)`, for the first `delay` and `v_cmd(k-1)` for the rest. The
+//! prediction uses both, through the zero-order hold with a fractional input
+//! delay of [`AmplifiedMechanics::zoh_delayed`] (the previous command is the
+//! augmented state). The loop analysis models the same delay.
 
 use nalgebra::Vector2;
 
@@ -65,7 +75,11 @@ pub struct DisturbanceObserver {
     mech: Mechanics,
     voltage_gain: Vector2<f64>,
     command_gain: Vector2<f64>,
+    delayed_command_gain: Vector2<f64>,
     last_v: f64,
+    previous_command_v: f64,
+    nominal_amplifier_tau_s: f64,
+    sample_time_s: f64,
     nominal: PlantParams,
     c: f64,
     law: IncrementalSmc,
@@ -93,7 +107,11 @@ impl DisturbanceObserver {
             mech: Mechanics::zoh(&nominal, sample_time_s),
             voltage_gain: Vector2::new(amp.phi[(0, 2)], amp.phi[(1, 2)]),
             command_gain: Vector2::new(amp.gamma[0], amp.gamma[1]),
+            delayed_command_gain: Vector2::zeros(),
             last_v: 0.0,
+            previous_command_v: 0.0,
+            nominal_amplifier_tau_s: amplifier_tau_s,
+            sample_time_s,
             nominal,
             c: gains.c,
             law: IncrementalSmc::new(gains, sample_time_s, -U_C_LIMIT_V, U_C_LIMIT_V),
@@ -101,6 +119,17 @@ impl DisturbanceObserver {
             state: Vector2::zeros(),
             started: false,
         }
+    }
+
+    /// The same observer for a rig whose commands take effect `delay_s` after
+    /// the sample (`0 <= delay_s <= sample_time_s`, clamped): the prediction
+    /// holds the previous command for the first `delay_s` of each period.
+    pub fn with_delay(mut self, delay_s: f64) -> Self {
+        let amp =
+            AmplifiedMechanics::zoh_delayed(&self.nominal, self.nominal_amplifier_tau_s, self.sample_time_s, delay_s);
+        self.command_gain = Vector2::new(amp.gamma[0], amp.gamma[1]);
+        self.delayed_command_gain = Vector2::new(amp.gamma_delayed[0], amp.gamma_delayed[1]);
+        self
     }
 
     /// Forgets the state; the next update starts at the measurement.
@@ -116,21 +145,27 @@ impl DisturbanceObserver {
     pub fn start_at(&mut self, x_hat_m: f64, u_c_v: f64, v_v: f64) {
         self.state = Vector2::new(x_hat_m, 0.0);
         self.last_v = v_v;
+        self.previous_command_v = v_v;
         self.law.reset_to(u_c_v);
         self.velocity.reset();
         self.started = true;
     }
 
     /// One period: measured position `x_m` and amplifier voltage `v_v`, and the
-    /// command `last_command_v` the kernel issued one period ago.
+    /// command `last_command_v` the kernel issued one period ago (the one before
+    /// it, for the delay, is remembered from the previous call).
     #[inline]
     pub fn update(&mut self, x_m: f64, v_v: f64, last_command_v: f64) -> ObserverOutput {
         if self.started {
-            self.state =
-                self.mech.phi * self.state + self.voltage_gain * self.last_v + self.command_gain * last_command_v
-                    - self.mech.gamma * self.law.output();
+            self.state = self.mech.phi * self.state
+                + self.voltage_gain * self.last_v
+                + self.command_gain * last_command_v
+                + self.delayed_command_gain * self.previous_command_v
+                - self.mech.gamma * self.law.output();
             self.last_v = v_v;
+            self.previous_command_v = last_command_v;
         } else {
+            self.previous_command_v = last_command_v;
             self.last_v = v_v;
             // Bumpless start: the model at the measurement, at rest, and u_c at
             // the static disturbance v - k x / T.

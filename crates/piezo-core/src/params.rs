@@ -460,6 +460,12 @@ impl SimulatorParams {
 pub struct LoopParams {
     /// The control period `Ts` in s.
     pub sample_time_s: f64,
+    /// The loop delay in s, from 0 to one period: how long after the sampling
+    /// instant a command takes effect. Within each period the previous command
+    /// stays applied for `delay_s`, then the new one (default 0: the command
+    /// acts at the sampling instant, as on the paper's dSPACE).
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub delay_s: f64,
 }
 
 impl LoopParams {
@@ -473,6 +479,14 @@ impl LoopParams {
                 value: self.sample_time_s,
             });
         }
+        non_negative("loop.delay_s", self.delay_s)?;
+        if self.delay_s > self.sample_time_s {
+            return Err(ParamError {
+                field: "loop.delay_s",
+                reason: "must be at most one period, loop.sample_time_s",
+                value: self.delay_s,
+            });
+        }
         Ok(())
     }
 }
@@ -483,6 +497,8 @@ impl LoopParams {
 pub struct KernelParams {
     /// Control period.
     pub sample_time_s: f64,
+    /// Loop delay (`loop.delay_s`): the command acts this long after the sample.
+    pub delay_s: f64,
     /// The nominal model of the stack (eqs. (8), (9) and the hysteresis estimator).
     pub nominal: PlantParams,
     /// Amplifier: output range and lag (the feed-forward leads by the lag).
@@ -504,7 +520,7 @@ pub struct KernelParams {
 impl KernelParams {
     /// Validates every part.
     pub fn validate(&self) -> Result<(), ParamError> {
-        LoopParams { sample_time_s: self.sample_time_s }.validate()?;
+        LoopParams { sample_time_s: self.sample_time_s, delay_s: self.delay_s }.validate()?;
         self.nominal.validate(Prefix::Nominal)?;
         self.amplifier.validate()?;
         self.sensors.validate()?;
@@ -521,6 +537,9 @@ impl KernelParams {
 pub struct RigParams {
     /// Control period (the rig samples once per period).
     pub sample_time_s: f64,
+    /// Loop delay (`loop.delay_s`): each command takes effect this long after
+    /// the sample it answers; until then the previous one stays applied.
+    pub delay_s: f64,
     /// The true plant.
     pub plant: PlantParams,
     /// The amplifier.
@@ -534,7 +553,7 @@ pub struct RigParams {
 impl RigParams {
     /// Validates every part.
     pub fn validate(&self) -> Result<(), ParamError> {
-        LoopParams { sample_time_s: self.sample_time_s }.validate()?;
+        LoopParams { sample_time_s: self.sample_time_s, delay_s: self.delay_s }.validate()?;
         self.plant.validate(Prefix::Plant)?;
         self.amplifier.validate()?;
         self.sensors.validate()?;

@@ -8,7 +8,10 @@
 //! The state `[x, x', v, v_h]` (position, velocity, amplifier output, hysteresis
 //! voltage; the charge follows from `q = C (v - v_h) + T x`) is advanced over
 //! `simulator.substeps` equal sub-steps of each control period, the command held
-//! over the period (zero-order hold):
+//! over the period (zero-order hold). With a loop delay (`loop.delay_s`) the
+//! period is two spans with held commands, `[0, delay_s)` with the previous
+//! command and `[delay_s, Ts)` with the new one, each in sub-steps no longer
+//! than `Ts / substeps`:
 //!
 //! * the amplifier `v' = (u - v) / tau` is solved exactly;
 //! * the hysteresis is not integrated in time: (7) is rate-independent, so along
@@ -456,7 +459,12 @@ impl SimulatedRig {
         r
     }
 
-    /// Advances one control period with `command_v` (before the DAC) held.
+    /// Advances one control period with the command `command_v` (before the DAC).
+    ///
+    /// The loop delay `delay_s` (`loop.delay_s`) splits the period into two spans
+    /// with held commands: `[0, delay_s)` with the previous command still applied,
+    /// then `[delay_s, Ts)` with the new one (a zero-order hold delayed by
+    /// `delay_s`). With `delay_s = 0` the new command acts over the whole period.
     ///
     /// # Errors
     /// A non-finite command, an ill-posed hysteresis state, or a non-finite state;
@@ -466,16 +474,47 @@ impl SimulatedRig {
             return Err(SimError::NonFiniteCommand);
         }
         let u = self.dac(command_v);
-        self.command_v = u;
-        let n = self.params.simulator.substeps;
-        let h = self.substep_s;
+        let ts = self.params.sample_time_s;
+        let delay = self.params.delay_s;
         let t0 = self.time_s;
-        let contact = self.force_override.is_none() && matches!(self.environment, ExternalForce::Contact { .. });
         // Work on copies: a period either completes or leaves the rig as it was.
-        let mut state = self.state;
-        let mut current = self.branch;
-        for i in 0..n {
-            let t = t0 + h * f64::from(i);
+        let (mut state, mut current) = (self.state, self.branch);
+        if delay > 0.0 {
+            (state, current) = self.hold(state, current, t0, delay, self.command_v)?;
+        }
+        if delay < ts {
+            (state, current) = self.hold(state, current, t0 + delay, ts - delay, u)?;
+        }
+        // At rest the ringing decays towards zero velocity: skip the subnormal
+        // numbers, on which arithmetic is many times slower.
+        if state.v_m_per_s.abs() < crate::filter::TINY {
+            state.v_m_per_s = 0.0;
+        }
+        self.command_v = u;
+        self.state = state;
+        self.branch = current;
+        self.time_s = t0 + ts;
+        self.sequence = self.sequence.wrapping_add(1);
+        Ok(())
+    }
+
+    /// Integrates `length` s from `state` at time `t_start` under the held
+    /// command `u`, in sub-steps no longer than the configured one
+    /// (`sample_time_s / simulator.substeps`; exactly that for a whole period).
+    fn hold(
+        &self,
+        mut state: PlantState,
+        mut current: Option<Branch>,
+        t_start: f64,
+        length: f64,
+        u: f64,
+    ) -> Result<(PlantState, Option<Branch>), SimError> {
+        let n = libm::ceil(length / self.substep_s * (1.0 - 1e-12)).max(1.0);
+        let h = length / n;
+        let r6 = if h == self.substep_s { self.r6 } else { libm::exp(-h * self.inv_tau / 6.0) };
+        let contact = self.force_override.is_none() && matches!(self.environment, ExternalForce::Contact { .. });
+        for i in 0..n as u32 {
+            let t = t_start + h * f64::from(i);
             let s = state;
             // The direction of the hysteresis branch: the sign of the drive, or
             // the last one while the drive is exactly zero (at rest).
@@ -488,7 +527,7 @@ impl SimulatedRig {
                 current.map_or(1.0, |b| b.sign())
             };
             let mut branch = self.branch_for(current, &s, sign)?;
-            let span = Span { t, h, r6: self.r6 };
+            let span = Span { t, h, r6 };
             let trial = self.substep_any(contact, &s, &branch, span, u, (r0 != 0.0).then_some(r0));
             let next = match trial {
                 Ok(next) => next,
@@ -503,7 +542,7 @@ impl SimulatedRig {
                     let p = &self.params.plant;
                     let w_mid = p.capacitance_f * mid.voltage_v + p.transformer_ratio_n_per_v * mid.x_m;
                     branch = self.duhem.branch(mid.v_h_v, w_mid, -sign)?;
-                    let rest = Span { t: t + h1, h: h - h1, r6: self.r6 / r6_1 };
+                    let rest = Span { t: t + h1, h: h - h1, r6: r6 / r6_1 };
                     self.substep_any(contact, &mid, &branch, rest, u, None).unwrap_or(mid)
                 }
             };
@@ -517,16 +556,7 @@ impl SimulatedRig {
             }
             state = next;
         }
-        // At rest the ringing decays towards zero velocity: skip the subnormal
-        // numbers, on which arithmetic is many times slower.
-        if state.v_m_per_s.abs() < crate::filter::TINY {
-            state.v_m_per_s = 0.0;
-        }
-        self.state = state;
-        self.branch = current;
-        self.time_s = t0 + self.params.sample_time_s;
-        self.sequence = self.sequence.wrapping_add(1);
-        Ok(())
+        Ok((state, current))
     }
 
     fn noise(&mut self, rms: f64) -> f64 {

@@ -68,7 +68,8 @@ pub struct Record {
     pub x_measured_m: f64,
     /// Observer estimate `x_hat` in m.
     pub x_hat_m: f64,
-    /// Nominal model (15) driven by the same `v_ctr`, in m.
+    /// Nominal model (15) driven by the same `v_ctr` with the rig's timing
+    /// (held over each period, delayed by `loop.delay_s`), in m.
     pub x_nominal_m: f64,
     /// Command to the amplifier in V.
     pub voltage_command_v: f64,
@@ -131,7 +132,9 @@ pub struct Simulation {
     /// The kernel.
     pub kernel: Kernel,
     nominal: Mechanics,
+    nominal_delayed: Option<(Mechanics, Mechanics)>,
     nominal_state: Vector2<f64>,
+    previous_v_ctr_v: Option<f64>,
     sample_time_s: f64,
     period: u64,
 }
@@ -158,7 +161,14 @@ impl Simulation {
             rig: rig_sim,
             kernel: k,
             nominal: Mechanics::zoh(&kernel.nominal, kernel.sample_time_s),
+            // With the rig's loop delay, the nominal model gets v_ctr with the same
+            // timing: the previous value for the first delay_s of each period.
+            nominal_delayed: (rig.delay_s > 0.0).then(|| {
+                let delay = rig.delay_s.min(kernel.sample_time_s);
+                (Mechanics::zoh(&kernel.nominal, delay), Mechanics::zoh(&kernel.nominal, kernel.sample_time_s - delay))
+            }),
             nominal_state: Vector2::new(x0, 0.0),
+            previous_v_ctr_v: None,
             sample_time_s: kernel.sample_time_s,
             period: 0,
         })
@@ -233,7 +243,14 @@ impl Simulation {
             None => self.rig.advance(out.voltage_v),
         }
         .map_err(|error| RunError::Sim { time_s: t, error })?;
-        self.nominal_state = self.nominal.phi * self.nominal_state + self.nominal.gamma * tel.v_ctr_v;
+        if let Some((early, late)) = &self.nominal_delayed {
+            let previous = self.previous_v_ctr_v.unwrap_or(tel.v_ctr_v);
+            let mid = early.phi * self.nominal_state + early.gamma * previous;
+            self.nominal_state = late.phi * mid + late.gamma * tel.v_ctr_v;
+        } else {
+            self.nominal_state = self.nominal.phi * self.nominal_state + self.nominal.gamma * tel.v_ctr_v;
+        }
+        self.previous_v_ctr_v = Some(tel.v_ctr_v);
         self.period += 1;
         Ok(rec)
     }
