@@ -292,10 +292,15 @@ def format_nominal_mismatch(report: Dict[str, Any]) -> str:
             lines.append(f"  {label}: configuration rejected: {case['error']}")
             continue
         r = case["results"]
+
+        def show(name: str, metric: str, r: Dict[str, Any] = r) -> str:
+            # an experiment whose simulation failed holds {"error": reason}
+            return "failed" if "error" in r[name] else f"{r[name][metric]:.3g}"
+
         lines.append(
-            f"  {label}: e1 max {r[ex.E1]['max_error_m']:.3g} m, e2 max {r[ex.E2]['max_error_m']:.3g} m, "
-            f"e3 rms {r[ex.E3]['rms_error_m']:.3g} m, e4 rms {r[ex.E4]['rms_error_m']:.3g} m, "
-            f"e5 rel {r[ex.E5]['rms_error_relative']:.3g}; bounds met: "
+            f"  {label}: e1 max {show(ex.E1, 'max_error_m')} m, e2 max {show(ex.E2, 'max_error_m')} m, "
+            f"e3 rms {show(ex.E3, 'rms_error_m')} m, e4 rms {show(ex.E4, 'rms_error_m')} m, "
+            f"e5 rel {show(ex.E5, 'rms_error_relative')}; bounds met: "
             f"{sum(case['bounds'].values())}/{len(case['bounds'])}"
         )
     return "\n".join(lines)

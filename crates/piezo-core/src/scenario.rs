@@ -11,6 +11,12 @@ use crate::reference::{Reference, SampledReference, Setpoint, Signal};
 use crate::safety::Fault;
 use nalgebra::Vector2;
 
+/// The longest scenario of a configuration, in control periods (1000 s at
+/// 10 kHz). A whole run's records take 146 bytes per period (18 `f64` and a
+/// `u16`), so 1.5 GB at this length. [`Simulation`] itself stores nothing and
+/// runs any length.
+pub const MAX_PERIODS: usize = 10_000_000;
+
 /// What to run: mode, compensation, reference, environment, length, seed.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scenario {
@@ -33,19 +39,47 @@ pub struct Scenario {
 }
 
 impl Scenario {
-    /// Checks the parameters.
+    /// Checks the parameters; durations against no sample time (see
+    /// [`Scenario::validate_for`]).
     pub fn validate(&self) -> Result<(), ParamError> {
-        crate::params::positive("scenario.duration_s", self.duration_s)?;
-        crate::params::non_negative("scenario.metric_from_s", self.metric_from_s)?;
+        crate::params::limit::SPAN_S.check("scenario.duration_s", self.duration_s)?;
+        crate::params::limit::TIME_S.check("scenario.metric_from_s", self.metric_from_s)?;
         if self.metric_from_s >= self.duration_s {
             return Err(ParamError {
                 field: "scenario.metric_from_s",
-                reason: "must be before scenario.duration_s",
+                reason: "must be before duration_s",
                 value: self.metric_from_s,
             });
         }
-        self.reference.validate("scenario.reference")?;
+        let level = match self.mode {
+            Mode::OpenLoop => crate::params::limit::VOLTAGE_V,
+            Mode::Position => crate::params::limit::POSITION_M,
+            Mode::Force => crate::params::limit::FORCE_N,
+        };
+        self.reference.validate_levels("scenario.reference", level)?;
         self.external_force.validate()
+    }
+
+    /// [`Scenario::validate`], and the run length in periods of `sample_time_s`:
+    /// at least one and at most [`MAX_PERIODS`].
+    pub fn validate_for(&self, sample_time_s: f64) -> Result<(), ParamError> {
+        self.validate()?;
+        let periods = self.duration_s / sample_time_s;
+        if !(periods >= 1.0 - 1e-9) {
+            return Err(ParamError {
+                field: "scenario.duration_s",
+                reason: "must be at least one period of loop.sample_time_s",
+                value: self.duration_s,
+            });
+        }
+        if periods > MAX_PERIODS as f64 {
+            return Err(ParamError {
+                field: "scenario.duration_s",
+                reason: "must be at most 1e7 periods of loop.sample_time_s (1000 s at 10 kHz; the records of a whole run take 146 bytes per period)",
+                value: self.duration_s,
+            });
+        }
+        Ok(())
     }
 
     /// Number of control periods in the run.
@@ -305,7 +339,26 @@ pub fn run_samples<F: FnMut(&Record)>(
     scenario: &Scenario,
     reference: Option<&[f64]>,
     external_force_n: Option<&[f64]>,
+    sink: F,
+) -> Result<Summary, RunError> {
+    run_samples_until(rig, kernel, scenario, reference, external_force_n, sink, |_| false)
+}
+
+/// [`run_samples`], asking `stop` after every period (with the number of
+/// periods run) whether to end the run there; a stopped run returns what ran
+/// (`Summary::periods`). A caller polls for a cancellation this way (the
+/// bindings check for Ctrl-C every 1000 periods).
+///
+/// # Errors
+/// As [`run_samples`].
+pub fn run_samples_until<F: FnMut(&Record), S: FnMut(usize) -> bool>(
+    rig: RigParams,
+    kernel: KernelParams,
+    scenario: &Scenario,
+    reference: Option<&[f64]>,
+    external_force_n: Option<&[f64]>,
     mut sink: F,
+    mut stop: S,
 ) -> Result<Summary, RunError> {
     let ts = kernel.sample_time_s;
     let reference = match reference {
@@ -341,6 +394,9 @@ pub fn run_samples<F: FnMut(&Record)>(
         };
         summary.note(sim.kernel.state(), &rec);
         sink(&rec);
+        if stop(k + 1) {
+            break;
+        }
     }
     Ok(summary)
 }

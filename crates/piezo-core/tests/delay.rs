@@ -1,7 +1,7 @@
 //! The loop delay (`loop.delay_s`): the simulated rig against the kernel's
 //! discrete model of it, and the loop analysis against simulated closed loops.
 //!
-//! With `alpha` -> 0 the rig's Duhem law is linear (`v_h` moves by
+//! With `alpha` -> 0 (its smallest valid value, 1e-9 1/V) the rig's Duhem law is linear (`v_h` moves by
 //! `(C dv + T dx) / (b + C)`), so the rig is exactly the linear plant
 //! [`small_signal_plant`] (with `b` large, its nominal model): the zero-order
 //! hold with a fractional input delay must reproduce its samples, the observer
@@ -24,7 +24,7 @@ fn linear(delay_s: f64) -> (RigParams, KernelParams) {
     let mut cfg = Config::default_config().expect("valid");
     cfg.loop_.delay_s = delay_s;
     // v_h = (C v + T x) / (b + C) -> 0: the rig is its nominal model.
-    cfg.plant.hysteresis.alpha_per_v = 1e-12;
+    cfg.plant.hysteresis.alpha_per_v = 1e-9; // the smallest valid value
     cfg.plant.hysteresis.a_f = 1.0;
     cfg.plant.hysteresis.b_f = 1.0;
     cfg.sensors.position.noise_rms_m = 0.0;
