@@ -8,7 +8,10 @@
 //! The state `[x, x', v, v_h]` (position, velocity, amplifier output, hysteresis
 //! voltage; the charge follows from `q = C (v - v_h) + T x`) is advanced over
 //! `simulator.substeps` equal sub-steps of each control period, the command held
-//! over the period (zero-order hold):
+//! over the period (zero-order hold). With a loop delay (`loop.delay_s`) the
+//! period is two spans with held commands, `[0, delay_s)` with the previous
+//! command and `[delay_s, Ts)` with the new one, each in sub-steps no longer
+//! than `Ts / substeps`:
 //!
 //! * the amplifier `v' = (u - v) / tau` is solved exactly;
 //! * the hysteresis is not integrated in time: (7) is rate-independent, so along
@@ -695,7 +698,12 @@ impl SimulatedRig {
         r
     }
 
-    /// Advances one control period with `command_v` (before the DAC) held.
+    /// Advances one control period with the command `command_v` (before the DAC).
+    ///
+    /// The loop delay `delay_s` (`loop.delay_s`) splits the period into two spans
+    /// with held commands: `[0, delay_s)` with the previous command still applied,
+    /// then `[delay_s, Ts)` with the new one (a zero-order hold delayed by
+    /// `delay_s`). With `delay_s = 0` the new command acts over the whole period.
     ///
     /// # Errors
     /// A non-finite command, an ill-posed hysteresis state, or a non-finite state;
@@ -705,13 +713,22 @@ impl SimulatedRig {
             return Err(SimError::NonFiniteCommand);
         }
         let u = self.dac(command_v);
-        self.command_v = u;
+        let ts = self.params.sample_time_s;
+        let delay = self.params.delay_s;
         let t0 = self.time_s;
         // Work on copies: a period either completes or leaves the rig as it was.
         let mut state = self.state;
         let mut current = self.branch;
         let mut work = StepCount { next_step_s: self.work.next_step_s, ..StepCount::default() };
-        let r = self.integrate(&mut state, &mut current, &mut work, t0, self.params.sample_time_s, u);
+        // `[0, delay)` under the previous command, `[delay, Ts)` under the new
+        // one; with no delay, one span of the whole period.
+        let mut r = Ok(());
+        if delay > 0.0 {
+            r = self.integrate(&mut state, &mut current, &mut work, t0, delay, self.command_v);
+        }
+        if r.is_ok() && delay < ts {
+            r = self.integrate(&mut state, &mut current, &mut work, t0 + delay, ts - delay, u);
+        }
         self.work = work;
         r?;
         // At rest the ringing decays towards zero velocity: skip the subnormal
@@ -719,9 +736,10 @@ impl SimulatedRig {
         if state.v_m_per_s.abs() < crate::filter::TINY {
             state.v_m_per_s = 0.0;
         }
+        self.command_v = u;
         self.state = state;
         self.branch = current;
-        self.time_s = t0 + self.params.sample_time_s;
+        self.time_s = t0 + ts;
         self.sequence = self.sequence.wrapping_add(1);
         Ok(())
     }

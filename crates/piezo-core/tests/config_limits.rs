@@ -54,6 +54,21 @@ fn extreme_values_are_refused_by_name() {
     }
 }
 
+/// `loop.delay_s` lies between 0 and one period, `loop.sample_time_s`.
+#[test]
+fn loop_delay_is_at_most_one_period() {
+    let ts = Config::default_config().unwrap().loop_.sample_time_s;
+    for ok in [0.0, 0.5 * ts, ts] {
+        let text = with_line("sample_time_s", &format!("sample_time_s = {ts:e}\ndelay_s = {ok:e}"));
+        let cfg = Config::from_toml_str(&text).unwrap_or_else(|e| panic!("delay {ok}: {e}"));
+        assert_eq!(cfg.loop_.delay_s, ok);
+    }
+    for bad in ["-1e-9", "2.0e-4", "nan", "inf"] {
+        let msg = error_of(&with_line("sample_time_s", &format!("sample_time_s = {ts:e}\ndelay_s = {bad}")));
+        assert!(msg.contains("`loop.delay_s`") && msg.contains("loop.sample_time_s"), "{bad}: {msg}");
+    }
+}
+
 /// The analysis itself returns on any input, finite or not (the eigenvalue
 /// iteration is bounded): what the validation would have refused gives a
 /// report that is not stable, never a hang.
