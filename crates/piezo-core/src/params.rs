@@ -565,12 +565,28 @@ impl SimulatorParams {
 pub struct LoopParams {
     /// The control period `Ts` in s.
     pub sample_time_s: f64,
+    /// The loop delay in s, from 0 to one period: how long after the sampling
+    /// instant a command takes effect. Within each period the previous command
+    /// stays applied for `delay_s`, then the new one (default 0: the command
+    /// acts at the sampling instant, as on the paper's dSPACE).
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub delay_s: f64,
 }
 
 impl LoopParams {
     /// Checks each field.
     pub fn validate(&self) -> Result<(), ParamError> {
-        limit::SAMPLE_TIME_S.check("loop.sample_time_s", self.sample_time_s)
+        limit::SAMPLE_TIME_S.check("loop.sample_time_s", self.sample_time_s)?;
+        // Between keys: from 0 to one period (NaN and infinities fail both).
+        if self.delay_s >= 0.0 && self.delay_s <= self.sample_time_s {
+            Ok(())
+        } else {
+            Err(ParamError {
+                field: "loop.delay_s",
+                reason: "must be finite, between 0 and loop.sample_time_s (one period)",
+                value: self.delay_s,
+            })
+        }
     }
 }
 
@@ -580,6 +596,8 @@ impl LoopParams {
 pub struct KernelParams {
     /// Control period.
     pub sample_time_s: f64,
+    /// Loop delay (`loop.delay_s`): the command acts this long after the sample.
+    pub delay_s: f64,
     /// The nominal model of the stack (eqs. (8), (9) and the hysteresis estimator).
     pub nominal: PlantParams,
     /// Amplifier: output range and lag (the feed-forward leads by the lag).
@@ -605,7 +623,7 @@ pub struct KernelParams {
 impl KernelParams {
     /// Validates every part.
     pub fn validate(&self) -> Result<(), ParamError> {
-        LoopParams { sample_time_s: self.sample_time_s }.validate()?;
+        LoopParams { sample_time_s: self.sample_time_s, delay_s: self.delay_s }.validate()?;
         self.nominal.validate(Prefix::Nominal)?;
         self.amplifier.validate()?;
         self.sensors.validate()?;
@@ -628,6 +646,9 @@ impl KernelParams {
 pub struct RigParams {
     /// Control period (the rig samples once per period).
     pub sample_time_s: f64,
+    /// Loop delay (`loop.delay_s`): each command takes effect this long after
+    /// the sample it answers; until then the previous one stays applied.
+    pub delay_s: f64,
     /// The true plant.
     pub plant: PlantParams,
     /// The amplifier.
@@ -641,7 +662,7 @@ pub struct RigParams {
 impl RigParams {
     /// Validates every part.
     pub fn validate(&self) -> Result<(), ParamError> {
-        LoopParams { sample_time_s: self.sample_time_s }.validate()?;
+        LoopParams { sample_time_s: self.sample_time_s, delay_s: self.delay_s }.validate()?;
         self.plant.validate(Prefix::Plant)?;
         self.amplifier.validate()?;
         self.sensors.validate()?;
