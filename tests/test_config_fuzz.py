@@ -55,7 +55,7 @@ def documented_ranges() -> Dict[str, Tuple[float, bool, float, bool]]:
         m = re.fullmatch(r"([\[(])\s*([-+0-9.e]+)\s*,\s*([-+0-9.e]+)\s*([\])])", cells[1])
         if not m:
             continue
-        for key in re.findall(r"`([a-z_.]+)`", cells[0]):
+        for key in re.findall(r"`([a-z0-9_.]+)`", cells[0]):
             out[key] = (float(m.group(2)), m.group(1) == "(", float(m.group(3)), m.group(4) == ")")
     return out
 
@@ -73,6 +73,13 @@ RANGES["filter.position_compensation_cutoff_hz"] = RANGES["filter.compensation_l
 )
 RANGES["filter.compensation_lead_s"] = (0.0, False, math.inf, True)
 RANGES["limits.safe_voltage_v"] = RANGES["amplifier.voltage_min_v"]
+for _key in (
+    "pid.derivative_cutoff_hz",
+    "pid.notch_1.frequency_hz",
+    "pid.notch_2.frequency_hz",
+    "learning.q_cutoff_hz",
+):
+    RANGES[_key] = (0.0, True, math.inf, True)  # below Nyquist (q: and the Q-filter's taps), checked in `judge`
 INTEGER_KEYS = {
     "amplifier.dac_bits": (1, 32),
     "sensors.position.adc_bits": (1, 32),
@@ -84,7 +91,16 @@ INTEGER_KEYS = {
 }
 # Tables that may be left out, and keys with a documented default (docs/config.md).
 OPTIONAL_TABLES = {"force_controller", "filter", "limits", "simulator", "sensors.voltage"}
+# Tables that may be left out but whose keys are required when they are there.
+OPTIONAL_KEYED_TABLES = {"pid", "pid.notch_1", "pid.notch_2", "learning"}
 DEFAULTED_KEYS = {"nominal.hysteresis.step_relaxation_per_v", "plant.hysteresis.step_relaxation_per_v"}
+DEFAULTED_KEYS |= {
+    "pid.notch_1.depth",
+    "pid.notch_2.depth",
+    "learning.reference_tolerance_m",
+    "learning.error_window_m",
+}
+LEARNING_CAPACITY, MAX_Q_HALF_WIDTH = 4096, 64  # periods of the table, taps a side (docs/config.md)
 REQUIRED_TABLES = {"plant", "plant.hysteresis", "amplifier", "sensors", "sensors.position", "sensors.force", "loop"}
 REQUIRED_TABLES |= {"observer", "controller", "nominal", "nominal.hysteresis"}
 SCENARIO_KEYS = {
@@ -192,7 +208,7 @@ def judge(doc: Dict[str, Any]) -> Verdict:
                 if isinstance(sub, dict):
                     if full in REQUIRED_TABLES:
                         out.bad(full, "required table missing")
-                    elif full not in OPTIONAL_TABLES:
+                    elif full not in OPTIONAL_TABLES | OPTIONAL_KEYED_TABLES:
                         out.uncertain = True
                 elif path in OPTIONAL_TABLES or full in DEFAULTED_KEYS:
                     pass
@@ -208,7 +224,7 @@ def judge(doc: Dict[str, Any]) -> Verdict:
             if key not in base:
                 if full == "plant.hysteresis.step_relaxation_per_v" and out.number(full, v) not in (None, 0.0):
                     out.bad(full, "must be 0 in the plant")
-                elif full == "nominal.hysteresis.step_relaxation_per_v":
+                elif full in DEFAULTED_KEYS:
                     out.number(full, v, RANGES.get(full))
                 continue
             ref = base[key]
@@ -240,7 +256,7 @@ def judge(doc: Dict[str, Any]) -> Verdict:
         if key not in doc:
             if key in REQUIRED_TABLES:
                 out.bad(key, "required table missing")
-            elif key not in OPTIONAL_TABLES:
+            elif key not in OPTIONAL_TABLES | OPTIONAL_KEYED_TABLES:
                 out.uncertain = True
             continue
         scalars(key, table(key, doc[key], ref), ref)
@@ -271,6 +287,12 @@ def judge(doc: Dict[str, Any]) -> Verdict:
         lead = filt.get("compensation_lead_s", 1.1e-4)
         if is_number(lead) and math.isfinite(lead) and lead > 100 * ts:
             out.bad("filter.compensation_lead_s", "above 100 Ts")
+        for key in ("pid.derivative_cutoff_hz", "pid.notch_1.frequency_hz", "learning.q_cutoff_hz"):
+            v = get(*key.split("."))
+            if is_number(v) and math.isfinite(v) and v >= 0.5 / ts:
+                out.bad(key, "not below Nyquist")
+        if q_half_width(get("learning", "q_cutoff_hz"), ts) > MAX_Q_HALF_WIDTH:
+            out.bad("learning.q_cutoff_hz", "too low for the Q-filter's 64 taps a side")
 
     scenarios = doc.get("scenario", {})
     if not isinstance(scenarios, dict):
@@ -278,7 +300,62 @@ def judge(doc: Dict[str, Any]) -> Verdict:
         return out
     for name, sc in scenarios.items():
         judge_scenario(out, f"scenario.{name}", sc, ts)
+        if isinstance(sc, dict):
+            judge_learning_and_pid(out, f"scenario.{name}", sc, doc, ts)
     return out
+
+
+def q_half_width(q: Any, ts: float) -> int:
+    """The Q-filter's taps a side (docs/config.md, `learning.q_cutoff_hz`); 0 when `q` is not a valid number."""
+    if not (is_number(q) and math.isfinite(q) and q > 0):
+        return 0
+    return math.ceil(4.0 * math.sqrt(math.log(2.0)) / (2.0 * math.pi * q * ts))
+
+
+def judge_learning_and_pid(
+    out: Verdict, path: str, sc: Dict[str, Any], doc: Dict[str, Any], ts: Optional[float]
+) -> None:
+    """The rules of the modes and keys that need `[pid]` or `[learning]` (docs/config.md)."""
+    mode = sc.get("mode")
+    if mode == "position_pid":
+        if "pid" not in doc:
+            out.bad(f"{path}.mode", "position_pid needs [pid]")
+        if sc.get("compensation") is True:
+            out.bad(f"{path}.compensation", "not with position_pid")
+    cycles = sc.get("learning_cycles", 0)
+    if not isinstance(cycles, int) or isinstance(cycles, bool) or cycles <= 0:
+        return
+    if "learning" not in doc:
+        out.bad(f"{path}.learning_cycles", "needs [learning]")
+    if isinstance(mode, str) and mode not in ("position", "position_pid"):
+        out.bad(f"{path}.learning_cycles", "needs a position mode")
+    ref = sc.get("reference")
+    period = None
+    if isinstance(ref, dict) and ref.get("kind") == "sine" and is_number(ref.get("frequency_hz")):
+        period = 1.0 / ref["frequency_hz"] if ref["frequency_hz"] > 0 else None
+    elif isinstance(ref, dict) and ref.get("kind") == "trapezoid" and is_number(ref.get("period_s")):
+        period = float(ref["period_s"])
+    elif isinstance(ref, dict) and ref.get("kind") in ("sine", "trapezoid"):
+        return  # the reference's own rules name the key
+    if period is None or not math.isfinite(period) or period <= 0:
+        out.bad(f"{path}.learning_cycles", "needs a periodic reference")
+        return
+    d, m = sc.get("duration_s"), sc.get("metric_from_s", 0.0)
+    tol = 1e-9 * period * (cycles + 1)
+    if is_number(m) and math.isfinite(m) and abs(m - cycles * period) > tol:
+        out.bad(f"{path}.metric_from_s", "not learning_cycles periods")
+    if is_number(d) and math.isfinite(d) and abs(d - (cycles + 1) * period) > tol:
+        out.bad(f"{path}.duration_s", "not learning_cycles + 1 periods")
+    learning = doc.get("learning")
+    if ts is None or not isinstance(learning, dict):
+        return
+    p = round(period / ts)
+    lead = learning.get("lead_periods")
+    lead = lead if isinstance(lead, int) and not isinstance(lead, bool) and 0 <= lead <= 2048 else 0
+    if abs(p * ts - period) > 1e-6 * period or p > LEARNING_CAPACITY:
+        out.bad(f"{path}.reference", "period not a whole number of loop periods, or longer than the table")
+    elif p <= 2 * min(q_half_width(learning.get("q_cutoff_hz"), ts), MAX_Q_HALF_WIDTH + 1) + lead + 1:
+        out.bad(f"{path}.reference", "period too short for the Q-filter and the lead")
 
 
 def _get(doc: Any, path: Tuple[str, ...]) -> Any:
@@ -547,7 +624,7 @@ def test_config_fuzz():
             if verdict.uncertain:
                 stats["uncertain"] += 1
             elif error is not None:
-                if "loop is unstable" in error or "loop cannot be analysed" in error:
+                if "loop is unstable" in error or "loop cannot be analysed" in error or "would not converge" in error:
                     stats["valid_unstable"] += 1
                 else:
                     problems.append(f"{where}refused although valid by the documented rules: {error}")

@@ -38,9 +38,20 @@ def _binary(name):
 
 
 def config_at(hz, tmp_path):
-    """configs/pst150.toml at ``hz``: filters at most 0.3 x rate, sub-step kept at 12.5 us."""
+    """configs/pst150.toml at ``hz``: filters at most 0.3 x rate, sub-step kept at 12.5 us;
+    without the 10 kHz baselines (`[pid]`, `[learning]` and their scenarios), whose gains
+    hold at that rate only."""
     out = []
+    skipping = False
     for line in (ROOT / "configs" / "pst150.toml").read_text().splitlines():
+        if line.startswith("["):
+            table = line.split("]")[0].strip("[")
+            skipping = table.split(".")[0] in ("pid", "learning") or table in (
+                "scenario.e3_learned",
+                "scenario.e3_pid_baseline",
+            )
+        if skipping:
+            continue
         key = line.split("=")[0].strip()
         repl = {
             "sample_time_s": f"sample_time_s = {1.0 / hz:e}",

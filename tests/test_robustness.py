@@ -24,11 +24,15 @@ ILL_POSED_FACTORS = {"plant.capacitance_f": 0.9, "plant.hysteresis.a_f": 1.1, "p
 
 
 def short(cfg, duration_s=0.05, metric_from_s=0.02):
-    """Every scenario of ``cfg`` cut to ``duration_s`` (fast tests)."""
+    """Every scenario of ``cfg`` cut to ``duration_s`` (fast tests); a learning scenario,
+    whose run must be whole reference periods, runs without its learning then."""
     changes = {}
+    scenarios = cfg.to_dict()["scenario"]
     for n in cfg.scenario_names():
         changes[f"scenario.{n}.duration_s"] = duration_s
         changes[f"scenario.{n}.metric_from_s"] = metric_from_s
+        if scenarios[n].get("learning_cycles", 0) > 0:
+            changes[f"scenario.{n}.learning_cycles"] = 0
     return cfg.replace(changes)
 
 

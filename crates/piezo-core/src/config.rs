@@ -322,7 +322,7 @@ impl Config {
                 .map_err(scenario_error)?;
             if s.mode == Mode::PositionPid && self.pid.is_none() {
                 return Err(scenario_error(ParamError {
-                    field: "pid",
+                    field: "scenario.mode",
                     reason: "mode position_pid needs a [pid] table",
                     value: 0.0,
                 }));
@@ -337,7 +337,7 @@ impl Config {
             if s.learning_cycles > 0 {
                 if self.learning.is_none() {
                     return Err(scenario_error(ParamError {
-                        field: "learning",
+                        field: "scenario.learning_cycles",
                         reason: "learning_cycles needs a [learning] table",
                         value: f64::from(s.learning_cycles),
                     }));

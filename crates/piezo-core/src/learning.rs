@@ -34,7 +34,7 @@
 #[cfg(feature = "serde")]
 use serde::Deserialize;
 
-use crate::params::{positive, ParamError};
+use crate::params::{limit, positive, ParamError};
 
 /// Largest reference period the table holds, in samples (0.41 s at 10 kHz).
 pub const LEARNING_CAPACITY: usize = 4096;
@@ -143,8 +143,8 @@ impl LearningParams {
                 value: f64::from(self.lead_periods),
             });
         }
-        positive("learning.reference_tolerance_m", self.reference_tolerance_m)?;
-        positive("learning.error_window_m", self.error_window_m)
+        limit::ERROR_MAX_M.check("learning.reference_tolerance_m", self.reference_tolerance_m)?;
+        limit::ERROR_MAX_M.check("learning.error_window_m", self.error_window_m)
     }
 }
 
@@ -221,7 +221,7 @@ impl Learning {
     /// A period that is not a whole number of loop periods, does not fit the
     /// table, or is too short for the lead and the Q-filter.
     pub fn period_for(&self, period_s: f64) -> Result<usize, ParamError> {
-        let field = "learning (reference period)";
+        let field = "scenario.reference";
         positive(field, period_s)?;
         let p = libm::round(period_s / self.sample_time_s);
         if libm::fabs(p * self.sample_time_s - period_s) > 1e-6 * period_s {

@@ -124,6 +124,10 @@ pub(crate) mod limit {
     pub(crate) const CUTOFF_HZ: Limit = Limit::open(0.0, f64::MAX, "must be finite and > 0");
     pub(crate) const LEAD_S: Limit = Limit::closed(0.0, f64::MAX, "must be finite and >= 0");
     pub(crate) const STIFFNESS_ENV: Limit = Limit::open(0.0, 1e12, "must be finite, > 0 and at most 1e12 N/m");
+    pub(crate) const PID_KP: Limit = Limit::closed(0.0, 1e12, "must be finite, between 0 and 1e12 V/m");
+    pub(crate) const PID_KI: Limit = Limit::open(0.0, 1e18, "must be finite, > 0 and at most 1e18 V/(m s)");
+    pub(crate) const PID_KD: Limit = Limit::closed(0.0, 1e9, "must be finite, between 0 and 1e9 V s/m");
+    pub(crate) const NOTCH_DAMPING: Limit = Limit::open(0.0, 1e3, "must be finite, > 0 and at most 1e3");
     /// Times inside a reference (delays, holds, step times, periods), in s.
     pub(crate) const TIME_S: Limit = Limit::closed(0.0, 1e9, "must be finite, between 0 and 1e9 s");
     /// Durations of a ramp or sweep, in s.

@@ -16,7 +16,7 @@
 use serde::Deserialize;
 
 use crate::filter::VelocityEstimator;
-use crate::params::{non_negative, positive, ParamError};
+use crate::params::{limit, non_negative, positive, ParamError};
 
 /// One notch filter: the bilinear transform (pre-warped at `frequency_hz`) of
 /// `(s^2 + 2 depth damping w s + w^2) / (s^2 + 2 damping w s + w^2)`, `w = 2 pi frequency_hz`.
@@ -62,7 +62,7 @@ impl NotchParams {
                 value: self.frequency_hz,
             });
         }
-        positive(names[1], self.damping)?;
+        limit::NOTCH_DAMPING.check(names[1], self.damping)?;
         non_negative(names[2], self.depth)?;
         if self.depth >= 1.0 {
             return Err(ParamError { field: names[2], reason: "must be below 1", value: self.depth });
@@ -88,9 +88,9 @@ impl NotchParams {
 impl PidParams {
     /// Checks each field against the sampling rate.
     pub fn validate(&self, sample_time_s: f64) -> Result<(), ParamError> {
-        non_negative("pid.kp_v_per_m", self.kp_v_per_m)?;
-        positive("pid.ki_v_per_m_s", self.ki_v_per_m_s)?;
-        non_negative("pid.kd_v_s_per_m", self.kd_v_s_per_m)?;
+        limit::PID_KP.check("pid.kp_v_per_m", self.kp_v_per_m)?;
+        limit::PID_KI.check("pid.ki_v_per_m_s", self.ki_v_per_m_s)?;
+        limit::PID_KD.check("pid.kd_v_s_per_m", self.kd_v_s_per_m)?;
         positive("pid.derivative_cutoff_hz", self.derivative_cutoff_hz)?;
         if self.derivative_cutoff_hz >= 0.5 / sample_time_s {
             return Err(ParamError {
