@@ -413,7 +413,7 @@ mod tests {
         let ts = 1e-4;
         let mut l = Learning::new(params(), ts, 1e-5);
         l.arm(0.02).expect("200 samples");
-        for n in 0..200 * 5 {
+        for _ in 0..200 * 5 {
             let _ = l.update(1e-6, 1e-6 - 1e-8); // a constant error of 10 nm: learns +10 nm
         }
         let learned = l.update(1e-6, 1e-6);

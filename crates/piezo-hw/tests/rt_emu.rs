@@ -30,7 +30,7 @@ fn config_1khz() -> PathBuf {
     config_at(1000.0)
 }
 
-/// The default config at `hz` (<= 2 kHz): filters at most 0.3 x rate, sub-step
+/// The default config at `hz` (<= 2 kHz), without `[pid]` and `[learning]`: filters at most 0.3 x rate, sub-step
 /// kept at 12.5 us, 20 stale periods allowed: on this shared 2-core VM even
 /// SCHED_FIFO processes are now and then not run for 6-7 ms under load. The
 /// tests of the stale fault use [`config_strict`].
@@ -45,7 +45,20 @@ fn config_strict() -> PathBuf {
 
 fn config_with(hz: f64, stale: u32, tag: &str) -> PathBuf {
     let mut out = String::new();
+    // Without the 10 kHz baselines (`[pid]`, `[learning]` and their scenarios): their
+    // gains hold at that rate only.
+    let mut skipping = false;
     for line in piezo_core::config::DEFAULT_CONFIG_TOML.lines() {
+        if let Some(table) = line.strip_prefix('[').and_then(|l| l.split(']').next()) {
+            let top = table.split('.').next().unwrap_or("");
+            skipping = top == "pid"
+                || top == "learning"
+                || table == "scenario.e3_learned"
+                || table == "scenario.e3_pid_baseline";
+        }
+        if skipping {
+            continue;
+        }
         let key = line.split('=').next().unwrap_or("").trim();
         let l = match key {
             "sample_time_s" => format!("sample_time_s = {:e}", 1.0 / hz),
