@@ -2,16 +2,25 @@
 //! wire protocol on a byte stream (TCP or a pseudo-terminal), as an SLCAN
 //! adapter with the rig on the bus, or as a serial bridge.
 //!
-//! **Timing: lockstep with a free-running fallback.** Each received
-//! `Command` advances the plant by one period with that command and is
-//! answered by one `Measurement` sampled at the end of the period, so
-//! plant time is exactly `periods x T` whatever the host's jitter and a run
-//! reproduces the pure simulation. When commands stop for more than 1.5
-//! periods, the rig runs on its own clock at the loop rate with the last
-//! command held (flagging `STALE_COMMAND`, sending no measurement); after
-//! [`crate::protocol::COMMAND_WATCHDOG_PERIODS`] such periods its watchdog
-//! ramps the output to the safe voltage at the configured slew limit, sets
-//! `WATCHDOG` and reports fault 4 in its heartbeat until the next `Hello`.
+//! **Timing: the protocol's timing contract on the wall clock**
+//! (`docs/protocol.md`, "Timing contract"). A received `Command` takes
+//! effect at once (its arrival); the rig samples [`EmuOptions::sample_phase`]
+//! periods later ([`crate::protocol::SAMPLE_PHASE`], a quarter period, by
+//! default), advancing the plant to that instant, and sends the
+//! `Measurement` that answers the command (`cmd_seq` = its seq)
+//! [`EmuOptions::latency`] plus a random `0..=`[`EmuOptions::jitter`] after
+//! the sample. The plant's period runs from one sample to the next, so its
+//! command is delayed by `(1 - sample_phase)` periods: the simulated rig's
+//! `loop.delay_s`. The plant is advanced to the sampling instant when the
+//! command arrives (nothing else can change it before then) and the
+//! measurement is held back until its instant (plus the latency): the host's
+//! simulation time adds no latency. Plant time is `periods x T`. When commands stop
+//! for more than 1.5 periods, the rig runs on its own clock at the loop rate
+//! with the last command held (flagging `STALE_COMMAND`, sending no
+//! measurement); after [`crate::protocol::COMMAND_WATCHDOG_PERIODS`] such
+//! periods its watchdog ramps the output to the safe voltage at the
+//! configured slew limit, sets `WATCHDOG` and reports fault 4 in its
+//! heartbeat until the next `Hello`.
 //!
 //! **A lost peer is a dead link.** When the stream ends (EOF) or is reset
 //! while the output is enabled, [`Emulator::run`] first runs the same
@@ -29,7 +38,7 @@
 use crate::link::Protocol;
 use crate::protocol::{
     classic, negotiate, serial, Capabilities, Channel, Command, FaultCode, Heartbeat, Hello, Measurement, Msg, Origin,
-    SensorInfo, Setpoint, State, Status, COMMAND_WATCHDOG_PERIODS, HEARTBEAT_PERIOD,
+    SensorInfo, Setpoint, State, Status, COMMAND_WATCHDOG_PERIODS, HEARTBEAT_PERIOD, SAMPLE_PHASE,
 };
 use crate::slcan::{self, SlcanCommand, SlcanEvent};
 use crate::transport::{TimeoutStream, TransportError};
@@ -92,10 +101,20 @@ pub struct EmuOptions {
     pub faults: FaultPlan,
     /// Command watchdog, periods.
     pub watchdog_periods: u32,
+    /// Sampling instant after a command took effect, in periods (the
+    /// contract's [`SAMPLE_PHASE`]; 0 to 1: other values emulate a rig that
+    /// does not keep the contract).
+    pub sample_phase: f64,
+    /// Time from the sampling instant to sending the measurement (the rig's
+    /// conversion and transmit latency).
+    pub latency: Duration,
+    /// Largest random extra latency of an answer (uniform, seeded by `seed`).
+    pub jitter: Duration,
 }
 
 impl EmuOptions {
-    /// Defaults for `config`: no external force, seed 1, SLCAN, node 1, no faults.
+    /// Defaults for `config`: no external force, seed 1, SLCAN, node 1, no
+    /// faults, the contract's sampling instant, no added latency or jitter.
     pub fn new(config: Config) -> EmuOptions {
         EmuOptions {
             config,
@@ -105,6 +124,9 @@ impl EmuOptions {
             node: 1,
             faults: FaultPlan::default(),
             watchdog_periods: COMMAND_WATCHDOG_PERIODS,
+            sample_phase: SAMPLE_PHASE,
+            latency: Duration::ZERO,
+            jitter: Duration::ZERO,
         }
     }
 }
@@ -208,6 +230,19 @@ struct Session {
     commanded: bool,
 }
 
+/// A command that took effect, to be answered by the sample at `due`.
+#[derive(Debug, Clone, Copy)]
+struct PendingSample {
+    /// The sampling instant.
+    due: Instant,
+    /// The command's seq (echoed in `cmd_seq`).
+    cmd_seq: u16,
+    /// Its number among the received commands (for the "every N" faults).
+    n: u64,
+    /// Status bits decided when it took effect (`CLIPPED`).
+    status: u16,
+}
+
 impl Session {
     /// One period on the rig's own clock without a command: the last
     /// command held; after `wd` such periods (while enabled) the watchdog
@@ -261,6 +296,8 @@ pub struct Emulator<S: TimeoutStream> {
     bus_off: bool,
     adapter_error_sent: bool,
     closed: bool,
+    /// State of the answer-jitter generator (xorshift64*).
+    rng: u64,
 }
 
 fn counts(value: f64, info: &SensorInfo) -> u16 {
@@ -276,6 +313,7 @@ impl<S: TimeoutStream> Emulator<S> {
     /// An emulator on `stream`.
     pub fn new(stream: S, opts: EmuOptions) -> Emulator<S> {
         let now = Instant::now();
+        let rng = opts.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
         Emulator {
             stream,
             opts,
@@ -289,6 +327,7 @@ impl<S: TimeoutStream> Emulator<S> {
             bus_off: false,
             adapter_error_sent: false,
             closed: false,
+            rng,
         }
     }
 
@@ -366,7 +405,7 @@ impl<S: TimeoutStream> Emulator<S> {
             if let Some(s) = self.session.as_ref().filter(|s| s.commanded) {
                 wake = wake.min(s.last_command + s.period.mul_f64(1.5));
             }
-            let wait = wake.saturating_duration_since(now).max(Duration::from_micros(20));
+            let wait = wake.saturating_duration_since(now);
             let mut idle = false;
             match self.stream.read_within(&mut buf, wait) {
                 Ok(0) => return Ok(()),
@@ -388,7 +427,7 @@ impl<S: TimeoutStream> Emulator<S> {
             if idle {
                 // A read that timed out long ago (the process was preempted)
                 // may have commands queued behind it: look once more.
-                if let Ok(n) = self.stream.read_within(&mut buf, Duration::from_micros(20)) {
+                if let Ok(n) = self.stream.read_within(&mut buf, Duration::ZERO) {
                     if n == 0 {
                         return Ok(());
                     }
@@ -524,6 +563,9 @@ impl<S: TimeoutStream> Emulator<S> {
         let h0 = rp.sample_time_s / f64::from(rp.simulator.substeps.max(1));
         rp.sample_time_s = 1.0 / f64::from(ack.sample_rate_hz);
         rp.simulator.substeps = ((rp.sample_time_s / h0).ceil() as u32).max(1);
+        // The plant's period runs from one sample to the next: its command
+        // takes effect (1 - sample_phase) periods into it.
+        rp.delay_s = (1.0 - self.opts.sample_phase.clamp(0.0, 1.0)) * rp.sample_time_s;
         let rig = SimulatedRig::new(rp, self.opts.external_force, self.opts.seed)
             .map_err(|_| TransportError::Config("rig parameters invalid at the granted rate"))?;
         let s = &cfg.sensors;
@@ -558,14 +600,13 @@ impl<S: TimeoutStream> Emulator<S> {
         Ok(())
     }
 
+    /// A command arrives: it takes effect now and is answered by the sample
+    /// `sample_phase` periods later.
     fn on_command(&mut self, c: &Command) -> Result<(), TransportError> {
         self.stats.commands += 1;
         let n = self.stats.commands;
         let faults = self.opts.faults;
         let amp_fault_now = self.after(faults.amplifier_fault_after_s);
-        let stuck_now = self.after(faults.stuck_position_after_s);
-        let nan_now = self.after(faults.nan_position_after_s);
-        let zero_now = self.after(faults.position_zero_after_s);
         let safe_now = self.after(faults.safe_state_after_s);
         if self.opts.protocol == Protocol::Slcan && !self.adapter_error_sent && self.after(faults.adapter_error_after_s)
         {
@@ -578,6 +619,7 @@ impl<S: TimeoutStream> Emulator<S> {
             return Ok(());
         }
         let safe = self.opts.config.limits.safe_voltage_v;
+        let phase = self.opts.sample_phase;
         let Some(s) = self.session.as_mut() else {
             return Ok(());
         };
@@ -606,17 +648,37 @@ impl<S: TimeoutStream> Emulator<S> {
             s.held_v = wanted.clamp(amp.voltage_min_v, amp.voltage_max_v);
             s.enabled = true;
         }
-        s.last_command = Instant::now();
+        let now = Instant::now();
+        s.last_command = now;
         s.free_periods = 0;
         s.commanded = true;
+        let due = now + s.period.mul_f64(phase);
+        self.stats.last_command_v = s.held_v;
+        self.stats.last_safe_request = c.safe_state;
+        self.answer(PendingSample { due, cmd_seq: c.seq, n, status })
+    }
+
+    /// The sample that answers a command: the plant advances to the sampling
+    /// instant `p.due` under the held command (computed now: nothing else can
+    /// change the plant before then), the sensors are read, and the
+    /// measurement is queued to go out `latency` (+ jitter) after `p.due`.
+    fn answer(&mut self, p: PendingSample) -> Result<(), TransportError> {
+        let faults = self.opts.faults;
+        let stuck_now = self.after(faults.stuck_position_after_s);
+        let nan_now = self.after(faults.nan_position_after_s);
+        let zero_now = self.after(faults.position_zero_after_s);
+        let safe = self.opts.config.limits.safe_voltage_v;
+        let Some(s) = self.session.as_mut() else {
+            return Ok(());
+        };
+        let sampled_at = p.due;
         if s.rig.advance(s.held_v).is_err() {
             s.internal_fault = true;
             s.held_v = safe;
         }
-        self.stats.last_command_v = s.held_v;
-        self.stats.last_safe_request = c.safe_state;
         self.stats.plant_time_s = s.rig.time_s();
         let m = s.rig.measure();
+        let mut status = p.status;
         let mut pos = counts(m.position_m, &s.infos[0]);
         if stuck_now {
             pos = *s.stuck_counts.get_or_insert(pos);
@@ -641,14 +703,15 @@ impl<S: TimeoutStream> Emulator<S> {
         }
         let meas = Measurement {
             seq: s.meas_seq,
-            cmd_seq: c.seq,
-            rig_timestamp_us: self.started.elapsed().as_micros() as u32,
+            cmd_seq: p.cmd_seq,
+            rig_timestamp_us: sampled_at.saturating_duration_since(self.started).as_micros() as u32,
             position: pos,
             force: counts(m.force_n, &s.infos[1]),
             voltage: counts(m.voltage_v, &s.infos[2]),
             status: Status(status),
         };
         s.meas_seq = s.meas_seq.wrapping_add(1);
+        let n = p.n;
         if faults.drop_every.is_some_and(|k| k > 0 && n % k == 0) {
             self.stats.dropped += 1;
             return Ok(());
@@ -659,19 +722,31 @@ impl<S: TimeoutStream> Emulator<S> {
             corrupt(&mut bytes, self.opts.protocol);
         }
         self.stats.measurements += 1;
+        let mut delay = self.opts.latency + self.jitter();
         if faults.late_every.is_some_and(|k| k > 0 && n % k == 0) {
             self.stats.late += 1;
-            let due = Instant::now() + Duration::from_micros(faults.late_us);
-            self.pending.push_back((due, bytes));
-            return Ok(());
+            delay += Duration::from_micros(faults.late_us);
         }
-        if self.pending.is_empty() {
-            self.write_now(&bytes)
-        } else {
-            // Keep the order of the stream behind a late answer.
-            self.pending.push_back((Instant::now(), bytes));
-            Ok(())
+        // In order: never before an answer queued earlier.
+        let mut due = sampled_at + delay;
+        if let Some((last, _)) = self.pending.back() {
+            due = due.max(*last);
         }
+        self.pending.push_back((due, bytes));
+        Ok(())
+    }
+
+    /// A random extra latency, uniform in `0..=jitter`.
+    fn jitter(&mut self) -> Duration {
+        let j = self.opts.jitter.as_nanos() as u64;
+        if j == 0 {
+            return Duration::ZERO;
+        }
+        self.rng ^= self.rng >> 12;
+        self.rng ^= self.rng << 25;
+        self.rng ^= self.rng >> 27;
+        let r = self.rng.wrapping_mul(0x2545_F491_4F6C_DD1D);
+        Duration::from_nanos(r % (j + 1))
     }
 
     /// Timers. `idle`: the last read timed out, so no command is waiting

@@ -154,7 +154,7 @@ impl RtOptions {
             priority: 80,
             load_limit: busload::DEFAULT_LOAD_LIMIT,
             dead_after_periods: 10,
-            timeout_fraction: 0.8,
+            timeout_fraction: crate::protocol::DEADLINE_FRACTION,
             hold_periods: 50,
             json_decimation: 0,
             stuck_after_periods: 50,
@@ -255,6 +255,9 @@ pub struct RunStats {
     pub skipped_periods: u64,
     /// Loop rate asked of the rig in `Hello`, Hz (`rate_hz` is the granted one).
     pub requested_rate_hz: f64,
+    /// Loop delay the kernel models (`loop.delay_s`, at least the timing
+    /// contract's), s.
+    pub loop_delay_s: f64,
     /// Received frames that did not decode (what the target heartbeat reports).
     pub decode_errors: u64,
     /// Wall time from the start of the first period to the start of the
@@ -299,9 +302,10 @@ impl RunStats {
         };
         let (lb, lcpu, lsamples) = self.logger.map_or((0, 0.0, 0), |l| (l.bytes, l.cpu_s, l.samples));
         format!(
-            "{{\"rate_hz\":{},\"requested_rate_hz\":{},\"periods\":{},\"commands_sent\":{},\"measurements_received\":{},\"measurements_missing\":{},\"late_discarded\":{},\"overruns\":{},\"skipped_periods\":{},\"decode_errors\":{},\"jitter_us\":{},\"rtt_us\":{},\"compute_us\":{},\"rms_error\":{},\"max_error\":{},\"log_dropped\":{},\"log_bytes\":{},\"log_samples\":{},\"logger_cpu_s\":{},\"fault_period\":{},\"fault_wall_s\":{},\"fault_after_fresh_s\":{},\"command_after_fault_v\":{}}}",
+            "{{\"rate_hz\":{},\"requested_rate_hz\":{},\"loop_delay_s\":{},\"periods\":{},\"commands_sent\":{},\"measurements_received\":{},\"measurements_missing\":{},\"late_discarded\":{},\"overruns\":{},\"skipped_periods\":{},\"decode_errors\":{},\"jitter_us\":{},\"rtt_us\":{},\"compute_us\":{},\"rms_error\":{},\"max_error\":{},\"log_dropped\":{},\"log_bytes\":{},\"log_samples\":{},\"logger_cpu_s\":{},\"fault_period\":{},\"fault_wall_s\":{},\"fault_after_fresh_s\":{},\"command_after_fault_v\":{}}}",
             self.rate_hz,
             num(self.requested_rate_hz),
+            num(self.loop_delay_s),
             self.periods,
             self.commands_sent,
             self.measurements_received,
@@ -363,6 +367,9 @@ pub struct Prepared {
     pub link: LinkConfig,
     /// Its load at the loop rate.
     pub load: f64,
+    /// What `prepare` changed in the configuration, said to the user (the
+    /// loop delay raised to the timing contract's).
+    pub notes: Vec<String>,
 }
 
 /// Parse and check the configuration, the scenario and the bus load.
@@ -384,10 +391,28 @@ pub fn prepare(opts: &RtOptions) -> Result<Prepared, RunReport> {
     }
     config.scenario(&opts.scenario).map_err(|e| RunReport::early(ExitCode::Usage, e.to_string()))?;
     let rate_hz = 1.0 / config.loop_.sample_time_s;
+    // A rig that keeps the timing contract applies a command 3/4 of a period
+    // after the sample it answers: the kernel models at least that delay.
+    let mut notes = Vec::new();
+    let contract = crate::protocol::contract_delay_s(rate_hz);
+    if config.loop_.delay_s < contract {
+        notes.push(format!(
+            "note: loop.delay_s {} s raised to {contract:e} s, the timing contract's (a command takes effect {} of a period after the sample it answers, docs/protocol.md)",
+            config.loop_.delay_s,
+            1.0 - crate::protocol::SAMPLE_PHASE
+        ));
+        config.loop_.delay_s = contract;
+        config.validate().map_err(|e| {
+            RunReport::early(
+                ExitCode::Usage,
+                format!("configuration invalid with the timing contract's loop delay {contract:e} s: {e}"),
+            )
+        })?;
+    }
     let lc = link::link_config(&opts.link, opts.protocol, opts.bitrate);
     let load = busload::check(&lc, rate_hz, opts.load_limit)
         .map_err(|e| RunReport::early(ExitCode::BusLoad, format!("refused: {e}")))?;
-    Ok(Prepared { config, rate_hz, link: lc, load: load.load })
+    Ok(Prepared { config, rate_hz, link: lc, load: load.load, notes })
 }
 
 enum Got {
@@ -598,7 +623,7 @@ fn state_code(s: State) -> u8 {
 
 fn meta_json(opts: &RtOptions, p: &Prepared, rt: &crate::sys::RtSetup, start_unix_ns: u64, asked_hz: f64) -> String {
     format!(
-        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"requested_rate_hz\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"batch_len\":{},\"record_len\":{},\"config_toml\":{}}}",
+        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"requested_rate_hz\":{},\"loop_delay_s\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"batch_len\":{},\"record_len\":{},\"config_toml\":{}}}",
         env!("CARGO_PKG_VERSION"),
         crate::protocol::PROTOCOL_MAJOR,
         crate::protocol::PROTOCOL_MINOR,
@@ -606,6 +631,7 @@ fn meta_json(opts: &RtOptions, p: &Prepared, rt: &crate::sys::RtSetup, start_uni
         mcaplog::json_str(&opts.scenario),
         p.rate_hz,
         asked_hz,
+        num(p.config.loop_.delay_s),
         mcaplog::json_str(&format!("{:?}", opts.link)),
         opts.protocol.name(),
         mcaplog::json_str(&p.link.to_string()),
@@ -703,6 +729,8 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         }
     }
     let cfg = &p.config;
+    stats.rt_warnings.extend(p.notes.iter().cloned());
+    stats.loop_delay_s = cfg.loop_.delay_s;
     let sc = match cfg.scenario(&opts.scenario) {
         Ok(s) => s.scenario(),
         Err(e) => return RunReport::early(ExitCode::Usage, e.to_string()),

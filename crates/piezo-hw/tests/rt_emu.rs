@@ -99,10 +99,13 @@ fn emu(args: &[&str]) -> Emu {
 }
 
 fn spawn_emu(args: &[&str], stderr: Stdio) -> Emu {
-    let cfg = config_1khz();
+    spawn_emu_with(&config_1khz(), args, stderr)
+}
+
+fn spawn_emu_with(cfg: &std::path::Path, args: &[&str], stderr: Stdio) -> Emu {
     let mut child = Command::new(EMU)
         .args(["--listen", "127.0.0.1:0", "--once", "--config"])
-        .arg(&cfg)
+        .arg(cfg)
         .args(args)
         .stdout(Stdio::piped())
         .stderr(stderr)
@@ -503,6 +506,18 @@ fn sigterm_ramps_to_safe_and_exits_0() {
     }
 }
 
+/// Wait (at most 30 s) until the log at `path` holds at least `n` samples; the count seen.
+fn wait_for_samples(path: &std::path::Path, n: usize) -> usize {
+    let t0 = Instant::now();
+    loop {
+        let seen = read_log(path).map_or(0, |c| c.samples.len());
+        if seen >= n || t0.elapsed() > Duration::from_secs(30) {
+            return seen;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 #[test]
 fn sigkill_keeps_the_log_up_to_the_last_chunk() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
@@ -516,16 +531,19 @@ fn sigkill_keeps_the_log_up_to_the_last_chunk() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    // Kill once 1 s of the run is in the log (not after a fixed time: a loaded
+    // machine starts the run late).
+    let seen = wait_for_samples(&log, 1000);
     child.kill().unwrap();
     let _ = child.wait();
-    let _ = e.stats();
+    let es = e.stats();
     let c = read_log(&log).unwrap();
     // The file is a complete MCAP file as of the last flush (no summary).
     assert!(!c.truncated, "a killed run's log is valid up to its last flush");
     assert_eq!(c.meta.len(), 1);
-    // ~1.5 s at 1 kHz, flushed every 100 ms: at least 1 s of samples survive.
-    assert!(c.samples.len() >= 1000, "{} samples", c.samples.len());
+    // Nothing flushed is lost; the loss is bounded by what the rig was sent.
+    assert!(c.samples.len() >= seen, "{} samples, {seen} seen before the kill", c.samples.len());
+    assert!(u(&es, "commands") >= c.samples.len() as u64, "{es}");
     in_order(&c.samples);
 }
 
@@ -606,7 +624,8 @@ fn sigkill_of_the_target_puts_the_rig_in_its_safe_state() {
     let e = spawn_emu(&["--watchdog", "50"], Stdio::piped());
     let log = tmp("sigkill-safe.mcap");
     let rt = spawn_rt(&e.addr, "30", &log);
-    std::thread::sleep(Duration::from_millis(800));
+    // The hold at 100 V (from 50 ms on) well under way, in the log.
+    wait_for_samples(&log, 300);
     rt.signal(libc::SIGKILL);
     let mut child = rt.take();
     let st = child.wait().unwrap();
@@ -919,4 +938,125 @@ fn the_target_heartbeat_counts_bad_frames() {
         // ... and the target's last heartbeat (sent at the end) says so.
         assert_eq!(u(&es, "peer_decode_errors"), corrupted, "{proto}: {es}");
     }
+}
+
+// ---- The timing contract: the emulated rig against the simulation of its delay ----
+
+const E3: &str = "e3_closed_loop_compensated";
+
+/// The repository's 1 kHz configuration (what the README's rig example runs).
+fn repo_config_1khz() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/pst150-1khz.toml")
+}
+
+/// Periods left out after a period without a fresh measurement (the observer
+/// takes ~10-20 periods to settle after a held measurement).
+const SETTLE: usize = 20;
+
+/// RMS of `reference - position` (the measured error, as the loop sees it) over
+/// the fresh samples of the running loop from `from_s` on, leaving out
+/// [`SETTLE`] periods after every period that had no fresh measurement or was
+/// skipped: the loop while the link keeps the contract, not how often this
+/// shared machine's scheduler breaks it (that is counted apart). With the count.
+fn rms_in_contract(samples: &[piezo_hw::mcaplog::Sample], from_s: f64) -> (f64, usize) {
+    let (mut e2, mut n) = (0.0, 0usize);
+    let mut since_bad = 0usize;
+    for (i, x) in samples.iter().enumerate() {
+        let gap = i > 0 && x.period != samples[i - 1].period + 1;
+        since_bad = if x.flags & FLAG_FRESH == 0 || gap { 0 } else { since_bad + 1 };
+        if x.t_s >= from_s && x.state == 0 && since_bad > SETTLE {
+            let e = x.reference - x.position_m;
+            e2 += e * e;
+            n += 1;
+        }
+    }
+    ((e2 / n.max(1) as f64).sqrt(), n)
+}
+
+/// The same RMS of `piezo simulate`'s run (`scenario::run`, the simulated rig)
+/// of `cfg` at `hz` with the timing contract's loop delay, over `[metric_from_s, until_s)`, and that `metric_from_s`.
+fn simulated_rms(cfg: &std::path::Path, hz: f64, until_s: f64) -> (f64, f64) {
+    let mut c = piezo_core::config::Config::from_toml_str(&std::fs::read_to_string(cfg).unwrap()).unwrap();
+    c.loop_.delay_s = piezo_hw::protocol::contract_delay_s(hz);
+    c.validate().unwrap();
+    let sc = c.scenario(E3).unwrap().scenario();
+    let mut sim = piezo_core::scenario::Simulation::new(c.rig_params(), c.kernel_params(), &sc).unwrap();
+    let (mut e2, mut n) = (0.0, 0usize);
+    let periods = (until_s * hz).round() as usize;
+    sim.run(&sc.reference, periods, |r| {
+        if r.time_s >= sc.metric_from_s {
+            let e = r.reference - r.x_measured_m;
+            e2 += e * e;
+            n += 1;
+        }
+    })
+    .unwrap();
+    ((e2 / n as f64).sqrt(), sc.metric_from_s)
+}
+
+/// e3 over the emulated rig (keeping the timing contract on the wall clock) on
+/// `link`, for `duration_s`, against the simulation of the contract's delay.
+fn e3_against_simulation(cfg: &std::path::Path, hz: f64, link: &str, proto: &str, duration_s: f64, emu: Emu) {
+    let log = tmp(&format!("e3-contract-{proto}-{hz}.mcap"));
+    let child = Command::new(RT)
+        .arg("--config")
+        .arg(cfg)
+        .args(["--scenario", E3, "--link", link, "--protocol", proto, "--log", log.to_str().unwrap()])
+        .args(["--duration", &duration_s.to_string()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let r = wait_output(child, Duration::from_secs(60));
+    let mut emu = emu.child;
+    let _ = emu.kill();
+    let _ = emu.wait();
+    assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
+    accounted(&r.summary);
+    // The kernel ran with the contract's delay, and said so.
+    assert!((f(&r.summary, "loop_delay_s") - 0.75 / hz).abs() < 1e-12, "{}", r.summary);
+    assert!(r.stderr.contains("loop.delay_s 0 s raised to"), "{}", r.stderr);
+    let c = read_log(&log).unwrap();
+    let (sim, from) = simulated_rms(cfg, hz, duration_s);
+    let (rms, n) = rms_in_contract(&c.samples, from);
+    eprintln!(
+        "e3 {proto} at {hz} Hz: {rms:.3e} m rms over {n} samples in contract, simulation {sim:.3e} m ({} missing, {} skipped)",
+        u(&r.summary, "measurements_missing"),
+        u(&r.summary, "skipped_periods")
+    );
+    // At least half a second of the loop in contract (under heavy load of this
+    // 2-core machine a pty misses up to ~10 % of the periods, and each costs
+    // SETTLE more).
+    assert!(n as f64 >= 0.5 * hz, "{n} samples in contract of {}", c.samples.len());
+    assert!(rms <= 2.0 * sim && rms >= 0.5 * sim, "e3 over the rig {rms:e} m rms, simulated {sim:e} m");
+}
+
+#[test]
+fn e3_over_tcp_under_the_timing_contract_agrees_with_the_simulation() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let cfg = repo_config_1khz();
+    let e = spawn_emu_with(&cfg, &["--scenario", E3, "--watchdog", "50"], Stdio::inherit());
+    let link = format!("tcp://{}", e.addr);
+    e3_against_simulation(&cfg, 1000.0, &link, "slcan", 2.0, e);
+}
+
+#[test]
+fn e3_over_a_pty_serial_under_the_timing_contract_agrees_with_the_simulation() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // 500 Hz and 20 stale periods allowed: a pty adds a tty work-queue hop each
+    // way, which this loaded 2-core machine now and then does not run for
+    // milliseconds (the highest rate it holds is measured in docs/protocol.md).
+    let cfg = config_at(500.0);
+    let mut child = Command::new(EMU)
+        .args(["--pty", "--protocol", "serial", "--scenario", E3, "--watchdog", "50", "--config"])
+        .arg(&cfg)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let path = line.trim().strip_prefix("pty ").unwrap().to_string();
+    let e = Emu { child, out, addr: String::new() };
+    e3_against_simulation(&cfg, 500.0, &format!("pty:{path}"), "serial", 3.0, e);
 }

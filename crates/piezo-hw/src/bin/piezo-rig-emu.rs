@@ -10,9 +10,12 @@ use piezo_hw::rt::ExitCode;
 use piezo_hw::sys::FdStream;
 
 const AFTER_HELP: &str = "\
-Timing: one plant period per received command (lockstep); without commands the
-rig free-runs at the loop rate with the last command held, and its watchdog
-ramps to the safe voltage after N periods. A peer that closes or resets the
+Timing (docs/protocol.md, \"Timing contract\"), on the wall clock: a command takes
+effect when it arrives; the rig samples --sample-phase periods later (0.25), the
+plant advanced to that instant, and answers that command --latency-us (+ up to
+--jitter-us) after the sample. Without commands the rig free-runs at the loop
+rate with the last command held, and its watchdog ramps to the safe voltage
+after N periods. A peer that closes or resets the
 connection while the output is enabled is a dead link: the watchdog path runs
 (output ramped to the safe voltage, fault 4 printed on stderr) before the
 connection's counters are printed. Prints `listening HOST:PORT` or
@@ -93,6 +96,16 @@ struct Cli {
     /// close the connection after S s
     #[arg(long, value_name = "S", allow_hyphen_values = true)]
     close_after: Option<f64>,
+    /// sampling instant after a command took effect, in periods (default 0.25, the
+    /// protocol's; 0..1, other values emulate a rig that does not keep the contract)
+    #[arg(long, value_name = "F", allow_hyphen_values = true)]
+    sample_phase: Option<f64>,
+    /// time from the sample to sending its measurement, us (default 0)
+    #[arg(long, value_name = "U", allow_hyphen_values = true)]
+    latency_us: Option<u64>,
+    /// random extra latency of each answer, uniform 0..=U us (seeded; default 0)
+    #[arg(long, value_name = "U", allow_hyphen_values = true)]
+    jitter_us: Option<u64>,
     /// grant at most R Hz (default: any rate up to 100000 Hz)
     #[arg(long, value_name = "R", allow_hyphen_values = true)]
     max_rate_hz: Option<u32>,
@@ -159,6 +172,13 @@ impl Cli {
         opts.protocol = self.protocol.unwrap_or(Protocol::Slcan);
         opts.node = self.node.unwrap_or(1);
         opts.watchdog_periods = self.watchdog.unwrap_or(piezo_hw::protocol::COMMAND_WATCHDOG_PERIODS);
+        let phase = self.sample_phase.unwrap_or(piezo_hw::protocol::SAMPLE_PHASE);
+        if !(0.0..=1.0).contains(&phase) {
+            usage_error(ErrorKind::ValueValidation, format!("--sample-phase must be between 0 and 1 (got {phase})"));
+        }
+        opts.sample_phase = phase;
+        opts.latency = std::time::Duration::from_micros(self.latency_us.unwrap_or(0));
+        opts.jitter = std::time::Duration::from_micros(self.jitter_us.unwrap_or(0));
         opts
     }
 }

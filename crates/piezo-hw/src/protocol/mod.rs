@@ -32,6 +32,25 @@ pub const HEARTBEAT_TIMEOUT: Duration = Duration::from_millis(350);
 /// arrived for this many sample periods.
 pub const COMMAND_WATCHDOG_PERIODS: u32 = 5;
 
+/// Timing contract (`docs/protocol.md`, "Timing contract"): the rig samples
+/// this fraction of a period after a command took effect, and answers that
+/// command with that sample.
+pub const SAMPLE_PHASE: f64 = 0.25;
+/// How far a rig's sampling instant may lie from [`SAMPLE_PHASE`], as a
+/// fraction of the period (the loop is designed for the nominal instant).
+pub const SAMPLE_PHASE_TOLERANCE: f64 = 0.05;
+/// The target's deadline for the measurement that answers a command, as a
+/// fraction of the period after the command was sent (the period's start).
+pub const DEADLINE_FRACTION: f64 = 0.8;
+
+/// The loop delay of the timing contract at `sample_rate_hz`, s: a command
+/// takes effect `(1 - SAMPLE_PHASE)` periods after the sample it was computed
+/// from (`loop.delay_s` of the kernel and of the simulated rig). Not finite
+/// for a rate that is not positive.
+pub fn contract_delay_s(sample_rate_hz: f64) -> f64 {
+    (1.0 - SAMPLE_PHASE) / sample_rate_hz
+}
+
 /// Volts per LSB of a voltage set-point on the wire (signed 16 bit, 5 mV).
 pub const VOLTAGE_LSB_V: f32 = 0.005;
 /// Largest voltage set-point the wire can carry (i16::MAX * 5 mV).
