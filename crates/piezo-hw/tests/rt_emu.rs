@@ -1013,9 +1013,12 @@ fn e3_against_simulation(cfg: &std::path::Path, hz: f64, link: &str, proto: &str
     let _ = emu.wait();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     accounted(&r.summary);
-    // The kernel ran with the contract's delay, and said so.
+    // The kernel ran with the contract's delay (the configuration's, or raised
+    // to it with a note).
     assert!((f(&r.summary, "loop_delay_s") - 0.75 / hz).abs() < 1e-12, "{}", r.summary);
-    assert!(r.stderr.contains("loop.delay_s 0 s raised to"), "{}", r.stderr);
+    let configured = piezo_core::config::Config::from_toml_str(&std::fs::read_to_string(cfg).unwrap()).unwrap();
+    let raised = configured.loop_.delay_s < 0.75 / hz - 1e-12;
+    assert_eq!(r.stderr.contains("raised to"), raised, "{}", r.stderr);
     let c = read_log(&log).unwrap();
     let (sim, from) = simulated_rms(cfg, hz, duration_s);
     let (rms, n) = rms_in_contract(&c.samples, from);
