@@ -1063,3 +1063,13 @@ fn e3_over_a_pty_serial_under_the_timing_contract_agrees_with_the_simulation() {
     let e = Emu { child, out, addr: String::new() };
     e3_against_simulation(&cfg, 500.0, &format!("pty:{path}"), "serial", 3.0, e);
 }
+
+#[test]
+fn e3_over_tcp_serial_at_2_khz_under_the_timing_contract_agrees_with_the_simulation() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // The highest rate this machine holds over the serial framing (docs/protocol.md, "Measured").
+    let cfg = config_at(2000.0);
+    let e = spawn_emu_with(&cfg, &["--scenario", E3, "--watchdog", "50", "--protocol", "serial"], Stdio::inherit());
+    let link = format!("tcp://{}", e.addr);
+    e3_against_simulation(&cfg, 2000.0, &link, "serial", 2.0, e);
+}
