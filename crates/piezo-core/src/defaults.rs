@@ -4,12 +4,13 @@
 use crate::params::{FilterParams, SmcGains};
 
 /// Disturbance observer gains.
-pub const OBSERVER: SmcGains = SmcGains { c: 11_200.0, d: 29_000.0, k_u: 0.01 };
+pub const OBSERVER: SmcGains = SmcGains { c: 10_500.0, d: 20_800.0, k_u: 0.0103 };
 /// Position controller gains.
-pub const CONTROLLER: SmcGains = SmcGains { c: 33_900.0, d: 66_600.0, k_u: 0.0003 };
+pub const CONTROLLER: SmcGains = SmcGains { c: 296_000.0, d: 200_000.0, k_u: 2.15e-5 };
 /// Force controller gains.
 pub const FORCE_CONTROLLER: SmcGains = SmcGains { c: 10_000.0, d: 10_000.0, k_u: 1.0e-10 };
-/// Filters.
+/// Filters: the value of each `[filter]` key a configuration leaves out (docs/config.md);
+/// `configs/pst150.toml` sets its own (docs/gains.md).
 pub const FILTER: FilterParams = FilterParams {
     velocity_cutoff_hz: 2000.0,
     hysteresis_input_cutoff_hz: 1000.0,

@@ -44,7 +44,7 @@ fn extreme_values_are_refused_by_name() {
         ("time_constant_s", "1e-300", "amplifier.time_constant_s"),
         ("compensation_cutoff_hz", "nan", "filter.compensation_cutoff_hz"),
         ("compensation_cutoff_hz", "-inf", "filter.compensation_cutoff_hz"),
-        ("c = 11200.0", "1e300", "observer.c"),
+        ("c = 10500.0", "1e300", "observer.c"),
         ("sample_time_s", "1e-300", "loop.sample_time_s"),
         ("slew_rate_v_per_s", "inf", "limits.slew_rate_v_per_s"),
     ] {
