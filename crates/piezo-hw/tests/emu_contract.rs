@@ -1,0 +1,165 @@
+//! `piezo-rig-emu`'s emulator keeps the timing contract of docs/protocol.md:
+//! a command is answered once, by a measurement that echoes its seq in
+//! `cmd_seq`, sampled `SAMPLE_PHASE` periods after the command arrived (never
+//! earlier: the lower bound is what the code guarantees; how late it comes on
+//! a loaded machine is not asserted), with the plant's command delayed by
+//! `(1 - SAMPLE_PHASE) T` (the simulated rig's `loop.delay_s`).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)]
+
+use piezo_core::config::Config;
+use piezo_core::SimulatedRig;
+use piezo_hw::emu::{EmuOptions, Emulator};
+use piezo_hw::link::Protocol;
+use piezo_hw::protocol::{
+    contract_delay_s, serial, Capabilities, Command, Hello, Msg, SensorInfo, Setpoint, SAMPLE_PHASE,
+};
+use std::io::{Read, Write};
+use std::os::unix::net::UnixStream;
+use std::time::{Duration, Instant};
+
+const HZ: u32 = 1000;
+
+fn send(s: &mut UnixStream, m: &Msg) {
+    let mut buf = [0u8; serial::MAX_SENT_FRAME_LEN];
+    let n = serial::encode(m, &mut buf).unwrap();
+    s.write_all(&buf[..n]).unwrap();
+}
+
+/// The next message that is not a heartbeat, within 2 s.
+fn next(s: &mut UnixStream, rx: &mut serial::StreamDecoder) -> Msg {
+    s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+    let mut b = [0u8; 1];
+    loop {
+        assert_eq!(s.read(&mut b).unwrap(), 1, "the emulator closed the stream");
+        if let Some(r) = rx.push(b[0]) {
+            match r.unwrap() {
+                Msg::Heartbeat(_) => {}
+                m => return m,
+            }
+        }
+    }
+}
+
+/// The target's clean stop: a safe-state command (output disabled), answered;
+/// then the stream closes and the emulator ends (no dead-link path).
+fn stop(mut s: UnixStream, mut rx: serial::StreamDecoder, seq: u16, emu: std::thread::JoinHandle<()>) {
+    send(
+        &mut s,
+        &Msg::Command(Command {
+            seq,
+            setpoint: Setpoint::Voltage(0.0),
+            enable: false,
+            safe_state: true,
+            target_timestamp_us: 0,
+        }),
+    );
+    assert!(matches!(next(&mut s, &mut rx), Msg::Measurement(m) if m.cmd_seq == seq));
+    drop(s);
+    emu.join().unwrap();
+}
+
+fn command(seq: u16, v: f32) -> Msg {
+    Msg::Command(Command {
+        seq,
+        setpoint: Setpoint::Voltage(v),
+        enable: true,
+        safe_state: false,
+        target_timestamp_us: 0,
+    })
+}
+
+/// Run an emulator with `phase` on one end of a socket pair; open the session.
+fn session(phase: f64) -> (UnixStream, serial::StreamDecoder, std::thread::JoinHandle<()>, Config, [SensorInfo; 3]) {
+    let config = Config::default_config().unwrap();
+    let (mut ours, theirs) = UnixStream::pair().unwrap();
+    let mut opts = EmuOptions::new(config.clone());
+    opts.protocol = Protocol::Serial;
+    opts.sample_phase = phase;
+    // Not the watchdog's test: this test thread is not real-time, and a loaded
+    // machine holds it off the CPU for more than the default 5 periods.
+    opts.watchdog_periods = 2000;
+    let emu = std::thread::spawn(move || {
+        let _ = Emulator::new(theirs, opts).run();
+    });
+    let mut rx = serial::StreamDecoder::new();
+    let caps =
+        Capabilities(Capabilities::VOLTAGE_SETPOINT | Capabilities::FORCE_SENSOR | Capabilities::VOLTAGE_MONITOR);
+    send(&mut ours, &Msg::Hello(Hello::new(caps, HZ)));
+    let mut infos = Vec::new();
+    while infos.len() < 3 {
+        match next(&mut ours, &mut rx) {
+            Msg::HelloAck(a) => assert_eq!(a.sample_rate_hz, HZ),
+            Msg::SensorInfo(i) => infos.push(i),
+            m => panic!("unexpected {m:?}"),
+        }
+    }
+    (ours, rx, emu, config, [infos[0], infos[1], infos[2]])
+}
+
+#[test]
+fn each_command_is_answered_once_at_its_sampling_instant_echoing_its_seq() {
+    let (mut s, mut rx, emu, _cfg, _infos) = session(SAMPLE_PHASE);
+    let t = 1.0 / f64::from(HZ);
+    let mut last_rig_us = None;
+    for seq in 1..=20u16 {
+        let sent = Instant::now();
+        send(&mut s, &command(seq, 10.0));
+        let m = match next(&mut s, &mut rx) {
+            Msg::Measurement(m) => m,
+            m => panic!("unexpected {m:?}"),
+        };
+        let after = sent.elapsed().as_secs_f64();
+        assert_eq!(m.cmd_seq, seq, "the measurement answers the command that triggered it");
+        assert!(after >= SAMPLE_PHASE * t, "answered {after} s after the command, before its sampling instant");
+        if let Some(prev) = last_rig_us {
+            // The rig's time stamps are the sampling instants: later than the previous one.
+            assert!(m.rig_timestamp_us > prev);
+        }
+        last_rig_us = Some(m.rig_timestamp_us);
+        // Next command a period after this one (no extra answer comes meanwhile).
+        std::thread::sleep(Duration::from_secs_f64(t));
+    }
+    stop(s, rx, 21, emu);
+}
+
+#[test]
+fn the_plant_acts_on_a_command_three_quarters_of_a_period_after_the_sample() {
+    // A voltage step through the emulator against the simulated rig with
+    // `loop.delay_s` = the contract's delay: the same position counts (the
+    // same noise seed, the same plant), and not those of a rig without delay.
+    let (mut s, mut rx, emu, cfg, infos) = session(SAMPLE_PHASE);
+    let mut rp = cfg.rig_params();
+    let h0 = rp.sample_time_s / f64::from(rp.simulator.substeps.max(1));
+    rp.sample_time_s = 1.0 / f64::from(HZ);
+    rp.simulator.substeps = ((rp.sample_time_s / h0).ceil() as u32).max(1);
+    let mut delayed = rp;
+    delayed.delay_s = contract_delay_s(f64::from(HZ));
+    let mut undelayed = rp;
+    undelayed.delay_s = 0.0;
+    let mut with = SimulatedRig::new(delayed, Default::default(), 1).unwrap();
+    let mut without = SimulatedRig::new(undelayed, Default::default(), 1).unwrap();
+    let counts = |x: f64| ((x - infos[0].min_si()) / (infos[0].max_si() - infos[0].min_si()) * 65535.0).round();
+    let (mut same, mut differs) = (0, 0);
+    for seq in 1..=10u16 {
+        let v = if seq <= 2 { 0.0 } else { 5.0 };
+        send(&mut s, &command(seq, v));
+        let m = match next(&mut s, &mut rx) {
+            Msg::Measurement(m) => m,
+            m => panic!("unexpected {m:?}"),
+        };
+        with.advance(f64::from(v)).unwrap();
+        without.advance(f64::from(v)).unwrap();
+        let a = counts(with.measure().position_m);
+        let b = counts(without.measure().position_m);
+        let got = f64::from(m.position);
+        assert_eq!(m.cmd_seq, seq);
+        assert!((got - a).abs() <= 1.0, "period {seq}: emulator {got}, delayed rig {a}, undelayed {b}");
+        same += 1;
+        if (a - b).abs() > 1.0 {
+            differs += 1;
+        }
+    }
+    assert_eq!(same, 10);
+    assert!(differs >= 1, "the step must tell the delays apart ({differs} periods did)");
+    stop(s, rx, 11, emu);
+}
