@@ -9,15 +9,7 @@ import pytest
 from conftest import run_cli
 from piezo_smc import analysis as an
 
-LOOPS = {
-    "observer",
-    "position",
-    "compensated_open_loop",
-    "compensated_position",
-    "small_signal_position",
-    "small_signal_compensated_open_loop",
-    "small_signal_compensated_position",
-}
+LOOPS = set(an.LOOPS)
 
 
 def test_margins_are_consistent_with_the_frequency_response(default_config):

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import piezo_smc
 import pytest
-from piezo_smc import Config, ConfigError, Kernel, Simulation, simulate
+from piezo_smc import Config, ConfigError, Kernel, Simulation, analysis, simulate
 
 E3 = "e3_closed_loop_compensated"
 
@@ -106,15 +106,7 @@ def test_kernel_nan_setpoint_faults(default_config):
 
 def test_analysis(default_config):
     a = default_config.analysis()
-    assert set(a) == {
-        "observer",
-        "position",
-        "compensated_open_loop",
-        "compensated_position",
-        "small_signal_position",
-        "small_signal_compensated_open_loop",
-        "small_signal_compensated_position",
-    }
+    assert tuple(a) == analysis.LOOPS
     for r in a.values():
         assert r["stable"] is True
         assert 0 <= r["spectral_radius"] < 1

@@ -1,10 +1,10 @@
 """piezo identify: the excitation (scenario ``identification``) and the fit of a stack to a log."""
 
-import math
 from pathlib import Path
 
 import numpy as np
 import piezo_smc as ps
+from conftest import run_cli, stack_text
 from piezo_smc import identification as idn
 from piezo_smc import tuning
 
@@ -26,24 +26,6 @@ FLEXURE_GAINS = {
     "filter.position_compensation_cutoff_hz": 1500.0,
     "filter.compensation_lead_s": 0.0,
 }
-
-
-def stack_text(mass_kg, stiffness_n_per_m, t_n_per_v, capacitance_f, zeta=0.05, **extra):
-    """The default configuration with another stack in [plant] and [nominal]."""
-    c = 2.0 * zeta * math.sqrt(stiffness_n_per_m * mass_kg)
-    v = {}
-    for table in ("plant", "nominal"):
-        v.update(
-            {
-                f"{table}.mass_kg": mass_kg,
-                f"{table}.damping_n_s_per_m": c,
-                f"{table}.stiffness_n_per_m": stiffness_n_per_m,
-                f"{table}.transformer_ratio_n_per_v": t_n_per_v,
-                f"{table}.capacitance_f": capacitance_f,
-            }
-        )
-    v.update(extra)
-    return tuning.set_values(ps.DEFAULT_CONFIG_TOML, v)
 
 
 def test_shipped_excitation_is_the_generated_one():
@@ -75,8 +57,6 @@ def test_excitation_scales_to_a_flexure_stage_and_stays_in_its_limits():
 def test_identify_the_reference_rig_from_a_simulate_npz(tmp_path):
     # The prior is off by 7-10 % in k, T, a, b, alpha; the identification scenario
     # run on the true rig (noise 3 nm, 0.1 N) through `piezo simulate`.
-    from conftest import run_cli
-
     npz = tmp_path / "run.npz"
     p = run_cli("simulate", str(ROOT / "configs" / "pst150.toml"), "--scenario", "identification", "--out", str(npz))
     assert p.returncode == 0, p.stderr
@@ -198,17 +178,23 @@ def test_identify_a_slow_flexure_stage_with_its_mode():
 
 
 def test_identify_a_small_fast_stack_whose_mode_aliases():
-    # 1 g on 20 N/um (first mode 22 kHz, aliased at 10 kHz), T 5 N/V, C 2 uF: m and c
-    # are not determined and stay at the prior (here the true values: an error there
-    # moves a, b, alpha, docs/identify.md).
+    # 1 g on 20 N/um (first mode 22 kHz, aliased at 10 kHz), T 5 N/V, C 2 uF, with a prior
+    # 8 % off in m and 15 % in c: m and c are not determined and stay at the prior, and the
+    # identifiability check says which fitted values depend on them (the in-period ringing,
+    # and with it the Duhem law's ratchet, moves a): those are not determined either.
     hyst = {f"{t}.hysteresis.{k}": v for t in ("plant", "nominal") for k, v in (("a_f", 5e-6), ("b_f", 2e-6))}
     hyst.update({"plant.hysteresis.alpha_per_v": 0.02, "nominal.hysteresis.alpha_per_v": 0.02})
     truth_text = tuning.set_values(idn.with_excitation(stack_text(1e-3, 20e6, 5.0, 2e-6)), hyst)
-    factors = {"stiffness_n_per_m": 0.9, "transformer_ratio_n_per_v": 1.08}
+    factors = {"mass_kg": 1.08, "damping_n_s_per_m": 0.85, "stiffness_n_per_m": 0.9, "transformer_ratio_n_per_v": 1.08}
     res, plant = _identify_stack(truth_text, factors, {"a_f": 5.4e-6, "b_f": 1.85e-6, "alpha_per_v": 0.018})
-    _assert_within(res, plant, ["stiffness_n_per_m", "transformer_ratio_n_per_v", "a_f", "b_f", "alpha_per_v"])
     for k in ("mass_kg", "damping_n_s_per_m"):
-        assert not res.estimates[k].determined and "aliased" in res.estimates[k].note
+        e = res.estimates[k]
+        assert not e.determined and "aliased" in e.note and e.value == e.prior
+    a = res.estimates["a_f"]
+    assert not a.determined and "apart from the kept prior mass_kg" in a.note, a.note
+    determined = [k for k in idn.PARAMETERS if res.estimates[k].determined]
+    assert {"stiffness_n_per_m", "transformer_ratio_n_per_v", "alpha_per_v"} <= set(determined)
+    _assert_within(res, plant, determined)  # every value the check calls determined is within 3 %
     ps.Config.from_toml(res.text)
 
 
@@ -233,16 +219,22 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     import pytest
 
     pytest.importorskip("mcap")
-    from conftest import run_cli
     from test_hw_slcan import _binary
 
-    cfg = ROOT / "configs" / "pst150-1khz.toml"
+    # The data path is under test here, not this shared machine's timing: the link's
+    # staleness limit and the rig's command watchdog are widened to 50 periods (the 9 s
+    # excitation at 1 kHz otherwise meets a scheduling stall now and then under load).
+    shipped = ROOT / "configs" / "pst150-1khz.toml"
+    cfg = tmp_path / "pst150-1khz.toml"
+    cfg.write_text(tuning.set_values(shipped.read_text(), {"limits.stale_after_periods": 50}))
     emu = subprocess.Popen(
         [
             str(_binary("piezo-rig-emu")),
             "--listen",
             "127.0.0.1:0",
             "--once",
+            "--watchdog",
+            "50",
             "--config",
             str(cfg),
             "--scenario",
@@ -255,7 +247,7 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     try:
         addr = emu.stdout.readline().strip().split(" ", 1)[1]
         cmd = [str(_binary("piezo-rt")), "--config", str(cfg), "--scenario", "identification"]
-        cmd += ["--link", f"tcp://{addr}", "--log", str(log)]
+        cmd += ["--link", f"tcp://{addr}", "--log", str(log), "--dead-after", "100"]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         summary = json.loads(r.stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
@@ -282,14 +274,10 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     true = idn.tomllib.loads(cfg.read_text())["plant"]
     for key in ("stiffness_n_per_m", "transformer_ratio_n_per_v"):
         assert abs(got[key] / true[key] - 1) < 0.03, key
-    # 1750 samples at 1 kHz: a and alpha may not be determined (relative std above
-    # 1 %); then they are kept at the prior and the table says so (docs/identify.md).
-    for key in ("a_f", "alpha_per_v"):
-        value = got["hysteresis"][key]
-        kept = value == prior[f"nominal.hysteresis.{key}"]
-        assert (
-            kept
-            and f"{key} " in p.stdout
-            and "not determined" in p.stdout
-            or abs(value / true["hysteresis"][key] - 1) < 0.03
-        ), key
+    # At 1 kHz the excitation's sweeps run longer (identification.SWEEP_SAMPLES), so the
+    # Duhem a and alpha have a relative std below 1 % there; with the true m and c in the
+    # prior every value lands within 3 %. The identifiability check states that they
+    # depend on the kept (aliased) m (docs/identify.md).
+    for key in ("a_f", "b_f", "alpha_per_v"):
+        assert abs(got["hysteresis"][key] / true["hysteresis"][key] - 1) < 0.03, key
+    assert "apart from the kept prior mass_kg" in p.stdout

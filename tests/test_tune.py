@@ -4,32 +4,8 @@ import math
 
 import piezo_smc as ps
 import pytest
-from conftest import run_cli
+from conftest import run_cli, stack_text
 from piezo_smc import tuning
-
-
-def stack(base: str, mass_kg, stiffness_n_per_m, t_n_per_v, capacitance_f, sample_time_s=None, zeta=0.05):
-    """A stack of the given mechanics in the base configuration, true plant = nominal,
-    damping `zeta` of critical, a well-posed hysteresis (a < 2 b + C) that takes 13 % of a
-    slow voltage change on its centre line, as on the reference rig."""
-    c = 2.0 * zeta * math.sqrt(stiffness_n_per_m * mass_kg)
-    a = 6.5 * (capacitance_f + t_n_per_v**2 / stiffness_n_per_m)  # v_h / v = 0.13 on the centre line
-    v = {}
-    for table in ("plant", "nominal"):
-        v.update(
-            {
-                f"{table}.mass_kg": mass_kg,
-                f"{table}.damping_n_s_per_m": c,
-                f"{table}.stiffness_n_per_m": stiffness_n_per_m,
-                f"{table}.transformer_ratio_n_per_v": t_n_per_v,
-                f"{table}.capacitance_f": capacitance_f,
-                f"{table}.hysteresis.a_f": a,
-                f"{table}.hysteresis.b_f": 0.6 * a,
-            }
-        )
-    if sample_time_s is not None:
-        v["loop.sample_time_s"] = sample_time_s
-    return tuning.set_values(base, v)
 
 
 def short(text: str, duration_s: float) -> str:
@@ -89,7 +65,7 @@ def _check_tuned(text: str, report: tuning.TuneReport):
 
 def test_tune_a_fast_stiff_stack_at_50_khz():
     # 1 g on 60 N/um: first mode 39 kHz, sampled at 50 kHz; 40 um stroke over 0..150 V.
-    text = stack(ps.DEFAULT_CONFIG_TOML, 1e-3, 60e6, 16.0, 3e-6, sample_time_s=20e-6)
+    text = stack_text(1e-3, 60e6, 16.0, 3e-6, hysteresis="scaled", sample_time_s=20e-6)
     with pytest.raises(ps.ConfigError):
         ps.Config.from_toml(text)  # the reference rig's gains do not fit it
     text = short(tuning.scale_experiments(text), 0.2)
@@ -106,7 +82,7 @@ def test_tune_a_fast_stiff_stack_at_50_khz():
 
 def test_cli_tunes_the_flexure_stage(tmp_path):
     # The issue's flexure stage: 100 g on 2 N/um (first mode ~710 Hz), T 1.33 N/V, C 10 uF.
-    text = stack(ps.DEFAULT_CONFIG_TOML, 0.1, 2e6, 1.33, 10e-6)
+    text = stack_text(0.1, 2e6, 1.33, 10e-6, hysteresis="scaled")
     src = tmp_path / "flexure.toml"
     src.write_text(text)
     p = run_cli("check-config", str(src))
@@ -143,7 +119,7 @@ def test_identify_tune_experiments_on_the_flexure_stage(tmp_path):
     # As a new user with a slow flexure stage (first mode 712 Hz): a prior 8 % off in k and T,
     # tuned (analysis only) so the excitation can run; the excitation on the simulated rig;
     # identify; tune the identified stack; the experiments (scaled to it) run without a fault.
-    true = tuning.scale_experiments(stack(ps.DEFAULT_CONFIG_TOML, 0.1, 2e6, 1.33, 10e-6))
+    true = tuning.scale_experiments(stack_text(0.1, 2e6, 1.33, 10e-6, hysteresis="scaled"))
     prior = tuning.set_values(true, {"nominal.stiffness_n_per_m": 2.16e6, "nominal.transformer_ratio_n_per_v": 1.44})
     paths = {n: tmp_path / f"{n}.toml" for n in ("prior", "prior_tuned", "stack", "tuned")}
     paths["prior"].write_text(prior)

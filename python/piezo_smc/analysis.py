@@ -16,6 +16,17 @@ import numpy as np
 
 from ._native import Config
 
+#: Every loop of ``Config.analysis`` (and ``frequency_response``, ``loop_transfer_functions``),
+#: in the order of docs/analysis.md.
+LOOPS = (
+    "observer",
+    "position",
+    "compensated_open_loop",
+    "compensated_position",
+    "small_signal_position",
+    "small_signal_compensated_open_loop",
+    "small_signal_compensated_position",
+)
 #: The loops drawn by ``plot`` (the small-signal ones are in ``Config.analysis`` too).
 PLOT_LOOPS = ("observer", "position", "compensated_open_loop", "compensated_position")
 

@@ -23,6 +23,8 @@ except ModuleNotFoundError:  # Python < 3.11
 SCENARIO = "identification"
 
 _HEADER = re.compile(r"^\s*\[([^\[\]]+)\]")
+#: The three sweeps of the excitation hold at least this many samples together.
+SWEEP_SAMPLES = 8000
 
 
 def _round(v: float, digits: int = 2) -> float:
@@ -53,9 +55,11 @@ def excitation_plan(data: Mapping[str, Any]) -> Dict[str, Any]:
     at the middle with a load step of 30 % of the blocked force there
     (``0.3 T (v_mid - v0)``, at most 45 % of the load cell's range), steps of
     +-20 % of the span, a chirp from 20 Hz to 0.4 of the sample rate, and back to
-    ``v0``. The sweeps' and the chirp's slopes stay below half the slew limit (the
-    steps run at it); the sweeps' top stays below
-    90 % of the position gauge (``T/k v``)."""
+    ``v0``. Each sweep runs at least two cycles, and more at low sample rates, so
+    that the three hold :data:`SWEEP_SAMPLES` samples (what determines the Duhem
+    ``a`` and ``alpha`` at 1 kHz, docs/identify.md). The sweeps' and the chirp's
+    slopes stay below half the slew limit (the steps run at it); the sweeps' top
+    stays below 90 % of the position gauge (``T/k v``)."""
     nominal = data["nominal"]
     amp = data["amplifier"]
     ts = float(data["loop"]["sample_time_s"])
@@ -75,10 +79,14 @@ def excitation_plan(data: Mapping[str, Any]) -> Dict[str, Any]:
     load_n = _round(min(0.3 * t_ratio * half, 0.45 * f_max))
     chirp_end_hz = _round(0.4 / ts)
     chirp_amp = _round(min(0.003 * span, 0.4 * slew / (2.0 * math.pi * chirp_end_hz)))
+    sweep_hz = _round(sweep_hz)
+    # Enough sweep samples for the hysteresis at this rate (at least 2 cycles each).
+    sweep_cycles = max(2, math.ceil(SWEEP_SAMPLES * ts * sweep_hz / 3.0 - 1e-9))
     return {
         "v0": v0,
         "span_v": span,
-        "sweep_hz": _round(sweep_hz),
+        "sweep_hz": sweep_hz,
+        "sweep_cycles": sweep_cycles,
         "v_mid": v_mid,
         "step_v": _round(0.4 * half),
         "load_n": load_n,
@@ -93,7 +101,7 @@ def excitation(text: str) -> str:
     (see :func:`excitation_plan`)."""
     p = excitation_plan(tomllib.loads(text))
     v0, half, f = p["v0"], p["span_v"] / 2.0, p["sweep_hz"]
-    cycles = 2.0 / f
+    cycles = p["sweep_cycles"] / f
     neg_cos = -math.pi / 2.0
     segs: List[str] = [_segment("constant", 0.02, value=v0)]
     for frac in (0.2, 0.6, 1.0):
@@ -211,6 +219,9 @@ class Data:
     source: str = ""
     fit_from_s: float = 0.0
     config_text: Optional[str] = None
+    #: Periods the loop skipped (an MCAP log's gaps in `period`): filled in with the
+    #: held command and no measurement.
+    skipped_periods: int = 0
 
     @property
     def sample_time_s(self) -> float:
@@ -277,16 +288,30 @@ def load_data(path, scenario: Optional[str] = None) -> Data:
                 fit_from = float(tomllib.loads(text)["scenario"][name].get("metric_from_s", 0.0))
             except (KeyError, tomllib.TOMLDecodeError):
                 fit_from = 0.0
-        return Data(
-            d["t_s"].astype(float),
-            d["command_v"].astype(float),
-            pos,
-            d["voltage_v"].astype(float),
-            d["force_n"].astype(float),
-            source,
-            fit_from,
-            text,
-        )
+        cols = [d["t_s"].astype(float), d["command_v"].astype(float), pos]
+        cols += [d["voltage_v"].astype(float), d["force_n"].astype(float)]
+        skipped = 0
+        if "period" in d and len(d["period"]) > 1 and np.any(np.diff(d["period"].astype(np.int64)) != 1):
+            # Periods the loop skipped (it fell behind, docs/piezo-rt.md): no command went
+            # out, the rig held the last one; nothing was measured.
+            period = d["period"].astype(np.int64)
+            if np.any(np.diff(period) <= 0):
+                raise IdentifyError(f"{source}: the log's periods do not increase")
+            full = np.arange(period[0], period[-1] + 1)
+            at = np.searchsorted(full, period)
+            ts_log = float(np.median(np.diff(cols[0]) / np.diff(period)))
+            held = np.maximum.accumulate(np.where(np.isin(full, period), np.arange(len(full)), 0))
+            command = np.empty(len(full))
+            command[at] = cols[1]
+            command = command[held]
+            filled = []
+            for c in (cols[2], cols[3], cols[4]):
+                x = np.full(len(full), np.nan)
+                x[at] = c
+                filled.append(x)
+            skipped = len(full) - len(period)
+            cols = [full * ts_log, command, *filled]
+        return Data(*cols, source, fit_from, text, skipped_periods=skipped)
     if suffix == ".npz":
         with np.load(path, allow_pickle=False) as z:
             keys = set(z.files)
@@ -338,15 +363,39 @@ PARAMETERS = {
     "b_f": "hysteresis.b_f",
     "alpha_per_v": "hysteresis.alpha_per_v",
 }
-#: A parameter whose relative standard deviation (from the fit's Jacobian) is
-#: above this is not determined by the data: the prior is kept.
+#: A parameter whose relative standard deviation (from the fit's Jacobian, at the
+#: prior's noise level) is above this is not determined by the data.
 DETERMINED_REL_STD = 0.01
+#: A direction of the parameter space (an eigenvector of the fit's information
+#: matrix) whose relative standard deviation is above this (the 3 % the toolkit
+#: states for identified values) is not determined: the fit keeps the prior along it.
+HELD_DIRECTION_STD = 0.03
+#: ... and a parameter is determined only if a prior error of PRIOR_REL_ERROR
+#: along such a direction, or in a parameter kept at the prior (m, c where the mode
+#: aliases; T without a load change), moves it by at most DETERMINED_PRIOR_SHIFT.
+PRIOR_REL_ERROR = 0.1
+DETERMINED_PRIOR_SHIFT = 0.03
+#: The step (in log) of the sensitivity to a parameter kept at the prior.
+KEPT_SENSITIVITY_STEP = 1.0e-3
 #: The first mode must lie below this fraction of the sample rate (0.3: 60 % of
 #: Nyquist) for m and c to be fitted; above, it aliases and the prior is kept.
 MODE_FRACTION_OF_RATE = 0.3
-#: Cut-off (Hz, at most 0.05 of the sample rate) of the zero-phase low-pass on the
-#: measured force before it drives the model.
+#: The weak prior on every fitted parameter, a standard deviation in log (30 %).
+PRIOR_LOG_STD = 0.3
+#: Cut-off (Hz) of the zero-phase low-pass on the measured force before it drives
+#: the model, at sample rates above 1 / FORCE_SMOOTHING_FRACTION of it; at lower
+#: rates the force drives the model as measured (a cut-off that close to Nyquist
+#: removes little noise, and a lower one smears the load's steps).
 FORCE_SMOOTHING_HZ = 500.0
+#: See :data:`FORCE_SMOOTHING_HZ`: the low-pass only where its cut-off is below this fraction of the rate.
+FORCE_SMOOTHING_FRACTION = 0.25
+#: Where the low-passed force changes faster than this fraction of its fastest
+#: change, and LOAD_CHANGE_GUARD_S either side, the samples are left out of the fit.
+LOAD_CHANGE_FRACTION = 0.05
+LOAD_CHANGE_GUARD_S = 5.0e-3
+#: A stretch between load changes whose (low-passed) force stays within this many
+#: noise levels of its median is a steady load: held at the median.
+STEADY_LOAD_NOISE = 6.0
 
 
 @dataclass
@@ -468,6 +517,43 @@ def _loop_area(v: np.ndarray, x: np.ndarray) -> float:
     return float(abs(np.sum(0.5 * (x[1:] + x[:-1]) * np.diff(v))))
 
 
+def _force_input(t_s: np.ndarray, force: np.ndarray, noise: float, ts: float) -> Tuple[np.ndarray, np.ndarray]:
+    """The measured force as the model's input, and where the load changes.
+
+    Replayed period by period, the load cell's noise would ring the stack and
+    ratchet its hysteresis as no real load does. So: the force zero-phase
+    low-passed at :data:`FORCE_SMOOTHING_HZ` (at rates where that is below
+    :data:`FORCE_SMOOTHING_FRACTION` of the rate; at lower rates as measured);
+    where it changes faster than :data:`LOAD_CHANGE_FRACTION` of its fastest
+    change, and :data:`LOAD_CHANGE_GUARD_S` either side, the load is *changing*
+    (those samples are left out of the fit: the low-pass rounds the load's
+    corners there); every stretch in between whose force stays within
+    :data:`STEADY_LOAD_NOISE` noise levels is held at its median (a steady load,
+    no noise replayed)."""
+    from scipy.ndimage import binary_dilation, label
+    from scipy.signal import butter, filtfilt
+
+    ok = np.isfinite(force)
+    f = np.where(ok, force, np.interp(t_s, t_s[ok], force[ok]))
+    if FORCE_SMOOTHING_HZ < FORCE_SMOOTHING_FRACTION / ts:
+        fb, fa = butter(2, FORCE_SMOOTHING_HZ * 2.0 * ts)
+        smooth = filtfilt(fb, fa, f)
+    else:
+        smooth = f.copy()
+    rate = np.abs(np.gradient(smooth))
+    changing = binary_dilation(
+        rate > LOAD_CHANGE_FRACTION * rate.max(), iterations=max(1, round(LOAD_CHANGE_GUARD_S / ts))
+    )
+    runs, n = label(~changing)
+    level = STEADY_LOAD_NOISE * max(noise if math.isfinite(noise) else 0.0, 1e-12)
+    for i in range(1, n + 1):
+        run = runs == i
+        median = float(np.median(f[run]))
+        if np.max(np.abs(smooth[run] - median)) <= level:
+            smooth[run] = median
+    return np.ascontiguousarray(smooth), changing
+
+
 def identify(data: Data, prior: Any, *, progress=None) -> Result:
     """Fits the stack of ``prior`` (a :class:`piezo_smc.Config`; its ``[nominal]``
     values are the start and the prior) to ``data`` (docs/identify.md)."""
@@ -487,6 +573,11 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
     cfg_ts = float(pd["loop"]["sample_time_s"])
     if abs(ts - cfg_ts) > 1e-6 * cfg_ts:
         warnings.append(f"the data are sampled every {ts:g} s, the configuration's loop every {cfg_ts:g} s")
+    if data.skipped_periods:
+        warnings.append(
+            f"{data.skipped_periods} period(s) skipped by the loop: filled in with the held command, "
+            "no measurement (docs/piezo-rt.md)"
+        )
     estimates: Dict[str, Estimate] = {}
 
     # Amplifier lag and voltage noise.
@@ -512,20 +603,16 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
     fixed: Dict[str, str] = {}
     if not loaded:
         fixed["transformer_ratio_n_per_v"] = "no load change in the data: T not determined apart from k, prior kept"
-    if mode_hz > MODE_FRACTION_OF_RATE / ts:
+    aliased = mode_hz > MODE_FRACTION_OF_RATE / ts
+    if aliased:
         rate = f"{MODE_FRACTION_OF_RATE:g} x the {1 / ts:.0f} Hz rate"
         note = f"first mode ~{mode_hz:.0f} Hz above {rate} (aliased): prior kept"
         fixed["mass_kg"] = note
         fixed["damping_n_s_per_m"] = note
     force_in = None
+    load_changing = np.zeros(len(data.t_s), dtype=bool)
     if loaded:
-        # The measured force, zero-phase low-passed: its noise, replayed period by
-        # period, would ring the stack (and ratchet its hysteresis) as no real load does.
-        from scipy.signal import butter, filtfilt
-
-        raw = np.where(np.isfinite(force), force, np.interp(data.t_s, data.t_s[np.isfinite(force)], fin))
-        fb, fa = butter(2, min(FORCE_SMOOTHING_HZ, 0.05 / ts) * 2.0 * ts)
-        force_in = np.ascontiguousarray(filtfilt(fb, fa, raw))
+        force_in, load_changing = _force_input(data.t_s, force, f_noise, ts)
 
     # The residual: replayed model against the measured position, on the fit window,
     # inside the gauge's range (saturated readings left out); an offset projected out.
@@ -533,6 +620,7 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
     x_lsb = (x_hi - x_lo) / 2 ** int(sens["position"]["adc_bits"])
     pos = data.position_m
     mask = (data.t_s >= data.fit_from_s) & np.isfinite(pos) & (pos > x_lo + x_lsb) & (pos < x_hi - x_lsb)
+    mask &= ~load_changing
     if np.count_nonzero(mask) < 100:
         raise IdentifyError(f"{data.source}: fewer than 100 usable position samples after {data.fit_from_s} s")
     sigma0 = max(float(sens["position"]["noise_rms_m"]), x_lsb)
@@ -552,54 +640,122 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
         except (SimulationError, ConfigError):
             return None
 
-    def residual(theta: np.ndarray) -> np.ndarray:
+    def data_residual(theta: np.ndarray) -> np.ndarray:
         x = model(theta)
         if x is None:
             return np.full(np.count_nonzero(mask), 1e3)
         d = pos[mask] - x[mask]
         return (d - d.mean()) / sigma0
 
-    theta0 = np.log([prior_vals[n] for n in fit_names])
+    def residual(theta: np.ndarray) -> np.ndarray:
+        # The data, and a weak prior (PRIOR_LOG_STD in log) on each parameter: it
+        # keeps the fit off the directions the data leave flat, and moves a
+        # determined parameter by far less than its uncertainty.
+        return np.concatenate([data_residual(theta), (theta - theta_prior) / PRIOR_LOG_STD])
+
+    theta_prior = np.log([prior_vals[n] for n in fit_names])
     say(f"fitting {', '.join(fit_names)} to {np.count_nonzero(mask)} samples")
-    r0 = residual(theta0)
+    r0 = data_residual(theta_prior)
     if np.all(r0 == 1e3):
         raise IdentifyError("the prior's model fails on this excitation (ill-posed Duhem law); check the prior")
-    sol = least_squares(residual, theta0, method="trf", diff_step=1e-4, x_scale="jac", max_nfev=60 * (len(theta0) + 1))
+    nfev = 60 * (len(theta_prior) + 1)
+    sol = least_squares(
+        residual,
+        theta_prior,
+        method="trf",
+        diff_step=1e-4,
+        x_scale="jac",
+        max_nfev=nfev,
+    )
     theta = sol.x
-    # Determined or not: the bound at the prior's noise level (a misfit is not
-    # the data's lack of information).
-    try:
-        bound = np.sqrt(np.maximum(np.diag(np.linalg.inv(sol.jac.T @ sol.jac)), 0.0))
-    except np.linalg.LinAlgError:
-        bound = np.full(len(theta), np.inf)
-    # Undetermined ones back to the prior, and fit the rest again.
-    weak = [n for n, r in zip(fit_names, bound) if not r <= DETERMINED_REL_STD]
-    rel = bound
-    if weak:
-        for n, r in zip(fit_names, bound):
-            if n in weak:
-                fixed[n] = f"not determined by the data (relative std {100 * r:.1f} %): prior kept"
-        keep = [i for i, n in enumerate(fit_names) if n not in weak]
-        fit_names = [fit_names[i] for i in keep]
-        say(f"refitting {', '.join(fit_names)} ({', '.join(weak)} kept at the prior)")
-        sol = least_squares(
-            residual, theta[keep], method="trf", diff_step=1e-4, x_scale="jac", max_nfev=60 * (len(keep) + 1)
+    # Identifiability at the prior's noise level (a misfit is not the data's lack of
+    # information), from the information matrix J^T J of the log parameters: each
+    # parameter's own standard deviation, and the directions (eigenvectors) the
+    # data leave wider than HELD_DIRECTION_STD. The fit keeps the prior along those
+    # and fits the rest again. A parameter is determined when its standard deviation
+    # is within DETERMINED_REL_STD and a PRIOR_REL_ERROR error of the prior along the
+    # held directions moves it by at most DETERMINED_PRIOR_SHIFT.
+    n_data = np.count_nonzero(mask)
+    lam, vec = np.linalg.eigh(sol.jac[:n_data].T @ sol.jac[:n_data])
+    held = ~(lam > HELD_DIRECTION_STD**-2)
+    with np.errstate(divide="ignore"):
+        bound = np.sqrt(vec**2 @ np.where(lam > 0.0, 1.0 / lam, np.inf))
+    shift = np.abs(vec[:, held]).max(axis=1) * PRIOR_REL_ERROR if held.any() else np.zeros(len(theta))
+    determined = (bound <= DETERMINED_REL_STD) & (shift <= DETERMINED_PRIOR_SHIFT)
+    weakest = vec[:, int(np.argmin(lam))]
+    combo = " ".join(f"{weakest[j]:+.2f} ln {fit_names[j]}" for j in np.argsort(-np.abs(weakest))[:3])
+    for i, n in enumerate(fit_names):
+        if determined[i]:
+            continue
+        if bound[i] > DETERMINED_REL_STD:
+            why = f"relative std {100 * bound[i]:.1f} %"
+        else:
+            why = f"{100 * PRIOR_REL_ERROR:g} % off the prior along the held direction moves it {100 * shift[i]:.1f} %"
+        where = "held at the prior" if held.any() else "fitted"
+        fixed[n] = f"not determined by the data ({why}; the weakest combination, {where}: {combo})"
+    # The second fit (from the first's result: trust-region steps along a nearly
+    # flat valley stop early) in the determined directions.
+    strong = vec[:, ~held]
+    if held.any():
+        say(f"refitting with the prior kept along {int(held.sum())} undetermined direction(s) of the parameters")
+    if strong.shape[1]:
+
+        def sub_residual(beta: np.ndarray) -> np.ndarray:
+            return residual(theta_prior + strong @ beta)
+
+        sub = least_squares(
+            sub_residual,
+            strong.T @ (theta - theta_prior),
+            method="trf",
+            diff_step=1e-4,
+            x_scale="jac",
+            max_nfev=60 * (strong.shape[1] + 1),
         )
-        theta = sol.x
+        theta = theta_prior + strong @ sub.x
+        jac_fit, fun = sub.jac[:n_data], sub.fun[:n_data]
+    else:
+        jac_fit, fun = np.zeros((n_data, 0)), sol.fun[:n_data]
     # The reported uncertainty: the fit's covariance at its residual level.
-    dof = max(len(sol.fun) - len(theta), 1)
-    s2 = max(float(np.dot(sol.fun, sol.fun)) / dof, 1.0)
+    dof = max(len(fun) - jac_fit.shape[1], 1)
+    s2 = max(float(np.dot(fun, fun)) / dof, 1.0)
     try:
-        rel = np.sqrt(np.maximum(np.diag(np.linalg.inv(sol.jac.T @ sol.jac)) * s2, 0.0))
+        cov = strong @ np.linalg.inv(jac_fit.T @ jac_fit) @ strong.T * s2
+        rel = np.sqrt(np.maximum(np.diag(cov), 0.0))
     except np.linalg.LinAlgError:
         rel = np.full(len(theta), np.inf)
+    # The parameters kept at the prior by rule (m and c where the mode aliases, T
+    # without a load change): how far a PRIOR_REL_ERROR error in each moves the
+    # fitted ones, -(J^T J)^-1 J^T J_kept (linearised). A fitted parameter that
+    # moves more than DETERMINED_PRIOR_SHIFT is not determined apart from that prior.
+    kept_by_rule = [n for n in PARAMETERS if n not in fit_names]
+    if kept_by_rule and fit_names:
+        r_fit = data_residual(theta)
+        j_kept = []
+        for n in kept_by_rule:
+            saved = base_plant[n]
+            base_plant[n] = saved * math.exp(KEPT_SENSITIVITY_STEP)
+            j_kept.append((data_residual(theta) - r_fit) / KEPT_SENSITIVITY_STEP)
+            base_plant[n] = saved
+        j_full = sol.jac[:n_data]
+        moves = -np.linalg.lstsq(j_full, np.column_stack(j_kept), rcond=None)[0] * PRIOR_REL_ERROR
+        for i, n in enumerate(fit_names):
+            k = int(np.argmax(np.abs(moves[i])))
+            if determined[i] and abs(moves[i, k]) > DETERMINED_PRIOR_SHIFT:
+                determined[i] = False
+                fixed[n] = (
+                    f"not determined apart from the kept prior {kept_by_rule[k]}: {100 * PRIOR_REL_ERROR:g} % off "
+                    f"there moves it {100 * abs(moves[i, k]):.1f} %"
+                )
     values = plant_of(theta)
-    rel_of = dict(zip(fit_names, rel))
     for n in PARAMETERS:
-        if n in rel_of:
-            estimates[n] = Estimate(values[n], prior_vals[n], float(rel_of[n]), True)
-        else:
+        if n not in fit_names:
             estimates[n] = Estimate(prior_vals[n], prior_vals[n], None, False, fixed.get(n, ""))
+            continue
+        i = fit_names.index(n)
+        if determined[i]:
+            estimates[n] = Estimate(values[n], prior_vals[n], float(rel[i]), True)
+        else:
+            estimates[n] = Estimate(values[n], prior_vals[n], float(bound[i]), False, fixed[n])
     x_model = model(theta)
     assert x_model is not None
     diff = pos[mask] - x_model[mask]

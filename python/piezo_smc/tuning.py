@@ -36,8 +36,8 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
 
+from . import analysis, identification, robustness
 from . import experiments as ex
-from . import identification, robustness
 from ._native import Config, ConfigError, SimulationError, simulate
 
 if sys.version_info >= (3, 11):
@@ -317,15 +317,9 @@ class _Evaluator:
         return True
 
 
-ALL_LOOPS = (
-    "observer",
-    "position",
-    "compensated_open_loop",
-    "compensated_position",
-    "small_signal_position",
-    "small_signal_compensated_open_loop",
-    "small_signal_compensated_position",
-)
+#: The loops every design keeps within the pole radius.
+ALL_LOOPS = analysis.LOOPS
+#: The loops that also keep the modulus margin.
 MODULUS_LOOPS = ("observer", "position", "small_signal_position")
 
 
