@@ -256,9 +256,10 @@ def test_round_trip_over_the_hardware_path(tmp_path):
         emu.wait()
     data = idn.load_data(log)
     assert data.fit_from_s == 0.02 and abs(data.sample_time_s - 1e-3) < 1e-9
-    # Every period that ran is in the log (a loop more than a period behind skips
-    # periods of the schedule and counts them: this machine's load, not the path).
-    assert len(data.t_s) + summary["skipped_periods"] == summary["periods"]
+    # A loop more than a period behind skips periods of the schedule and counts them
+    # (this machine's load, not the path); load_data fills them in with the held command.
+    assert data.skipped_periods == summary["skipped_periods"]
+    assert len(data.t_s) == summary["periods"]
     prior = {
         "nominal.stiffness_n_per_m": 14.6e6,
         "nominal.transformer_ratio_n_per_v": 6.44,
