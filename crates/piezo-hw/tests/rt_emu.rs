@@ -550,9 +550,16 @@ fn sigkill_keeps_the_log_up_to_the_last_chunk() {
 #[test]
 fn closed_loop_over_a_pty() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    // 500 Hz: a pty adds a tty work-queue hop each way.
+    // 500 Hz: a pty adds a tty work-queue hop each way, which a loaded machine
+    // now and then does not run for milliseconds: the rig's watchdog widened to
+    // 50 periods, as in the other tests that are not about it.
     let cfg = config_at(500.0);
-    let mut child = Command::new(EMU).args(["--pty", "--config"]).arg(&cfg).stdout(Stdio::piped()).spawn().unwrap();
+    let mut child = Command::new(EMU)
+        .args(["--pty", "--watchdog", "50", "--config"])
+        .arg(&cfg)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
     let mut out = BufReader::new(child.stdout.take().unwrap());
     let mut line = String::new();
     out.read_line(&mut line).unwrap();
