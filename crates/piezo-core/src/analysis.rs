@@ -21,6 +21,10 @@
 //!
 //! which splits into the two separate loops when the nominal model matches the
 //! rig. The hysteresis enters as a disturbance and does not change stability.
+//! The coupled loops' poles are computed as the eigenvalues of the blocks'
+//! state-space interconnection (each block in its own low-order realisation),
+//! not as the roots of this expanded polynomial: for a slow mode sampled fast its
+//! roots cluster near `z = 1` and are ill-conditioned.
 //!
 //! A loop delay `delay` (`loop.delay_s`, up to one period) enters `F`, `A` and
 //! `P` as a zero-order hold with a fractional input delay: over each period the
@@ -311,7 +315,14 @@ impl LoopReport {
 
 fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
     let mut poles = [Complex::new(0.0, 0.0); N];
-    let Some(n) = char_poly.roots(&mut poles) else {
+    let n = char_poly.roots(&mut poles);
+    report_with_poles(poles, n, open_loop, ts)
+}
+
+/// The report of a loop whose closed-loop poles are the first `n` of `poles`
+/// (`None`: not computable).
+fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
+    let Some(n) = n else {
         // Not computable: reported as NaN, which is neither stable nor unstable.
         return LoopReport {
             poles,
@@ -409,6 +420,172 @@ fn log_interpolate(f0: f64, f1: f64, y0: f64, y1: f64, target: f64) -> f64 {
     }
     let s = ((target - y0) / (y1 - y0)).clamp(0.0, 1.0);
     libm::exp(libm::log(f0) + s * (libm::log(f1) - libm::log(f0)))
+}
+
+/// A SISO block in state space, `x+ = A x + B u`, `y = C x + D u` (at most
+/// [`N`] states, stored in the top-left corner).
+struct StateSpace {
+    a: SMatrix<f64, N, N>,
+    b: [f64; N],
+    c: [f64; N],
+    d: f64,
+    n: usize,
+}
+
+impl StateSpace {
+    /// The controllable canonical realisation of a proper `tf`; `None` if its
+    /// denominator is zero or its numerator's degree exceeds the denominator's.
+    fn of(tf: &Tf) -> Option<Self> {
+        let n = tf.den.degree();
+        let lead = tf.den.c[n];
+        if lead == 0.0 || !lead.is_finite() || tf.num.degree() > n {
+            return None;
+        }
+        let d = tf.num.c[n] / lead;
+        let mut a = SMatrix::<f64, N, N>::zeros();
+        let (mut b, mut c) = ([0.0; N], [0.0; N]);
+        for i in 1..n {
+            a[(i - 1, i)] = 1.0;
+        }
+        for k in 0..n {
+            a[(n - 1, k)] = -tf.den.c[k] / lead;
+            // The strictly proper part: (num - d den) / den.
+            c[k] = (tf.num.c[k] - d * tf.den.c[k]) / lead;
+        }
+        if n > 0 {
+            b[n - 1] = 1.0;
+        }
+        Some(Self { a, b, c, d, n })
+    }
+}
+
+/// Balances the leading `n x n` block of `a` in place by a diagonal similarity of
+/// powers of 2 (Parlett and Reinsch, as LAPACK's `dgebal`): each row and column
+/// pair gets comparable norms, which leaves the eigenvalues unchanged and bounds
+/// their rounding by the balanced matrix's norm. At most 100 sweeps.
+fn balance(a: &mut SMatrix<f64, N, N>, n: usize) {
+    for _ in 0..100 {
+        let mut converged = true;
+        for i in 0..n {
+            let (mut c, mut r) = (0.0, 0.0);
+            for j in 0..n {
+                if j != i {
+                    c += libm::fabs(a[(j, i)]);
+                    r += libm::fabs(a[(i, j)]);
+                }
+            }
+            if c == 0.0 || r == 0.0 {
+                continue;
+            }
+            let total = c + r;
+            let mut f = 1.0;
+            while c < r / 2.0 {
+                f *= 2.0;
+                c *= 4.0;
+            }
+            while c > r * 2.0 {
+                f /= 2.0;
+                c /= 4.0;
+            }
+            if (c + r) / f < 0.95 * total {
+                converged = false;
+                for j in 0..n {
+                    a[(i, j)] /= f;
+                    a[(j, i)] *= f;
+                }
+            }
+        }
+        if converged {
+            return;
+        }
+    }
+}
+
+/// The closed-loop poles of a compensated loop, as the eigenvalues of the
+/// interconnection of its blocks in state space: `u_c = H (x_hat - x)`,
+/// `x_hat = P w - G_N u_c`, `v_ctr = -H_c x` (no `H_c` in open loop),
+/// `w = v_ctr + Q u_c`, `x = F w`. Each block keeps its own low-order realisation,
+/// so poles clustered near `z = 1` (a slow mode sampled fast: the stack's own
+/// poles appear in `F`, `P` and `G_N`) stay as well-conditioned as the blocks;
+/// the roots of the expanded characteristic polynomial of the same loop are not.
+/// `None` if a block has no realisation, the states exceed [`N`], the algebraic
+/// loop is singular, or the eigenvalue iteration does not converge.
+fn interconnected_poles(
+    hc: Option<&Tf>,
+    f: &Tf,
+    q: &Tf,
+    h: &Tf,
+    gn: &Tf,
+    p: &Tf,
+    out: &mut [Complex<f64>; N],
+) -> Option<usize> {
+    // Block order, also of the outputs y and inputs u: H, H_c, Q, F, P, G_N.
+    let zero = Tf { num: Poly::from_asc(&[0.0]), den: Poly::one() };
+    let blocks = [h, hc.unwrap_or(&zero), q, f, p, gn].map(StateSpace::of);
+    let mut offset = [0usize; 6];
+    let mut total = 0;
+    for (i, b) in blocks.iter().enumerate() {
+        offset[i] = total;
+        total += b.as_ref()?.n;
+    }
+    if total > N {
+        return None;
+    }
+    // u = M y: u_H = y_P - y_G - y_F, u_Hc = -y_F, u_Q = y_H, u_F = u_P = y_Hc + y_Q, u_G = y_H.
+    let m = SMatrix::<f64, 6, 6>::from_row_slice(&[
+        0.0, 0.0, 0.0, -1.0, 1.0, -1.0, //
+        0.0, 0.0, 0.0, -1.0, 0.0, 0.0, //
+        1.0, 0.0, 0.0, 0.0, 0.0, 0.0, //
+        0.0, 1.0, 1.0, 0.0, 0.0, 0.0, //
+        0.0, 1.0, 1.0, 0.0, 0.0, 0.0, //
+        1.0, 0.0, 0.0, 0.0, 0.0, 0.0, //
+    ]);
+    let mut a = SMatrix::<f64, N, N>::zeros();
+    let mut b = SMatrix::<f64, N, 6>::zeros();
+    let mut c = SMatrix::<f64, 6, N>::zeros();
+    let mut d = SMatrix::<f64, 6, 6>::zeros();
+    for (i, blk) in blocks.iter().enumerate() {
+        let blk = blk.as_ref()?;
+        let o = offset[i];
+        for r in 0..blk.n {
+            for k in 0..blk.n {
+                a[(o + r, o + k)] = blk.a[(r, k)];
+            }
+            b[(o + r, i)] = blk.b[r];
+            c[(i, o + r)] = blk.c[r];
+        }
+        d[(i, i)] = blk.d;
+    }
+    // y = C x + D M y, so y = (I - D M)^-1 C x and x+ = (A + B M (I - D M)^-1 C) x.
+    let solve = (SMatrix::<f64, 6, 6>::identity() - d * m).try_inverse()?;
+    let mut closed = a + b * m * solve * c;
+    if closed.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    // The loop mixes metres and volts (gains of 1e6 V/m and more): balanced first,
+    // or the eigenvalues carry the large entries' rounding.
+    balance(&mut closed, total);
+    let schur = Schur::try_new(closed, f64::EPSILON, MAX_SCHUR_ITERATIONS)?;
+    let ev = schur.complex_eigenvalues();
+    // The N - total padding eigenvalues are zeros: keep the `total` of largest modulus.
+    let mut all = [Complex::new(0.0, 0.0); N];
+    for (dst, v) in all.iter_mut().zip(ev.iter()) {
+        if !(v.re.is_finite() && v.im.is_finite()) {
+            return None;
+        }
+        *dst = *v;
+    }
+    for i in 1..N {
+        let mut j = i;
+        while j > 0 && modulus(all[j - 1]) < modulus(all[j]) {
+            all.swap(j - 1, j);
+            j -= 1;
+        }
+    }
+    for (dst, v) in out.iter_mut().zip(all.iter()).take(total) {
+        *dst = *v;
+    }
+    Some(total)
 }
 
 /// The return ratio of a compensated loop, broken at the command:
@@ -542,11 +719,14 @@ impl Analysis {
         // The compensation's Q-filter on u_c, one cut-off per mode, with its lead.
         let q_open = compensation_tf(kernel.filter.compensation_cutoff_hz, &kernel.filter, ts);
         let q_pos = compensation_tf(kernel.filter.position_compensation_cutoff_hz, &kernel.filter, ts);
-        // (dC dF + nC nF)(dH dN + nH nN) dP dQ - nQ nH dC dN (nP dF - nF dP)
-        let coupling =
-            |dc: &Poly, q: &Tf| q.num.mul(&h.num).mul(dc).mul(&gn.den).mul(&p.num.mul(&f.den).sub(&f.num.mul(&p.den)));
-        let open_char = f.den.mul(&obs_char).mul(&p.den).mul(&q_open.den).sub(&coupling(&Poly::one(), &q_open));
-        let comp_char = pos_char.mul(&obs_char).mul(&p.den).mul(&q_pos.den).sub(&coupling(&hc.den, &q_pos));
+        // The coupled loops' poles: eigenvalues of their state-space interconnection
+        // (the roots of their expanded characteristic polynomials, of degree up to 16
+        // with the stack's poles in it twice, are ill-conditioned for a slow mode
+        // sampled fast).
+        let mut open_poles = [Complex::new(0.0, 0.0); N];
+        let n_open = interconnected_poles(None, &f, &q_open, &h, &gn, &p, &mut open_poles);
+        let mut comp_poles = [Complex::new(0.0, 0.0); N];
+        let n_comp = interconnected_poles(Some(&hc), &f, &q_pos, &h, &gn, &p, &mut comp_poles);
         let l_obs = h.series(&gn);
         let l_pos = hc.series(&f);
         let l_open = compensated_return_ratio(None, &f, &q_open, &h, &gn, &p, &obs_char);
@@ -554,8 +734,8 @@ impl Analysis {
         [
             report(&obs_char, Some(&l_obs), ts),
             report(&pos_char, Some(&l_pos), ts),
-            report(&open_char, l_open.as_ref(), ts),
-            report(&comp_char, l_comp.as_ref(), ts),
+            report_with_poles(open_poles, n_open, l_open.as_ref(), ts),
+            report_with_poles(comp_poles, n_comp, l_comp.as_ref(), ts),
         ]
     }
 
@@ -684,6 +864,107 @@ mod tests {
         let exact = Analysis::new(&cfg.kernel_params(), &cfg.nominal);
         assert!((exact.compensated_open_loop.modulus_margin - 1.0).abs() < 1e-6);
         assert!(exact.compensated_open_loop.crossover_hz.is_nan());
+    }
+
+    /// The closed loop of `interconnected_poles`, run in time from `x0` with each
+    /// block's difference equation and the algebraic loop solved in signal order
+    /// (no matrix, no eigenvalue solver): the growth rate per period of its state
+    /// over the last `m` of `k` periods, the state rescaled every period.
+    fn simulated_rate(blocks: &[&Tf; 6], k: usize, m: usize) -> f64 {
+        let bl = blocks.map(|t| StateSpace::of(t).expect("a realisation"));
+        let mut xs = [[0.0; N]; 6];
+        for (i, x) in xs.iter_mut().enumerate() {
+            for (j, v) in x.iter_mut().enumerate().take(bl[i].n) {
+                *v = 1.0 + 0.1 * (i + j) as f64;
+            }
+        }
+        let out = |b: &StateSpace, x: &[f64; N], u: f64| b.c.iter().zip(x).map(|(c, x)| c * x).sum::<f64>() + b.d * u;
+        let mut log_growth = 0.0;
+        for step in 0..k {
+            // Blocks 3, 4, 5 (F, P, G_N) are strictly proper: their outputs come first.
+            let (yf, yp, yg) = (out(&bl[3], &xs[3], 0.0), out(&bl[4], &xs[4], 0.0), out(&bl[5], &xs[5], 0.0));
+            let uh = yp - yg - yf;
+            let yh = out(&bl[0], &xs[0], uh);
+            let uhc = -yf;
+            let yhc = out(&bl[1], &xs[1], uhc);
+            let yq = out(&bl[2], &xs[2], yh);
+            let w = yhc + yq;
+            let inputs = [uh, uhc, yh, w, w, yh];
+            let mut norm2 = 0.0;
+            for i in 0..6 {
+                let b = &bl[i];
+                let mut next = [0.0; N];
+                for r in 0..b.n {
+                    next[r] = (0..b.n).map(|c| b.a[(r, c)] * xs[i][c]).sum::<f64>() + b.b[r] * inputs[i];
+                    norm2 += next[r] * next[r];
+                }
+                xs[i] = next;
+            }
+            let norm = libm::sqrt(norm2);
+            for x in xs.iter_mut() {
+                for v in x.iter_mut() {
+                    *v /= norm;
+                }
+            }
+            if step >= k - m {
+                log_growth += libm::log(norm);
+            }
+        }
+        libm::exp(log_growth / m as f64)
+    }
+
+    #[test]
+    fn coupled_poles_of_a_slow_mode_sampled_fast() {
+        // 100 g on 1 N/um (first mode 503 Hz) sampled at 50 kHz, the rig 10 % stiffer than
+        // the nominal model, slow laws (the tuner's starting point): the stack's own poles,
+        // in F, P and G_N, cluster near z = 1 (docs/tuning.md, "slow modes sampled fast").
+        let cfg = crate::config::Config::default_config().expect("valid");
+        let mut kernel = cfg.kernel_params();
+        let ts = 2.0e-5;
+        kernel.sample_time_s = ts;
+        let (m, k, t) = (0.1, 1.0e6, 1.33);
+        kernel.nominal.mass_kg = m;
+        kernel.nominal.stiffness_n_per_m = k;
+        kernel.nominal.damping_n_s_per_m = 2.0 * 0.05 * libm::sqrt(k * m);
+        kernel.nominal.transformer_ratio_n_per_v = t;
+        let mut plant = kernel.nominal;
+        plant.stiffness_n_per_m *= 1.1;
+        let unit = k * ts * ts / t;
+        for g in [&mut kernel.observer, &mut kernel.controller] {
+            *g = SmcGains { k_u: 1.0e-3 * unit, c: 1.0 / ts, d: 1.0 / ts };
+        }
+        let q_hz = 1.0 / (2.0 * core::f64::consts::PI * 1.0e-3);
+        kernel.filter.compensation_cutoff_hz = q_hz;
+        kernel.filter.position_compensation_cutoff_hz = q_hz;
+        kernel.filter.velocity_cutoff_hz = 0.4 * 0.5 / ts;
+        kernel.filter.compensation_lead_s = 0.0;
+        kernel.delay_s = 0.0;
+        let fg = LowPass::gain_for(kernel.filter.velocity_cutoff_hz, ts);
+        let h = law(&kernel.observer, ts, fg);
+        let hc = law(&kernel.controller, ts, fg);
+        let gn = nominal_tf(&kernel.nominal, ts);
+        let tau = kernel.amplifier.time_constant_s;
+        let amplified = |p: &PlantParams| {
+            let (num, den) = AmplifiedMechanics::zoh_delayed(p, tau, ts, 0.0).position_tf();
+            Tf { num: Poly::from_desc(&num), den: Poly::from_desc(&den) }
+        };
+        let (f, p) = (amplified(&plant), amplified(&kernel.nominal));
+        let q = compensation_tf(q_hz, &kernel.filter, ts);
+        let zero = Tf { num: Poly::from_asc(&[0.0]), den: Poly::one() };
+        for (hc, name) in [(Some(&hc), "compensated position"), (None, "compensated open loop")] {
+            let mut poles = [Complex::new(0.0, 0.0); N];
+            let n = interconnected_poles(hc, &f, &q, &h, &gn, &p, &mut poles).expect("computable");
+            let radius = poles[..n].iter().fold(0.0f64, |a, z| a.max(modulus(*z)));
+            let rate = simulated_rate(&[&h, hc.unwrap_or(&zero), &q, &f, &p, &gn], 400_000, 200_000);
+            assert!(radius < 1.0, "{name}: {radius}");
+            assert!((radius - rate).abs() < 2e-5, "{name}: eigenvalues {radius}, simulated {rate}");
+        }
+        // The analysis reports the same stable loops (the expanded polynomial's roots
+        // reported |z| = 1.0007-1.014 for such stacks).
+        let a = Analysis::new(&kernel, &plant);
+        for r in [&a.compensated_position, &a.compensated_open_loop] {
+            assert!(r.is_stable(), "{}", r.spectral_radius);
+        }
     }
 
     #[test]
