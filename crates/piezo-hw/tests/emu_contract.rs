@@ -70,11 +70,23 @@ fn command(seq: u16, v: f32) -> Msg {
 
 /// Run an emulator with `phase` on one end of a socket pair; open the session.
 fn session(phase: f64) -> (UnixStream, serial::StreamDecoder, std::thread::JoinHandle<()>, Config, [SensorInfo; 3]) {
+    session_with(HZ, phase, Duration::ZERO, Duration::ZERO)
+}
+
+/// As [`session`], with an answer latency and jitter.
+fn session_with(
+    hz: u32,
+    phase: f64,
+    latency: Duration,
+    jitter: Duration,
+) -> (UnixStream, serial::StreamDecoder, std::thread::JoinHandle<()>, Config, [SensorInfo; 3]) {
     let config = Config::default_config().unwrap();
     let (mut ours, theirs) = UnixStream::pair().unwrap();
     let mut opts = EmuOptions::new(config.clone());
     opts.protocol = Protocol::Serial;
     opts.sample_phase = phase;
+    opts.latency = latency;
+    opts.jitter = jitter;
     // Not the watchdog's test: this test thread is not real-time, and a loaded
     // machine holds it off the CPU for more than the default 5 periods.
     opts.watchdog_periods = 2000;
@@ -84,11 +96,11 @@ fn session(phase: f64) -> (UnixStream, serial::StreamDecoder, std::thread::JoinH
     let mut rx = serial::StreamDecoder::new();
     let caps =
         Capabilities(Capabilities::VOLTAGE_SETPOINT | Capabilities::FORCE_SENSOR | Capabilities::VOLTAGE_MONITOR);
-    send(&mut ours, &Msg::Hello(Hello::new(caps, HZ)));
+    send(&mut ours, &Msg::Hello(Hello::new(caps, hz)));
     let mut infos = Vec::new();
     while infos.len() < 3 {
         match next(&mut ours, &mut rx) {
-            Msg::HelloAck(a) => assert_eq!(a.sample_rate_hz, HZ),
+            Msg::HelloAck(a) => assert_eq!(a.sample_rate_hz, hz),
             Msg::SensorInfo(i) => infos.push(i),
             m => panic!("unexpected {m:?}"),
         }
@@ -123,17 +135,25 @@ fn each_command_is_answered_once_at_its_sampling_instant_echoing_its_seq() {
 }
 
 #[test]
-fn the_plant_acts_on_a_command_three_quarters_of_a_period_after_the_sample() {
+fn the_plant_acts_on_a_command_one_minus_the_sample_phase_after_the_sample() {
     // A voltage step through the emulator against the simulated rig with
-    // `loop.delay_s` = the contract's delay: the same position counts (the
-    // same noise seed, the same plant), and not those of a rig without delay.
-    let (mut s, mut rx, emu, cfg, infos) = session(SAMPLE_PHASE);
+    // `loop.delay_s = (1 - sample_phase) T` (0.75 T under the contract): the same
+    // position counts (the same noise seed, the same plant), and not those of a
+    // rig without delay. The sample 0.2 ms after the command took effect, while
+    // the stack still moves (at the contract's 2.5 ms it has settled).
+    // At 100 Hz: this test thread is not real-time, and a command later than
+    // 1.5 periods would let the rig run a period on its own clock (no longer
+    // the same plant time as the simulation's).
+    let hz = 100;
+    let phase = 0.02;
+    let (mut s, mut rx, emu, cfg, infos) = session_with(hz, phase, Duration::ZERO, Duration::ZERO);
     let mut rp = cfg.rig_params();
     let h0 = rp.sample_time_s / f64::from(rp.simulator.substeps.max(1));
-    rp.sample_time_s = 1.0 / f64::from(HZ);
+    rp.sample_time_s = 1.0 / f64::from(hz);
     rp.simulator.substeps = ((rp.sample_time_s / h0).ceil() as u32).max(1);
     let mut delayed = rp;
-    delayed.delay_s = contract_delay_s(f64::from(HZ));
+    delayed.delay_s = (1.0 - phase) / f64::from(hz);
+    assert_eq!(contract_delay_s(f64::from(hz)), (1.0 - SAMPLE_PHASE) / f64::from(hz));
     let mut undelayed = rp;
     undelayed.delay_s = 0.0;
     let mut with = SimulatedRig::new(delayed, Default::default(), 1).unwrap();
@@ -161,5 +181,28 @@ fn the_plant_acts_on_a_command_three_quarters_of_a_period_after_the_sample() {
     }
     assert_eq!(same, 10);
     assert!(differs >= 1, "the step must tell the delays apart ({differs} periods did)");
+    stop(s, rx, 11, emu);
+}
+
+#[test]
+fn latency_and_jitter_delay_each_answer_past_its_sampling_instant() {
+    // --latency-us 300 --jitter-us 200 at 1 kHz: every answer at least 0.25 ms +
+    // 0.3 ms after its command (the lower bound is the code's; the upper one is
+    // this machine's scheduling and not asserted), still echoing its seq.
+    let latency = Duration::from_micros(300);
+    let (mut s, mut rx, emu, _cfg, _infos) = session_with(HZ, SAMPLE_PHASE, latency, Duration::from_micros(200));
+    let t = 1.0 / f64::from(HZ);
+    for seq in 1..=10u16 {
+        let sent = Instant::now();
+        send(&mut s, &command(seq, 1.0));
+        let m = match next(&mut s, &mut rx) {
+            Msg::Measurement(m) => m,
+            m => panic!("unexpected {m:?}"),
+        };
+        let after = sent.elapsed().as_secs_f64();
+        assert_eq!(m.cmd_seq, seq);
+        assert!(after >= SAMPLE_PHASE * t + latency.as_secs_f64(), "answered after {after} s");
+        std::thread::sleep(Duration::from_secs_f64(t));
+    }
     stop(s, rx, 11, emu);
 }
