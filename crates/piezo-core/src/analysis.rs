@@ -846,9 +846,11 @@ mod tests {
             let n = l.num.add(&l.den).roots(&mut roots).expect("finite, converged");
             assert_eq!(n, r.pole_count);
             let radius = roots[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
-            // The rig's mechanics equal the nominal ones here, so both polynomials have
-            // (near-)repeated roots, which a root finder resolves to about 1e-4 only.
-            assert!((radius - r.spectral_radius).abs() < 5e-4, "{radius} vs {}", r.spectral_radius);
+            // The rig's mechanics equal the nominal ones here, so the expanded polynomial has
+            // (near-)repeated roots, which a root finder resolves to a few 1e-4 only (default
+            // gains: 0.74568 from the roots, 0.74617 from the state-space eigenvalues); the
+            // same tolerance as the pole-by-pole check below.
+            assert!((radius - r.spectral_radius).abs() < 2e-3, "{radius} vs {}", r.spectral_radius);
             let mut a: [f64; N] = [0.0; N];
             let mut b: [f64; N] = [0.0; N];
             for i in 0..n {
