@@ -43,6 +43,13 @@ class _ScenarioInfo(TypedDict):
     paper_value: Optional[float]
     paper_claim: Optional[str]
 
+class _HysteresisDomain(TypedDict):
+    a_f: float
+    limit_f: float
+    globally_well_posed: bool
+    quasi_static_sweep_v: Optional[float]
+    step_from_rest_v: Optional[float]
+
 _Samples = Union[npt.ArrayLike, np.ndarray]
 
 class Config:
@@ -62,6 +69,8 @@ class Config:
     def scenario_names(self) -> list[str]: ...
     def scenario_info(self, name: str) -> _ScenarioInfo: ...
     def analysis(self) -> dict[str, _LoopInfo]: ...
+    def hysteresis_domain(self) -> _HysteresisDomain:
+        """Where the simulated rig's Duhem law (7) is well-posed (paper-notes note 10)."""
     def frequency_response(self, frequencies_hz: Optional[_Samples] = None) -> dict[str, dict[str, np.ndarray]]:
         """Per loop: ``frequency_hz``, ``open_loop`` L, ``sensitivity`` 1/(1+L),
         ``complementary_sensitivity`` L/(1+L) (complex arrays)."""

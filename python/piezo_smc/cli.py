@@ -148,10 +148,54 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def hysteresis_warnings(cfg: Config) -> List[str]:
+    """Warnings about where the configuration's Duhem laws (7) are well-posed
+    (paper-notes note 10): the simulated rig's with its domain, the slew limit
+    against that domain, the nominal model's (the kernel's v_h estimator)."""
+    out: List[str] = []
+    d = cfg.hysteresis_domain()
+    values = cfg.to_dict()
+    ts = cfg.sample_time_s
+    if not d["globally_well_posed"]:
+        inside = []
+        step = d["step_from_rest_v"]
+        if step is not None:
+            inside.append(f"steps from rest of up to {step:.3g} V within one period (and back)")
+        if d["quasi_static_sweep_v"] is not None:
+            inside.append(f"quasi-static sweeps from rest up to {d['quasi_static_sweep_v']:.3g} V before turning back")
+        out.append(
+            "the simulated rig's hysteresis is only locally well-posed: "
+            f"`plant.hysteresis.a_f` = {d['a_f']:.4g} F >= 2 `plant.hysteresis.b_f` + `plant.capacitance_f` = "
+            f"{d['limit_f']:.4g} F (paper-notes note 10). Inside its domain: "
+            + ("; ".join(inside) or "the amplifier's whole range, from rest")
+            + '; larger fast excursions have no solution and stop a run ("Duhem model ill-posed", exit 3)'
+        )
+        slew = values["limits"]["slew_rate_v_per_s"]
+        if step is not None and slew * ts > step:
+            out.append(
+                f"`limits.slew_rate_v_per_s` = {slew:.4g} V/s lets the command change by {slew * ts:.4g} V in one "
+                f"period, more than the {step:.3g} V step from rest that stays well-posed: a run can leave the "
+                f"hysteresis domain (at most {step / ts:.3g} V/s keeps every one-period change inside it)"
+            )
+    n = values["nominal"]
+    nh = n["hysteresis"]
+    nominal_limit = 2 * nh["b_f"] + n["capacitance_f"]
+    if nh["a_f"] >= nominal_limit:
+        out.append(
+            "the nominal hysteresis is only locally well-posed: "
+            f"`nominal.hysteresis.a_f` = {nh['a_f']:.4g} F >= 2 `nominal.hysteresis.b_f` + `nominal.capacitance_f` "
+            f"= {nominal_limit:.4g} F (paper-notes note 10); where it is ill-posed the v_h estimator holds its "
+            "value (telemetry `hysteresis_held`) and the force estimate degrades"
+        )
+    return out
+
+
 def cmd_check_config(args: argparse.Namespace) -> int:
     cfg = Config.load(args.config)
     print(f"{args.config}: valid; scenarios: {', '.join(cfg.scenario_names()) or 'none'}")
     print(_format_analysis(cfg, poles=False))
+    for w in hysteresis_warnings(cfg):
+        print(f"warning: {w}", file=sys.stderr)
     return EXIT_OK
 
 

@@ -1,13 +1,16 @@
 //! Work of the simulator's error control per period on a scenario of the default
 //! configuration (closed loop): sub-steps taken, redone, reversals.
-//! `cargo run --release -p piezo-core --example steps -- [scenario]`
+//! `cargo run --release -p piezo-core --example steps -- [scenario] [substeps]`
 use piezo_core::config::Config;
 use piezo_core::reference::Signal;
 use piezo_core::Simulation;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let cfg = Config::default_config()?;
+    let mut cfg = Config::default_config()?;
     let name = std::env::args().nth(1).unwrap_or_else(|| "e3_closed_loop_compensated".into());
+    if let Some(n) = std::env::args().nth(2) {
+        cfg.simulator.substeps = n.parse()?;
+    }
     let s = cfg.scenario(&name)?.scenario();
     let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &s)?;
     let (mut acc, mut rej, mut rev, mut worst) = (0u64, 0u64, 0u64, (0u32, 0.0));

@@ -142,11 +142,76 @@ fn parse_error(text: &str, path: &str, error: &toml::de::Error) -> ConfigError {
             return ConfigError::Parse(alloc::format!("`{key}`: required key is missing{at}"));
         }
     }
+    // A type error inside a tagged table (a reference, an external force) is
+    // reported by serde at the table: find the value it means.
+    let inner = inner_key(text, path, &message);
+    let path = match &inner {
+        Some(sub) => alloc::format!("{path}{sub}"),
+        None => path.to_string(),
+    };
     if path.is_empty() || path == "." {
         ConfigError::Parse(alloc::format!("{message}{at}"))
     } else {
         ConfigError::Parse(alloc::format!("`{path}`: {message}{at}"))
     }
+}
+
+/// The key inside the table at `path` whose value has the wrong type, for a
+/// type error (`invalid type: string "x", expected a number`) that serde
+/// reports at the table itself (the fields of an internally tagged enum, such
+/// as a reference's), as `.field` or `.segments[3].field`; None when the table
+/// holds no such value or several (the message then stays at the table).
+fn inner_key(text: &str, path: &str, message: &str) -> Option<String> {
+    let found = message.strip_prefix("invalid type: ")?;
+    let found = &found[..found.find(", expected")?];
+    let mut node = toml::Value::Table(text.parse::<toml::Table>().ok()?);
+    for part in path.split('.').filter(|p| !p.is_empty()) {
+        let (name, index) = match part.split_once('[') {
+            Some((n, rest)) => (n, Some(rest.strip_suffix(']')?.parse::<usize>().ok()?)),
+            None => (part, None),
+        };
+        node = node.get(name)?.clone();
+        if let Some(i) = index {
+            node = node.get(i)?.clone();
+        }
+    }
+    if !matches!(node, toml::Value::Table(_) | toml::Value::Array(_)) {
+        return None;
+    }
+    fn walk(v: &toml::Value, at: String, found: &str, hits: &mut alloc::vec::Vec<String>) {
+        match v {
+            toml::Value::Table(t) if !at.is_empty() && !t.contains_key("kind") && found == "map" => hits.push(at),
+            toml::Value::Table(t) => {
+                for (k, e) in t {
+                    if !(k == "kind" && e.is_str()) {
+                        walk(e, alloc::format!("{at}.{k}"), found, hits);
+                    }
+                }
+            }
+            toml::Value::Array(a) if !a.is_empty() && a.iter().all(toml::Value::is_table) => {
+                for (i, e) in a.iter().enumerate() {
+                    walk(e, alloc::format!("{at}[{i}]"), found, hits);
+                }
+            }
+            leaf => {
+                let hit = match leaf {
+                    toml::Value::String(s) => found == alloc::format!("string {s:?}"),
+                    toml::Value::Array(_) => found == "sequence",
+                    toml::Value::Boolean(b) => found == alloc::format!("boolean `{b}`"),
+                    toml::Value::Datetime(_) => found.starts_with("datetime") || found == "map",
+                    toml::Value::Integer(_) => found.starts_with("integer"),
+                    toml::Value::Float(_) => found.starts_with("floating point"),
+                    toml::Value::Table(_) => false,
+                };
+                if hit {
+                    hits.push(at);
+                }
+            }
+        }
+    }
+    let mut hits = alloc::vec::Vec::new();
+    walk(&node, String::new(), found, &mut hits);
+    (hits.len() == 1).then(|| hits.swap_remove(0))
 }
 
 /// serde's messages name Rust types (`expected u8`); these are the words of

@@ -105,6 +105,22 @@ pub enum SimError {
     /// The hysteresis model became ill-posed (paper-notes item 6).
     #[error("plant hysteresis: {0}")]
     Model(#[from] DuhemError),
+    /// The hysteresis model became ill-posed on a rig whose parameters make it
+    /// only locally well-posed (`a >= 2 b + C`, paper-notes note 10): the
+    /// excitation left the domain where (7) has a solution ([`hysteresis_domain`]).
+    #[error(
+        "plant hysteresis: {error}; the rig's `plant.hysteresis.a_f` = {a_f:.4e} F >= 2 `plant.hysteresis.b_f` + \
+         `plant.capacitance_f` = {limit_f:.4e} F, so eq. (7) has a solution only for excitations inside its domain \
+         and this one left it (`piezo check-config` gives the domain)"
+    )]
+    OutsideDomain {
+        /// The ill-posed state.
+        error: DuhemError,
+        /// `a` in F.
+        a_f: f64,
+        /// `2 b + C` in F.
+        limit_f: f64,
+    },
     /// The command was NaN or infinite.
     #[error("command is not finite")]
     NonFiniteCommand,
@@ -192,6 +208,41 @@ pub const STEP_TOLERANCE_M: f64 = 1e-11;
 /// Most sub-steps in one control period: the error control never spends more
 /// (a bounded cost); beyond it the period fails with [`SimError::StepLimit`].
 pub const MAX_STEPS_PER_PERIOD: u32 = 200_000;
+
+/// `x^(-1/5)` for the step-size rule, to 1e-8 relative for `x` in
+/// `[1e-30, 1e30]` (a first guess from the exponent bits, then four Newton
+/// steps on `y^-5 = x`): `libm::pow` was a third of the simulator's time.
+#[inline(always)]
+fn inv_fifth_root(x: f64) -> f64 {
+    let x = x.clamp(1.0e-30, 1.0e30);
+    // log2(y) = -log2(x) / 5, read off the biased exponent and mantissa bits.
+    const ONE: f64 = (1023u64 << 52) as f64;
+    let y0 = f64::from_bits((1.2 * ONE - 0.2 * x.to_bits() as f64) as u64);
+    let newton = |y: f64| {
+        let y2 = y * y;
+        y * (1.2 - 0.2 * x * (y2 * y2 * y))
+    };
+    newton(newton(newton(newton(y0))))
+}
+
+/// `exp(-x)` for `x >= 0`: the amplifier's decay over a sub-step. Its Taylor
+/// series to the tenth power where `x < 0.1` (the usual sub-step against the
+/// amplifier lag; the next term is below 3e-17), else `libm::exp`.
+#[inline(always)]
+fn decay(x: f64) -> f64 {
+    if x < 0.1 {
+        const C: [f64; 10] =
+            [1.0 / 10.0, 1.0 / 9.0, 1.0 / 8.0, 1.0 / 7.0, 1.0 / 6.0, 1.0 / 5.0, 1.0 / 4.0, 1.0 / 3.0, 1.0 / 2.0, 1.0];
+        // Horner: 1 - x (1 - x/2 (1 - x/3 (...))).
+        let mut p = 1.0;
+        for c in C {
+            p = 1.0 - x * c * p;
+        }
+        p
+    } else {
+        libm::exp(-x)
+    }
+}
 
 /// The largest float below `x` (for `x > 0`).
 #[inline]
@@ -608,7 +659,7 @@ impl SimulatedRig {
                 if (h - h_max).abs() <= 1.0e-12 * h_max {
                     self.r6
                 } else {
-                    libm::exp(-h * self.inv_tau / 6.0)
+                    decay(h * self.inv_tau / 6.0)
                 }
             };
             let span = Span { t, h: h_try, r6: r6(h_try), force_until };
@@ -637,7 +688,7 @@ impl SimulatedRig {
                     // The quadratic branch is what falls short: the exact one.
                     exact = true;
                 } else {
-                    h = h_try * (0.9 * libm::pow(err / STEP_TOLERANCE_M, -0.2)).clamp(0.1, 0.9);
+                    h = h_try * (0.9 * inv_fifth_root(err / STEP_TOLERANCE_M)).clamp(0.1, 0.9);
                 }
                 work.rejected += 1;
                 continue;
@@ -665,7 +716,7 @@ impl SimulatedRig {
                 zero_reversals = 0;
                 if h_try < h_max {
                     // Longer again as far as the estimate allows.
-                    let grow = if err > 0.0 { 0.9 * libm::pow(err / STEP_TOLERANCE_M, -0.2) } else { 4.0 };
+                    let grow = if err > 0.0 { 0.9 * inv_fifth_root(err / STEP_TOLERANCE_M) } else { 4.0 };
                     h = (h_try * grow.clamp(1.0, 4.0)).max(h).min(h_max);
                 }
             }
@@ -706,7 +757,8 @@ impl SimulatedRig {
     /// `delay_s`). With `delay_s = 0` the new command acts over the whole period.
     ///
     /// # Errors
-    /// A non-finite command, an ill-posed hysteresis state, or a non-finite state;
+    /// A non-finite command, an ill-posed hysteresis state ([`SimError::OutsideDomain`]
+    /// on a rig with `a >= 2 b + C`, else [`SimError::Model`]), or a non-finite state;
     /// the rig is then left as it was before the period (state and time).
     pub fn advance(&mut self, command_v: f64) -> Result<(), SimError> {
         if !command_v.is_finite() {
@@ -730,6 +782,13 @@ impl SimulatedRig {
             r = self.integrate(&mut state, &mut current, &mut work, t0 + delay, ts - delay, u);
         }
         self.work = work;
+        if let Err(SimError::Model(error @ DuhemError::IllPosed { .. })) = r {
+            let p = &self.params.plant;
+            let (a_f, limit_f) = (p.hysteresis.a_f, 2.0 * p.hysteresis.b_f + p.capacitance_f);
+            if a_f >= limit_f {
+                return Err(SimError::OutsideDomain { error, a_f, limit_f });
+            }
+        }
         r?;
         // At rest the ringing decays towards zero velocity: skip the subnormal
         // numbers, on which arithmetic is many times slower.
@@ -773,6 +832,167 @@ impl SimulatedRig {
             position_m: quantise(x, s.position.range_m[0], s.position.range_m[1], s.position.adc_bits),
             force_n: quantise(f, s.force.range_n[0], s.force.range_n[1], s.force.adc_bits),
             voltage_v: quantise(v, a.voltage_min_v, a.voltage_max_v, s.voltage.adc_bits),
+        }
+    }
+}
+
+/// Where the rig's Duhem law (7) has a solution (`../shared/paper-notes.md`
+/// note 10, docs/simulator.md "Where the model is well-posed"): for every
+/// input only if `a < 2 b + C`; else on a domain of excitations, given here
+/// by two measures from rest.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HysteresisDomain {
+    /// `a` of the rig (`plant.hysteresis.a_f`), in F.
+    pub a_f: f64,
+    /// `2 b + C` of the rig (`plant.hysteresis.b_f`, `plant.capacitance_f`), in F.
+    pub limit_f: f64,
+    /// `a < 2 b + C`: well-posed for every input.
+    pub globally_well_posed: bool,
+    /// The highest voltage a quasi-static sweep from rest may reach and still
+    /// turn back (the coefficient of `v_h'` for the way back stays positive),
+    /// from the branch in closed form; None when every voltage of the
+    /// amplifier's range may.
+    pub quasi_static_sweep_v: Option<f64>,
+    /// The largest step from rest, within one period, that the simulated rig
+    /// runs through well-posed, held for [`DOMAIN_HOLD_PERIODS`] periods and back
+    /// to rest as long, to [`DOMAIN_STEP_RESOLUTION_V`] (bisection; the model
+    /// itself has no solution beyond, paper-notes note 10); None when the
+    /// amplifier's full range does.
+    pub step_from_rest_v: Option<f64>,
+}
+
+/// Periods each level of [`HysteresisDomain::step_from_rest_v`]'s step is held.
+pub const DOMAIN_HOLD_PERIODS: usize = 50;
+
+/// Resolution of [`HysteresisDomain::step_from_rest_v`], in V.
+pub const DOMAIN_STEP_RESOLUTION_V: f64 = 0.05;
+
+/// Where the rig's hysteresis model is well-posed ([`HysteresisDomain`]):
+/// about 30 short open-loop runs of the simulated rig when `a >= 2 b + C`.
+///
+/// # Errors
+/// The first invalid rig parameter, by name.
+pub fn hysteresis_domain(rig: &RigParams) -> Result<HysteresisDomain, ParamError> {
+    rig.validate()?;
+    let p = &rig.plant;
+    let h = &p.hysteresis;
+    let limit_f = 2.0 * h.b_f + p.capacitance_f;
+    let globally_well_posed = h.a_f < limit_f;
+    let a = &rig.amplifier;
+    let v0 = a.voltage_min_v.max(0.0).min(a.voltage_max_v);
+    let range_v = a.voltage_max_v - v0;
+    if globally_well_posed {
+        return Ok(HysteresisDomain {
+            a_f: h.a_f,
+            limit_f,
+            globally_well_posed,
+            quasi_static_sweep_v: None,
+            step_from_rest_v: None,
+        });
+    }
+    // Quasi-static, from rest at v0 (v_h = 0): along the rising branch the
+    // coefficient is D(z) = beta - (beta - D0) exp(-alpha z), and the one for
+    // the way back b + C - alpha e = 2 (b + C) - D(z); it reaches the
+    // simulator's floor where D(z) = (2 - eps) (b + C).
+    let (cap, tr, k) = (p.capacitance_f, p.transformer_ratio_n_per_v, p.stiffness_n_per_m);
+    let g = tr * tr / k;
+    let w0 = (cap + g) * v0;
+    let beta = h.a_f + cap;
+    let bc = h.b_f + cap;
+    let d0 = bc - h.alpha_per_v * w0;
+    let top = beta - (2.0 - crate::duhem::MIN_DENOMINATOR_FRACTION) * bc;
+    let quasi_static_sweep_v = if d0 >= (2.0 - crate::duhem::MIN_DENOMINATOR_FRACTION) * bc {
+        Some(v0)
+    } else {
+        let z = -libm::log(top / (beta - d0)) / h.alpha_per_v;
+        let w = w0 + beta * z + (beta - d0) / h.alpha_per_v * (libm::exp(-h.alpha_per_v * z) - 1.0);
+        let v = (w + g * z) / (cap + g);
+        (v < a.voltage_max_v).then_some(v)
+    };
+    // Steps from rest: the largest that runs, by bisection.
+    let runs = |step_v: f64| -> bool {
+        let Ok(mut sim) = SimulatedRig::new(*rig, ExternalForce::None, 0) else { return false };
+        (0..2 * DOMAIN_HOLD_PERIODS + 2).all(|i| {
+            let u = if (2..DOMAIN_HOLD_PERIODS + 2).contains(&i) { v0 + step_v } else { v0 };
+            sim.advance(u).is_ok()
+        })
+    };
+    let step_from_rest_v = if runs(range_v) {
+        None
+    } else {
+        let (mut lo, mut hi) = (0.0, range_v);
+        while hi - lo > DOMAIN_STEP_RESOLUTION_V {
+            let mid = 0.5 * (lo + hi);
+            if runs(mid) {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        Some(lo)
+    };
+    Ok(HysteresisDomain { a_f: h.a_f, limit_f, globally_well_posed, quasi_static_sweep_v, step_from_rest_v })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{decay, hysteresis_domain, inv_fifth_root};
+    use crate::duhem::{Duhem, DuhemError, HysteresisEstimator};
+
+    #[test]
+    fn domain_of_the_reference_rig() {
+        let cfg = crate::config::Config::default_config().expect("default");
+        let rig = cfg.rig_params();
+        let d = hysteresis_domain(&rig).expect("valid");
+        assert!(!d.globally_well_posed && d.a_f > d.limit_f, "{d:?}");
+        // docs/simulator.md: 0 -> 44 V in one period runs, 0 -> 150 V does not.
+        let step = d.step_from_rest_v.expect("bounded");
+        assert!(step > 44.0 && step < 150.0, "{d:?}");
+        // The quasi-static bound against the estimator's own integration of (7)
+        // (no step relaxation in the plant): a sweep 2 % below it turns back,
+        // 2 % above it does not.
+        let sweep = d.quasi_static_sweep_v.expect("bounded");
+        let p = rig.plant;
+        let m = Duhem {
+            params: p.hysteresis,
+            capacitance_f: p.capacitance_f,
+            transformer_ratio_n_per_v: p.transformer_ratio_n_per_v,
+        };
+        let sweep_and_back = |top: f64| -> Result<f64, DuhemError> {
+            let mut est = HysteresisEstimator::new(m);
+            let n = 20_000;
+            for i in 0..=n + 200 {
+                let v = if i <= n { top * f64::from(i) / f64::from(n) } else { top - 0.01 * f64::from(i - n) };
+                let x = p.transformer_ratio_n_per_v / p.stiffness_n_per_m * (v - est.v_h());
+                est.update(v, x)?;
+            }
+            Ok(est.v_h())
+        };
+        assert!(sweep_and_back(0.98 * sweep).is_ok(), "{d:?}");
+        assert!(matches!(sweep_and_back(1.02 * sweep), Err(DuhemError::IllPosed { .. })), "{d:?}");
+        // A well-posed set has no bounds.
+        let mut well = rig;
+        well.plant.hysteresis.a_f = 0.9 * d.limit_f;
+        let d = hysteresis_domain(&well).expect("valid");
+        assert!(d.globally_well_posed && d.step_from_rest_v.is_none() && d.quasi_static_sweep_v.is_none());
+    }
+
+    #[test]
+    fn decay_matches_exp() {
+        for i in 0..=2000 {
+            let x = 0.2 * f64::from(i) / 2000.0;
+            let want = libm::exp(-x);
+            assert!((decay(x) - want).abs() <= 4.0 * f64::EPSILON * want, "{x}: {} vs {want}", decay(x));
+        }
+    }
+
+    #[test]
+    fn inv_fifth_root_matches_pow() {
+        let mut x = 1.0e-30;
+        while x < 1.0e30 {
+            let want = libm::pow(x, -0.2);
+            assert!((inv_fifth_root(x) - want).abs() <= 1e-8 * want, "{x}");
+            x *= 1.37;
         }
     }
 }

@@ -142,6 +142,42 @@ fn reference_errors_name_the_key() {
     assert!(msg.contains("`scenario.e5_force_estimation.external_force.force_n.amplitude`"), "{msg}");
 }
 
+/// Type errors inside a reference or an external force (tables tagged by
+/// `kind`, which serde reports at the table) name the value's own key.
+#[test]
+fn reference_type_errors_name_the_full_key() {
+    let sine = "reference = { kind = \"sine\", offset = 24.0e-6, amplitude = 24.0e-6, frequency_hz = 5.0 }";
+    let ramp = "{ kind = \"ramp\", duration_s = 0.05, from = 0.0, to = 50.0 }";
+    let e3 = "scenario.e3_closed_loop_compensated.reference";
+    for (from, to, key, words) in [
+        (sine, sine.replace("offset = 24.0e-6", "offset = \"x\""), format!("{e3}.offset"), "expected a number"),
+        (sine, sine.replace("amplitude = 24.0e-6", "amplitude = true"), format!("{e3}.amplitude"), "boolean"),
+        (sine, sine.replace("5.0 }", "[5.0] }"), format!("{e3}.frequency_hz"), "sequence"),
+        (
+            ramp,
+            ramp.replace("duration_s = 0.05", "duration_s = \"a\""),
+            "scenario.identification.reference.segments[4].duration_s".to_string(),
+            "expected a number",
+        ),
+        (
+            ramp,
+            ramp.replace("to = 50.0", "to = {}"),
+            "scenario.identification.reference.segments[4].to".to_string(),
+            "map",
+        ),
+        (
+            "external_force = { kind = \"prescribed\", force_n = { kind = \"sine\", offset = 100.0",
+            "external_force = { kind = \"prescribed\", force_n = { kind = \"sine\", offset = \"100\"".to_string(),
+            "scenario.e5_force_estimation.external_force.force_n.offset".to_string(),
+            "expected a number",
+        ),
+    ] {
+        assert!(DEFAULT_CONFIG_TOML.contains(from), "{from}");
+        let msg = error_of(&DEFAULT_CONFIG_TOML.replacen(from, &to, 1));
+        assert!(msg.contains(&format!("`{key}`:")) && msg.contains(words), "{key}: {msg}");
+    }
+}
+
 #[test]
 fn parse_errors_name_the_key_in_the_words_of_the_format() {
     for (line, to, key, words) in [

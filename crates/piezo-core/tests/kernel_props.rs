@@ -87,7 +87,7 @@ proptest! {
             match sim.advance(u) {
                 Ok(()) => {}
                 Err(SimError::NonFiniteCommand) => prop_assert!(!u.is_finite()),
-                Err(SimError::Model(_)) => prop_assert_eq!(*sim.state(), before),
+                Err(SimError::Model(_) | SimError::OutsideDomain { .. }) => prop_assert_eq!(*sim.state(), before),
                 Err(e) => prop_assert!(false, "unexpected {e}"),
             }
             let s = sim.state();

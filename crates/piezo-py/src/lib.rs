@@ -187,6 +187,22 @@ impl PyConfig {
         Ok(d)
     }
 
+    /// Where the simulated rig's Duhem law (7) is well-posed (paper-notes note 10):
+    /// {a_f, limit_f (2 b + C), globally_well_posed, quasi_static_sweep_v,
+    /// step_from_rest_v} (the two bounds None where the amplifier's range stays inside).
+    /// Runs about 30 short open-loop simulations when `a >= 2 b + C` (milliseconds).
+    fn hysteresis_domain<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let rig = self.inner.rig_params();
+        let h = py.detach(|| piezo_core::plant::hysteresis_domain(&rig)).map_err(config_err)?;
+        let d = PyDict::new(py);
+        d.set_item("a_f", h.a_f)?;
+        d.set_item("limit_f", h.limit_f)?;
+        d.set_item("globally_well_posed", h.globally_well_posed)?;
+        d.set_item("quasi_static_sweep_v", h.quasi_static_sweep_v)?;
+        d.set_item("step_from_rest_v", h.step_from_rest_v)?;
+        Ok(d)
+    }
+
     /// The discrete-time loop analysis: {loop: {spectral_radius, modulus_margin, gain_margin,
     /// phase_margin_deg, crossover_hz, bandwidth_hz, sensitivity_peak, sensitivity_peak_hz, poles, stable}}.
     fn analysis<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
@@ -385,7 +401,7 @@ record_columns!(columns_struct);
 
 /// Periods between two checks for signals in [`simulate`] (about 2 ms of
 /// simulation at 1-2 us per period), so Ctrl-C stops a run at once.
-const CHECK_SIGNALS_PERIODS: usize = 1000;
+pub(crate) const CHECK_SIGNALS_PERIODS: usize = 1000;
 
 /// One sample array from Python: 1-D, real (float or integer dtype), not
 /// empty, every sample finite; `name` names it in errors.

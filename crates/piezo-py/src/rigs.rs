@@ -2,7 +2,8 @@
 //! run in parallel Rust threads with the GIL released: the engine of
 //! `piezo robustness` (`piezo_smc.robustness`).
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::time::Duration;
 
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -88,6 +89,19 @@ pub fn rig_values<'py>(py: Python<'py>, config: &PyConfig) -> PyResult<Bound<'py
     Ok(d)
 }
 
+/// How often the calling thread of [`simulate_rigs`] checks for signals.
+const SIGNAL_POLL: Duration = Duration::from_millis(20);
+
+/// Counts a worker of [`simulate_rigs`] out when it ends, and wakes the caller.
+struct Finished<'a>(&'a AtomicUsize, &'a std::thread::Thread);
+
+impl Drop for Finished<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Release);
+        self.1.unpark();
+    }
+}
+
 enum Outcome {
     Done(Box<Columns>, Summary),
     Failed(RunError),
@@ -104,6 +118,10 @@ enum Outcome {
 /// could not be simulated, `error` (the reason), `error_time_s` (float or
 /// None) and `ill_posed` (whether the drawn rig's Duhem model had no solution).
 /// A failing run never stops the others.
+///
+/// While the threads run, the calling thread checks for signals every
+/// [`SIGNAL_POLL`]: Ctrl-C stops every run within [`crate::CHECK_SIGNALS_PERIODS`]
+/// periods and raises KeyboardInterrupt (no results).
 #[pyfunction]
 #[pyo3(signature = (config, scenario, rigs, *, threads = None))]
 pub fn simulate_rigs<'py>(
@@ -137,18 +155,35 @@ pub fn simulate_rigs<'py>(
     .max(1);
     let periods = sc.periods(kp.sample_time_s);
     drop(config);
+    let mut interrupt: Option<PyErr> = None;
     let outcomes: Vec<Outcome> = py.detach(|| {
         let next = AtomicUsize::new(0);
+        let running = AtomicUsize::new(threads);
+        let cancel = AtomicBool::new(false);
+        let caller = std::thread::current();
         let mut done: Vec<(usize, Outcome)> = std::thread::scope(|s| {
             let workers: Vec<_> = (0..threads)
                 .map(|_| {
                     s.spawn(|| {
+                        // Counts this worker out even if it panics.
+                        let _done = Finished(&running, &caller);
                         let mut mine = Vec::new();
-                        loop {
+                        while !cancel.load(Ordering::Relaxed) {
                             let i = next.fetch_add(1, Ordering::Relaxed);
                             let Some(rig) = variants.get(i) else { break };
                             let mut cols = Columns::with_capacity(periods);
-                            let out = match piezo_core::scenario::run(*rig, kp, &sc, |r| cols.push(r)) {
+                            let stop =
+                                |k: usize| k % crate::CHECK_SIGNALS_PERIODS == 0 && cancel.load(Ordering::Relaxed);
+                            let run = piezo_core::scenario::run_samples_until(
+                                *rig,
+                                kp,
+                                &sc,
+                                None,
+                                None,
+                                |r| cols.push(r),
+                                stop,
+                            );
+                            let out = match run {
                                 Ok(summary) => Outcome::Done(Box::new(cols), summary),
                                 Err(e) => Outcome::Failed(e),
                             };
@@ -158,11 +193,25 @@ pub fn simulate_rigs<'py>(
                     })
                 })
                 .collect();
+            // The signals are Python's main thread's: this thread polls them
+            // while the workers run, and cancels them on Ctrl-C.
+            while running.load(Ordering::Acquire) > 0 {
+                std::thread::park_timeout(SIGNAL_POLL);
+                if interrupt.is_none() {
+                    if let Err(e) = Python::attach(|py| py.check_signals()) {
+                        interrupt = Some(e);
+                        cancel.store(true, Ordering::Relaxed);
+                    }
+                }
+            }
             workers.into_iter().flat_map(|w| w.join().unwrap_or_default()).collect()
         });
         done.sort_by_key(|(i, _)| *i);
         done.into_iter().map(|(_, o)| o).collect()
     });
+    if let Some(e) = interrupt {
+        return Err(e);
+    }
     if outcomes.len() != variants.len() {
         return Err(pyo3::exceptions::PyRuntimeError::new_err("a simulation thread panicked"));
     }
@@ -180,9 +229,10 @@ pub fn simulate_rigs<'py>(
             Outcome::Failed(e) => {
                 d.set_item("error", e.to_string())?;
                 let (t, ill) = match e {
-                    RunError::Sim { time_s, error } => {
-                        (Some(time_s), matches!(error, SimError::Model(DuhemError::IllPosed { .. })))
-                    }
+                    RunError::Sim { time_s, error } => (
+                        Some(time_s),
+                        matches!(error, SimError::Model(DuhemError::IllPosed { .. }) | SimError::OutsideDomain { .. }),
+                    ),
                     RunError::Param(_) => (None, false),
                 };
                 d.set_item("error_time_s", t)?;
