@@ -746,6 +746,15 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
                     f"not determined apart from the kept prior {kept_by_rule[k]}: {100 * PRIOR_REL_ERROR:g} % off "
                     f"there moves it {100 * abs(moves[i, k]):.1f} %"
                 )
+    # At the fit's residual level too: where the model does not fit the data to the
+    # noise (s2 > 1), a value is determined only if its uncertainty there is small.
+    for i, n in enumerate(fit_names):
+        if determined[i] and not rel[i] <= DETERMINED_REL_STD:
+            determined[i] = False
+            fixed[n] = (
+                f"not determined by the data at the fit's residual level (relative std {100 * rel[i]:.1f} %, "
+                f"residual {math.sqrt(s2):.2g} x the noise)"
+            )
     values = plant_of(theta)
     for n in PARAMETERS:
         if n not in fit_names:
