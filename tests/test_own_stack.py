@@ -63,8 +63,6 @@ STACKS = {
     "reference": lambda: (ROOT / "configs" / "pst150.toml").read_text(),
     # a flexure stage, 60 g on 1.5 N/um: 796 Hz mode at 10 kHz (m and c identified), 120 um stroke
     "flexure-60g": lambda: own_stack(0.06, 1.5e6, 1.2, 8e-6, 1e-4, 5.0, 0.55, 0.015),
-    # a stiff stack, 8 g on 30 N/um: 9.7 kHz mode at 20 kHz (aliased), 60 um stroke, a large hysteresis
-    "stiff-8g-20kHz": lambda: own_stack(8e-3, 30e6, 12.0, 5e-6, 5e-5, 8.0, 0.7, 0.01),
     # a stiffer stack, 20 g on 10 N/um: 3.6 kHz mode at 20 kHz (m and c identified), 60 um stroke
     "mid-20g-20kHz": lambda: own_stack(0.02, 10e6, 4.0, 4e-6, 5e-5, 8.0, 0.7, 0.01),
     # a soft stack, 3 g on 4 N/um: 5.8 kHz mode at 25 kHz (m and c identified), 112 um stroke

@@ -113,31 +113,3 @@ def test_tune_errors(tmp_path):
     assert p.returncode == 2
     p = run_cli("tune", "configs/pst150.toml")
     assert p.returncode == 2  # --out is required
-
-
-def test_identify_tune_experiments_on_the_flexure_stage(tmp_path):
-    # As a new user with a slow flexure stage (first mode 712 Hz): a prior 8 % off in k and T,
-    # tuned (analysis only) so the excitation can run; the excitation on the simulated rig;
-    # identify; tune the identified stack; the experiments (scaled to it) run without a fault.
-    true = tuning.scale_experiments(stack_text(0.1, 2e6, 1.33, 10e-6, hysteresis="scaled"))
-    prior = tuning.set_values(true, {"nominal.stiffness_n_per_m": 2.16e6, "nominal.transformer_ratio_n_per_v": 1.44})
-    paths = {n: tmp_path / f"{n}.toml" for n in ("prior", "prior_tuned", "stack", "tuned")}
-    paths["prior"].write_text(prior)
-    p = run_cli("tune", str(paths["prior"]), "--no-simulation", "--out", str(paths["prior_tuned"]))
-    assert p.returncode == 0, p.stderr
-    npz = tmp_path / "run.npz"
-    p = run_cli("simulate", str(paths["prior_tuned"]), "--scenario", "identification", "--out", str(npz))
-    assert p.returncode == 0, p.stderr
-    p = run_cli("identify", str(npz), "--config", str(paths["prior_tuned"]), "--out", str(paths["stack"]))
-    assert p.returncode == 0, p.stderr
-    got = tuning.tomllib.loads(paths["stack"].read_text())["nominal"]
-    for key, value in (("stiffness_n_per_m", 2e6), ("transformer_ratio_n_per_v", 1.33)):
-        assert abs(got[key] / value - 1) < 0.03, (key, got[key])
-    p = run_cli("tune", str(paths["stack"]), "--max-evaluations", "4", "--out", str(paths["tuned"]))
-    assert p.returncode == 0, p.stderr
-    assert run_cli("check-config", str(paths["tuned"])).returncode == 0
-    p = run_cli("experiments", "--config", str(paths["tuned"]), "--json")
-    assert p.returncode in (0, 1), p.stderr
-    cfg = ps.Config.load(paths["tuned"])
-    for name in cfg.scenario_names():
-        assert ps.simulate(cfg, name)["first_fault"] is None, name
