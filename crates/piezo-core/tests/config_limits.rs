@@ -44,7 +44,7 @@ fn extreme_values_are_refused_by_name() {
         ("time_constant_s", "1e-300", "amplifier.time_constant_s"),
         ("compensation_cutoff_hz", "nan", "filter.compensation_cutoff_hz"),
         ("compensation_cutoff_hz", "-inf", "filter.compensation_cutoff_hz"),
-        ("c = 11200.0", "1e300", "observer.c"),
+        ("c = 10500.0", "1e300", "observer.c"),
         ("sample_time_s", "1e-300", "loop.sample_time_s"),
         ("slew_rate_v_per_s", "inf", "limits.slew_rate_v_per_s"),
     ] {
@@ -140,6 +140,42 @@ fn reference_errors_name_the_key() {
         DEFAULT_CONFIG_TOML.replacen("offset = 100.0, amplitude = 100.0", "offset = 100.0, amplitude = 1e300", 1);
     let msg = error_of(&text);
     assert!(msg.contains("`scenario.e5_force_estimation.external_force.force_n.amplitude`"), "{msg}");
+}
+
+/// Type errors inside a reference or an external force (tables tagged by
+/// `kind`, which serde reports at the table) name the value's own key.
+#[test]
+fn reference_type_errors_name_the_full_key() {
+    let sine = "reference = { kind = \"sine\", offset = 24.0e-6, amplitude = 24.0e-6, frequency_hz = 5.0 }";
+    let ramp = "{ kind = \"ramp\", duration_s = 0.05, from = 0.0, to = 50.0 }";
+    let e3 = "scenario.e3_closed_loop_compensated.reference";
+    for (from, to, key, words) in [
+        (sine, sine.replace("offset = 24.0e-6", "offset = \"x\""), format!("{e3}.offset"), "expected a number"),
+        (sine, sine.replace("amplitude = 24.0e-6", "amplitude = true"), format!("{e3}.amplitude"), "boolean"),
+        (sine, sine.replace("5.0 }", "[5.0] }"), format!("{e3}.frequency_hz"), "sequence"),
+        (
+            ramp,
+            ramp.replace("duration_s = 0.05", "duration_s = \"a\""),
+            "scenario.identification.reference.segments[4].duration_s".to_string(),
+            "expected a number",
+        ),
+        (
+            ramp,
+            ramp.replace("to = 50.0", "to = {}"),
+            "scenario.identification.reference.segments[4].to".to_string(),
+            "map",
+        ),
+        (
+            "external_force = { kind = \"prescribed\", force_n = { kind = \"sine\", offset = 100.0",
+            "external_force = { kind = \"prescribed\", force_n = { kind = \"sine\", offset = \"100\"".to_string(),
+            "scenario.e5_force_estimation.external_force.force_n.offset".to_string(),
+            "expected a number",
+        ),
+    ] {
+        assert!(DEFAULT_CONFIG_TOML.contains(from), "{from}");
+        let msg = error_of(&DEFAULT_CONFIG_TOML.replacen(from, &to, 1));
+        assert!(msg.contains(&format!("`{key}`:")) && msg.contains(words), "{key}: {msg}");
+    }
 }
 
 #[test]
