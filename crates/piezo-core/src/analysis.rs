@@ -155,28 +155,35 @@ impl Poly {
         }
         // `sub` has N - n extra zero eigenvalues (its padding); keep the n of
         // largest modulus. A polynomial with zero roots keeps them as zeros too.
-        let schur = Schur::try_new(sub, f64::EPSILON, MAX_SCHUR_ITERATIONS)?;
-        let ev = schur.complex_eigenvalues();
-        let mut all = [Complex::new(0.0, 0.0); N];
-        for (d, v) in all.iter_mut().zip(ev.iter()) {
-            *d = *v;
-            if !(d.re.is_finite() && d.im.is_finite()) {
-                return None;
-            }
-        }
-        // Insertion sort by descending modulus (no_std: no slice::sort_by on arrays of this type).
-        for i in 1..N {
-            let mut j = i;
-            while j > 0 && modulus(all[j - 1]) < modulus(all[j]) {
-                all.swap(j - 1, j);
-                j -= 1;
-            }
-        }
-        for (d, v) in out.iter_mut().zip(all.iter()).take(n) {
-            *d = *v;
-        }
-        Some(n)
+        largest_eigenvalues(sub, n, out)
     }
+}
+
+/// The `n` eigenvalues of largest modulus of `m` (the rest of its N are the zeros
+/// of its padding), largest first, into `out`; `None` when the Schur iteration
+/// does not converge within [`MAX_SCHUR_ITERATIONS`] or an eigenvalue is not finite.
+fn largest_eigenvalues(m: SMatrix<f64, N, N>, n: usize, out: &mut [Complex<f64>; N]) -> Option<usize> {
+    let schur = Schur::try_new(m, f64::EPSILON, MAX_SCHUR_ITERATIONS)?;
+    let ev = schur.complex_eigenvalues();
+    let mut all = [Complex::new(0.0, 0.0); N];
+    for (d, v) in all.iter_mut().zip(ev.iter()) {
+        *d = *v;
+        if !(d.re.is_finite() && d.im.is_finite()) {
+            return None;
+        }
+    }
+    // Insertion sort by descending modulus (no_std: no slice::sort_by on arrays of this type).
+    for i in 1..N {
+        let mut j = i;
+        while j > 0 && modulus(all[j - 1]) < modulus(all[j]) {
+            all.swap(j - 1, j);
+            j -= 1;
+        }
+    }
+    for (d, v) in out.iter_mut().zip(all.iter()).take(n) {
+        *d = *v;
+    }
+    Some(n)
 }
 
 /// The bound on the Schur (QR) iterations of one eigenvalue problem: LAPACK
@@ -565,27 +572,8 @@ fn interconnected_poles(
     // The loop mixes metres and volts (gains of 1e6 V/m and more): balanced first,
     // or the eigenvalues carry the large entries' rounding.
     balance(&mut closed, total);
-    let schur = Schur::try_new(closed, f64::EPSILON, MAX_SCHUR_ITERATIONS)?;
-    let ev = schur.complex_eigenvalues();
-    // The N - total padding eigenvalues are zeros: keep the `total` of largest modulus.
-    let mut all = [Complex::new(0.0, 0.0); N];
-    for (dst, v) in all.iter_mut().zip(ev.iter()) {
-        if !(v.re.is_finite() && v.im.is_finite()) {
-            return None;
-        }
-        *dst = *v;
-    }
-    for i in 1..N {
-        let mut j = i;
-        while j > 0 && modulus(all[j - 1]) < modulus(all[j]) {
-            all.swap(j - 1, j);
-            j -= 1;
-        }
-    }
-    for (dst, v) in out.iter_mut().zip(all.iter()).take(total) {
-        *dst = *v;
-    }
-    Some(total)
+    // The N - total padding eigenvalues are zeros.
+    largest_eigenvalues(closed, total, out)
 }
 
 /// The return ratio of a compensated loop, broken at the command:
