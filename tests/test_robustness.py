@@ -195,3 +195,16 @@ def test_nominal_mismatch_reports(default_config):
     for case in report.values():
         assert "error" in case or set(ex.EXPERIMENTS) <= set(case["results"])
     assert "nominal m x0.9" in rb.format_nominal_mismatch(report)
+
+
+def test_the_pid_baseline_is_measured_by_its_tracking_error():
+    """A position_pid scenario has no observer: its metric is rms |reference - x|, as in
+    position mode, never the observer's |x - x_hat|."""
+    import numpy as np
+
+    cfg = ps.Config.default()
+    assert cfg.scenario_info("e3_pid_baseline")["mode"] == "position_pid"
+    t = np.linspace(0.0, 1.0, 11)
+    run = {"time_s": t, "reference": np.full(11, 2e-9), "x_m": np.zeros(11), "x_hat_m": np.full(11, 1.0)}
+    metric, value = rb.scenario_metric(cfg, "e3_pid_baseline", run)
+    assert metric == "rms_error_m" and value == pytest.approx(2e-9)

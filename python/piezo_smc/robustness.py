@@ -69,13 +69,13 @@ def draw_rigs(config: Config, draws: int, spread: float, seed: int) -> List[Dict
 def scenario_metric(config: Config, name: str, run: Dict[str, Any]) -> Tuple[str, float]:
     """(metric name, value) of one run of scenario ``name``: the paper's headline
     metric for e1..e5 (``experiments.metrics``), else by mode: rms ``|reference - x|``
-    (position), rms ``|reference - F_ext|`` (force), max ``|x - x_hat|`` (open loop)."""
+    (position, position_pid), rms ``|reference - F_ext|`` (force), max ``|x - x_hat|`` (open loop)."""
     info = config.scenario_info(name)
     sel = run["time_s"] >= info["metric_from_s"]
     if name in HEADLINE_METRICS:
         metric = HEADLINE_METRICS[name]
         return metric, float(ex.metrics(name, run, info["metric_from_s"])[metric])
-    if info["mode"] == "position":
+    if info["mode"] in ("position", "position_pid"):
         e = run["reference"][sel] - run["x_m"][sel]
         return "rms_error_m", float(np.sqrt(np.mean(e**2)))
     if info["mode"] == "force":
