@@ -530,28 +530,11 @@ fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
 /// The report of a loop whose closed-loop poles are the first `n` of `poles`
 /// (`None`: not computable).
 fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
-    let Some(n) = n else {
-        // Not computable: reported as NaN, which is neither stable nor unstable.
-        return LoopReport {
-            poles,
-            pole_count: 0,
-            spectral_radius: f64::NAN,
-            modulus_margin: f64::NAN,
-            gain_margin: f64::NAN,
-            phase_margin_deg: f64::NAN,
-            crossover_hz: f64::NAN,
-            bandwidth_hz: f64::NAN,
-            sensitivity_peak: f64::NAN,
-            sensitivity_peak_hz: f64::NAN,
-            open_loop: open_loop.copied(),
-            sample_time_s: ts,
-        };
-    };
-    let spectral_radius = poles[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
+    // Everything NaN until computed: NaN is neither stable nor unstable.
     let mut r = LoopReport {
         poles,
-        pole_count: n,
-        spectral_radius,
+        pole_count: 0,
+        spectral_radius: f64::NAN,
         modulus_margin: f64::NAN,
         gain_margin: f64::NAN,
         phase_margin_deg: f64::NAN,
@@ -562,6 +545,11 @@ fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Opti
         open_loop: open_loop.copied(),
         sample_time_s: ts,
     };
+    let Some(n) = n else {
+        return r; // the poles are not computable
+    };
+    r.pole_count = n;
+    r.spectral_radius = r.poles[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
     if let Some(l) = open_loop {
         r.modulus_margin = f64::INFINITY;
         r.gain_margin = f64::INFINITY;
