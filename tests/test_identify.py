@@ -209,12 +209,42 @@ def test_without_a_load_t_is_kept_at_the_prior():
     ps.Config.from_toml(res.text)
 
 
+def test_a_log_on_the_rigs_timeline_with_the_command_in_effect():
+    # Logged periods 0 1 2 5 6 7 8 (3 and 4 skipped); period 6 started 0.3 T late, period 7
+    # 0.9 T late, period 2's measurement missing. The command computed in period i goes
+    # out at the start of the next logged period. The rig held the command of period 2's
+    # start through the gap (2 periods on its own clock: 1.5 and 2.5 T after it), and ran
+    # one more before period 7's (1.6 T after period 6's).
+    ts = 1e-3
+    period = np.array([0, 1, 2, 5, 6, 7, 8])
+    cmd = np.array([10.0, 11.0, 12.0, 15.0, 16.0, 17.0, 18.0])
+    pos = np.array([0.0, 1.0, 2.0, 5.0, 6.0, 7.0, 8.0])
+    held = np.array([False, False, True, False, False, False, False])
+    jitter = np.array([0.0, 0.0, 0.0, 0.0, 0.3e-3, 0.9e-3, 0.0])
+    t, command, (x,), out, free = idn._applied(period, ts, cmd, (pos,), held, jitter)
+    assert free == 3 and np.allclose(t, np.arange(10) * ts)
+    # command[j] takes effect in period j; the sample at j answers command[j - 1].
+    assert list(command) == [10.0, 11.0, 11.0, 11.0, 12.0, 15.0, 15.0, 16.0, 17.0, 18.0]
+    assert list(np.flatnonzero(np.isfinite(x))) == [0, 1, 2, 5, 6, 8, 9]
+    assert list(x[[5, 6, 8, 9]]) == [5.0, 6.0, 7.0, 8.0]
+    # Out of the contract: the missing one, the periods without a command, the sample
+    # after the gap, the one 0.3 T late and the one after the rig's own period.
+    assert list(np.flatnonzero(out)) == [2, 3, 4, 5, 6, 7, 8]
+    # Consecutive periods on time: the log as it is.
+    t, command, _, out, free = idn._applied(np.arange(4), ts, cmd[:4], (pos[:4],), np.zeros(4, bool), np.zeros(4))
+    assert free == 0 and list(command) == list(cmd[:4]) and not out.any()
+
+
 def test_round_trip_over_the_hardware_path(tmp_path):
     """The excitation through piezo-rt on the emulated rig (TCP, SLCAN, 1 kHz), the MCAP
     log, `piezo identify`. Skips without the
     `mcap` package or the built binaries (cargo build --release -p piezo-hw)."""
     import json
+    import os
+    import signal
     import subprocess
+    import threading
+    import time
 
     import pytest
 
@@ -222,11 +252,14 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     from test_hw_slcan import _binary
 
     # The data path is under test here, not this shared machine's timing: the link's
-    # staleness limit and the rig's command watchdog are widened to 50 periods (the 9 s
-    # excitation at 1 kHz otherwise meets a scheduling stall now and then under load).
+    # staleness limit and the rig's command watchdog are widened to 200 periods. The
+    # target is stopped for 3 ms every 0.4 s (SIGSTOP/SIGCONT) on top of what this
+    # machine's load does: periods skipped, commands late, measurements missing, where
+    # the rig held a command longer or ran a period on its own clock. The fit must use
+    # the command in effect and leave those periods out (and say how many).
     shipped = ROOT / "configs" / "pst150-1khz.toml"
     cfg = tmp_path / "pst150-1khz.toml"
-    cfg.write_text(tuning.set_values(shipped.read_text(), {"limits.stale_after_periods": 50}))
+    cfg.write_text(tuning.set_values(shipped.read_text(), {"limits.stale_after_periods": 200}))
     emu = subprocess.Popen(
         [
             str(_binary("piezo-rig-emu")),
@@ -234,7 +267,7 @@ def test_round_trip_over_the_hardware_path(tmp_path):
             "127.0.0.1:0",
             "--once",
             "--watchdog",
-            "50",
+            "200",
             "--config",
             str(cfg),
             "--scenario",
@@ -244,22 +277,43 @@ def test_round_trip_over_the_hardware_path(tmp_path):
         text=True,
     )
     log = tmp_path / "ident.mcap"
+    stalls = []
     try:
         addr = emu.stdout.readline().strip().split(" ", 1)[1]
         cmd = [str(_binary("piezo-rt")), "--config", str(cfg), "--scenario", "identification"]
-        cmd += ["--link", f"tcp://{addr}", "--log", str(log), "--dead-after", "100"]
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stderr
-        summary = json.loads(r.stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
+        cmd += ["--link", f"tcp://{addr}", "--log", str(log), "--dead-after", "300"]
+        rt = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        done = threading.Event()
+
+        def stall():
+            while not done.wait(0.4):
+                try:
+                    os.kill(rt.pid, signal.SIGSTOP)
+                    time.sleep(0.003)
+                finally:
+                    os.kill(rt.pid, signal.SIGCONT)
+                stalls.append(1)
+
+        staller = threading.Thread(target=stall, daemon=True)
+        staller.start()
+        try:
+            rt_out, rt_err = rt.communicate(timeout=120)
+        finally:
+            done.set()
+            staller.join()
+        assert rt.returncode == 0, rt_err
+        summary = json.loads(rt_out.split("piezo-rt summary ", 1)[1].splitlines()[0])
     finally:
         emu.kill()
         emu.wait()
+    assert len(stalls) >= 10
     data = idn.load_data(log)
     assert data.fit_from_s == 0.02 and abs(data.sample_time_s - 1e-3) < 1e-9
     # A loop more than a period behind skips periods of the schedule and counts them
-    # (this machine's load, not the path); load_data fills them in with the held command.
-    assert data.skipped_periods == summary["skipped_periods"]
-    assert len(data.t_s) == summary["periods"]
+    # (this machine's load, not the path); load_data fills them in with the held command,
+    # and the periods the rig ran on its own clock after a late command too.
+    assert data.skipped_periods >= summary["skipped_periods"]
+    assert len(data.t_s) == summary["periods"] + data.skipped_periods - summary["skipped_periods"]
     prior = {
         "nominal.stiffness_n_per_m": 14.6e6,
         "nominal.transformer_ratio_n_per_v": 6.44,
@@ -284,3 +338,11 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     for key in ("a_f", "b_f", "alpha_per_v"):
         assert abs(got["hysteresis"][key] / true["hysteresis"][key] - 1) < 0.03, key
     assert "apart from the kept prior mass_kg" in p.stdout
+    # The periods out of the timing contract (every skipped one among them), left out
+    # and counted in the report.
+    window = data.t_s >= data.fit_from_s
+    out_of_contract = int(np.count_nonzero(data.out_of_contract & window))
+    assert out_of_contract >= 1 and np.count_nonzero(data.out_of_contract) >= data.skipped_periods
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("left out of the fit: "))
+    excluded = int(line.split()[5])
+    assert f", {out_of_contract} out of the timing contract" in line and excluded >= out_of_contract, line

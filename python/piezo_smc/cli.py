@@ -274,6 +274,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
         f"residual {result.residual_rms_m:.4g} m rms; loop area measured {result.loop_area_measured:.4g}, "
         f"model {result.loop_area_model:.4g} V m"
     )
+    print(
+        f"left out of the fit: {result.excluded_periods} period(s), {result.out_of_contract_periods} out of the "
+        "timing contract and the plant's settling after each"
+    )
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if args.report:

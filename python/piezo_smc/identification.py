@@ -219,9 +219,14 @@ class Data:
     source: str = ""
     fit_from_s: float = 0.0
     config_text: Optional[str] = None
-    #: Periods the loop skipped (an MCAP log's gaps in `period`): filled in with the
-    #: held command and no measurement.
+    #: Periods of the rig without a command (an MCAP log: the loop skipped them, or a
+    #: command came 1.5 periods late, so the rig ran them on its own clock; see
+    #: :func:`_applied`): filled in with the held command and no measurement.
     skipped_periods: int = 0
+    #: Periods out of the timing contract (an MCAP log: skipped, no fresh measurement,
+    #: or a late command; see :func:`_applied`), or None: all in contract. The fit
+    #: leaves them out, with the plant's settling time after each.
+    out_of_contract: Optional[np.ndarray] = None
 
     @property
     def sample_time_s(self) -> float:
@@ -246,6 +251,9 @@ class Data:
             )
         if np.count_nonzero(np.isfinite(self.position_m)) < 100:
             raise IdentifyError(f"{self.source}: fewer than 100 finite `position_m` samples")
+        if self.out_of_contract is not None and np.shape(self.out_of_contract) != (n,):
+            shape = np.shape(self.out_of_contract)
+            raise IdentifyError(f"{self.source}: `out_of_contract` has {shape} samples, `t_s` {n}")
 
 
 def _columns(get, keys, source: str) -> Dict[str, np.ndarray]:
@@ -260,6 +268,71 @@ def _columns(get, keys, source: str) -> Dict[str, np.ndarray]:
     for c in COLUMNS:
         out[c] = np.asarray(get(c), dtype=float).reshape(-1) if c in keys else np.full(n, np.nan)
     return out
+
+
+#: A command that went out more than this fraction of a period later than one
+#: period after the one before it marks its period out of the timing contract: the
+#: rig held the previous command that much longer, and whether it ran a period of
+#: its own clock in between (it does after 1.5 periods without a command,
+#: docs/protocol.md) depends on the link's latency, which varies.
+LATE_COMMAND_FRACTION = 0.25
+#: A rig that sees no command for this many periods after the last one runs a
+#: period on its own clock with the last command held (docs/protocol.md).
+RIG_FREE_RUN_PERIODS = 1.5
+
+
+def _applied(period, ts, command_v, channels, held, jitter_s):
+    """A piezo-rt log on the rig's timeline, with the command in effect in each period.
+
+    ``period``: the logged periods (increasing; gaps where the loop skipped periods,
+    docs/piezo-rt.md); ``command_v[i]``: the command computed in logged period ``i``,
+    which went out at the start of the next logged period, ``jitter_s[i + 1]`` after
+    its schedule; ``channels``: the measured signals of each logged period (NaN where
+    ``held``: no fresh measurement).
+
+    The rig's periods follow the timing contract (docs/protocol.md): each command
+    starts one; where none came for :data:`RIG_FREE_RUN_PERIODS` periods after the
+    last one (a skipped period, or a command that went out late), the rig ran
+    periods on its own clock with the last command held, one per period from then
+    on. Those periods are inserted (inferred from the send times), so the replay gets
+    the sequence of commands the plant saw, and each sample sits after the command
+    it answers.
+
+    Returns ``(t_s, command, channels, out_of_contract, free)`` on that timeline:
+    ``command[j]`` takes effect in period ``j`` (the convention of :class:`Data`);
+    ``out_of_contract[j]`` marks the samples that may not be what those commands
+    give (no fresh measurement, a period without a command, or a command more than
+    :data:`LATE_COMMAND_FRACTION` of a period later than one period after the one
+    before it); ``free`` counts the inserted periods."""
+    period = np.asarray(period, dtype=np.int64)
+    command_v = np.asarray(command_v, dtype=float)
+    n = len(period)
+    send_s = period * ts + np.asarray(jitter_s, dtype=float)
+    gap = np.diff(send_s) / ts if n > 1 else np.zeros(0)
+    free = np.where(gap >= RIG_FREE_RUN_PERIODS, np.floor(gap - RIG_FREE_RUN_PERIODS) + 1, 0).astype(np.int64)
+    # The sample of logged period i sits at q[i]; the command it answers acts in
+    # period q[i] - 1, the free periods before it hold the one before that.
+    q = np.concatenate([[0], np.cumsum(free + 1)]) if n > 1 else np.zeros(1, dtype=np.int64)
+    n_full = int(q[-1]) + 1
+    command = np.full(n_full, np.nan)
+    command[q[1:] - 1] = command_v[:-1]
+    command[q[-1]] = command_v[-1]
+    have = np.isfinite(command)
+    first = int(np.argmax(have))
+    command[:first] = command[first]
+    idx = np.maximum.accumulate(np.where(have, np.arange(n_full), 0))
+    command = command[idx]
+    filled = []
+    for c in channels:
+        x = np.full(n_full, np.nan)
+        x[q] = c
+        filled.append(x)
+    out = np.ones(n_full, dtype=bool)
+    out[q] = np.asarray(held, dtype=bool)
+    if n > 1:
+        out[q[1:]] |= gap > 1.0 + LATE_COMMAND_FRACTION
+    t_s = (period[0] + np.arange(n_full)) * ts
+    return t_s, command, filled, out, int(n_full - n)
 
 
 def load_data(path, scenario: Optional[str] = None) -> Data:
@@ -277,8 +350,12 @@ def load_data(path, scenario: Optional[str] = None) -> Data:
         d = mcaplog.load(path)
         if "t_s" not in d:
             raise IdentifyError(f"{source}: no /piezo/batch samples in the log")
-        pos = d["position_m"].astype(float).copy()
-        pos[(d["flags"] & 0b10) != 0] = np.nan  # missing measurement: the previous one repeated
+        flags = d["flags"].astype(np.int64)
+        # A period without a fresh measurement holds the previous one in every channel.
+        held = (flags & 0b1) == 0
+        pos, volt, force = (d[c].astype(float).copy() for c in ("position_m", "voltage_v", "force_n"))
+        for c in (pos, volt, force):
+            c[held] = np.nan
         meta = d["meta"][0] if len(d["meta"]) else {}
         text = meta.get("config_toml")
         fit_from = 0.0
@@ -288,30 +365,18 @@ def load_data(path, scenario: Optional[str] = None) -> Data:
                 fit_from = float(tomllib.loads(text)["scenario"][name].get("metric_from_s", 0.0))
             except (KeyError, tomllib.TOMLDecodeError):
                 fit_from = 0.0
-        cols = [d["t_s"].astype(float), d["command_v"].astype(float), pos]
-        cols += [d["voltage_v"].astype(float), d["force_n"].astype(float)]
-        skipped = 0
-        if "period" in d and len(d["period"]) > 1 and np.any(np.diff(d["period"].astype(np.int64)) != 1):
-            # Periods the loop skipped (it fell behind, docs/piezo-rt.md): no command went
-            # out, the rig held the last one; nothing was measured.
-            period = d["period"].astype(np.int64)
-            if np.any(np.diff(period) <= 0):
-                raise IdentifyError(f"{source}: the log's periods do not increase")
-            full = np.arange(period[0], period[-1] + 1)
-            at = np.searchsorted(full, period)
-            ts_log = float(np.median(np.diff(cols[0]) / np.diff(period)))
-            held = np.maximum.accumulate(np.where(np.isin(full, period), np.arange(len(full)), 0))
-            command = np.empty(len(full))
-            command[at] = cols[1]
-            command = command[held]
-            filled = []
-            for c in (cols[2], cols[3], cols[4]):
-                x = np.full(len(full), np.nan)
-                x[at] = c
-                filled.append(x)
-            skipped = len(full) - len(period)
-            cols = [full * ts_log, command, *filled]
-        return Data(*cols, source, fit_from, text, skipped_periods=skipped)
+        period = d["period"].astype(np.int64) if "period" in d else np.arange(len(d["t_s"]), dtype=np.int64)
+        if len(period) > 1 and np.any(np.diff(period) <= 0):
+            raise IdentifyError(f"{source}: the log's periods do not increase")
+        t_log = d["t_s"].astype(float)
+        ts_log = float(np.median(np.diff(t_log) / np.diff(period))) if len(period) > 1 else 0.0
+        jitter_s = d["jitter_us"].astype(float) * 1e-6 if "jitter_us" in d else np.zeros(len(period))
+        t_s, command, (pos, volt, force), out, skipped = _applied(
+            period, ts_log, d["command_v"], (pos, volt, force), held, jitter_s
+        )
+        return Data(
+            t_s, command, pos, volt, force, source, fit_from, text, skipped_periods=skipped, out_of_contract=out
+        )
     if suffix == ".npz":
         with np.load(path, allow_pickle=False) as z:
             keys = set(z.files)
@@ -389,6 +454,14 @@ PRIOR_LOG_STD = 0.3
 FORCE_SMOOTHING_HZ = 500.0
 #: See :data:`FORCE_SMOOTHING_HZ`: the low-pass only where its cut-off is below this fraction of the rate.
 FORCE_SMOOTHING_FRACTION = 0.25
+#: After a period out of the timing contract (:attr:`Data.out_of_contract`), the
+#: fit leaves out the samples for this many of the prior's slowest time constants
+#: (the amplifier's lag, the mechanics' decay ``2 m / c``): the plant settles from
+#: what the log does not show (a longer hold, a period on the rig's own clock).
+OUT_OF_CONTRACT_SETTLING = 5.0
+#: A load change must hold this long to count (the window of the median filter
+#: that decides whether the data have one), s.
+LOAD_MEDIAN_S = 5.0e-3
 #: Where the low-passed force changes faster than this fraction of its fastest
 #: change, and LOAD_CHANGE_GUARD_S either side, the samples are left out of the fit.
 LOAD_CHANGE_FRACTION = 0.05
@@ -424,6 +497,10 @@ class Result:
     loop_area_model: float
     model_position_m: np.ndarray = field(repr=False)
     data: Data = field(repr=False)
+    #: Periods of the fit window out of the timing contract (:attr:`Data.out_of_contract`).
+    out_of_contract_periods: int = 0
+    #: Periods of the fit window left out for them: those and the plant's settling after each.
+    excluded_periods: int = 0
 
     def table(self) -> str:
         """The estimates as a text table."""
@@ -451,6 +528,8 @@ class Result:
             "position_offset_m": self.position_offset_m,
             "loop_area_measured_m_v": self.loop_area_measured,
             "loop_area_model_m_v": self.loop_area_model,
+            "out_of_contract_periods": self.out_of_contract_periods,
+            "excluded_periods": self.excluded_periods,
         }
 
 
@@ -461,7 +540,7 @@ def _dac(u: np.ndarray, vmin: float, vmax: float, bits: int) -> np.ndarray:
 
 
 def _amplifier_lag(
-    data: Data, u: np.ndarray, prior_tau: float, ts: float, lsb_v: float
+    data: Data, u: np.ndarray, prior_tau: float, ts: float, lsb_v: float, usable: Optional[np.ndarray] = None
 ) -> Tuple[Estimate, Optional[float]]:
     """The amplifier's first-order lag from the measured voltage:
     ``v[k+1] - u[k] = p (v[k] - u[k])`` (``u`` after the DAC), ``tau = -Ts / ln p``;
@@ -471,6 +550,8 @@ def _amplifier_lag(
         return Estimate(prior_tau, prior_tau, None, False, "no measured voltage: prior kept"), None
     a, b = v[:-1] - u[:-1], v[1:] - u[:-1]
     ok = np.isfinite(a) & np.isfinite(b) & (np.abs(a) > 20.0 * lsb_v)
+    if usable is not None:
+        ok &= usable[:-1] & usable[1:]
     if np.count_nonzero(ok) < 20:
         return Estimate(prior_tau, prior_tau, None, False, "the command hardly moves: prior kept"), None
     a, b = a[ok], b[ok]
@@ -575,16 +656,36 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
         warnings.append(f"the data are sampled every {ts:g} s, the configuration's loop every {cfg_ts:g} s")
     if data.skipped_periods:
         warnings.append(
-            f"{data.skipped_periods} period(s) skipped by the loop: filled in with the held command, "
-            "no measurement (docs/piezo-rt.md)"
+            f"{data.skipped_periods} period(s) of the rig without a command (skipped by the loop, or a command "
+            "1.5 periods late: the rig's own clock, docs/protocol.md): filled in with the held command, no measurement"
         )
     estimates: Dict[str, Estimate] = {}
+
+    # Periods out of the timing contract, and the plant's settling after each: left out.
+    n_all = len(data.t_s)
+    excluded = np.zeros(n_all, dtype=bool)
+    events = np.zeros(n_all, dtype=bool) if data.out_of_contract is None else np.asarray(data.out_of_contract, bool)
+    if np.any(events):
+        decay_s = 2.0 * float(nominal["mass_kg"]) / float(nominal["damping_n_s_per_m"])
+        slowest = max(float(amp["time_constant_s"]), decay_s)
+        guard = int(math.ceil(OUT_OF_CONTRACT_SETTLING * slowest / ts))
+        for i in np.flatnonzero(events):
+            excluded[i : i + guard + 1] = True
+    in_window = data.t_s >= data.fit_from_s
+    excluded_periods = int(np.count_nonzero(excluded & in_window))
+    out_periods = int(np.count_nonzero(events & in_window))
+    if excluded_periods:
+        warnings.append(
+            f"{excluded_periods} period(s) of the fit window left out: {out_periods} out "
+            f"of the timing contract (skipped, no fresh measurement, or a command late) and the plant's settling "
+            f"after each (docs/identify.md)"
+        )
 
     # Amplifier lag and voltage noise.
     vspan = float(amp["voltage_max_v"]) - float(amp["voltage_min_v"])
     v_lsb = vspan / 2 ** int(sens.get("voltage", {}).get("adc_bits", 16))
     u_dac = _dac(data.command_v, float(amp["voltage_min_v"]), float(amp["voltage_max_v"]), int(amp["dac_bits"]))
-    tau_est, v_noise = _amplifier_lag(data, u_dac, float(amp["time_constant_s"]), ts, v_lsb)
+    tau_est, v_noise = _amplifier_lag(data, u_dac, float(amp["time_constant_s"]), ts, v_lsb, ~excluded)
     estimates["amplifier.time_constant_s"] = tau_est
 
     # Which parameters the data determine.
@@ -597,7 +698,16 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
     has_force = np.any(np.isfinite(force))
     f_noise = _robust_noise(force, f_lsb) if has_force else float("nan")
     fin = force[np.isfinite(force)]
-    load_span = float(np.percentile(fin, 99.5) - np.percentile(fin, 0.5)) if has_force else 0.0
+    # The load's span: the force median-filtered over LOAD_MEDIAN_S (the noise's
+    # outliers go, a load step held that long stays, however short a part of the
+    # run it is: a 40 ms step is 0.5 % of the 9 s excitation at 1 kHz).
+    load_span = 0.0
+    if has_force:
+        from scipy.ndimage import median_filter
+
+        width = max(3, 2 * int(round(LOAD_MEDIAN_S / ts / 2.0)) + 1)
+        fmed = median_filter(fin, size=width, mode="nearest")
+        load_span = float(fmed.max() - fmed.min())
     loaded = has_force and load_span > max(20.0 * (f_noise if math.isfinite(f_noise) else 0.0), 10.0 * f_lsb)
     mode_hz = math.sqrt(prior_vals["stiffness_n_per_m"] / prior_vals["mass_kg"]) / (2 * math.pi)
     fixed: Dict[str, str] = {}
@@ -621,6 +731,7 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
     pos = data.position_m
     mask = (data.t_s >= data.fit_from_s) & np.isfinite(pos) & (pos > x_lo + x_lsb) & (pos < x_hi - x_lsb)
     mask &= ~load_changing
+    mask &= ~excluded
     if np.count_nonzero(mask) < 100:
         raise IdentifyError(f"{data.source}: fewer than 100 usable position samples after {data.fit_from_s} s")
     sigma0 = max(float(sens["position"]["noise_rms_m"]), x_lsb)
@@ -821,7 +932,19 @@ def identify(data: Data, prior: Any, *, progress=None) -> Result:
         text, _ = tune_toml(text, simulation=False)
         warnings.append("gains re-chosen by `piezo tune`'s analysis stage: run `piezo tune` for the full search")
         Config.from_toml(text)
-    return Result(estimates, text, warnings, resid_rms, offset, area_meas, area_model, x_model, data)
+    return Result(
+        estimates,
+        text,
+        warnings,
+        resid_rms,
+        offset,
+        area_meas,
+        area_model,
+        x_model,
+        data,
+        out_of_contract_periods=out_periods,
+        excluded_periods=excluded_periods,
+    )
 
 
 def write_report(result: Result, out_dir) -> List[Path]:

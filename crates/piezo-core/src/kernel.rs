@@ -373,6 +373,36 @@ impl Kernel {
         Output { voltage_v: self.last_output_v, state: self.state, telemetry }
     }
 
+    /// One control period without a new measurement (it was lost, or came after
+    /// its deadline): the last command is held, as a rig holds it through a period
+    /// without a command, and nothing is estimated or integrated on data that did
+    /// not come (the observer, the hysteresis estimate and the laws keep their
+    /// state: no wind-up while periods are lost). A stop keeps ramping to the
+    /// safe voltage at the slew limit. The period counts toward
+    /// `limits.stale_after_periods`, like a repeated measurement in
+    /// [`Kernel::step`]: at the limit the kernel faults
+    /// ([`Fault::StaleMeasurement`]) to the safe voltage. Allocation-free, bounded.
+    pub fn hold(&mut self) -> Output {
+        let limits = self.params.limits;
+        let telemetry = Telemetry::default();
+        if let State::Faulted(_) = self.state {
+            return Output { voltage_v: limits.safe_voltage_v, state: self.state, telemetry };
+        }
+        self.stale_periods = self.stale_periods.saturating_add(1);
+        if self.stale_periods >= limits.stale_after_periods {
+            return self.safe(Fault::StaleMeasurement { periods: self.stale_periods }, telemetry);
+        }
+        if self.state == State::Stopping {
+            let max_step = limits.slew_rate_v_per_s * self.params.sample_time_s;
+            let safe = limits.safe_voltage_v;
+            self.last_output_v = safe.clamp(self.last_output_v - max_step, self.last_output_v + max_step);
+            if (self.last_output_v - safe).abs() <= f64::EPSILON * 1e3 {
+                self.state = State::Stopped;
+            }
+        }
+        Output { voltage_v: self.last_output_v, state: self.state, telemetry }
+    }
+
     /// Runs one control period on `measurement` with `setpoint` (V, m or N by
     /// mode) and returns the command.
     pub fn step(&mut self, measurement: &Measurement, setpoint: &Setpoint) -> Output {
@@ -553,6 +583,43 @@ mod tests {
         assert!(k.step(&m(7, 0.0, 0.0), &sp).state.fault().is_none());
         let out = k.step(&m(7, 0.0, 0.0), &sp);
         assert!(matches!(out.state.fault(), Some(Fault::StaleMeasurement { periods: 3 })), "{:?}", out.state);
+    }
+
+    #[test]
+    fn a_held_period_holds_the_command_integrates_nothing_and_goes_stale() {
+        // Closed loop, 10 um off the reference: each step moves the command; a held
+        // period returns the last command and leaves every state as it was.
+        let mut k = kernel(Mode::Position, true);
+        let sp = Setpoint::constant(20e-6);
+        let mut out = k.step(&m(0, 10e-6, 10.0), &sp);
+        out = k.step(&m(1, 10e-6, out.voltage_v), &sp);
+        let before = k.clone();
+        let limit = k.params().limits.stale_after_periods;
+        for i in 1..limit {
+            let held = k.hold();
+            assert_eq!(held.voltage_v, out.voltage_v, "period {i}");
+            assert_eq!(held.state, State::Running);
+        }
+        // Fresh data again: the same command as without the held periods.
+        let mut twin = before;
+        let a = k.step(&m(2, 11e-6, out.voltage_v), &sp);
+        let b = twin.step(&m(2, 11e-6, out.voltage_v), &sp);
+        assert_eq!(a.voltage_v, b.voltage_v);
+        // The limit: stale_after_periods held periods in a row fault to the safe voltage.
+        for _ in 1..limit {
+            assert!(k.hold().state.fault().is_none());
+        }
+        let f = k.hold();
+        assert!(matches!(f.state.fault(), Some(Fault::StaleMeasurement { periods }) if periods == limit), "{f:?}");
+        assert_eq!(f.voltage_v, k.params().limits.safe_voltage_v);
+        // A stop keeps ramping through held periods.
+        let mut k = kernel(Mode::Position, false);
+        let v = k.step(&m(0, 40e-6, 100.0), &Setpoint::constant(40e-6)).voltage_v;
+        k.request_stop();
+        let step = k.params().limits.slew_rate_v_per_s * k.params().sample_time_s;
+        let held = k.hold();
+        assert!((held.voltage_v - (v - step).max(0.0)).abs() < 1e-9, "{} from {v}", held.voltage_v);
+        assert_eq!(held.state, State::Stopping);
     }
 
     #[test]

@@ -13,10 +13,11 @@
 //! *missing*, whether it never comes or comes late: a late answer (to this
 //! or an earlier command) is discarded and counted, never used as fresh. A
 //! missing measurement costs its period and nothing more: the next command
-//! goes out on schedule, so a rig's command watchdog never sees a gap. The
-//! kernel sees the previous measurement again (its sequence does not
-//! advance), so after `limits.stale_after_periods` consecutive missing ones
-//! it faults: in the period of the last of them, `stale_after_periods`
+//! goes out on schedule, so a rig's command watchdog never sees a gap. In
+//! a period without a fresh measurement the kernel holds the last command
+//! ([`piezo_core::Kernel::hold`]: nothing estimated or integrated, no
+//! wind-up while periods are lost), and after `limits.stale_after_periods`
+//! consecutive missing ones it faults: in the period of the last of them, `stale_after_periods`
 //! periods of wall time after the last fresh measurement. A loop that falls
 //! more than a period behind (the target process was not scheduled) skips
 //! the lost periods of the schedule instead of bursting: an overrun of the
@@ -779,6 +780,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
     let mut err_n = 0u64;
     let mut err_max = 0.0f64;
     let mut last_m = Measurement::default();
+    let mut last_tel = piezo_core::Telemetry::default();
     let mut kseq: u32 = 0;
     let mut u = safe_v;
     let mut consecutive_missing = 0u32;
@@ -931,9 +933,16 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         }
 
         let sp = sc.reference.sample(t_s);
-        let out = kernel.step(&last_m, &sp);
+        // A period without a fresh measurement holds the last command and
+        // estimates nothing (no wind-up on data that did not come); it counts
+        // toward the stale fault.
+        let fresh = flags & mcaplog::FLAG_FRESH != 0;
+        let out = if fresh { kernel.step(&last_m, &sp) } else { kernel.hold() };
         u = out.voltage_v;
-        let tel = out.telemetry;
+        if fresh {
+            last_tel = out.telemetry;
+        }
+        let tel = last_tel;
         if fault.is_none() {
             if let State::Faulted(f) = out.state {
                 fault = Some((f, k));

@@ -317,33 +317,69 @@ fn accounted(s: &Value) {
     );
 }
 
+/// The longest run of periods without a fresh measurement (missing, late or
+/// skipped: the periods the loop held its command through).
+fn longest_lost_run(samples: &[piezo_hw::mcaplog::Sample]) -> u32 {
+    let (mut run, mut longest) = (0u32, 0u32);
+    let mut prev: Option<u32> = None;
+    for s in samples {
+        run += prev.map_or(0, |p| s.period.saturating_sub(p + 1));
+        longest = longest.max(run);
+        run = if s.flags & FLAG_FRESH != 0 { 0 } else { run + 1 };
+        longest = longest.max(run);
+        prev = Some(s.period);
+    }
+    longest
+}
+
+/// The steepest slope of e3's reference (24 um at 5 Hz), m per period at 1 kHz.
+const E3_SLOPE_M_PER_PERIOD: f64 = 2.0 * std::f64::consts::PI * 5.0 * 24e-6 * 1e-3;
+
+/// e3's tracking through lost periods: the loop holds its command through them (it
+/// winds nothing up), so the error grows by at most the reference's motion over the
+/// longest run of them, and the loop recovers from it (50 % margin for the
+/// recovery), on top of the 1 kHz loop's own ~2.4 um max.
+fn assert_tracks_through_lost_periods(s: &Value, samples: &[piezo_hw::mcaplog::Sample]) {
+    let rms = s["rms_error"].as_f64().unwrap();
+    let max = s["max_error"].as_f64().unwrap();
+    let run = longest_lost_run(samples);
+    let bound = 3e-6 + 1.5 * E3_SLOPE_M_PER_PERIOD * f64::from(run + 1);
+    assert!(rms < 3e-6 && max < bound, "rms {rms:e} max {max:e}, bound {bound:e} (longest lost run {run})");
+}
+
 #[test]
 fn e3_closed_loop_over_tcp_slcan_with_log() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let e = emu(&[]);
     let log = tmp("e3.mcap");
-    let r = rt(&format!("tcp://{}", e.addr), &["--duration", "2", "--log", log.to_str().unwrap()]);
+    // The stale limit widened to 100 periods: this test is about the loop and its log;
+    // the stale fault has its own tests (a loaded machine stalls a process for 10 ms
+    // and more now and then).
+    let cfg = config_with(1000.0, 100, "_stale100");
+    let child = Command::new(RT)
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "2", "--log", log.to_str().unwrap()])
+        .args(["--dead-after", "100"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let r = wait_output(child, Duration::from_secs(60));
     let es = e.stats();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     let s = &r.summary;
     accounted(s);
     assert_eq!(u(&es, "commands"), u(s, "commands_sent"), "{es}");
     assert_eq!(u(&es, "measurements"), u(s, "measurements_received") + u(s, "measurements_missing"));
-    // Tracking: the 1 kHz simulation of e3 reaches ~0.7 um rms, 2.4 um max. Over a
-    // real-time link on a shared machine a period can be late (counted, held, never
-    // used as fresh), which shows in the maximum: assert that the loop tracks (rms far
-    // below the 24 um amplitude) and that the run stayed inside the
-    // following-error limit (exit 0), not the quality of this machine's timing.
-    let rms = s["rms_error"].as_f64().unwrap();
-    let max = s["max_error"].as_f64().unwrap();
-    assert!(rms < 3e-6 && max < 40e-6, "rms {rms:e} max {max:e}");
     assert!(u(s, "periods") >= 2000);
-    // The log holds every period that ran, in order (a loop that fell more
-    // than a period behind skips periods of the schedule, and counts them).
     let c = read_log(&log).unwrap();
     assert!(!c.truncated);
     assert_eq!(c.samples.len() as u64 + u(s, "skipped_periods"), u(s, "periods"));
     in_order(&c.samples);
+    // Tracking: the 1 kHz simulation of e3 reaches ~0.7 um rms, 2.4 um max. A period
+    // that is late on this shared machine is counted, held, never used as fresh.
+    assert_tracks_through_lost_periods(s, &c.samples);
     let fresh = c.samples.iter().filter(|s| s.flags & FLAG_FRESH != 0).count() as u64;
     assert!(fresh + 2 >= u(s, "measurements_received"));
     assert_eq!(c.meta.len(), 1);
@@ -358,6 +394,54 @@ fn e3_closed_loop_over_tcp_slcan_with_log() {
     assert!(c.sample_json.len() >= 1900, "1 kHz JSON channel: {}", c.sample_json.len());
     let j: Value = serde_json::from_str(&c.sample_json[100]).unwrap();
     assert!(j["position_m"].is_number());
+}
+
+#[test]
+fn a_stalled_rig_costs_its_periods_and_winds_nothing_up() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // The rig stopped (SIGSTOP) for 8 ms, 6 times during e3: its answers come late or
+    // not at all, the loop holds its command through those periods. (Stepping the
+    // kernel on the held measurement instead wound the observer and the law up:
+    // 23 um after 6 ms stalls, a following-error fault after 12 ms ones.)
+    let e = emu(&[]);
+    let log = tmp("e3_rig_stall.mcap");
+    let cfg = config_with(1000.0, 100, "_stale100");
+    let child = Command::new(RT)
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "2", "--log", log.to_str().unwrap()])
+        .args(["--dead-after", "100"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    let pid = e.child.id() as i32;
+    // SAFETY: kill(2) on the PID of a child we own and have not reaped.
+    let kill = |sig| assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "kill({pid}, {sig})");
+    for _ in 0..6 {
+        kill(libc::SIGSTOP);
+        std::thread::sleep(Duration::from_millis(8));
+        kill(libc::SIGCONT);
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let r = wait_output(child, Duration::from_secs(60));
+    let es = e.stats();
+    assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
+    let s = &r.summary;
+    accounted(s);
+    assert_eq!(u(&es, "commands"), u(s, "commands_sent"), "{es}");
+    let c = read_log(&log).unwrap();
+    let run = longest_lost_run(&c.samples);
+    assert!(run >= 5, "an 8 ms stall of the rig loses at least 5 periods: longest run {run}");
+    assert!(u(s, "measurements_missing") >= 6 * 5, "{s}");
+    // Every lost period held the command it followed.
+    for w in c.samples.windows(2) {
+        if w[1].flags & FLAG_FRESH == 0 && w[1].state == 0 && w[0].state == 0 {
+            assert_eq!(w[1].command_v, w[0].command_v, "period {} held", w[1].period);
+        }
+    }
+    assert_tracks_through_lost_periods(s, &c.samples);
 }
 
 #[test]
@@ -789,12 +873,9 @@ fn late_answers_are_counted_late_never_fresh_and_go_stale_in_wall_time() {
     safe_in_the_fault_period(&r, &c);
     // Periods 0..=k without a fresh measurement: STALE of them (that ran).
     let i_fault = c.samples.iter().position(|x| x.state == 3).unwrap();
-    // (+1: the first period, with no measurement yet, steps the kernel on none.)
-    assert!(
-        (STALE..=STALE + 1).contains(&(i_fault as u32 + 1)),
-        "stale fault in the {}-th period, limit {STALE}",
-        i_fault + 1
-    );
+    // (A period without a fresh measurement, the first one included, holds the
+    // command and counts toward the limit: the fault is in the STALE-th.)
+    assert_eq!(i_fault as u32 + 1, STALE, "stale fault in the {}-th period, limit {STALE}", i_fault + 1);
     let wall = f(s, "fault_wall_s");
     let periods = f64::from(c.samples[i_fault].period + 1);
     assert!(wall <= periods * 1e-3 + max_jitter_s(&r), "fault after {wall} s");
