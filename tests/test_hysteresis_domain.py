@@ -53,3 +53,24 @@ def test_a_run_that_leaves_the_domain_names_the_rig_parameters(scenario):
     assert "Duhem model ill-posed" in msg
     assert "`plant.hysteresis.a_f`" in msg and "`plant.hysteresis.b_f`" in msg and "`plant.capacitance_f`" in msg, msg
     assert DEFAULT_CONFIG_TOML  # the default itself runs (tests/test_experiments.py)
+
+
+def test_check_config_names_the_scenarios_beyond_the_quasi_static_sweep():
+    # Issue 11 item 2: e5 sweeps open loop to 100 V, beyond the 52.8 V a
+    # quasi-static sweep may reach and turn back; with the plant's mass 12 %
+    # lower it stops at the reversal near the peak (ill-posed in the fine
+    # solution too, crates/piezo-core/tests/accuracy.rs). check-config names it
+    # before a run; closed-loop scenarios are not judged by their reference.
+    p = run_cli("check-config", "configs/pst150.toml")
+    assert p.returncode == 0, p.stderr
+    assert "scenario `e5_force_estimation` drives the stack open loop up to 100 V" in p.stderr, p.stderr
+    assert f"scenario `{E3}`" not in p.stderr, p.stderr
+
+
+def test_a_lighter_mass_stops_e5_naming_the_rig_parameters():
+    cfg = Config.default()
+    m = cfg.to_dict()["plant"]["mass_kg"]
+    with pytest.raises(SimulationError) as e:
+        simulate(cfg.replace({"plant.mass_kg": 0.88 * m}), "e5_force_estimation")
+    msg = str(e.value)
+    assert "Duhem model ill-posed" in msg and "`plant.hysteresis.a_f`" in msg, msg

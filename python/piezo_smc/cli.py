@@ -154,6 +154,33 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _open_loop_peak_v(scenario: dict) -> Optional[float]:
+    """The highest command voltage of an open-loop scenario's reference, where the
+    reference gives it in closed form; None for other modes and kinds."""
+    if scenario.get("mode", "open_loop") != "open_loop":
+        return None
+
+    def peak(r: dict) -> Optional[float]:
+        kind = r.get("kind")
+        if kind == "constant":
+            return float(r["value"])
+        if kind == "step":
+            return max(float(r["initial"]), float(r["final"]))
+        if kind == "ramp":
+            return max(float(r["from"]), float(r["to"]))
+        if kind == "trapezoid":
+            return max(float(r["low"]), float(r["high"]))
+        if kind in ("sine", "chirp"):
+            return float(r["offset"]) + abs(float(r["amplitude"]))
+        if kind == "sequence":
+            levels = [peak(s) for s in r.get("segments", [])]
+            return None if not levels or None in levels else max(levels)  # type: ignore[type-var]
+        return None
+
+    ref = scenario.get("reference")
+    return peak(ref) if isinstance(ref, dict) else None
+
+
 def hysteresis_warnings(cfg: Config) -> List[str]:
     """Warnings about where the configuration's Duhem laws (7) are well-posed
     (paper-notes note 10): the simulated rig's with its domain, the slew limit
@@ -183,6 +210,18 @@ def hysteresis_warnings(cfg: Config) -> List[str]:
                 f"period, more than the {step:.3g} V step from rest that stays well-posed: a run can leave the "
                 f"hysteresis domain (at most {step / ts:.3g} V/s keeps every one-period change inside it)"
             )
+        sweep = d["quasi_static_sweep_v"]
+        if sweep is not None:
+            for name, sc in sorted(values.get("scenario", {}).items()):
+                peak = _open_loop_peak_v(sc)
+                if peak is not None and peak > sweep:
+                    out.append(
+                        f"scenario `{name}` drives the stack open loop up to {peak:.4g} V, above the "
+                        f"{sweep:.3g} V a quasi-static sweep from rest may reach and still turn back: it stays "
+                        "well-posed only where the ringing of each command step moves the hysteresis state "
+                        "(docs/simulator.md), so a change of the rig (mass, stiffness, damping, amplifier) can "
+                        "stop it at a reversal near the peak"
+                    )
     n = values["nominal"]
     nh = n["hysteresis"]
     nominal_limit = 2 * nh["b_f"] + n["capacitance_f"]

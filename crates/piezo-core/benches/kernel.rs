@@ -1,6 +1,10 @@
 //! Cost of one kernel step and of one simulated control period (kernel + plant
-//! at the default sub-steps), with a baseline in the same run (one step of the
-//! nominal 2x2 model) so that results can be quoted as ratios.
+//! at the default sub-steps), with baselines in the same run so that results
+//! can be quoted as ratios: one step of the nominal 2x2 model, and for the
+//! plant alone a plain classical RK4 of the same plant (`baseline/plain_rk4.rs`)
+//! at the steps per period it needs for 1 nm on e3's commands
+//! (`cargo run --release -p piezo-core --example plain_rk4`), beside the
+//! simulator replaying the same commands.
 //! `cargo bench -p piezo-core`
 
 #![allow(missing_docs)]
@@ -10,8 +14,16 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion};
 use piezo_core::config::Config;
 use piezo_core::discrete::Mechanics;
+use piezo_core::plant::SimulatedRig;
 use piezo_core::reference::Signal;
 use piezo_core::{Kernel, Measurement, Mode, Setpoint, Simulation};
+
+#[path = "baseline/plain_rk4.rs"]
+mod plain_rk4;
+
+/// Steps per period the plain RK4 needs for 1 nm (max over the run) on e3's
+/// commands against the fine solution (`examples/plain_rk4.rs`).
+const PLAIN_RK4_STEPS_1NM: u32 = 36;
 
 fn benches(c: &mut Criterion) {
     let cfg = Config::default_config().expect("default config");
@@ -60,5 +72,38 @@ fn benches(c: &mut Criterion) {
     });
 }
 
-criterion_group!(kernel, benches);
+fn plant(c: &mut Criterion) {
+    let cfg = Config::default_config().expect("default config");
+    let sc = cfg.scenario("e3_closed_loop_compensated").expect("exists").scenario();
+    let mut commands = Vec::new();
+    piezo_core::scenario::run(cfg.rig_params(), cfg.kernel_params(), &sc, |r| commands.push(r.voltage_command_v))
+        .expect("runs");
+    let rig = cfg.rig_params();
+    let mut i = 0usize;
+    let mut p = plain_rk4::PlainRk4::new(rig);
+    c.bench_function("baseline_plain_rk4_period_e3_1nm", |b| {
+        b.iter(|| {
+            if i == commands.len() {
+                (i, p) = (0, plain_rk4::PlainRk4::new(rig));
+            }
+            p.advance(black_box(commands[i]), PLAIN_RK4_STEPS_1NM);
+            i += 1;
+            black_box(p.y[0])
+        })
+    });
+    let mut i = 0usize;
+    let mut sim = SimulatedRig::new(rig, sc.external_force, 0).expect("valid");
+    c.bench_function("simulator_period_e3_open_loop", |b| {
+        b.iter(|| {
+            if i == commands.len() {
+                (i, sim) = (0, SimulatedRig::new(rig, sc.external_force, 0).expect("valid"));
+            }
+            sim.advance(black_box(commands[i])).expect("runs");
+            i += 1;
+            black_box(sim.state().x_m)
+        })
+    });
+}
+
+criterion_group!(kernel, benches, plant);
 criterion_main!(kernel);

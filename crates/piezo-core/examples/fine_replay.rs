@@ -4,7 +4,7 @@
 //! commands of each closed-loop run are replayed open-loop through both, and
 //! the largest position difference at the period starts is printed, with the
 //! simulator's wall time per period (docs/simulator.md, "Accuracy").
-//! `cargo run --release -p piezo-core --example fine_replay -- [n]`
+//! `cargo run --release -p piezo-core --example fine_replay -- [n] [substeps]`
 use std::time::Instant;
 
 use piezo_core::config::Config;
@@ -15,7 +15,10 @@ use piezo_core::scenario::{replay, run};
 mod fine;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let cfg = Config::default_config()?;
+    let mut cfg = Config::default_config()?;
+    if let Some(k) = std::env::args().nth(2) {
+        cfg.simulator.substeps = k.parse()?;
+    }
     let n: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(1280);
     for (name, sc) in &cfg.scenario {
         let s = sc.scenario();

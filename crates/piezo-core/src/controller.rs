@@ -20,6 +20,8 @@ pub struct PositionController {
     velocity: VelocityEstimator,
     c: f64,
     nominal: PlantParams,
+    /// `1 / T` of the nominal model, precomputed.
+    inv_t_v_per_n: f64,
     lead_s: f64,
     feedforward: bool,
 }
@@ -53,6 +55,7 @@ impl PositionController {
             velocity: VelocityEstimator::new(velocity_cutoff_hz, sample_time_s),
             c: gains.c,
             nominal,
+            inv_t_v_per_n: 1.0 / nominal.transformer_ratio_n_per_v,
             lead_s,
             feedforward: true,
         }
@@ -88,7 +91,7 @@ impl PositionController {
         let x = r.value + l * r.rate + 0.5 * l * l * r.accel;
         let v = r.rate + l * r.accel;
         let n = &self.nominal;
-        (n.mass_kg * r.accel + n.damping_n_s_per_m * v + n.stiffness_n_per_m * x) / n.transformer_ratio_n_per_v
+        (n.mass_kg * r.accel + n.damping_n_s_per_m * v + n.stiffness_n_per_m * x) * self.inv_t_v_per_n
     }
 
     /// One period: reference `r` (m) and measured position `x_m`.

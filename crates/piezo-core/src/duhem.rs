@@ -277,6 +277,12 @@ impl Duhem {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HysteresisEstimator {
     model: Duhem,
+    /// `1 / (a + C)`, precomputed for the step relaxation's centre line.
+    inv_beta: f64,
+    /// `b + C`, precomputed (the same sum [`Duhem::denominator_f`] forms).
+    bc: f64,
+    /// The smallest accepted coefficient, as [`Duhem::rate`] forms it.
+    limit_f: f64,
     v_h: f64,
     last_v: f64,
     last_x: f64,
@@ -286,7 +292,10 @@ pub struct HysteresisEstimator {
 impl HysteresisEstimator {
     /// A new estimator with `v_h = 0`, started at the first update.
     pub fn new(model: Duhem) -> Self {
-        Self { model, v_h: 0.0, last_v: 0.0, last_x: 0.0, started: false }
+        let inv_beta = 1.0 / (model.params.a_f + model.capacitance_f);
+        let bc = model.params.b_f + model.capacitance_f;
+        let limit_f = MIN_DENOMINATOR_FRACTION * (model.params.b_f + model.capacitance_f);
+        Self { model, inv_beta, bc, limit_f, v_h: 0.0, last_v: 0.0, last_x: 0.0, started: false }
     }
 
     /// Restarts from `v_h = 0`.
@@ -311,6 +320,40 @@ impl HysteresisEstimator {
         self.v_h
     }
 
+    /// [`Duhem::increment`] from the estimate's `v_h` and charge `q`, the same
+    /// operations in the same order (bit for bit the same result, test
+    /// `estimator_increment_is_the_models`), with the constant sums formed once
+    /// and the direction found once for both stages (the kernel's step).
+    #[inline(always)]
+    fn increment(&self, dr_c: f64, q: f64) -> Result<f64, DuhemError> {
+        let m = &self.model;
+        let p = &m.params;
+        let v_h = self.v_h;
+        if !(dr_c.is_finite() && v_h.is_finite() && q.is_finite()) {
+            return Err(DuhemError::NonFinite);
+        }
+        if dr_c == 0.0 {
+            return Ok(0.0);
+        }
+        let sign = if dr_c > 0.0 { 1.0 } else { -1.0 };
+        let alpha_s = p.alpha_per_v * sign;
+        let den = self.bc + alpha_s * (p.a_f * v_h - q);
+        if den <= self.limit_f {
+            return Err(DuhemError::IllPosed { denominator_f: den, limit_f: self.limit_f, v_h_v: v_h, q_c: q });
+        }
+        let half = 0.5 * (dr_c / den);
+        let v_mid = v_h + half;
+        let q_mid = q + 0.5 * dr_c - m.capacitance_f * half;
+        if !(v_mid.is_finite() && q_mid.is_finite()) {
+            return Err(DuhemError::NonFinite);
+        }
+        let den = self.bc + alpha_s * (p.a_f * v_mid - q_mid);
+        if den <= self.limit_f {
+            return Err(DuhemError::IllPosed { denominator_f: den, limit_f: self.limit_f, v_h_v: v_mid, q_c: q_mid });
+        }
+        Ok(dr_c / den)
+    }
+
     /// Advances with a new voltage `v` (V) and position `x` (m); returns `v_h`.
     ///
     /// # Errors
@@ -328,13 +371,13 @@ impl HysteresisEstimator {
         let m = &self.model;
         let q = m.charge_c(self.last_v, self.v_h, self.last_x);
         let dr = m.capacitance_f * (v - self.last_v) + m.transformer_ratio_n_per_v * (x - self.last_x);
-        let dv_h = m.increment(dr, self.v_h, q)?;
+        let dv_h = self.increment(dr, q)?;
         self.v_h += dv_h;
         let kappa = m.params.step_relaxation_per_v;
         if kappa > 0.0 {
             // Towards the centre line a v_h = q = C (v - v_h) + T x, by a fraction
             // of the voltage step (at most all the way).
-            let centre = (m.capacitance_f * v + m.transformer_ratio_n_per_v * x) / (m.params.a_f + m.capacitance_f);
+            let centre = (m.capacitance_f * v + m.transformer_ratio_n_per_v * x) * self.inv_beta;
             let w = (kappa * (v - self.last_v).abs()).min(1.0);
             self.v_h += w * (centre - self.v_h);
         }
@@ -446,6 +489,48 @@ mod tests {
                 assert!(rel < 3.0 * (c2 * u).powi(2), "quadratic {quadratic} vs {v_h}: {rel:e}");
             }
         }
+    }
+
+    #[test]
+    fn estimator_increment_is_the_models() {
+        // The estimator's own increment (the kernel's fast path) gives the
+        // model's bit for bit, errors included, over states far and near the
+        // ill-posed region, both directions, and zero and non-finite drives.
+        let m = rig();
+        let mut est = HysteresisEstimator::new(m);
+        let mut s = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut cases: Vec<(f64, f64, f64)> = (0..20_000)
+            .map(|i| {
+                let scale = [1e-9, 1e-7, 1e-5, 1e-3][i % 4];
+                (scale * next(), 80.0 * next(), 2e-3 * next())
+            })
+            .collect();
+        cases.extend([
+            (0.0, 3.0, 1e-4),
+            (f64::NAN, 0.0, 0.0),
+            (1e-6, 0.0, 1.0),
+            (-1e-6, 0.0, -1.0),
+            (f64::INFINITY, 0.0, 0.0),
+        ]);
+        let mut errors = 0;
+        for (dr, v_h, q) in cases {
+            est.v_h = v_h;
+            let (a, b) = (est.increment(dr, q), m.increment(dr, v_h, q));
+            match (a, b) {
+                (Ok(a), Ok(b)) => assert_eq!(a.to_bits(), b.to_bits(), "{dr:e} {v_h} {q:e}"),
+                (a, b) => {
+                    assert_eq!(a, b, "{dr:e} {v_h} {q:e}");
+                    errors += 1;
+                }
+            }
+        }
+        assert!(errors > 3, "the cases include ill-posed states: {errors}");
     }
 
     #[test]

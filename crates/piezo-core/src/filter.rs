@@ -67,7 +67,8 @@ impl LowPass {
 /// `V(z) = g (z - 1) / (Ts (z - (1 - g)))`, which the loop analysis uses.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VelocityEstimator {
-    sample_time_s: f64,
+    /// `1 / Ts`, so the step multiplies instead of dividing.
+    inv_sample_time_s: f64,
     lowpass: LowPass,
     last: f64,
     started: bool,
@@ -76,13 +77,18 @@ pub struct VelocityEstimator {
 impl VelocityEstimator {
     /// An estimator with the given cut-off and period.
     pub fn new(cutoff_hz: f64, sample_time_s: f64) -> Self {
-        Self { sample_time_s, lowpass: LowPass::new(cutoff_hz, sample_time_s), last: 0.0, started: false }
+        Self {
+            inv_sample_time_s: 1.0 / sample_time_s,
+            lowpass: LowPass::new(cutoff_hz, sample_time_s),
+            last: 0.0,
+            started: false,
+        }
     }
 
     /// Takes one sample, returns the velocity estimate (unit of the signal per s).
     #[inline]
     pub fn update(&mut self, u: f64) -> f64 {
-        let raw = if self.started { (u - self.last) / self.sample_time_s } else { 0.0 };
+        let raw = if self.started { (u - self.last) * self.inv_sample_time_s } else { 0.0 };
         self.started = true;
         self.last = u;
         if self.lowpass.started {

@@ -16,7 +16,10 @@ use crate::params::SmcGains;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IncrementalSmc {
     gains: SmcGains,
-    sample_time_s: f64,
+    /// `K_u D`, precomputed.
+    k_d: f64,
+    /// `K_u / Ts`, precomputed (the step multiplies instead of dividing).
+    k_per_ts: f64,
     u: f64,
     sigma_prev: f64,
     started: bool,
@@ -28,7 +31,16 @@ impl IncrementalSmc {
     /// A law with output bounds `[u_min, u_max]` (anti-windup: the accumulated
     /// output never leaves them).
     pub fn new(gains: SmcGains, sample_time_s: f64, u_min: f64, u_max: f64) -> Self {
-        Self { gains, sample_time_s, u: 0.0, sigma_prev: 0.0, started: false, u_min, u_max }
+        Self {
+            gains,
+            k_d: gains.k_u * gains.d,
+            k_per_ts: gains.k_u / sample_time_s,
+            u: 0.0,
+            sigma_prev: 0.0,
+            started: false,
+            u_min,
+            u_max,
+        }
     }
 
     /// The gains.
@@ -44,7 +56,8 @@ impl IncrementalSmc {
         let prev = if self.started { self.sigma_prev } else { sigma };
         self.started = true;
         self.sigma_prev = sigma;
-        self.gains.k_u * (self.gains.d * sigma + (sigma - prev) / self.sample_time_s)
+        // K_u (D sigma + (sigma - prev) / Ts), with the products precomputed.
+        self.k_d * sigma + self.k_per_ts * (sigma - prev)
     }
 
     /// Applies `sign * increment(sigma)` to the output and returns it, clamped

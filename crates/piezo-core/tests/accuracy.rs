@@ -137,3 +137,53 @@ fn hard_inputs_agree_with_a_fine_solution() {
     println!("{report}");
     let _ = Signal::sample(&Reference::Constant { value: 0.0 }, 0.0);
 }
+
+/// The commands of a scenario's closed-loop run on `cfg`, up to and including
+/// the period where the simulator stops, and that period (if it stops).
+fn closed_loop_commands(cfg: &Config, name: &str) -> (Vec<f64>, Option<usize>) {
+    use piezo_core::Simulation;
+    let s = cfg.scenario(name).expect("exists").scenario();
+    let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &s).expect("valid");
+    let mut commands = Vec::new();
+    for i in 0..s.periods(cfg.loop_.sample_time_s) {
+        let before = sim.clone();
+        let sp = s.reference.sample(sim.time_s());
+        match sim.step(&sp) {
+            Ok(r) => commands.push(r.voltage_command_v),
+            Err(_) => {
+                // The failing period's command, from the state before it.
+                let mut again = before;
+                let m = again.rig.measure();
+                commands.push(again.kernel.step(&m, &sp).voltage_v);
+                return (commands, Some(i));
+            }
+        }
+    }
+    (commands, None)
+}
+
+#[test]
+fn plausible_rigs_that_stop_are_ill_posed_in_the_model_too() {
+    // Issue 11 item 2: e5 with the plant's mass 12 % lower stops at 0.1686 s,
+    // e3 and e4 with a 1e6 V/s slew limit in their first period. The fine
+    // solution, on the same commands, is ill-posed in the same period: the
+    // model has no solution there (docs/simulator.md), the stops are not the
+    // integrator's.
+    let base = Config::default_config().expect("default");
+    let mut light = base.clone();
+    light.plant.mass_kg *= 0.88;
+    let mut fast = base.clone();
+    fast.limits.slew_rate_v_per_s = 1e6;
+    for (cfg, name) in [
+        (&light, "e5_force_estimation"),
+        (&fast, "e3_closed_loop_compensated"),
+        (&fast, "e4_closed_loop_uncompensated"),
+    ] {
+        let (commands, stop) = closed_loop_commands(cfg, name);
+        let stop = stop.unwrap_or_else(|| panic!("{name}: the simulator runs through"));
+        let s = cfg.scenario(name).expect("exists").scenario();
+        let b = fine(cfg.rig_params(), s.external_force, &commands, 1280);
+        println!("{name}: simulator stops in period {stop}, fine solution {:?}", b.ill_posed_at);
+        assert_eq!(b.ill_posed_at, Some(stop), "{name}: the fine solution is not ill-posed where the simulator stops");
+    }
+}
