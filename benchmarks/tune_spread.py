@@ -6,7 +6,8 @@ For each stack: a configuration built from the reference rig with the stack's
 mechanics as both [plant] and [nominal], e1..e5 scaled to it (`--scale-experiments`),
 tuned with the default margins, validated (what check-config runs), every scenario
 simulated at full length; prints the margins reached, the first fault (must be none)
-and the scaled e1..e5. `--quick`: analysis only and short scenarios (no search).
+and the scaled e1..e5, e3_pid_baseline and e3_learned (the PID's loops keep the margins too,
+the learning its convergence factor). `--quick`: analysis only and short scenarios (no search).
 Exit status 1 if a stack cannot be tuned, violates a margin or faults.
 """
 
@@ -88,7 +89,8 @@ def main() -> int:
             Path(args.out).mkdir(parents=True, exist_ok=True)
             (Path(args.out) / f"{name}.toml").write_text(tuned)
         cfg = ps.Config.from_toml(tuned)
-        mm = min(rep.analysis[n]["modulus_margin"] for n in tuning.MODULUS_LOOPS)
+        loops = tuning.MODULUS_LOOPS + tuple(n for n in tuning.PID_MODULUS_LOOPS if n in rep.analysis)
+        mm = min(rep.analysis[n]["modulus_margin"] for n in loops)
         radius = max(r["spectral_radius"] for r in rep.analysis.values())
         ok = mm >= rep.margins.modulus_margin and radius <= rep.pole_radius
         faults, metrics = [], {}
@@ -96,14 +98,15 @@ def main() -> int:
             run = ps.simulate(cfg, sc)
             if run["first_fault"] is not None:
                 faults.append(f"{sc}: {run['first_fault']}")
-            elif sc in ex.EXPERIMENTS:
-                metrics[sc[:2]] = next(iter(ex.metrics(sc, run, cfg.scenario_info(sc)["metric_from_s"]).values()))
+            elif sc in ex.EXPERIMENTS + ex.EXTRA_EXPERIMENTS:
+                label = sc[:2] if sc in ex.EXPERIMENTS else sc
+                metrics[label] = next(iter(ex.metrics(sc, run, cfg.scenario_info(sc)["metric_from_s"]).values()))
         st = tuning.Stack.of(tuning.tomllib.loads(tuned))
         print(
             f"{name}: mode {st.first_mode_hz:.0f} Hz at {1 / ts:.0f} Hz, stroke {st.stroke_m * 1e6:.0f} um; "
             f"tuned in {dt:.0f} s; modulus margin {mm:.3f} (>= {rep.margins.modulus_margin}), radius {radius:.4f} "
-            f"(<= {rep.pole_radius:.4f}); faults: {'; '.join(faults) or 'none'}; "
-            + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()),
+            f"(<= {rep.pole_radius:.4f}); learning factor {rep.learning_factor or float('nan'):.3f}; "
+            f"faults: {'; '.join(faults) or 'none'}; " + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()),
             flush=True,
         )
         if faults or not ok:

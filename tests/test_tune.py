@@ -4,15 +4,18 @@ import math
 
 import piezo_smc as ps
 import pytest
-from conftest import run_cli, stack_text
+from conftest import ROOT, run_cli, stack_text
 from piezo_smc import tuning
 
 
 def short(text: str, duration_s: float) -> str:
-    """The scenarios cut to `duration_s` (metrics from half of it)."""
+    """The scenarios cut to `duration_s` (metrics from half of it), but those that learn
+    (their metric is the period after the learning cycles)."""
     data = tuning.tomllib.loads(text)
     v = {}
     for name in data["scenario"]:
+        if name in tuning.learning_scenarios(data):
+            continue
         v[f"scenario.{name}.duration_s"] = duration_s
         v[f"scenario.{name}.metric_from_s"] = 0.5 * duration_s
     return tuning.set_values(text, v)
@@ -52,15 +55,52 @@ def test_scaled_experiments_reproduce_the_reference_rig():
 
 
 def _check_tuned(text: str, report: tuning.TuneReport):
+    """check-config accepts it; every loop (the PID's too) within the stated margins; the
+    learning's convergence factor within its margin; every scenario runs without a fault."""
     cfg = ps.Config.from_toml(text)  # what check-config runs
     for name, r in report.analysis.items():
         assert r["spectral_radius"] <= report.pole_radius + 1e-12, name
-    for name in tuning.MODULUS_LOOPS:
+    loops = tuning.MODULUS_LOOPS + (tuning.PID_MODULUS_LOOPS if "pid" in cfg.to_dict() else ())
+    for name in loops:
         assert report.analysis[name]["modulus_margin"] >= report.margins.modulus_margin, name
+    data = tuning.tomllib.loads(text)
+    if "learning" in data:
+        lrn = data["learning"]
+        for name in tuning.learning_scenarios(data):
+            sc = data["scenario"][name]
+            r = cfg.learning_convergence(
+                lrn["gain"], lrn["lead_periods"], lrn["q_cutoff_hz"], sc["mode"], sc.get("compensation", False)
+            )
+            for plant in ("rig", "small_signal"):
+                assert r[plant]["convergence_factor"] <= tuning.LEARNING_FACTOR_MAX, (name, plant, r)
     for name in cfg.scenario_names():
         run = ps.simulate(cfg, name)
         assert run["first_fault"] is None, (name, run["first_fault"])
     return cfg
+
+
+def test_learning_convergence_binding_matches_the_config_check():
+    cfg = ps.Config.default()
+    r = cfg.learning_convergence(1.0, 3, 350.0)
+    assert 0.0 < r["rig"]["convergence_factor"] < 1.0 and 0.0 < r["small_signal"]["convergence_factor"] < 1.0
+    # The tuner's scan of many settings (numpy, on Rust's G) agrees with the Rust check.
+    model = tuning._LearningModel([cfg], [("position", False, True)], cfg.sample_time_s)
+    for gain, lead, q in ((1.0, 3, 350.0), (0.75, 1, 600.0), (1.25, 5, 200.0)):
+        rust = cfg.learning_convergence(gain, lead, q)
+        worst = max(rust["rig"]["convergence_factor"], rust["small_signal"]["convergence_factor"])
+        assert math.isclose(model.factor(gain, lead, q), worst, rel_tol=1e-9), (gain, lead, q)
+    # A setting the check refuses (factor >= 1) is refused by Config.from_toml too.
+    bad = cfg.learning_convergence(1.9, 0, 2000.0)
+    assert max(bad["rig"]["convergence_factor"], bad["small_signal"]["convergence_factor"]) >= 1.0
+    text = tuning.set_values(
+        cfg.text, {"learning.gain": 1.9, "learning.lead_periods": 0, "learning.q_cutoff_hz": 2000.0}
+    )
+    with pytest.raises(ps.ConfigError, match="learning"):
+        ps.Config.from_toml(text)
+    with pytest.raises(ValueError, match="learning.gain"):
+        cfg.learning_convergence(2.5, 3, 350.0)
+    with pytest.raises(ValueError, match="position loop"):
+        cfg.learning_convergence(1.0, 3, 350.0, "open_loop")
 
 
 def test_tune_a_fast_stiff_stack_at_50_khz():
@@ -71,8 +111,12 @@ def test_tune_a_fast_stiff_stack_at_50_khz():
     text = short(tuning.scale_experiments(text), 0.2)
     tuned, report = tuning.tune_toml(text, max_evaluations=3)
     _check_tuned(tuned, report)
-    assert report.simulations == 3 and set(report.stage2_errors) == set(report.stage1_errors)
+    assert report.simulations >= 3 and set(report.stage2_errors) == set(report.stage1_errors)
     assert "piezo tune" in tuned
+    # The PID baseline and the learned feed-forward are tuned and their scenarios kept.
+    data = tuning.tomllib.loads(tuned)
+    assert {"e3_pid_baseline", "e3_learned"} <= set(data["scenario"]) and "pid" in data and "learning" in data
+    assert set(report.pid_stage2_errors) == {"e3_pid_baseline"} and set(report.learning_errors) == {"e3_learned"}
     # Stage 1 depends on the stack only, not on the gains it starts from, and is deterministic:
     # tuning the tuned configuration (Python API, analysis only) gives the analysis-only design again.
     again = ps.tune(ps.Config.from_toml(tuned), simulation=False)
@@ -113,3 +157,59 @@ def test_tune_errors(tmp_path):
     assert p.returncode == 2
     p = run_cli("tune", "configs/pst150.toml")
     assert p.returncode == 2  # --out is required
+
+
+def _spread_stack(name: str) -> str:
+    """A stack of benchmarks/tune_spread.py (docs/tuning.md, "Other stacks"), e1..e5,
+    e3_pid_baseline and e3_learned scaled to it."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import tune_spread
+
+    row = next(s for s in tune_spread.STACKS if s[0] == name)
+    base = (ROOT / "configs" / "pst150.toml").read_text()
+    return tuning.scale_experiments(tune_spread.stack_config(base, *row[1:]))
+
+
+#: The spread's corners: first modes 0.5 to 40 kHz, 1 g to 200 g, 1 to 100 N/um,
+#: strokes 15 to 120 um, sample rates 10 to 50 kHz.
+SPREAD = ("heavy-503Hz", "soft-5kHz", "stiff-16kHz-20kHz", "fast-39kHz-50kHz", "fast-40kHz-10kHz")
+
+
+@pytest.mark.parametrize("name", SPREAD)
+def test_tuned_stacks_keep_the_margins_and_run_without_a_fault(name):
+    text = short(_spread_stack(name), 0.3)
+    tuned, report = tuning.tune_toml(text, max_evaluations=2)
+    _check_tuned(tuned, report)
+
+
+@pytest.mark.parametrize("delay_fraction", [0.5, 1.0])
+def test_tune_with_a_loop_delay(delay_fraction):
+    # The 20 g stack on 10 N/um (3.6 kHz mode) at 25 kHz, with a loop delay of half and one
+    # sample time (docs/config.md `loop.delay_s`): the analysis models the delay, so the
+    # tuned loops keep the stated margins, and the scenarios run without a fault.
+    text = _spread_stack("mid-3.6kHz-25kHz")
+    ts = tuning.tomllib.loads(text)["loop"]["sample_time_s"]
+    text = short(tuning.set_values(text, {"loop.delay_s": delay_fraction * ts}), 0.3)
+    tuned, report = tuning.tune_toml(text, max_evaluations=2)
+    assert tuning.tomllib.loads(tuned)["loop"]["delay_s"] == delay_fraction * ts
+    _check_tuned(tuned, report)
+
+
+def test_tuned_reference_rig_is_within_10_percent_of_the_defaults_on_every_experiment():
+    # The issue's must: `piezo tune configs/pst150.toml` (default margins and budget) does at
+    # least as well as the shipped hand-tuned gains, within 10 %, on every experiment the
+    # configuration has (e1..e5, e3_pid_baseline, e3_learned; full length), without a fault.
+    from piezo_smc import experiments as ex
+
+    text = (ROOT / "configs" / "pst150.toml").read_text()
+    tuned, report = tuning.tune_toml(text)
+    _check_tuned(tuned, report)
+    default = ex.run_experiments(ps.Config.from_toml(text))
+    mine = ex.run_experiments(ps.Config.from_toml(tuned))
+    assert set(mine) == set(default) == set(ex.EXPERIMENTS + ex.EXTRA_EXPERIMENTS)
+    for name, metrics in default.items():
+        key = next(iter(metrics))
+        assert "fault" not in mine[name], (name, mine[name])
+        assert mine[name][key] <= 1.1 * metrics[key], (name, key, mine[name][key], metrics[key])

@@ -72,6 +72,27 @@ class Config:
     def analysis(self) -> dict[str, _LoopInfo]: ...
     def hysteresis_domain(self) -> _HysteresisDomain:
         """Where the simulated rig's Duhem law (7) is well-posed (paper-notes note 10)."""
+    def learning_convergence(
+        self,
+        gain: float,
+        lead_periods: int,
+        q_cutoff_hz: float,
+        mode: _Mode = "position",
+        compensation: bool = False,
+        feedforward: bool = True,
+    ) -> dict[str, dict[str, float]]:
+        """The learned feed-forward's convergence with these settings on the ``rig`` and the
+        ``small_signal`` plant: ``convergence_factor`` sup |Q (1 - L e^(jw lead) G)| (< 1:
+        converges) and ``worst_frequency_hz``."""
+    def reference_to_position_response(
+        self,
+        frequencies_hz: _Samples,
+        mode: _Mode = "position",
+        compensation: bool = False,
+        feedforward: bool = True,
+    ) -> dict[str, np.ndarray]:
+        """The closed loop from a correction of the position reference to the position
+        (``frequency_hz``, ``rig``, ``small_signal``; complex arrays but the first)."""
     def frequency_response(self, frequencies_hz: Optional[_Samples] = None) -> dict[str, dict[str, np.ndarray]]:
         """Per loop: ``frequency_hz``, ``open_loop`` L, ``sensitivity`` 1/(1+L),
         ``complementary_sensitivity`` L/(1+L) (complex arrays)."""

@@ -503,16 +503,17 @@ def _design_text(text: str, data: Mapping[str, Any]) -> str:
 
 def scenario_error(cfg: Config, name: str, run: Mapping[str, Any]) -> float:
     """The error the search minimises for one scenario run: the experiment's own
-    metric for e1..e5 (``experiments.metrics``: e1 max ``|x - x_hat|``, e2 max
-    ``|x - x_nominal|``, e3/e4 rms ``|x_ref - x|``, e5 rms ``|F_ext_hat - F_ext|``),
-    otherwise by mode: position rms ``|x_ref - x|``, force rms ``|F_ref - F_ext|``,
+    metric for e1..e5, e3_learned and e3_pid_baseline (``experiments.metrics``: e1 max
+    ``|x - x_hat|``, e2 max ``|x - x_nominal|``, e3/e4/e3_learned/e3_pid_baseline rms
+    ``|x_ref - x|``, e5 rms ``|F_ext_hat - F_ext|``), otherwise by mode: position and
+    position_pid rms ``|x_ref - x|``, force rms ``|F_ref - F_ext|``,
     compensated open loop max ``|x - x_nominal|``, open loop under a load rms
     ``|F_ext_hat - F_ext|``, open loop max ``|x - x_hat|``; on ``t >= metric_from_s``."""
     info = cfg.scenario_info(name)
-    if name in ex.EXPERIMENTS:
+    if name in ex.EXPERIMENTS + ex.EXTRA_EXPERIMENTS:
         return float(next(iter(ex.metrics(name, dict(run), info["metric_from_s"]).values())))
     sel = run["time_s"] >= info["metric_from_s"]
-    if info["mode"] == "position":
+    if info["mode"] in ("position", "position_pid"):
         e = run["reference"][sel] - run["x_m"][sel]
         return float(np.sqrt(np.mean(e * e)))
     if info["mode"] == "force":
@@ -643,6 +644,479 @@ def design_by_simulation(
     return best, first, best_res, evaluations
 
 
+# --- the baselines: the PID and the learned feed-forward ------------------------
+
+#: The PID's keys in the search (the notch's three only where it has one).
+PID_KEYS = ("pid.kp_v_per_m", "pid.ki_v_per_m_s", "pid.kd_v_s_per_m", "pid.derivative_cutoff_hz")
+#: The first notch's keys.
+NOTCH_KEYS = ("pid.notch_1.frequency_hz", "pid.notch_1.damping", "pid.notch_1.depth")
+#: The PID's loops, each within the pole radius and the modulus margin.
+PID_MODULUS_LOOPS = analysis.PID_LOOPS
+#: The PID's shapes in stage 1: proportional and derivative gain relative to the
+#: integral gain (normalised, see :func:`_pid_values`), derivative cut-off 0.2 Nyquist.
+_PID_P_RATIOS = (0.01, 0.1)
+_PID_D_RATIOS = (0.003, 0.03)
+_PID_CUTOFF_FRACTION = 0.2
+#: The notch's damping and depth tried at each candidate frequency.
+_NOTCH_SHAPES = ((0.2, 0.1), (0.2, 0.5), (0.6, 0.1), (0.6, 0.5))
+#: Stage 2 of the PID: simulated runs of its scenarios at most.
+PID_EVALUATIONS = 60
+#: The learned feed-forward: every learning scenario's loop keeps
+#: ``sup |Q (1 - L e^(jw lead) G)| <= LEARNING_FACTOR_MAX`` on the nominal and the
+#: small-signal plant (and on the configuration's own [plant]).
+LEARNING_FACTOR_MAX = 0.5
+#: Learning gains tried, and leads (loop periods) from 0 to LEARNING_LEAD_MAX.
+LEARNING_GAINS = (0.75, 1.0, 1.25)
+LEARNING_LEAD_MAX = 10
+#: Simulated runs of the learning scenarios (full length) in its search at most.
+LEARNING_EVALUATIONS = 12
+#: The Q-filter's cut-off: scanned down from this fraction of the Nyquist frequency.
+_LEARNING_Q_TOP = 0.25
+#: The reference rig's learning error window (1 um) as a fraction of its position scale
+#: (``T/k`` times the centre-line gain times the 150 V span: 68.4 um).
+ERROR_WINDOW_FRACTION = 1.0e-6 / (7.0 / 13.3e6 * 150.0 * 5.0e-5 / (5.0e-5 + 4.0e-6 + 49.0 / 13.3e6))
+
+
+def _scenarios_where(data: Mapping[str, Any], keep: Callable[[Mapping[str, Any]], bool]) -> List[str]:
+    return [name for name, sc in data.get("scenario", {}).items() if keep(sc)]
+
+
+def pid_scenarios(data: Mapping[str, Any]) -> List[str]:
+    """The scenarios of a parsed configuration that run the PID baseline (mode ``position_pid``)."""
+    return _scenarios_where(data, lambda sc: sc.get("mode") == "position_pid")
+
+
+def learning_scenarios(data: Mapping[str, Any]) -> List[str]:
+    """The scenarios of a parsed configuration that learn (``learning_cycles > 0``)."""
+    return _scenarios_where(data, lambda sc: int(sc.get("learning_cycles", 0)) > 0)
+
+
+def without_tables(text: str, tables: Any) -> str:
+    """``text`` without the tables named in ``tables`` (dotted names, e.g. ``"pid.notch_1"``)."""
+    drop = set(tables)
+    out, keep = [], True
+    for line in text.splitlines(keepends=True):
+        m = _HEADER.match(line)
+        if m and not line.lstrip().startswith("[["):
+            keep = m.group(1).replace(" ", "").replace('"', "") not in drop
+        if keep:
+            out.append(line)
+    return "".join(out)
+
+
+def _position_scale_m(stack: Stack) -> float:
+    """``T/k`` times the centre-line gain times the amplifier's span from ``max(v_min, 0)``
+    (68.4 um on the reference rig): what the scaled experiments' positions are fractions of."""
+    v0 = max(stack.voltage_min_v, 0.0) if stack.voltage_min_v <= 0.0 < stack.voltage_max_v else stack.voltage_min_v
+    span = stack.voltage_max_v - v0
+    return stack.transformer_ratio_n_per_v / stack.stiffness_n_per_m * stack.centre_line_gain * span
+
+
+def _pid_values(
+    stack: Stack, i_n: float, rp: float, rd: float, cutoff_frac: float, notch: Optional[Tuple[float, float, float]]
+) -> Dict[str, float]:
+    """The PID in normalised coordinates: ``i_n = ki Ts T/k`` (the integral's step per
+    period on the nominal static gain), ``kp T/k = rp i_n``, ``kd T/(k Ts) = rd i_n``, the
+    derivative cut-off a fraction of Nyquist; ``notch``: (frequency Hz, damping, depth)."""
+    g = stack.transformer_ratio_n_per_v / stack.stiffness_n_per_m
+    ts = stack.sample_time_s
+    v = {
+        "pid.kp_v_per_m": rp * i_n / g,
+        "pid.ki_v_per_m_s": i_n / (g * ts),
+        "pid.kd_v_s_per_m": rd * i_n * ts / g,
+        "pid.derivative_cutoff_hz": cutoff_frac * stack.nyquist_hz,
+    }
+    if notch is not None:
+        v.update(dict(zip(NOTCH_KEYS, notch)))
+    return v
+
+
+def notch_frequencies(stack: Stack) -> List[float]:
+    """Where a notch may help the PID: the nominal first mode and the small-signal
+    plant's (``k + T^2/(b + C)``), each where it lies below 0.9 Nyquist, else where the
+    sampling aliases it (if that is above 0.02 Nyquist)."""
+    nyq = stack.nyquist_hz
+    fs = 2.0 * nyq
+    h = stack.hysteresis
+    k_ss = stack.stiffness_n_per_m + stack.transformer_ratio_n_per_v**2 / (h["b_f"] + stack.capacitance_f)
+    out: List[float] = []
+    for k in (stack.stiffness_n_per_m, k_ss):
+        f = math.sqrt(k / stack.mass_kg) / (2.0 * math.pi)
+        if f >= 0.9 * nyq:
+            f = abs(f - fs * round(f / fs))
+        if 0.02 * nyq <= f <= 0.9 * nyq and all(abs(f / o - 1.0) > 0.05 for o in out):
+            out.append(float(f))
+    return out
+
+
+class _PidEvaluator(_Evaluator):
+    """The analyses of PID candidates on the tuned sliding-mode design."""
+
+    def pid_ok(self, values: Mapping[str, Value], check: bool = True) -> bool:
+        """Both PID loops within the pole radius and the modulus margin on the
+        nominal plant, and (``check``) the checked configurations accepted."""
+        if not self.meets(self.analysis(values), PID_MODULUS_LOOPS, PID_MODULUS_LOOPS):
+            return False
+        for text in self.check_texts if check else ():
+            try:
+                Config.from_toml(set_values(text, values))
+            except ConfigError:
+                return False
+        return True
+
+
+def design_pid_by_analysis(ev: _PidEvaluator, progress: Optional[Progress] = None) -> List[Dict[str, float]]:
+    """Stage 1 of the PID: for each shape (proportional and derivative gain relative
+    to the integral gain, derivative cut-off, notch) the largest integral gain within
+    the margins. A grid of shapes without a notch, the best of them with a notch at
+    each of :func:`notch_frequencies` (damping and depth from ``_NOTCH_SHAPES``), then
+    a pattern search (factor 2) on every coordinate of the shape: returns the best
+    design without a notch and the best with one (where a notch candidate exists)."""
+    stack = ev.stack
+    nyq = stack.nyquist_hz
+    found: Dict[Tuple[float, ...], float] = {}
+
+    def gain(shape: Tuple[float, ...]) -> float:
+        key = tuple(round(math.log(x), 6) if x > 0 else -99.0 for x in shape)
+        if key not in found:
+            rp, rd, cf = shape[:3]
+            notch = (shape[3] * nyq, shape[4], shape[5]) if len(shape) == 6 else None
+            if not (0.0 < cf < 0.95) or (notch is not None and not (0.0 < shape[3] < 0.95 and 0.0 <= shape[5] < 1.0)):
+                found[key] = 0.0
+            else:
+                found[key] = _largest_gain(
+                    lambda i_n: ev.pid_ok(_pid_values(stack, i_n, rp, rd, cf, notch), check=False), lo=1e-4, hi=3.0
+                )
+        return found[key]
+
+    shapes: List[Tuple[float, ...]] = [(rp, rd, _PID_CUTOFF_FRACTION) for rp in _PID_P_RATIOS for rd in _PID_D_RATIOS]
+    plain = max(((gain(s), s) for s in shapes), key=lambda x: x[0])
+    notched = (0.0, plain[1])
+    for f in notch_frequencies(stack):
+        for damping, depth in _NOTCH_SHAPES:
+            s = plain[1][:3] + (f / nyq, damping, depth)
+            g = gain(s)
+            if g > notched[0] * (1.0 + 1e-6):
+                notched = (g, s)
+    designs = []
+    for best in (plain, notched):
+        for factor in (2.0,):
+            moved = True
+            while moved and best[0] > 0.0:
+                moved = False
+                for i in range(len(best[1])):
+                    for f in (factor, 1.0 / factor):
+                        s = list(best[1])
+                        s[i] *= f
+                        g = gain(tuple(s))
+                        if g > best[0] * (1.0 + 1e-6):
+                            best, moved = (g, tuple(s)), True
+                            break
+                    if moved:
+                        break
+        i_n, s = best
+        if i_n <= 0.0:
+            continue
+        notch = (s[3] * nyq, s[4], s[5]) if len(s) == 6 else None
+        # The configurations' own check (their [plant]): back off the integral gain if needed.
+        while i_n > 1e-4 and not ev.pid_ok(_pid_values(stack, i_n, s[0], s[1], s[2], notch)):
+            i_n *= 0.8
+        if i_n <= 1e-4:
+            continue
+        if progress:
+            where = f", notch at {notch[0]:.0f} Hz" if notch else ", no notch"
+            progress(f"  PID: integral step per period ki Ts T/k = {i_n:.3g}{where}")
+        designs.append(_pid_values(stack, i_n, s[0], s[1], s[2], notch))
+    if not designs:
+        raise TuneError("no PID gains keep the PID baseline's loops within the margins on the nominal model")
+    return designs
+
+
+def _pid_moves(best: Mapping[str, float], step: float, stack: Stack) -> List[Dict[str, float]]:
+    moves: List[Dict[str, float]] = []
+    for key in PID_KEYS + NOTCH_KEYS:
+        if key not in best:
+            continue
+        value = float(best[key])
+        for v in (value * step, value / step):
+            if key.endswith("_hz"):
+                v = _clip_below_nyquist(stack, v)
+            if key.endswith(".depth"):
+                v = min(v, 0.95)
+            moves.append({key: v})
+    return moves
+
+
+def design_pid_by_simulation(
+    ev: _PidEvaluator,
+    starts: List[Dict[str, float]],
+    sim_text: str,
+    scenarios: List[str],
+    max_evaluations: int,
+    progress: Optional[Progress] = None,
+) -> Tuple[Dict[str, float], Dict[str, float], Dict[str, float], int]:
+    """Stage 2 of the PID: the better of the stage-1 designs ``starts`` in simulation, then
+    a coordinate search (steps x/÷ 1.4, 1.15) on the PID scenarios' errors (sum of log
+    ratios to that start), each candidate within the margins and fault-free."""
+
+    def evaluate(values: Mapping[str, float]) -> Optional[Dict[str, ScenarioResult]]:
+        try:
+            cfg = Config.from_toml(set_values(sim_text, values))
+        except ConfigError:
+            return None
+        return run_scenarios(cfg, scenarios)
+
+    first, start_errors = None, math.inf
+    for design in starts:
+        res = evaluate(design)
+        if res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
+            continue
+        total = float(sum(math.log(max(r.error, 1e-300)) for r in res.values()))
+        if total < start_errors:
+            first, start, start_errors = res, design, total
+    if first is None:
+        raise TuneError("every PID from the analysis is rejected by the configuration or faults in its scenarios")
+    base = {n: max(r.error, 1e-300) for n, r in first.items()}
+
+    def cost(res: Optional[Mapping[str, ScenarioResult]]) -> float:
+        if res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
+            return math.inf
+        return float(sum(math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()))
+
+    best, best_res, best_cost, evaluations = dict(start), first, 0.0, len(starts)
+    for step in (1.4, 1.15):
+        improved = True
+        while improved and evaluations < max_evaluations:
+            improved = False
+            for change in _pid_moves(best, step, ev.stack):
+                if evaluations >= max_evaluations:
+                    break
+                trial = dict(best)
+                trial.update(change)
+                if not ev.pid_ok(trial):
+                    continue
+                res = evaluate(trial)
+                evaluations += 1
+                c = cost(res)
+                if c < best_cost - 1e-3:
+                    best, best_res, best_cost, improved = trial, res, c, True  # type: ignore[assignment]
+                    if progress:
+                        shown = ", ".join(f"{k} = {v:.4g}" for k, v in change.items())
+                        progress(f"  {shown}: PID errors x {math.exp(c / len(base)):.3f} (geometric mean)")
+                    break
+    return (
+        best,
+        {n: r.error for n, r in first.items()},
+        {n: r.error for n, r in best_res.items()},
+        evaluations,
+    )
+
+
+def _learning_loops(data: Mapping[str, Any]) -> List[Tuple[str, bool, bool]]:
+    """The (mode, compensation, feedforward) of each learning scenario; the
+    uncompensated position loop when there is none."""
+    loops = []
+    for name in learning_scenarios(data):
+        sc = data["scenario"][name]
+        loop = (str(sc.get("mode", "position")), bool(sc.get("compensation", False)), bool(sc.get("feedforward", True)))
+        if loop not in loops:
+            loops.append(loop)
+    return loops or [("position", False, True)]
+
+
+def learning_factor(
+    cfgs: List[Config], loops: List[Tuple[str, bool, bool]], gain: float, lead: int, q_hz: float
+) -> float:
+    """The largest convergence factor of the learning ``(gain, lead, q_hz)`` over the
+    configurations ``cfgs``, the ``loops`` and both plants (inf where the settings are refused)."""
+    worst = 0.0
+    for cfg in cfgs:
+        for mode, comp, ff in loops:
+            try:
+                r = cfg.learning_convergence(gain, lead, q_hz, mode, comp, ff)
+            except ValueError:
+                return math.inf
+            worst = max(worst, r["rig"]["convergence_factor"], r["small_signal"]["convergence_factor"])
+    return worst
+
+
+#: The frequency grid of the convergence check (``piezo_core::analysis::learning_convergence``):
+#: ``w = pi i / 8192``, ``i = 1..8192``.
+_LEARNING_GRID = 8192
+
+
+def _q_response(q_hz: float, ts: float, w: np.ndarray) -> Optional[np.ndarray]:
+    """The Q-filter's zero-phase response at ``w`` (rad per sample): the Gaussian taps of
+    ``piezo_core::learning::q_taps`` (None where the cut-off needs more than 64 taps a side)."""
+    sigma = math.sqrt(math.log(2.0)) / (2.0 * math.pi * q_hz * ts)
+    m = max(1, math.ceil(4.0 * sigma))
+    if m > 64:
+        return None
+    k = np.arange(m + 1)
+    taps = np.exp(-0.5 * (k / sigma) ** 2)
+    taps /= taps[0] + 2.0 * taps[1:].sum()
+    return taps[0] + 2.0 * np.cos(np.outer(w, k[1:])) @ taps[1:]
+
+
+class _LearningModel:
+    """The learning loops' closed loops ``G`` on the check's frequency grid (from Rust,
+    ``Config.reference_to_position_response``), for scanning many learning settings;
+    the chosen one is checked again by ``Config.learning_convergence``."""
+
+    def __init__(self, cfgs: List[Config], loops: List[Tuple[str, bool, bool]], ts: float) -> None:
+        self.ts = ts
+        i = np.arange(1, _LEARNING_GRID + 1)
+        self.w = math.pi * i / _LEARNING_GRID
+        f = self.w / (2.0 * math.pi * ts)
+        self._q: Dict[float, Optional[np.ndarray]] = {}
+        self.g = []
+        for cfg in cfgs:
+            for mode, comp, ff in loops:
+                r = cfg.reference_to_position_response(f, mode, comp, ff)
+                self.g += [r["rig"], r["small_signal"]]
+
+    def factor(self, gain: float, lead: int, q_hz: float) -> float:
+        """The largest ``sup |Q (1 - L e^(jw lead) G)|`` over the loops and plants."""
+        if q_hz not in self._q:
+            self._q[q_hz] = _q_response(q_hz, self.ts, self.w)
+        q = self._q[q_hz]
+        if q is None:
+            return math.inf
+        rot = np.exp(1j * self.w * lead)
+        return float(max(np.max(np.abs(q) * np.abs(1.0 - gain * rot * g)) for g in self.g))
+
+
+def design_learning_by_analysis(
+    cfgs: List[Config], loops: List[Tuple[str, bool, bool]], stack: Stack
+) -> List[Tuple[float, int, float, float]]:
+    """For each learning gain and lead, the highest Q-filter cut-off whose convergence
+    factor stays within :data:`LEARNING_FACTOR_MAX` (a descending scan in factors of
+    10^(1/8) from 0.25 Nyquist, then a log bisection): ``[(gain, lead, q_hz, factor)]``,
+    the highest cut-off first, each factor confirmed by ``Config.learning_convergence``."""
+    ts = stack.sample_time_s
+    model = _LearningModel(cfgs, loops, ts)
+    q_lo = 0.0084 / ts * 1.001  # the Q-filter's 64 taps a side
+    q_hi = _LEARNING_Q_TOP * stack.nyquist_hz
+    ratio = 10.0 ** (1.0 / 8.0)
+    out = []
+    for g in LEARNING_GAINS:
+        for lead in range(LEARNING_LEAD_MAX + 1):
+
+            def ok(q: float, g: float = g, lead: int = lead) -> bool:
+                return model.factor(g, lead, q) <= LEARNING_FACTOR_MAX
+
+            q = q_hi
+            while q >= q_lo and not ok(q):
+                q /= ratio
+            if q < q_lo:
+                continue
+            a, b = math.log(q), math.log(min(q * ratio, q_hi))
+            for _ in range(3 if b > a else 0):
+                m = 0.5 * (a + b)
+                if ok(math.exp(m)):
+                    a = m
+                else:
+                    b = m
+            q = float(f"{math.exp(a) * 0.999:.3g}")
+            out.append((g, lead, q, model.factor(g, lead, q)))
+    out.sort(key=lambda c: (-c[2], -c[0], c[1]))
+    return out
+
+
+def _learning_values(stack: Stack, gain: float, lead: int, q_hz: float) -> Dict[str, Value]:
+    return {
+        "learning.gain": float(gain),
+        "learning.lead_periods": int(lead),
+        "learning.q_cutoff_hz": float(q_hz),
+        "learning.error_window_m": ERROR_WINDOW_FRACTION * _position_scale_m(stack),
+    }
+
+
+def design_learning(
+    cfgs: List[Config],
+    loops: List[Tuple[str, bool, bool]],
+    stack: Stack,
+    sim_text: Optional[str],
+    scenarios: List[str],
+    max_evaluations: int = LEARNING_EVALUATIONS,
+    progress: Optional[Progress] = None,
+) -> Tuple[Dict[str, Value], float, Dict[str, float], int]:
+    """The learned feed-forward. The analysis (:func:`design_learning_by_analysis`) gives,
+    for each gain and lead, the highest Q-filter cut-off within the convergence margin;
+    the start is the middle gain of :data:`LEARNING_GAINS` at its lead with the highest
+    cut-off, at half that cut-off (the highest cut-off learns the sensor noise too). With
+    ``sim_text`` and learning ``scenarios``: a coordinate search in simulation (full length)
+    over the cut-off (x/÷ 1.25), the lead (+-1) and the gain (its neighbours in
+    :data:`LEARNING_GAINS`), each candidate within the margin (the Rust check) and fault-free,
+    on the sum of the scenarios' log errors, ``max_evaluations`` runs at most.
+    Returns the values, the convergence factor, the scenarios' errors and the runs."""
+    candidates = design_learning_by_analysis(cfgs, loops, stack)
+    q_max = {(g, lead): q for g, lead, q, _ in candidates}
+    if not q_max:
+        raise TuneError(
+            f"no learning gain, lead and Q-filter cut-off keep the learned feed-forward's convergence factor "
+            f"within {LEARNING_FACTOR_MAX:g} on the nominal model"
+        )
+    gains = sorted({g for g, _ in q_max})
+    g0 = min(gains, key=lambda g: abs(g - LEARNING_GAINS[len(LEARNING_GAINS) // 2]))
+    lead0 = max((lead for g, lead in q_max if g == g0), key=lambda lead: (q_max[(g0, lead)], -lead))
+    q_lo = 0.0084 / stack.sample_time_s * 1.001
+
+    def feasible(c: Tuple[float, int, float]) -> Optional[float]:
+        g, lead, q = c
+        if (g, lead) not in q_max or not (q_lo <= q <= q_max[(g, lead)]):
+            return None
+        factor = learning_factor(cfgs, loops, g, lead, q)  # the Rust check
+        return factor if factor <= LEARNING_FACTOR_MAX else None
+
+    start = (g0, lead0, float(f"{max(q_max[(g0, lead0)] / 2.0, q_lo * 1.01):.3g}"))
+    while feasible(start) is None and start[2] > q_lo:
+        start = (g0, lead0, float(f"{start[2] / 1.25:.3g}"))
+    factor0 = feasible(start)
+    if factor0 is None:
+        raise TuneError("the learning designs from the analysis fail the convergence check")
+    if sim_text is None or not scenarios:
+        return _learning_values(stack, *start), factor0, {}, 0
+
+    def evaluate(c: Tuple[float, int, float]) -> float:
+        try:
+            cfg = Config.from_toml(set_values(sim_text, _learning_values(stack, *c)))
+        except ConfigError:
+            return math.inf
+        res = run_scenarios(cfg, scenarios)
+        if any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
+            return math.inf
+        errors[c] = {n: r.error for n, r in res.items()}
+        return float(sum(math.log(max(r.error, 1e-300)) for r in res.values()))
+
+    errors: Dict[Tuple[float, int, float], Dict[str, float]] = {}
+    best, best_cost, runs = start, evaluate(start), 1
+    if not math.isfinite(best_cost):
+        raise TuneError("the learned feed-forward from the analysis faults in its scenarios")
+    tried = {start}
+    improved = True
+    while improved and runs < max_evaluations:
+        improved = False
+        g, lead, q = best
+        k = gains.index(g)
+        moves = [(g, lead, float(f"{q * 1.25:.3g}")), (g, lead, float(f"{q / 1.25:.3g}")), (g, lead + 1, q)]
+        moves += [(g, lead - 1, q)] if lead > 0 else []
+        moves += [(gains[i], lead, q) for i in (k - 1, k + 1) if 0 <= i < len(gains)]
+        for c in moves:
+            if runs >= max_evaluations or c in tried or feasible(c) is None:
+                continue
+            tried.add(c)
+            cost = evaluate(c)
+            runs += 1
+            if cost < best_cost - 1e-3:
+                best, best_cost, improved = c, cost, True
+                if progress:
+                    shown = ", ".join(f"{n} {e:.3g}" for n, e in errors[c].items())
+                    progress(f"  learning gain {c[0]:g}, lead {c[1]}, Q {c[2]:g} Hz: {shown}")
+                break
+    return _learning_values(stack, *best), float(feasible(best) or 0.0), errors[best], runs
+
+
 # --- the public entry points ---------------------------------------------------
 
 
@@ -666,6 +1140,12 @@ class TuneReport:
     #: First fault of each scenario of the result at full length (none expected).
     faults: Dict[str, str] = field(default_factory=dict)
     simulations: int = 0
+    #: The PID baseline's errors (its scenarios, shortened) after its stage 1 and stage 2.
+    pid_stage1_errors: Dict[str, float] = field(default_factory=dict)
+    pid_stage2_errors: Dict[str, float] = field(default_factory=dict)
+    #: The learned feed-forward's largest convergence factor, and its scenarios' errors (full length).
+    learning_factor: Optional[float] = None
+    learning_errors: Dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> str:
         """A few lines for the terminal."""
@@ -682,6 +1162,16 @@ class TuneReport:
             lines.append(f"{'scenario (shortened runs)':<36} {'analysis only':>15} {'tuned':>15}")
             for name, e in self.stage2_errors.items():
                 lines.append(f"{name:<36} {self.stage1_errors[name]:>15.4g} {e:>15.4g}")
+        for name, e in self.pid_stage2_errors.items():
+            lines.append(f"{name + ' (PID)':<36} {self.pid_stage1_errors[name]:>15.4g} {e:>15.4g}")
+        if self.learning_factor is not None:
+            lines.append(
+                f"learning: gain {self.values.get('learning.gain', math.nan):g}, lead "
+                f"{self.values.get('learning.lead_periods', math.nan):g} periods, Q "
+                f"{self.values.get('learning.q_cutoff_hz', math.nan):g} Hz, convergence factor "
+                f"{self.learning_factor:.3f} (<= {LEARNING_FACTOR_MAX:g})"
+                + "".join(f"; {n} {e:.4g}" for n, e in self.learning_errors.items())
+            )
         lines.append(f"{self.analyses} analyses, {self.simulations} simulated scenario sets")
         if self.faults:
             lines.append("FAULTS at full length: " + "; ".join(f"{n}: {f}" for n, f in self.faults.items()))
@@ -764,6 +1254,9 @@ def tune_toml(
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"not valid TOML: {e}") from None
+    original, original_data = text, data
+    want_pid = "pid" in data or bool(pid_scenarios(data))
+    want_learning = "learning" in data or bool(learning_scenarios(data))
     text = without_baselines(text)
     data = tomllib.loads(text)
     try:
@@ -813,8 +1306,25 @@ def tune_toml(
         report.stage1_errors = {k: r.error for k, r in first.items()}
         report.stage2_errors = {k: r.error for k, r in last.items()}
         report.simulations = n
+    baselines: Dict[str, Value] = {}
+    if want_pid or want_learning:
+        baselines = _tune_baselines(
+            original,
+            original_data,
+            text,
+            design_text,
+            values,
+            ev,
+            report,
+            want_pid,
+            want_learning,
+            simulation,
+            max_evaluations if max_evaluations is not None else EVALUATIONS_MAX,
+            progress,
+        )
     note = "piezo tune"
-    tuned = set_values(text, values, note=note)
+    full = without_tables(original, ("pid.notch_1", "pid.notch_2")) if want_pid else original
+    tuned = set_values(full, {**values, **baselines}, note=note)
     header = (
         f"# Gains and filters marked `{note}` were chosen by `piezo tune` from [nominal], the amplifier and\n"
         f"# the sample time: modulus margin >= {margins.modulus_margin:g}, every closed-loop pole "
@@ -822,12 +1332,76 @@ def tune_toml(
     )
     tuned = header + tuned
     cfg = Config.from_toml(tuned)  # the result must pass check-config
-    report.values = {k: float(v) for k, v in values.items()}  # type: ignore[arg-type]
-    report.analysis = Config.from_toml(set_values(ev.text, values)).analysis()
-    report.analyses = ev.analyses
+    report.values = {k: float(v) for k, v in {**values, **baselines}.items()}  # type: ignore[arg-type]
+    pid_only = {k: v for k, v in baselines.items() if k.startswith("pid.")}
+    report.analysis = Config.from_toml(set_values(ev.text, {**values, **pid_only})).analysis()
+    report.analyses += ev.analyses
     if simulation:
         report.faults = {n: r.fault for n, r in run_scenarios(cfg).items() if r.fault is not None}
     return tuned, report
+
+
+def _only_scenarios(text: str, data: Mapping[str, Any], keep: List[str]) -> str:
+    """``text`` without the baselines' tables and without every scenario not in ``keep``."""
+    drop = set(BASELINE_TABLES) | {f"scenario.{n}" for n in data.get("scenario", {}) if n not in keep}
+    return without_tables(text, drop)
+
+
+def _tune_baselines(
+    original: str,
+    data: Mapping[str, Any],
+    text: str,
+    design_text: str,
+    values: Dict[str, Value],
+    ev: _Evaluator,
+    report: "TuneReport",
+    want_pid: bool,
+    want_learning: bool,
+    simulation: bool,
+    budget: int,
+    progress: Optional[Progress],
+) -> Dict[str, Value]:
+    """The PID baseline (``[pid]``, one notch at most) and the learned feed-forward
+    (``[learning]``) for the tuned sliding-mode design ``values``: the PID's loops
+    within the same margins as the sliding-mode loops, the learning's convergence
+    factor within :data:`LEARNING_FACTOR_MAX`; then their scenarios in simulation."""
+    stack, margins = ev.stack, ev.margins
+    out: Dict[str, Value] = {}
+    smc_text, smc_design = set_values(text, values), set_values(design_text, values)
+    if want_pid:
+        if progress:
+            progress("PID baseline: loop analysis (the same margins)")
+        pev = _PidEvaluator(smc_design, stack, margins, [smc_text])
+        starts = design_pid_by_analysis(pev, progress)
+        pid = starts[-1]
+        names = pid_scenarios(data)
+        if simulation and names:
+            only = set_values(_only_scenarios(original, data, names), values)
+            sim = _shortened(only, tomllib.loads(only), SEARCH_WINDOW_S)
+            pid, first, last, n = design_pid_by_simulation(
+                pev, starts, sim, names, min(PID_EVALUATIONS, budget), progress
+            )
+            report.pid_stage1_errors, report.pid_stage2_errors = first, last
+            report.simulations += n
+        report.analyses += pev.analyses
+        out.update(pid)
+    if want_learning:
+        if progress:
+            progress(f"learned feed-forward: convergence factor <= {LEARNING_FACTOR_MAX:g}")
+        pid_values = {k: v for k, v in out.items()}
+        cfgs = [
+            Config.from_toml(set_values(smc_design, pid_values)),
+            Config.from_toml(set_values(smc_text, pid_values)),
+        ]
+        names = learning_scenarios(data)
+        sim = set_values(_only_scenarios(original, data, names), values) if simulation and names else None
+        learning, factor, errors, n = design_learning(
+            cfgs, _learning_loops(data), stack, sim, names, min(LEARNING_EVALUATIONS, budget), progress
+        )
+        report.learning_factor, report.learning_errors = factor, errors
+        report.simulations += n
+        out.update(learning)
+    return out
 
 
 def tune(
@@ -870,6 +1444,12 @@ def _inline(d: Mapping[str, Any]) -> str:
     return "{ " + ", ".join(parts) + " }"
 
 
+#: The scaled e3_learned's reference period in loop periods at most (the learning
+#: table holds 4096, ``piezo_core::learning::LEARNING_CAPACITY``), and its learning cycles.
+LEARNING_TABLE_PERIODS = 4000
+LEARNING_CYCLES = 20
+
+
 def scaled_experiments(text: str) -> Tuple[Dict[str, Value], Dict[str, float]]:
     """The values that make e1..e5 of ``text`` the paper's experiments scaled to the
     stack (``[nominal]``, amplifier, sensor ranges), and the scale used.
@@ -879,7 +1459,10 @@ def scaled_experiments(text: str) -> Tuple[Dict[str, Value], Dict[str, float]]:
     hysteresis loop's centre line (``T/k`` times ``Stack.centre_line_gain``) times
     that span as the reference rig's 24 um (e3, e4), forces the same fraction of
     the blocked force ``T`` times the span as its 100 N (e5), each reduced to fit
-    90 % of the sensor's range. The following- and force-error limits scale alike."""
+    90 % of the sensor's range. The following- and force-error limits scale alike.
+    Also ``e3_pid_baseline`` (e3's reference under the PID baseline) and ``e3_learned``
+    (e3's reference with the learned feed-forward, 20 learning periods, at 5 Hz where
+    the learning table holds a period, else at the rate of 4000 loop periods)."""
     data = tomllib.loads(text)
     stack = Stack.of(data)
     v0 = max(stack.voltage_min_v, 0.0) if stack.voltage_min_v <= 0.0 < stack.voltage_max_v else stack.voltage_min_v
@@ -951,6 +1534,33 @@ def scaled_experiments(text: str) -> Tuple[Dict[str, Value], Dict[str, float]]:
                 ),
             }
         )
+    # e3's reference under the PID baseline, and with the learned feed-forward: a
+    # reference period the learning table holds (LEARNING_CAPACITY_PERIODS), a whole
+    # number of loop periods (5 Hz where that fits, as on the reference rig).
+    values.update(
+        {
+            f"{s}{ex.E3_PID}.mode": '"position_pid"',
+            f"{s}{ex.E3_PID}.duration_s": 1.0,
+            f"{s}{ex.E3_PID}.metric_from_s": 0.2,
+            f"{s}{ex.E3_PID}.reference": _inline(
+                {"kind": "sine", "offset": x_amp, "amplitude": x_amp, "frequency_hz": 5.0}
+            ),
+        }
+    )
+    period = min(round(0.2 / stack.sample_time_s), LEARNING_TABLE_PERIODS)
+    f_learn = 1.0 / (period * stack.sample_time_s)
+    values.update(
+        {
+            f"{s}{ex.E3_LEARNED}.mode": '"position"',
+            f"{s}{ex.E3_LEARNED}.compensation": False,
+            f"{s}{ex.E3_LEARNED}.learning_cycles": LEARNING_CYCLES,
+            f"{s}{ex.E3_LEARNED}.duration_s": (LEARNING_CYCLES + 1) / f_learn,
+            f"{s}{ex.E3_LEARNED}.metric_from_s": LEARNING_CYCLES / f_learn,
+            f"{s}{ex.E3_LEARNED}.reference": _inline(
+                {"kind": "sine", "offset": x_amp, "amplitude": x_amp, "frequency_hz": f_learn}
+            ),
+        }
+    )
     return values, {
         "voltage_low_v": v0,
         "voltage_span_v": span,
@@ -960,7 +1570,7 @@ def scaled_experiments(text: str) -> Tuple[Dict[str, Value], Dict[str, float]]:
 
 
 def scale_experiments(text: str) -> str:
-    """``text`` with e1..e5 replaced (or added) as the paper's experiments scaled to
+    """``text`` with e1..e5, e3_pid_baseline and e3_learned replaced (or added) as the paper's experiments scaled to
     the stack (:func:`scaled_experiments`), and the scenario ``identification``, if
     present, scaled too (:func:`piezo_smc.identification.with_excitation`); other
     scenarios are kept."""

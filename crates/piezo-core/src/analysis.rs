@@ -426,6 +426,31 @@ pub fn learning_convergence(
     Some([one(&Blocks::new(kernel, plant))?, one(&Blocks::new(kernel, &small_signal_plant(plant)))?])
 }
 
+/// The closed loop `G` from a correction of the position reference to the
+/// position (what the learned feed-forward learns through, see
+/// [`learning_convergence`]) of `kernel` in `mode` on `plant`, at each of
+/// `frequencies_hz`, written to `out` (the first `min` of both lengths).
+/// `None` for a mode without a position loop (or `position_pid` without `[pid]`).
+pub fn reference_to_position_response(
+    kernel: &KernelParams,
+    plant: &PlantParams,
+    mode: Mode,
+    compensation: bool,
+    feedforward: bool,
+    frequencies_hz: &[f64],
+    out: &mut [Complex<f64>],
+) -> Option<()> {
+    let ts = kernel.sample_time_s;
+    let k_ff =
+        if feedforward { kernel.nominal.stiffness_n_per_m / kernel.nominal.transformer_ratio_n_per_v } else { 0.0 };
+    let b = Blocks::new(kernel, plant);
+    for (f, o) in frequencies_hz.iter().zip(out.iter_mut()) {
+        let w = 2.0 * core::f64::consts::PI * f * ts;
+        *o = b.reference_to_position(mode, compensation, k_ff, Complex::new(libm::cos(w), libm::sin(w)))?;
+    }
+    Some(())
+}
+
 /// Stability of one loop, or of the whole closed loop.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopReport {

@@ -221,6 +221,104 @@ impl PyConfig {
         Ok(d)
     }
 
+    /// The convergence of the learned feed-forward with these settings (checked
+    /// as `[learning]` is: `ValueError` naming the field) on the position loop of
+    /// `mode` (`position` or `position_pid`, with or without `compensation` and
+    /// the nominal `feedforward`), with this configuration's other gains:
+    /// {"rig": {"convergence_factor", "worst_frequency_hz"}, "small_signal": {...}},
+    /// the factor `sup_w |Q (1 - L e^(jw lead) G)|` (below 1: converges; what
+    /// `Config.from_toml` requires of every scenario that learns).
+    #[pyo3(signature = (gain, lead_periods, q_cutoff_hz, mode = "position", compensation = false, feedforward = true))]
+    #[allow(clippy::too_many_arguments)]
+    fn learning_convergence<'py>(
+        &self,
+        py: Python<'py>,
+        gain: f64,
+        lead_periods: u32,
+        q_cutoff_hz: f64,
+        mode: &str,
+        compensation: bool,
+        feedforward: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let mode = parse_mode(mode)?;
+        let mut kernel = self.inner.kernel_params();
+        let params = piezo_core::learning::LearningParams {
+            gain,
+            lead_periods,
+            q_cutoff_hz,
+            reference_tolerance_m: 1.0e-9,
+            error_window_m: 1.0e-6,
+        };
+        params.validate(kernel.sample_time_s).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        kernel.learning = Some(params);
+        let Some(reports) =
+            piezo_core::analysis::learning_convergence(&kernel, &self.inner.plant, mode, compensation, feedforward)
+        else {
+            return Err(PyValueError::new_err(format!(
+                "mode `{}` has no position loop to learn on (expected position or position_pid)",
+                mode.name()
+            )));
+        };
+        let d = PyDict::new(py);
+        for (plant, r) in ["rig", "small_signal"].into_iter().zip(reports.iter()) {
+            let f = PyDict::new(py);
+            f.set_item("convergence_factor", r.convergence_factor)?;
+            f.set_item("worst_frequency_hz", r.worst_frequency_hz)?;
+            d.set_item(plant, f)?;
+        }
+        Ok(d)
+    }
+
+    /// The closed loop `G` from a correction of the position reference to the
+    /// position in `mode` (what the learned feed-forward learns through), on the
+    /// rig and on its small-signal plant, at `frequencies_hz` (in (0, Nyquist]):
+    /// {"frequency_hz", "rig", "small_signal"} as numpy arrays (complex128 but the first).
+    #[pyo3(signature = (frequencies_hz, mode = "position", compensation = false, feedforward = true))]
+    fn reference_to_position_response<'py>(
+        &self,
+        py: Python<'py>,
+        frequencies_hz: &Bound<'py, PyAny>,
+        mode: &str,
+        compensation: bool,
+        feedforward: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let mode = parse_mode(mode)?;
+        let ts = self.inner.loop_.sample_time_s;
+        let freqs: Vec<f64> = samples(py, "frequencies_hz", frequencies_hz, ts)?;
+        if let Some(bad) = freqs.iter().find(|f| !(**f > 0.0 && **f <= 0.5 / ts * (1.0 + 1e-12))) {
+            return Err(PyValueError::new_err(format!(
+                "frequencies_hz must lie in (0, Nyquist = {} Hz]; got {bad}",
+                0.5 / ts
+            )));
+        }
+        let kernel = self.inner.kernel_params();
+        let d = PyDict::new(py);
+        d.set_item("frequency_hz", freqs.clone().into_pyarray(py))?;
+        for (name, plant) in
+            [("rig", self.inner.plant), ("small_signal", piezo_core::analysis::small_signal_plant(&self.inner.plant))]
+        {
+            let mut out = vec![Default::default(); freqs.len()];
+            piezo_core::analysis::reference_to_position_response(
+                &kernel,
+                &plant,
+                mode,
+                compensation,
+                feedforward,
+                &freqs,
+                &mut out,
+            )
+            .ok_or_else(|| {
+                PyValueError::new_err(format!(
+                    "mode `{}` has no position loop here (expected position, or position_pid with [pid])",
+                    mode.name()
+                ))
+            })?;
+            let z: Vec<numpy::Complex64> = out.iter().map(|c| numpy::Complex64::new(c.re, c.im)).collect();
+            d.set_item(name, z.into_pyarray(py))?;
+        }
+        Ok(d)
+    }
+
     /// Each loop's return ratio `L` at `frequencies_hz` (default: 400 log-spaced
     /// from 1 Hz to Nyquist): {loop: {"frequency_hz", "open_loop", "sensitivity",
     /// "complementary_sensitivity"}} as numpy arrays (complex128 but the first).
