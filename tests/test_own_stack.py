@@ -1,7 +1,7 @@
 """Your own stack, end to end as a new user would (README "Your own stack"): the
 excitation on the (simulated) rig with a prior that is off, `identify` from its log,
 `tune` the identified configuration, then the experiments, scaled to the stack, on the
-true rig with the tuned gains. For the reference rig and three stacks built here
+true rig with the tuned gains. For the reference rig and four stacks built here
 (none of them in configs/): other masses, stiffnesses, hysteresis and sample rates.
 
 What is asserted is what the toolkit states: every value `identify` reports determined
@@ -67,6 +67,10 @@ STACKS = {
     "mid-20g-20kHz": lambda: own_stack(0.02, 10e6, 4.0, 4e-6, 5e-5, 8.0, 0.7, 0.01),
     # a soft stack, 3 g on 4 N/um: 5.8 kHz mode at 25 kHz (m and c identified), 112 um stroke
     "soft-3g-25kHz": lambda: own_stack(3e-3, 4e6, 3.0, 3e-6, 4e-5, 6.0, 0.6, 0.02),
+    # a light, stiff stack with a large hysteresis, 8 g on 30 N/um: 9.7 kHz mode at 20 kHz
+    # (aliased), 60 um stroke, 1.5 nm of position per half step of its load cell's ADC
+    # (the median of the quantised readings once put `a` 9.4 % off: docs/identify.md)
+    "light-8g-20kHz": lambda: own_stack(8e-3, 30e6, 12.0, 5e-6, 5e-5, 8.0, 0.7, 0.01),
 }
 
 #: Stage 2 of `piezo tune`: simulated scenario sets (the default budget takes minutes on 2 cores).

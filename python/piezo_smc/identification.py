@@ -528,8 +528,9 @@ def _force_input(t_s: np.ndarray, force: np.ndarray, noise: float, ts: float) ->
     change, and :data:`LOAD_CHANGE_GUARD_S` either side, the load is *changing*
     (those samples are left out of the fit: the low-pass rounds the load's
     corners there); every stretch in between whose force stays within
-    :data:`STEADY_LOAD_NOISE` noise levels is held at its median (a steady load,
-    no noise replayed)."""
+    :data:`STEADY_LOAD_NOISE` noise levels of its median is held at its mean (a steady
+    load, no noise replayed; the mean, not the median, of readings quantised near their
+    noise level is the load)."""
     from scipy.ndimage import binary_dilation, label
     from scipy.signal import butter, filtfilt
 
@@ -548,9 +549,13 @@ def _force_input(t_s: np.ndarray, force: np.ndarray, noise: float, ts: float) ->
     level = STEADY_LOAD_NOISE * max(noise if math.isfinite(noise) else 0.0, 1e-12)
     for i in range(1, n + 1):
         run = runs == i
+        # Steady if within the noise levels of its median (robust); held at its mean: the
+        # median of readings quantised at about their noise level sits on a code, up to half
+        # an ADC step off (0.05 N on a 16-bit +-3.2 kN load cell: 1.5 nm on a 30 N/um stack,
+        # a different offset in each stretch), where the noise dithers the mean to the load.
         median = float(np.median(f[run]))
         if np.max(np.abs(smooth[run] - median)) <= level:
-            smooth[run] = median
+            smooth[run] = float(np.mean(f[run]))
     return np.ascontiguousarray(smooth), changing
 
 
