@@ -616,13 +616,16 @@ fn closed_loop_over_a_pty() {
 fn sigstop_of_the_target_trips_the_rig_watchdog() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // Default command watchdog: 5 periods = 5 ms at 1 kHz; the target is
-    // stopped for ~100 ms, 20 times that.
+    // stopped for ~300 ms, 60 times that. Stopped only once its loop runs (300
+    // samples in the log): on a loaded machine the start alone can take longer
+    // than a fixed sleep, and a target stopped before it enables the rig trips
+    // no watchdog.
     let e = spawn_emu(&[], Stdio::piped());
     let log = tmp("sigstop.mcap");
     let rt = spawn_rt(&e.addr, "10", &log);
-    std::thread::sleep(Duration::from_millis(800));
+    wait_for_samples(&log, 300);
     rt.signal(libc::SIGSTOP);
-    std::thread::sleep(Duration::from_millis(100));
+    std::thread::sleep(Duration::from_millis(300));
     rt.signal(libc::SIGCONT);
     // Resumed, the target finds the rig's WATCHDOG status and faults.
     let r = wait_output(rt.take(), Duration::from_secs(60));
