@@ -118,13 +118,19 @@ def test_hello_status_command_and_trajectory(emu):
 
 
 def test_timeouts_raise_instead_of_hanging(emu):
+    # The rig goes silent 0.05 s of its time in: 10 periods at 200 Hz, or fewer commands
+    # when this process is slow (between two commands more than 1.5 periods apart the rig
+    # runs periods on its own clock). The first command is answered (the rig runs no
+    # period of its own before it); a command after the silence raises RigTimeout after
+    # timeout_s, never hangs.
+    answered = 0
     with hw.Rig(emu("--bus-off-after", "0.05"), timeout_s=0.3) as rig:
         rig.hello(rate_hz=200)
-        for _ in range(10):
-            rig.command(5.0)
         with pytest.raises(hw.RigTimeout):
             for _ in range(200):
                 rig.command(5.0)
+                answered += 1
+    assert 1 <= answered <= 11, answered  # 11: the plant time summed period by period
 
 
 def test_amplifier_fault_is_visible(emu):
