@@ -106,7 +106,7 @@ def test_kernel_nan_setpoint_faults(default_config):
 
 def test_analysis(default_config):
     a = default_config.analysis()
-    assert tuple(a) == analysis.LOOPS + analysis.PID_LOOPS  # the default config has [pid]
+    assert tuple(a) == analysis.LOOPS + analysis.PID_LOOPS + analysis.LEARNING_LOOPS  # [pid], [learning.controller]
     for r in a.values():
         assert r["stable"] is True
         assert 0 <= r["spectral_radius"] < 1

@@ -92,7 +92,7 @@ INTEGER_KEYS = {
 # Tables that may be left out, and keys with a documented default (docs/config.md).
 OPTIONAL_TABLES = {"force_controller", "filter", "limits", "simulator", "sensors.voltage"}
 # Tables that may be left out but whose keys are required when they are there.
-OPTIONAL_KEYED_TABLES = {"pid", "pid.notch_1", "pid.notch_2", "learning"}
+OPTIONAL_KEYED_TABLES = {"pid", "pid.notch_1", "pid.notch_2", "learning", "learning.controller"}
 DEFAULTED_KEYS = {"nominal.hysteresis.step_relaxation_per_v", "plant.hysteresis.step_relaxation_per_v"}
 DEFAULTED_KEYS |= {
     "pid.notch_1.depth",

@@ -44,10 +44,6 @@ def test_learned_feedforward_runs_its_cycles(results, default_config):
     assert results["e3_learned"]["rms_error_m"] <= 10e-9
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 8: e3_learned is 3.2-3.8 nm on seeds 1-6 with the round-3 position gains (docs/gains.md)",
-)
 def test_learned_feedforward_bound(results):
     assert results["e3_learned"]["rms_error_m"] <= 3e-9
 

@@ -29,6 +29,13 @@ LOOPS = (
 )
 #: The loops of the PID baseline, after ``LOOPS`` when the configuration has ``[pid]``.
 PID_LOOPS = ("pid_position", "small_signal_pid_position")
+#: The loops with ``[learning.controller]``'s position gains, after ``PID_LOOPS`` when configured.
+LEARNING_LOOPS = (
+    "learning_position",
+    "small_signal_learning_position",
+    "learning_compensated_position",
+    "small_signal_learning_compensated_position",
+)
 #: The loops drawn by ``plot`` (the small-signal ones are in ``Config.analysis`` too).
 PLOT_LOOPS = ("observer", "position", "compensated_open_loop", "compensated_position")
 

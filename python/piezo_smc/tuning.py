@@ -724,7 +724,7 @@ def default_evaluations(text: str) -> int:
 
 #: Tables designed for the reference rig only, with the scenarios that use them:
 #: the tuner does not design them, so a configuration for another stack drops them.
-BASELINE_TABLES = ("pid", "pid.notch_1", "pid.notch_2", "learning")
+BASELINE_TABLES = ("pid", "pid.notch_1", "pid.notch_2", "learning", "learning.controller")
 
 
 def without_baselines(text: str) -> str:

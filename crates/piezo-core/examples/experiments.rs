@@ -1,6 +1,7 @@
 //! Runs every scenario of the default configuration and prints its metrics.
 //! `cargo run --release -p piezo-core --example experiments [CONFIG]`; overrides from the
-//! environment (docs/gains.md): `SEED`, `DELAY_S`, the `OBS_*` and `CTL_*` gains, filters.
+//! environment (docs/gains.md): `SEED`, `DELAY_S`, `NOISE` (position noise rms), the `OBS_*` and
+//! `CTL_*` gains, filters, `LEARN_GAIN`.
 use piezo_core::config::Config;
 use piezo_core::scenario::run;
 
@@ -70,6 +71,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     if let Some(v) = env("LEAD_FC") {
         cfg.filter.compensation_lead_cutoff_hz = v;
+    }
+    if let Some(v) = env("NOISE") {
+        cfg.sensors.position.noise_rms_m = v;
+    }
+    if let Some(v) = env("LEARN_GAIN") {
+        if let Some(l) = cfg.learning.as_mut() {
+            l.gain = v;
+        }
     }
     if let Some(v) = env("DELAY_S") {
         cfg.loop_.delay_s = v;

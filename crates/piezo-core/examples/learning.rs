@@ -2,7 +2,9 @@
 //! rms error of every reference period (docs/gains.md, "The learned feed-forward").
 //!
 //! `cargo run --release -p piezo-core --example learning -- [CONFIG]`; overrides
-//! `GAIN`, `LEAD` (periods), `QFC` (Hz), `CYCLES`, `SEED`.
+//! `GAIN`, `LEAD` (periods), `QFC` (Hz),
+//! `CYCLES`, `SEED`, `NOISE` (position noise rms in m), `CTL_KU`, `CTL_C`, `CTL_D`
+//! (`[learning.controller]`), `VEL_FC`, `DUMP` (file for the error record).
 use piezo_core::analysis::learning_convergence;
 use piezo_core::config::Config;
 use piezo_core::scenario::run;
@@ -26,6 +28,24 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         l.q_cutoff_hz = v;
     }
     cfg.learning = Some(l);
+    // The position law while learning: `[learning.controller]` (or `[controller]`).
+    let mut lc = l.controller.unwrap_or(cfg.controller);
+    if let Some(v) = env("CTL_KU") {
+        lc.k_u = v;
+    }
+    if let Some(v) = env("CTL_C") {
+        lc.c = v;
+    }
+    if let Some(v) = env("CTL_D") {
+        lc.d = v;
+    }
+    l.controller = Some(lc);
+    if let Some(v) = env("VEL_FC") {
+        cfg.filter.velocity_cutoff_hz = v;
+    }
+    if let Some(v) = env("NOISE") {
+        cfg.sensors.position.noise_rms_m = v;
+    }
     let sc = cfg.scenario.get_mut(name).ok_or("no scenario e3_learned")?;
     let period = sc.reference.period_s().ok_or("not periodic")?;
     if let Some(v) = env("CYCLES") {

@@ -386,7 +386,8 @@ impl LearningReport {
 /// The convergence of the learned feed-forward ([`crate::learning`]) of `kernel`
 /// in `mode` (with or without compensation and the position feed-forward), on
 /// the rig `plant` and on its small-signal plant: `G` is the closed loop from the
-/// learned correction of the reference to the position. `None` without
+/// learned correction of the reference to the position, with the position law's
+/// gains of `[learning.controller]` when configured. `None` without
 /// `[learning]`, or for a mode without a position loop.
 pub fn learning_convergence(
     kernel: &KernelParams,
@@ -396,6 +397,7 @@ pub fn learning_convergence(
     feedforward: bool,
 ) -> Option<[LearningReport; 2]> {
     let l = kernel.learning.as_ref()?;
+    let kernel = &learning_kernel(kernel);
     let ts = kernel.sample_time_s;
     let (taps, m) = crate::learning::q_taps(l.q_cutoff_hz, ts);
     let k_ff =
@@ -424,6 +426,15 @@ pub fn learning_convergence(
         Some(worst)
     };
     Some([one(&Blocks::new(kernel, plant))?, one(&Blocks::new(kernel, &small_signal_plant(plant)))?])
+}
+
+/// The kernel's parameters as the learned feed-forward runs them: the position
+/// law with `[learning.controller]`'s gains when configured.
+fn learning_kernel(kernel: &KernelParams) -> KernelParams {
+    match kernel.learning.and_then(|l| l.controller) {
+        Some(controller) => KernelParams { controller, ..*kernel },
+        None => *kernel,
+    }
 }
 
 /// Stability of one loop, or of the whole closed loop.
@@ -814,6 +825,15 @@ pub struct Analysis {
     pub pid_position: Option<LoopReport>,
     /// The PID baseline's position loop on the small-signal plant.
     pub small_signal_pid_position: Option<LoopReport>,
+    /// The position loop with `[learning.controller]`'s gains, as the learned
+    /// feed-forward runs it (`None`: no `[learning.controller]`).
+    pub learning_position: Option<LoopReport>,
+    /// The same on the small-signal plant.
+    pub small_signal_learning_position: Option<LoopReport>,
+    /// The compensated position loop with `[learning.controller]`'s gains.
+    pub learning_compensated_position: Option<LoopReport>,
+    /// The same on the small-signal plant.
+    pub small_signal_learning_compensated_position: Option<LoopReport>,
 }
 
 /// The stack as small, fast motions see it. For an increment, (*) of
@@ -841,7 +861,17 @@ impl Analysis {
         let [_, small_signal_position, small_signal_compensated_open_loop, small_signal_compensated_position, ss_pid] =
             Self::loops(kernel, &small_signal_plant(plant));
         let configured = kernel.pid.is_some();
+        let learning = kernel.learning.and_then(|l| l.controller).map(|_| {
+            let k = learning_kernel(kernel);
+            let [_, pos, _, comp, _] = Self::loops(&k, plant);
+            let [_, ss_pos, _, ss_comp, _] = Self::loops(&k, &small_signal_plant(plant));
+            (pos, ss_pos, comp, ss_comp)
+        });
         Self {
+            learning_position: learning.map(|l| l.0),
+            small_signal_learning_position: learning.map(|l| l.1),
+            learning_compensated_position: learning.map(|l| l.2),
+            small_signal_learning_compensated_position: learning.map(|l| l.3),
             observer,
             position,
             compensated_open_loop,
@@ -912,9 +942,14 @@ impl Analysis {
                 return Err(UnstableLoop { loop_name: name, spectral_radius: r.spectral_radius });
             }
         }
-        for (name, r) in
-            [("pid position", &self.pid_position), ("small-signal pid position", &self.small_signal_pid_position)]
-        {
+        for (name, r) in [
+            ("pid position", &self.pid_position),
+            ("small-signal pid position", &self.small_signal_pid_position),
+            ("learning position", &self.learning_position),
+            ("small-signal learning position", &self.small_signal_learning_position),
+            ("learning compensated position", &self.learning_compensated_position),
+            ("small-signal learning compensated position", &self.small_signal_learning_compensated_position),
+        ] {
             if let Some(r) = r.filter(|r| !r.is_stable()) {
                 return Err(UnstableLoop { loop_name: name, spectral_radius: r.spectral_radius });
             }

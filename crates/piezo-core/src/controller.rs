@@ -58,6 +58,18 @@ impl PositionController {
         }
     }
 
+    /// Changes the law's gains bumplessly (the accumulated output stays; the
+    /// sliding variable's slope `C` changes with them).
+    pub fn set_gains(&mut self, gains: SmcGains) {
+        self.law.set_gains(gains);
+        self.c = gains.c;
+    }
+
+    /// The law's gains.
+    pub fn gains(&self) -> &SmcGains {
+        self.law.gains()
+    }
+
     /// Turns the nominal feed-forward on or off (off: the law (14) alone).
     pub fn set_feedforward(&mut self, on: bool) {
         self.feedforward = on;

@@ -258,6 +258,12 @@ impl Kernel {
         self.state
     }
 
+    /// The sliding-mode position law's gains in use: `[controller]`'s, or
+    /// `[learning.controller]`'s while the learned feed-forward is armed.
+    pub fn position_gains(&self) -> &crate::params::SmcGains {
+        self.position.gains()
+    }
+
     /// Turns the position controller's nominal feed-forward on or off.
     pub fn set_feedforward(&mut self, on: bool) {
         self.position.set_feedforward(on);
@@ -267,7 +273,9 @@ impl Kernel {
     /// `period_s` whose phase 0 is the next step (see [`crate::learning`]): from
     /// then on a correction learned over each period is added to the reference.
     /// The same period again keeps the table; the kernel restarts it whenever the
-    /// reference differs from the one it was learned on.
+    /// reference differs from the one it was learned on. With `[learning.controller]`
+    /// the sliding-mode position law switches to those gains (bumplessly) until
+    /// learning stops.
     ///
     /// # Errors
     /// No `[learning]` configured, a mode without a position loop, or a period the
@@ -281,15 +289,34 @@ impl Kernel {
             });
         }
         match &mut self.learning {
-            Some(l) => l.arm(period_s),
-            None => Err(ParamError { field: "learning", reason: "needs a [learning] table", value: period_s }),
+            Some(l) => l.arm(period_s)?,
+            None => return Err(ParamError { field: "learning", reason: "needs a [learning] table", value: period_s }),
         }
+        self.use_learning_gains(true);
+        Ok(())
     }
 
     /// Stops learning: the learned correction fades out and the table is forgotten.
+    /// The position law returns to the `[controller]` gains.
     pub fn stop_learning(&mut self) {
         if let Some(l) = &mut self.learning {
             l.disarm();
+        }
+        self.use_learning_gains(false);
+    }
+
+    /// Switches the sliding-mode position law to `[learning.controller]` (armed)
+    /// or back to `[controller]`, bumplessly; nothing changes without
+    /// `[learning.controller]`.
+    fn use_learning_gains(&mut self, armed: bool) {
+        let learning = self.params.learning.and_then(|l| l.controller);
+        let gains = match learning {
+            Some(g) if armed => g,
+            Some(_) => self.params.controller,
+            None => return,
+        };
+        if *self.position.gains() != gains {
+            self.position.set_gains(gains);
         }
     }
 
@@ -323,6 +350,7 @@ impl Kernel {
         if let Some(l) = &mut self.learning {
             l.reset();
         }
+        self.use_learning_gains(false);
         self.state = State::Running;
         self.last_sequence = None;
         self.stale_periods = 0;
@@ -336,6 +364,7 @@ impl Kernel {
         if let Some(l) = &mut self.learning {
             l.reset();
         }
+        self.use_learning_gains(false);
         self.last_output_v = self.params.limits.safe_voltage_v;
     }
 

@@ -34,7 +34,7 @@
 #[cfg(feature = "serde")]
 use serde::Deserialize;
 
-use crate::params::{limit, positive, ParamError};
+use crate::params::{limit, positive, GainTable, ParamError, SmcGains};
 
 /// Largest reference period the table holds, in samples (0.41 s at 10 kHz).
 pub const LEARNING_CAPACITY: usize = 4096;
@@ -63,6 +63,14 @@ pub struct LearningParams {
     /// only have to be unlearned.
     #[cfg_attr(feature = "serde", serde(default = "default_window"))]
     pub error_window_m: f64,
+    /// The sliding-mode position law's gains while the learned feed-forward is
+    /// armed (`[learning.controller]`; default: `[controller]`'s). With the
+    /// repeating error learned, the feedback only has to hold what does not
+    /// repeat: a slower law passes less sensor noise to the stack. The loop
+    /// analysis checks the position loop with these gains on the rig and on its
+    /// small-signal plant, and the learning's convergence with them.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub controller: Option<SmcGains>,
 }
 
 #[cfg(feature = "serde")]
@@ -144,7 +152,11 @@ impl LearningParams {
             });
         }
         limit::ERROR_MAX_M.check("learning.reference_tolerance_m", self.reference_tolerance_m)?;
-        limit::ERROR_MAX_M.check("learning.error_window_m", self.error_window_m)
+        limit::ERROR_MAX_M.check("learning.error_window_m", self.error_window_m)?;
+        if let Some(c) = &self.controller {
+            c.validate(GainTable::LearningController)?;
+        }
+        Ok(())
     }
 }
 
@@ -366,6 +378,7 @@ mod tests {
             q_cutoff_hz: 500.0,
             reference_tolerance_m: 1e-9,
             error_window_m: 1e-6,
+            controller: None,
         }
     }
 

@@ -375,6 +375,9 @@ impl SmcGains {
             GainTable::Observer => ("observer.c", "observer.d", "observer.k_u"),
             GainTable::Controller => ("controller.c", "controller.d", "controller.k_u"),
             GainTable::ForceController => ("force_controller.c", "force_controller.d", "force_controller.k_u"),
+            GainTable::LearningController => {
+                ("learning.controller.c", "learning.controller.d", "learning.controller.k_u")
+            }
         };
         limit::RATE_PER_S.check(c, self.c)?;
         limit::RATE_PER_S.check(d, self.d)?;
@@ -391,6 +394,8 @@ pub enum GainTable {
     Controller,
     /// `[force_controller]`
     ForceController,
+    /// `[learning.controller]`
+    LearningController,
 }
 
 /// Measurement filtering: the paper's "cut-off filter" and the velocity estimate.

@@ -61,6 +61,13 @@ impl IncrementalSmc {
         self.u
     }
 
+    /// Changes the gains, keeping the accumulated output (bumpless) and
+    /// forgetting `sigma(k-1)`: the next increment has no difference term.
+    pub fn set_gains(&mut self, gains: SmcGains) {
+        self.gains = gains;
+        self.started = false;
+    }
+
     /// Sets the accumulated output (anti-windup), keeping `sigma(k-1)`.
     pub fn set_output(&mut self, u: f64) {
         self.u = u.clamp(self.u_min, self.u_max);

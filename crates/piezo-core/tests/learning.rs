@@ -69,9 +69,13 @@ fn accepted_learning_converges_and_refused_learning_diverges() {
         }
         other => panic!("expected the learning to be refused, got {other:?}"),
     }
-    // ...and in simulation the error grows from period to period.
+    // ...and in simulation the error grows from period to period (from where it
+    // was smallest, and steadily over the last five), far above the accepted gains'.
     let refused = per_cycle_rms(&bad, 10);
-    assert!(refused[10] > 5.0 * refused[1].max(accepted[1]), "refused gains diverge: {refused:?}");
+    let smallest = refused[1..].iter().fold(f64::INFINITY, |m, v| m.min(*v));
+    assert!(refused[10] > 3.0 * smallest, "refused gains diverge: {refused:?}");
+    assert!(refused[5..].windows(2).all(|w| w[1] > w[0]), "refused gains diverge: {refused:?}");
+    assert!(refused[10] > 20.0 * accepted[10], "{refused:?} vs {accepted:?}");
 }
 
 #[test]
@@ -121,6 +125,46 @@ fn a_changed_or_stopped_reference_restarts_the_table() {
     corrections_of(&mut sim, &hold, 100, &mut corrections);
     assert_eq!(sim.kernel.learning().expect("configured").period_samples(), None);
     assert!(corrections[99].abs() < 1e-15, "{}", corrections[99]);
+}
+
+#[test]
+fn the_learning_gains_switch_in_and_out_and_are_analysed() {
+    let cfg = rig();
+    let learning_gains = cfg.learning.and_then(|l| l.controller).expect("[learning.controller] configured");
+    assert_ne!(learning_gains, cfg.controller);
+    // The position loop with the learning gains meets the margins the [controller] gains
+    // were chosen under, on the rig and on its small-signal plant.
+    let a = cfg.analysis();
+    for r in [a.learning_position, a.small_signal_learning_position] {
+        let r = r.expect("analysed");
+        assert!(r.spectral_radius <= 0.9 && r.modulus_margin >= 0.5 && r.phase_margin_deg >= 30.0, "{r:?}");
+    }
+    assert!(a.learning_compensated_position.expect("analysed").is_stable());
+    // Arming switches to them, stopping, a fault and a reset switch back.
+    let s = cfg.scenario("e3_learned").expect("exists").scenario();
+    let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &s).expect("valid");
+    assert_eq!(*sim.kernel.position_gains(), learning_gains, "armed by the scenario");
+    for _ in 0..2000 {
+        let sp = s.reference.sample(sim.time_s());
+        sim.step(&sp).expect("runs");
+    }
+    sim.kernel.stop_learning();
+    assert_eq!(*sim.kernel.position_gains(), cfg.controller);
+    sim.kernel.learn_reference(0.2).expect("re-armed");
+    assert_eq!(*sim.kernel.position_gains(), learning_gains);
+    sim.kernel.inject_fault(piezo_core::safety::Fault::NonFiniteSetpoint);
+    assert_eq!(*sim.kernel.position_gains(), cfg.controller);
+    sim.kernel.reset();
+    sim.kernel.learn_reference(0.2).expect("re-armed");
+    sim.kernel.reset();
+    assert_eq!(*sim.kernel.position_gains(), cfg.controller);
+    // Learning gains the analysis finds unstable are refused by name.
+    let mut bad = cfg.clone();
+    if let Some(c) = bad.learning.as_mut().and_then(|l| l.controller.as_mut()) {
+        c.k_u *= 10.0;
+    }
+    let err = bad.validate().expect_err("unstable").to_string();
+    assert!(err.contains("learning position") || err.contains("learning compensated position"), "{err}");
 }
 
 /// Runs `n` periods of `r` (on the rig's clock), appending the learned correction of each.

@@ -97,7 +97,7 @@ impl PyConfig {
 }
 
 /// Every loop of an analysis with its Python name (the PID baseline's loops
-/// only with `[pid]`).
+/// only with `[pid]`, the learning gains' loops only with `[learning.controller]`).
 fn analysis_loops(a: &piezo_core::analysis::Analysis) -> Vec<(&'static str, LoopReport)> {
     let mut loops = vec![
         ("observer", a.observer),
@@ -111,6 +111,17 @@ fn analysis_loops(a: &piezo_core::analysis::Analysis) -> Vec<(&'static str, Loop
     if let (Some(r), Some(s)) = (a.pid_position, a.small_signal_pid_position) {
         loops.push(("pid_position", r));
         loops.push(("small_signal_pid_position", s));
+    }
+    if let (Some(a1), Some(a2), Some(a3), Some(a4)) = (
+        a.learning_position,
+        a.small_signal_learning_position,
+        a.learning_compensated_position,
+        a.small_signal_learning_compensated_position,
+    ) {
+        loops.push(("learning_position", a1));
+        loops.push(("small_signal_learning_position", a2));
+        loops.push(("learning_compensated_position", a3));
+        loops.push(("small_signal_learning_compensated_position", a4));
     }
     loops
 }
