@@ -77,6 +77,10 @@ impl IncrementalSmc {
     /// Changes the gains, keeping the accumulated output (bumpless) and
     /// forgetting `sigma(k-1)`: the next increment has no difference term.
     pub fn set_gains(&mut self, gains: SmcGains) {
+        // Ts = K_u / (K_u / Ts) of the old gains (K_u > 0, validated).
+        let ts = self.gains.k_u / self.k_per_ts;
+        self.k_d = gains.k_u * gains.d;
+        self.k_per_ts = gains.k_u / ts;
         self.gains = gains;
         self.started = false;
     }
@@ -107,6 +111,23 @@ mod tests {
         assert!((law.update(3.0, 1.0) - expected).abs() < 1e-6);
         law.reset_to(5.0);
         assert_eq!(law.output(), 5.0);
+    }
+
+    #[test]
+    fn set_gains_keeps_the_output_and_uses_the_new_gains() {
+        let g = SmcGains { c: 100.0, d: 800.0, k_u: 2.0 };
+        let mut law = IncrementalSmc::new(g, 1e-4, -1e9, 1e9);
+        law.update(1.0, 1.0);
+        let u = law.output();
+        let h = SmcGains { c: 10.0, d: 50.0, k_u: 3.0 };
+        law.set_gains(h);
+        assert_eq!(law.output(), u, "bumpless");
+        assert_eq!(*law.gains(), h);
+        // First increment after the change: no difference term, the new K_u D.
+        assert!((law.update(2.0, 1.0) - (u + 3.0 * 50.0 * 2.0)).abs() < 1e-9);
+        // Then the difference term with the new K_u and the same Ts.
+        let expected = law.output() + 3.0 * (50.0 * 4.0 + (4.0 - 2.0) / 1e-4);
+        assert!((law.update(4.0, 1.0) - expected).abs() < 1e-6);
     }
 
     #[test]
