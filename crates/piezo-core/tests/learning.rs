@@ -123,6 +123,63 @@ fn a_changed_or_stopped_reference_restarts_the_table() {
     assert!(corrections[99].abs() < 1e-15, "{}", corrections[99]);
 }
 
+/// The default configuration with the slower position law while learning of docs/gains.md
+/// (`[learning.controller]`, lead 6 periods).
+fn with_learning_law() -> Config {
+    let mut cfg = rig();
+    let l = cfg.learning.as_mut().expect("learning");
+    l.controller = Some(piezo_core::params::SmcGains { c: 100_000.0, d: 200_000.0, k_u: 2.15e-5 });
+    l.lead_periods = 6;
+    cfg.validate().expect("analysed and accepted");
+    cfg
+}
+
+#[test]
+fn the_learning_gains_switch_in_and_out_and_are_analysed() {
+    let cfg = with_learning_law();
+    let learning_gains = cfg.learning.and_then(|l| l.controller).expect("[learning.controller] configured");
+    assert_ne!(learning_gains, cfg.controller);
+    // The position loop with the learning gains meets the margins the [controller] gains
+    // were chosen under, on the rig and on its small-signal plant.
+    let a = cfg.analysis();
+    for r in [a.learning_position, a.small_signal_learning_position] {
+        let r = r.expect("analysed");
+        assert!(r.spectral_radius <= 0.9 && r.modulus_margin >= 0.5 && r.phase_margin_deg >= 30.0, "{r:?}");
+    }
+    assert!(a.learning_compensated_position.expect("analysed").is_stable());
+    assert!(Config::default_config().expect("default").analysis().learning_position.is_none());
+    // Arming switches to them, stopping, a fault and a reset switch back.
+    let s = cfg.scenario("e3_learned").expect("exists").scenario();
+    let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &s).expect("valid");
+    assert_eq!(*sim.kernel.position_gains(), learning_gains, "armed by the scenario");
+    for _ in 0..2000 {
+        let sp = s.reference.sample(sim.time_s());
+        sim.step(&sp).expect("runs");
+    }
+    sim.kernel.stop_learning();
+    assert_eq!(*sim.kernel.position_gains(), cfg.controller);
+    sim.kernel.learn_reference(0.2).expect("re-armed");
+    assert_eq!(*sim.kernel.position_gains(), learning_gains);
+    sim.kernel.inject_fault(piezo_core::safety::Fault::NonFiniteSetpoint);
+    assert_eq!(*sim.kernel.position_gains(), cfg.controller);
+    sim.kernel.reset();
+    sim.kernel.learn_reference(0.2).expect("re-armed");
+    sim.kernel.reset();
+    assert_eq!(*sim.kernel.position_gains(), cfg.controller);
+    // The slower law passes less sensor noise: the learned error after 20 periods is lower
+    // (seed 1: 2.40 nm against 3.22 nm, docs/gains.md).
+    let slow = per_cycle_rms(&cfg, 20)[20];
+    let fast = per_cycle_rms(&rig(), 20)[20];
+    assert!(slow < 0.9 * fast, "{slow:e} vs {fast:e}");
+    // Learning gains the analysis finds unstable are refused by name.
+    let mut bad = cfg.clone();
+    if let Some(c) = bad.learning.as_mut().and_then(|l| l.controller.as_mut()) {
+        c.k_u *= 10.0;
+    }
+    let err = bad.validate().expect_err("unstable").to_string();
+    assert!(err.contains("learning position") || err.contains("learning compensated position"), "{err}");
+}
+
 /// Runs `n` periods of `r` (on the rig's clock), appending the learned correction of each.
 fn corrections_of<'a>(sim: &mut Simulation, r: &Reference, n: usize, out: &'a mut Vec<f64>) -> &'a [f64] {
     for _ in 0..n {

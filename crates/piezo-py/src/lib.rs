@@ -97,7 +97,7 @@ impl PyConfig {
 }
 
 /// Every loop of an analysis with its Python name (the PID baseline's loops
-/// only with `[pid]`).
+/// only with `[pid]`, the learning gains' loops only with `[learning.controller]`).
 fn analysis_loops(a: &piezo_core::analysis::Analysis) -> Vec<(&'static str, LoopReport)> {
     let mut loops = vec![
         ("observer", a.observer),
@@ -111,6 +111,17 @@ fn analysis_loops(a: &piezo_core::analysis::Analysis) -> Vec<(&'static str, Loop
     if let (Some(r), Some(s)) = (a.pid_position, a.small_signal_pid_position) {
         loops.push(("pid_position", r));
         loops.push(("small_signal_pid_position", s));
+    }
+    if let (Some(a1), Some(a2), Some(a3), Some(a4)) = (
+        a.learning_position,
+        a.small_signal_learning_position,
+        a.learning_compensated_position,
+        a.small_signal_learning_compensated_position,
+    ) {
+        loops.push(("learning_position", a1));
+        loops.push(("small_signal_learning_position", a2));
+        loops.push(("learning_compensated_position", a3));
+        loops.push(("small_signal_learning_compensated_position", a4));
     }
     loops
 }
@@ -227,7 +238,8 @@ impl PyConfig {
     /// the nominal `feedforward`), with this configuration's other gains:
     /// {"rig": {"convergence_factor", "worst_frequency_hz"}, "small_signal": {...}},
     /// the factor `sup_w |Q (1 - L e^(jw lead) G)|` (below 1: converges; what
-    /// `Config.from_toml` requires of every scenario that learns).
+    /// `Config.from_toml` requires of every scenario that learns), with the
+    /// configuration's `[learning.controller]` when it has one.
     #[pyo3(signature = (gain, lead_periods, q_cutoff_hz, mode = "position", compensation = false, feedforward = true))]
     #[allow(clippy::too_many_arguments)]
     fn learning_convergence<'py>(
@@ -248,6 +260,8 @@ impl PyConfig {
             q_cutoff_hz,
             reference_tolerance_m: 1.0e-9,
             error_window_m: 1.0e-6,
+            // The position law while learning stays the configuration's.
+            controller: kernel.learning.and_then(|l| l.controller),
         };
         params.validate(kernel.sample_time_s).map_err(|e| PyValueError::new_err(e.to_string()))?;
         kernel.learning = Some(params);
