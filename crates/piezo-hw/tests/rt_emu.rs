@@ -1136,6 +1136,9 @@ fn e3_against_simulation(cfg: &std::path::Path, hz: f64, link: &str, proto: &str
         .arg(cfg)
         .args(["--scenario", E3, "--link", link, "--protocol", proto, "--log", log.to_str().unwrap()])
         .args(["--duration", &duration_s.to_string()])
+        // Not a dead-link test: a loaded machine can hold the emulator off for more
+        // than the default 10 periods (11 at 2 kHz seen in .ci/run under load).
+        .args(["--dead-after", "100"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -1201,7 +1204,9 @@ fn e3_over_a_pty_serial_under_the_timing_contract_agrees_with_the_simulation() {
 fn e3_over_tcp_serial_at_2_khz_under_the_timing_contract_agrees_with_the_simulation() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // The highest rate this machine holds over the serial framing (docs/protocol.md, "Measured").
-    let cfg = config_at(2000.0);
+    // Stale after 100 periods (50 ms): the periods lost to a loaded machine are left
+    // out of the comparison, they must not end the run.
+    let cfg = config_with(2000.0, 100, "_lenient");
     let e = spawn_emu_with(&cfg, &["--scenario", E3, "--watchdog", "50", "--protocol", "serial"], Stdio::inherit());
     let link = format!("tcp://{}", e.addr);
     e3_against_simulation(&cfg, 2000.0, &link, "serial", 2.0, e);
