@@ -15,11 +15,6 @@ EXPECTED_KEYS = {
 }
 PAPER_KEYS = list(EXPECTED_KEYS)[:5]
 
-LIMIT_CYCLE = (
-    "not yet met on the reference rig: a ~2 kHz limit cycle through the compensation while the "
-    "reference moves fast, and the transient after each hysteresis reversal (docs/gains.md)"
-)
-
 
 @pytest.fixture(scope="module")
 def results():
@@ -44,10 +39,6 @@ def test_learned_feedforward_runs_its_cycles(results, default_config):
     assert results["e3_learned"]["rms_error_m"] <= 10e-9
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 8: e3_learned is 3.2-3.8 nm on seeds 1-6 with the round-3 position gains (docs/gains.md)",
-)
 def test_learned_feedforward_bound(results):
     assert results["e3_learned"]["rms_error_m"] <= 3e-9
 
@@ -60,12 +51,10 @@ def test_e4_worse_than_e3(results):
     assert results["e4_closed_loop_uncompensated"]["rms_error_m"] > results["e3_closed_loop_compensated"]["rms_error_m"]
 
 
-@pytest.mark.xfail(strict=True, reason=LIMIT_CYCLE)
 def test_e2_bound(results):
     assert results["e2_compensated_open_loop"]["max_error_m"] <= 50e-9
 
 
-@pytest.mark.xfail(strict=True, reason=LIMIT_CYCLE)
 def test_e3_bound(results):
     assert results["e3_closed_loop_compensated"]["rms_error_m"] <= 10e-9
 

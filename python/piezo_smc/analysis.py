@@ -36,6 +36,8 @@ LEARNING_LOOPS = (
     "learning_compensated_position",
     "small_signal_learning_compensated_position",
 )
+#: The stiffened observer's own loop, after ``LEARNING_LOOPS`` when ``[observer_model]`` is configured.
+STIFFENED_LOOPS = ("stiffened_observer",)
 #: The loops drawn by ``plot`` (the small-signal ones are in ``Config.analysis`` too).
 PLOT_LOOPS = ("observer", "position", "compensated_open_loop", "compensated_position")
 

@@ -1214,12 +1214,12 @@ def default_evaluations(text: str) -> int:
 
 #: Tables designed for the reference rig only, with the scenarios that use them:
 #: the tuner does not design them, so a configuration for another stack drops them.
-BASELINE_TABLES = ("pid", "pid.notch_1", "pid.notch_2", "learning", "learning.controller")
+BASELINE_TABLES = ("pid", "pid.notch_1", "pid.notch_2", "learning", "learning.controller", "observer_model")
 
 
 def without_baselines(text: str) -> str:
-    """``text`` without the PID baseline and the learned feed-forward (``BASELINE_TABLES``)
-    and without the scenarios that use them (mode ``position_pid``, ``learning_cycles``):
+    """``text`` without the PID baseline, the learned feed-forward and the stiffened observer
+    (``BASELINE_TABLES``) and without the scenarios that use them (mode ``position_pid``, ``learning_cycles``):
     their gains come from the reference rig (docs/gains.md) and are refused on another stack."""
     data = tomllib.loads(text)
     drop = set(BASELINE_TABLES)

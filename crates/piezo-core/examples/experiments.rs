@@ -1,7 +1,8 @@
 //! Runs every scenario of the default configuration and prints its metrics.
 //! `cargo run --release -p piezo-core --example experiments [CONFIG]`; overrides from the
 //! environment (docs/gains.md): `SEED`, `DELAY_S`, `NOISE` (position noise rms), the `OBS_*` and
-//! `CTL_*` gains, filters, `LEARN_GAIN`.
+//! `CTL_*` gains, filters, `LEARN_GAIN`; `OBS_DEN` (0: no `[observer_model]`, else its
+//! `small_signal_den_f`, with `SOBS_C`, `SOBS_D`, `SOBS_KU`, `BLEND_FC`); `ANALYSIS_ONLY=1` prints the loops' radii.
 use piezo_core::config::Config;
 use piezo_core::scenario::run;
 
@@ -80,6 +81,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             l.gain = v;
         }
     }
+    if let Some(v) = env("OBS_DEN") {
+        cfg.observer_model = if v > 0.0 {
+            Some(piezo_core::params::ObserverModelParams {
+                small_signal_den_f: v,
+                c: env("SOBS_C").unwrap_or(cfg.observer.c),
+                d: env("SOBS_D").unwrap_or(cfg.observer.d),
+                k_u: env("SOBS_KU").unwrap_or(0.0045),
+                blend_cutoff_hz: env("BLEND_FC").unwrap_or(20.0),
+            })
+        } else {
+            None
+        };
+    }
     if let Some(v) = env("DELAY_S") {
         cfg.loop_.delay_s = v;
     }
@@ -101,6 +115,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let a = piezo_core::analysis::Analysis::new(&cfg.kernel_params(), &plant_lin);
     if env("ANALYSIS_ONLY").is_some() {
         let r = |l: &piezo_core::analysis::LoopReport| l.spectral_radius;
+        if let Some(r) = &a.stiffened_observer {
+            print!("stiff-obs {:.3} mm {:.3} | ", r.spectral_radius, r.modulus_margin);
+        }
+        println!(
+            "comp mm open {:.3} pos {:.3} ss-open {:.3} ss-pos {:.3}",
+            a.compensated_open_loop.modulus_margin,
+            a.compensated_position.modulus_margin,
+            a.small_signal_compensated_open_loop.modulus_margin,
+            a.small_signal_compensated_position.modulus_margin
+        );
         println!(
             "obs {:.3} pos {:.3} comp-open {:.3} comp-pos {:.3} | small-signal pos {:.3} comp-open {:.3} comp-pos {:.3}",
             r(&a.observer), r(&a.position), r(&a.compensated_open_loop), r(&a.compensated_position),

@@ -14,10 +14,42 @@ use piezo_core::{Mode, Reference};
 fn radius() -> f64 {
     std::env::var("RADIUS").ok().and_then(|v| v.parse().ok()).unwrap_or(0.9247)
 }
-const NAMES: [&str; 11] =
-    ["obs_c", "obs_d", "obs_ku", "ctl_c", "ctl_d", "ctl_ku", "vel_fc", "comp_fc", "pos_comp_fc", "lead_s", "lead_fc"];
+const P: usize = 16;
+const NAMES: [&str; P] = [
+    "obs_c",
+    "obs_d",
+    "obs_ku",
+    "ctl_c",
+    "ctl_d",
+    "ctl_ku",
+    "vel_fc",
+    "comp_fc",
+    "pos_comp_fc",
+    "lead_s",
+    "lead_fc",
+    "model_c",
+    "model_d",
+    "model_ku",
+    "model_den",
+    "blend_fc",
+];
+/// With `[observer_model]` all 16 values are searched, without it the first 11.
+fn dims(cfg: &Config) -> usize {
+    if cfg.observer_model.is_some() {
+        P
+    } else {
+        11
+    }
+}
 
-fn get(cfg: &Config) -> [f64; 11] {
+fn get(cfg: &Config) -> [f64; P] {
+    let m = cfg.observer_model.unwrap_or(piezo_core::params::ObserverModelParams {
+        small_signal_den_f: 1e-5,
+        c: 1.0,
+        d: 1.0,
+        k_u: 1.0,
+        blend_cutoff_hz: 1.0,
+    });
     [
         cfg.observer.c,
         cfg.observer.d,
@@ -30,10 +62,22 @@ fn get(cfg: &Config) -> [f64; 11] {
         cfg.filter.position_compensation_cutoff_hz,
         cfg.filter.compensation_lead_s,
         cfg.filter.compensation_lead_cutoff_hz,
+        m.c,
+        m.d,
+        m.k_u,
+        m.small_signal_den_f,
+        m.blend_cutoff_hz,
     ]
 }
 
-fn set(cfg: &mut Config, p: &[f64; 11]) {
+fn set(cfg: &mut Config, p: &[f64; P]) {
+    if let Some(m) = cfg.observer_model.as_mut() {
+        m.c = p[11];
+        m.d = p[12];
+        m.k_u = p[13];
+        m.small_signal_den_f = p[14];
+        m.blend_cutoff_hz = p[15];
+    }
     cfg.observer.c = p[0];
     cfg.observer.d = p[1];
     cfg.observer.k_u = p[2];
@@ -56,6 +100,10 @@ fn margins(cfg: &Config) -> Result<String, f64> {
     v += (0.45 - a.observer.modulus_margin).max(0.0);
     v += (0.5 - a.position.modulus_margin).max(0.0);
     v += (0.5 - a.small_signal_position.modulus_margin).max(0.0);
+    if let Some(r) = &a.stiffened_observer {
+        v += (0.45 - r.modulus_margin).max(0.0);
+        v += (r.spectral_radius - radius()).max(0.0);
+    }
     for r in [
         &a.observer,
         &a.position,
@@ -68,6 +116,31 @@ fn margins(cfg: &Config) -> Result<String, f64> {
         v += (r.spectral_radius - radius()).max(0.0);
         if !r.spectral_radius.is_finite() {
             v += 10.0;
+        }
+    }
+    // DELAY_CHECK=1: the same gains must stay stable at loop delays Ts/2 and Ts.
+    if std::env::var("DELAY_CHECK").is_ok() {
+        for frac in [0.5, 1.0] {
+            let mut d = cfg.clone();
+            d.loop_.delay_s = frac * d.loop_.sample_time_s;
+            let a = d.analysis();
+            for r in [
+                &a.observer,
+                &a.position,
+                &a.compensated_open_loop,
+                &a.compensated_position,
+                &a.small_signal_position,
+                &a.small_signal_compensated_open_loop,
+                &a.small_signal_compensated_position,
+            ] {
+                v += (r.spectral_radius - 0.97).max(0.0);
+                if !r.spectral_radius.is_finite() {
+                    v += 10.0;
+                }
+            }
+            if let Some(r) = &a.stiffened_observer {
+                v += (r.spectral_radius - 0.97).max(0.0);
+            }
         }
     }
     if v > 0.0 {
@@ -160,9 +233,10 @@ fn eval_all(cfg: &Config, jobs: &[(&'static str, u64)], short: bool) -> Vec<f64>
     out
 }
 
-fn objective(base: &Config, x: &[f64; 11], seeds: &[u64], short: bool) -> (f64, String) {
-    let mut p = [0.0; 11];
-    for i in 0..11 {
+fn objective(base: &Config, x: &[f64; P], seeds: &[u64], short: bool) -> (f64, String) {
+    let n = P;
+    let mut p = [0.0; P];
+    for i in 0..n {
         p[i] = if i == 9 { x[i] * 1e-4 } else { x[i].exp() };
     }
     let mut cfg = base.clone();
@@ -199,45 +273,45 @@ fn main() {
     let evals: usize = std::env::args().nth(1).map(|s| s.parse().unwrap()).unwrap_or(200);
     let nseeds: u64 = std::env::args().nth(2).map(|s| s.parse().unwrap()).unwrap_or(3);
     let seeds: Vec<u64> = (1..=nseeds).collect();
+    let n = dims(&base);
     let p0 = get(&base);
-    let mut x0 = [0.0; 11];
-    for i in 0..11 {
+    let mut x0 = [0.0; P];
+    for i in 0..n {
         x0[i] = if i == 9 { p0[i] * 1e4 } else { p0[i].ln() };
     }
     let step = std::env::var("STEP").ok().and_then(|v| v.parse().ok()).unwrap_or(0.15);
     // Simplex.
-    let mut simplex: Vec<([f64; 11], f64, String)> = Vec::new();
+    let mut simplex: Vec<([f64; P], f64, String)> = Vec::new();
     let (f0, s0) = objective(&base, &x0, &seeds, true);
     println!("start f {f0:.4} {s0}");
     simplex.push((x0, f0, s0));
-    for i in 0..11 {
+    for i in 0..n {
         let mut x = x0;
         x[i] += if i == 9 { step * 3.0 } else { step };
         let (f, s) = objective(&base, &x, &seeds, true);
         simplex.push((x, f, s));
     }
-    let mut n_eval = 12;
-    let print_best = |simplex: &Vec<([f64; 11], f64, String)>, n: usize| {
+    let mut n_eval = n + 1;
+    let print_best = |simplex: &Vec<([f64; P], f64, String)>, count: usize| {
         let b = &simplex[0];
-        let vals: Vec<String> = (0..11)
-            .map(|i| format!("{}={:.4e}", NAMES[i], if i == 9 { b.0[i] * 1e-4 } else { b.0[i].exp() }))
-            .collect();
-        println!("[{n}] f {:.4} {} | {}", b.1, b.2, vals.join(" "));
+        let vals: Vec<String> =
+            (0..n).map(|i| format!("{}={:.4e}", NAMES[i], if i == 9 { b.0[i] * 1e-4 } else { b.0[i].exp() })).collect();
+        println!("[{count}] f {:.4} {} | {}", b.1, b.2, vals.join(" "));
     };
     while n_eval < evals {
         simplex.sort_by(|a, b| a.1.partial_cmp(&b.1).unwrap());
         print_best(&simplex, n_eval);
         let nn = simplex.len() - 1;
-        let mut c = [0.0; 11];
+        let mut c = [0.0; P];
         for s in &simplex[..nn] {
-            for i in 0..11 {
+            for i in 0..n {
                 c[i] += s.0[i] / nn as f64;
             }
         }
         let worst = simplex[nn].clone();
         let pt = |t: f64| {
-            let mut x = [0.0; 11];
-            for i in 0..11 {
+            let mut x = [0.0; P];
+            for i in 0..n {
                 x[i] = c[i] + t * (worst.0[i] - c[i]);
             }
             x
@@ -262,7 +336,7 @@ fn main() {
                 // Shrink towards the best.
                 let best = simplex[0].0;
                 for s in simplex.iter_mut().skip(1) {
-                    for i in 0..11 {
+                    for i in 0..n {
                         s.0[i] = best[i] + 0.5 * (s.0[i] - best[i]);
                     }
                     let (f, st) = objective(&base, &s.0, &seeds, true);
@@ -276,8 +350,8 @@ fn main() {
     simplex.sort_by(|a, b| a.1.partial_cmp(&b.1).unwrap());
     print_best(&simplex, n_eval);
     let b = simplex[0].0;
-    let mut p = [0.0; 11];
-    for i in 0..11 {
+    let mut p = [0.0; P];
+    for i in 0..n {
         p[i] = if i == 9 { b[i] * 1e-4 } else { b[i].exp() };
     }
     let mut cfg = base.clone();

@@ -46,9 +46,10 @@ fn modulus(z: Complex<f64>) -> f64 {
     libm::hypot(z.re, z.im)
 }
 
-/// Largest polynomial degree handled (the compensated position loop with a
-/// loop delay has degree 16).
-const N: usize = 24;
+/// Largest polynomial degree and number of states handled (the compensated
+/// position loop with a loop delay has degree 16; with `[observer_model]` and a
+/// loop delay its interconnection has 27 states).
+const N: usize = 28;
 
 /// A polynomial in z, ascending powers, fixed capacity.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -164,7 +165,11 @@ impl Poly {
 /// of its padding), largest first, into `out`; `None` when the Schur iteration
 /// does not converge within [`MAX_SCHUR_ITERATIONS`] or an eigenvalue is not finite.
 fn largest_eigenvalues(m: SMatrix<f64, N, N>, n: usize, out: &mut [Complex<f64>; N]) -> Option<usize> {
-    let schur = Schur::try_new(m, f64::EPSILON, MAX_SCHUR_ITERATIONS)?;
+    // The deflation test at machine precision can stall on the zero padding
+    // next to the repeated poles of a large interconnection (the stiffened
+    // observer's, 21 states and more); retried at 1e-12.
+    let schur = Schur::try_new(m, f64::EPSILON, MAX_SCHUR_ITERATIONS)
+        .or_else(|| Schur::try_new(m, SCHUR_RETRY_EPS, MAX_SCHUR_ITERATIONS))?;
     let ev = schur.complex_eigenvalues();
     let mut all = [Complex::new(0.0, 0.0); N];
     for (d, v) in all.iter_mut().zip(ev.iter()) {
@@ -190,6 +195,9 @@ fn largest_eigenvalues(m: SMatrix<f64, N, N>, n: usize, out: &mut [Complex<f64>;
 /// The bound on the Schur (QR) iterations of one eigenvalue problem: LAPACK
 /// allows 30 per eigenvalue; this is 30 per row of the 16 x 16 companion matrix.
 const MAX_SCHUR_ITERATIONS: usize = 30 * N;
+
+/// The looser convergence threshold of the retried Schur iteration.
+const SCHUR_RETRY_EPS: f64 = 1.0e-12;
 
 /// A rational transfer function in z.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -262,6 +270,29 @@ fn pid_tf(p: &PidParams, ts: f64) -> Tf {
     c
 }
 
+/// The observer's prediction from the commands through the model `model` and
+/// the amplifier `A = an / ad` (pole `e`):
+/// `P(z) = c (zI - phi)^-1 (phi_v A(z) + gamma_cmd + gamma_delayed / z)`.
+fn prediction_tf(model: &PlantParams, tau: f64, ts: f64, delay: f64, an: &Poly, ad: &Poly, e: f64) -> Tf {
+    let gn = nominal_tf(model, ts);
+    let nom = AmplifiedMechanics::zoh_delayed(model, tau, ts, delay);
+    let phi_v = nalgebra::Vector2::new(nom.phi[(0, 2)], nom.phi[(1, 2)]);
+    let gamma_cmd = nalgebra::Vector2::new(nom.gamma[0], nom.gamma[1]);
+    let nv = Poly::from_desc(&nom.mechanical_numerator(&phi_v));
+    let nc = Poly::from_desc(&nom.mechanical_numerator(&gamma_cmd));
+    if nom.is_delayed() {
+        // phi_v A + (gamma_cmd z + gamma_delayed) / z over the common denominator
+        // z (z - e) = ad.
+        let gamma_delayed = nalgebra::Vector2::new(nom.gamma_delayed[0], nom.gamma_delayed[1]);
+        let nd = Poly::from_desc(&nom.mechanical_numerator(&gamma_delayed));
+        let z = Poly::from_asc(&[0.0, 1.0]);
+        let commands = z.mul(&nc).add(&nd).mul(&Poly::from_asc(&[-e, 1.0]));
+        Tf { num: nv.mul(an).add(&commands), den: gn.den.mul(ad) }
+    } else {
+        Tf { num: nv.mul(an).add(&nc.mul(ad)), den: gn.den.mul(ad) }
+    }
+}
+
 /// The blocks of the sampled loops for a kernel on a rig (see the module doc).
 struct Blocks {
     /// The observer's law `H`.
@@ -280,6 +311,36 @@ struct Blocks {
     q_pos: Tf,
     /// The PID baseline, when configured.
     pid: Option<Tf>,
+    /// The stiffened observer (`[observer_model]`), when configured.
+    stiffened: Option<Stiffened>,
+}
+
+/// The blocks of the stiffened observer of `[observer_model]` (see
+/// [`crate::params::ObserverModelParams`]): the nominal observer's `u_N`,
+/// low-passed by the blend `B`, is the prior `pi = B u_N`; the stiffened model
+/// `x_S = P_S w - G_S (u'' + (pi - E w) / ratio)` with `E = voltage A + position F`
+/// (the prior rewritten for the stiffened model through the measured `v = A w`
+/// and `x = F w`), its law `u'' = H_S (x_S - x)`, and `u_c = pi + ratio u''`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Stiffened {
+    /// The blend's low-pass `B`.
+    blend: Tf,
+    /// The stiffened observer's law `H_S`.
+    h: Tf,
+    /// The stiffened mechanics `G_S`.
+    g: Tf,
+    /// The stiffened observer's prediction from the commands `P_S`.
+    p: Tf,
+    /// The rig's amplifier `A`, command to the sampled voltage.
+    amplifier: Tf,
+    /// `T'/T`.
+    ratio: f64,
+    /// `C/den`.
+    voltage: f64,
+    /// `T/den`.
+    position: f64,
+    /// The rig's mechanics' denominator: `F`'s is it times `A`'s.
+    mech_den: Poly,
 }
 
 impl Blocks {
@@ -309,29 +370,56 @@ impl Blocks {
         } else {
             (Poly::from_asc(&[1.0 - e]), Poly::from_asc(&[-e, 1.0]))
         };
-        // The observer's prediction from the commands, with the nominal mechanics:
-        // P(z) = c (zI - phi)^-1 (phi_v A(z) + gamma_cmd + gamma_delayed / z).
-        let nom = AmplifiedMechanics::zoh_delayed(&kernel.nominal, tau, ts, delay);
-        let phi_v = nalgebra::Vector2::new(nom.phi[(0, 2)], nom.phi[(1, 2)]);
-        let gamma_cmd = nalgebra::Vector2::new(nom.gamma[0], nom.gamma[1]);
-        let nv = Poly::from_desc(&nom.mechanical_numerator(&phi_v));
-        let nc = Poly::from_desc(&nom.mechanical_numerator(&gamma_cmd));
-        let p = if nom.is_delayed() {
-            // phi_v A + (gamma_cmd z + gamma_delayed) / z over the common denominator
-            // z (z - e) = ad.
-            let gamma_delayed = nalgebra::Vector2::new(nom.gamma_delayed[0], nom.gamma_delayed[1]);
-            let nd = Poly::from_desc(&nom.mechanical_numerator(&gamma_delayed));
-            let z = Poly::from_asc(&[0.0, 1.0]);
-            let commands = z.mul(&nc).add(&nd).mul(&Poly::from_asc(&[-e, 1.0]));
-            Tf { num: nv.mul(&an).add(&commands), den: gn.den.mul(&ad) }
-        } else {
-            Tf { num: nv.mul(&an).add(&nc.mul(&ad)), den: gn.den.mul(&ad) }
-        };
+        let p = prediction_tf(&kernel.nominal, tau, ts, delay, &an, &ad, e);
         // The compensation's Q-filter on u_c, one cut-off per mode, with its lead.
         let q_open = compensation_tf(kernel.filter.compensation_cutoff_hz, &kernel.filter, ts);
         let q_pos = compensation_tf(kernel.filter.position_compensation_cutoff_hz, &kernel.filter, ts);
         let pid = kernel.pid.as_ref().map(|c| pid_tf(c, ts));
-        Self { h, hc, gn, f, p, q_open, q_pos, pid }
+        let stiffened = kernel.observer_model.map(|m| {
+            let model = m.stiffened(&kernel.nominal);
+            let den = m.small_signal_den_f;
+            let t = kernel.nominal.transformer_ratio_n_per_v;
+            let gb = LowPass::gain_for(m.blend_cutoff_hz, ts);
+            Stiffened {
+                blend: Tf { num: Poly::from_asc(&[0.0, gb]), den: Poly::from_asc(&[gb - 1.0, 1.0]) },
+                h: law(&m.gains(), ts, fg),
+                g: nominal_tf(&model, ts),
+                p: prediction_tf(&model, tau, ts, delay, &an, &ad, e),
+                amplifier: Tf { num: an, den: ad },
+                ratio: model.transformer_ratio_n_per_v / t,
+                voltage: kernel.nominal.capacitance_f / den,
+                position: t / den,
+                mech_den: Poly::from_desc(&Mechanics::zoh(plant, ts).position_tf().1),
+            }
+        });
+        Self { h, hc, gn, f, p, q_open, q_pos, pid, stiffened }
+    }
+
+    /// `M(z)`, the observer's `u_c` per unit of the command `w` (the loop broken
+    /// at the command, the position measured through the rig): without
+    /// `[observer_model]`, `M = H (P - F) / (1 + H G_N)`; with it,
+    /// `M = (B M_N + H_S (ratio (P_S - F) + G_S E)) / (1 + H_S G_S)`, `M_N` the
+    /// former and `E = voltage A + position F`.
+    fn observer_gain(&self, z: Complex<f64>) -> Complex<f64> {
+        let one = Complex::new(1.0, 0.0);
+        let f = self.f.eval(z);
+        let m_n = self.h.eval(z) * (self.p.eval(z) - f) / (one + self.h.eval(z) * self.gn.eval(z));
+        match &self.stiffened {
+            None => m_n,
+            Some(s) => {
+                let (hs, gs) = (s.h.eval(z), s.g.eval(z));
+                let e = s.voltage * s.amplifier.eval(z) + s.position * f;
+                (s.blend.eval(z) * m_n + hs * (s.ratio * (s.p.eval(z) - f) + gs * e)) / (one + hs * gs)
+            }
+        }
+    }
+
+    /// The compensated loop's return ratio at the command, `L = H_c F - Q M`
+    /// (`H_c` absent in open loop), at `z`.
+    fn compensated_return_ratio_at(&self, position: bool, z: Complex<f64>) -> Complex<f64> {
+        let q = if position { &self.q_pos } else { &self.q_open };
+        let first = if position { self.hc.eval(z) * self.f.eval(z) } else { Complex::new(0.0, 0.0) };
+        first - q.eval(z) * self.observer_gain(z)
     }
 
     /// The closed loop from a correction of the position reference's value to
@@ -357,9 +445,7 @@ impl Blocks {
             }
             (Mode::Position, true) => {
                 let c = self.hc.eval(z);
-                let (h, gn, p, q) = (self.h.eval(z), self.gn.eval(z), self.p.eval(z), self.q_pos.eval(z));
-                let obs = one + h * gn;
-                Some(f * (c + k_ff) * obs / ((one + c * f) * obs - q * h * (p - f)))
+                Some(f * (c + k_ff) / (one + self.compensated_return_ratio_at(true, z)))
             }
             _ => None,
         }
@@ -590,6 +676,15 @@ fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Opti
     r.pole_count = n;
     r.spectral_radius = r.poles[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
     if let Some(l) = open_loop {
+        margins(&mut r, &|z| l.eval(z), ts);
+    }
+    r
+}
+
+/// The margins of `r`'s loop from its return ratio `l` at `z`, on the grid of
+/// [`Analysis`].
+fn margins(r: &mut LoopReport, l: &dyn Fn(Complex<f64>) -> Complex<f64>, ts: f64) {
+    {
         r.modulus_margin = f64::INFINITY;
         r.gain_margin = f64::INFINITY;
         r.phase_margin_deg = f64::INFINITY;
@@ -604,7 +699,7 @@ fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Opti
             let f = f_lo * libm::pow(f_hi / f_lo, i as f64 / steps as f64);
             let w = 2.0 * core::f64::consts::PI * f;
             let z = Complex::new(libm::cos(w * ts), libm::sin(w * ts));
-            let lz = l.eval(z);
+            let lz = l(z);
             let d = modulus(lz + 1.0);
             if d < r.modulus_margin {
                 r.modulus_margin = d;
@@ -644,7 +739,6 @@ fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Opti
         }
         r.sensitivity_peak = 1.0 / r.modulus_margin;
     }
-    r
 }
 
 /// The frequency between `f0` and `f1` (log-spaced) where `y` (linear in
@@ -745,6 +839,7 @@ fn balance(a: &mut SMatrix<f64, N, N>, n: usize) {
 /// the roots of the expanded characteristic polynomial of the same loop are not.
 /// `None` if a block has no realisation, the states exceed [`N`], the algebraic
 /// loop is singular, or the eigenvalue iteration does not converge.
+#[allow(clippy::too_many_arguments)]
 fn interconnected_poles(
     hc: Option<&Tf>,
     f: &Tf,
@@ -752,12 +847,18 @@ fn interconnected_poles(
     h: &Tf,
     gn: &Tf,
     p: &Tf,
+    stiffened: Option<&Stiffened>,
     out: &mut [Complex<f64>; N],
 ) -> Option<usize> {
-    // Block order, also of the outputs y and inputs u: H, H_c, Q, F, P, G_N.
+    // Block order, also of the outputs y and inputs u: H, H_c, Q, F, P, G_N, and
+    // with `[observer_model]` B, H_S, P_S, G_S, A (zero blocks without it).
     let zero = Tf { num: Poly::from_asc(&[0.0]), den: Poly::one() };
-    let blocks = [h, hc.unwrap_or(&zero), q, f, p, gn].map(StateSpace::of);
-    let mut offset = [0usize; 6];
+    let (bl, hs, ps, gs, am) = match stiffened {
+        Some(s) => (&s.blend, &s.h, &s.p, &s.g, &s.amplifier),
+        None => (&zero, &zero, &zero, &zero, &zero),
+    };
+    let blocks = [h, hc.unwrap_or(&zero), q, f, p, gn, bl, hs, ps, gs, am].map(StateSpace::of);
+    let mut offset = [0usize; 11];
     let mut total = 0;
     for (i, b) in blocks.iter().enumerate() {
         offset[i] = total;
@@ -766,19 +867,43 @@ fn interconnected_poles(
     if total > N {
         return None;
     }
-    // u = M y: u_H = y_P - y_G - y_F, u_Hc = -y_F, u_Q = y_H, u_F = u_P = y_Hc + y_Q, u_G = y_H.
-    let m = SMatrix::<f64, 6, 6>::from_row_slice(&[
-        0.0, 0.0, 0.0, -1.0, 1.0, -1.0, //
-        0.0, 0.0, 0.0, -1.0, 0.0, 0.0, //
-        1.0, 0.0, 0.0, 0.0, 0.0, 0.0, //
-        0.0, 1.0, 1.0, 0.0, 0.0, 0.0, //
-        0.0, 1.0, 1.0, 0.0, 0.0, 0.0, //
-        1.0, 0.0, 0.0, 0.0, 0.0, 0.0, //
-    ]);
+    // u = M y: u_H = y_P - y_G - y_F, u_Hc = -y_F, u_F = u_P = y_Hc + y_Q, u_G = y_H;
+    // u_Q = u_c: y_H, or with `[observer_model]` y_B + ratio y_HS, and then
+    // u_B = y_H, u_HS = y_PS - y_GS - y_F, u_PS = u_A = y_Hc + y_Q,
+    // u_GS = y_HS + (y_B - voltage y_A - position y_F) / ratio.
+    let mut m = SMatrix::<f64, 11, 11>::zeros();
+    m[(0, 4)] = 1.0;
+    m[(0, 5)] = -1.0;
+    m[(0, 3)] = -1.0;
+    m[(1, 3)] = -1.0;
+    for row in [3, 4] {
+        m[(row, 1)] = 1.0;
+        m[(row, 2)] = 1.0;
+    }
+    m[(5, 0)] = 1.0;
+    match stiffened {
+        None => m[(2, 0)] = 1.0,
+        Some(s) => {
+            m[(2, 6)] = 1.0;
+            m[(2, 7)] = s.ratio;
+            m[(6, 0)] = 1.0;
+            m[(7, 8)] = 1.0;
+            m[(7, 9)] = -1.0;
+            m[(7, 3)] = -1.0;
+            for row in [8, 10] {
+                m[(row, 1)] = 1.0;
+                m[(row, 2)] = 1.0;
+            }
+            m[(9, 7)] = 1.0;
+            m[(9, 6)] = 1.0 / s.ratio;
+            m[(9, 10)] = -s.voltage / s.ratio;
+            m[(9, 3)] = -s.position / s.ratio;
+        }
+    }
     let mut a = SMatrix::<f64, N, N>::zeros();
-    let mut b = SMatrix::<f64, N, 6>::zeros();
-    let mut c = SMatrix::<f64, 6, N>::zeros();
-    let mut d = SMatrix::<f64, 6, 6>::zeros();
+    let mut b = SMatrix::<f64, N, 11>::zeros();
+    let mut c = SMatrix::<f64, 11, N>::zeros();
+    let mut d = SMatrix::<f64, 11, 11>::zeros();
     for (i, blk) in blocks.iter().enumerate() {
         let blk = blk.as_ref()?;
         let o = offset[i];
@@ -792,7 +917,7 @@ fn interconnected_poles(
         d[(i, i)] = blk.d;
     }
     // y = C x + D M y, so y = (I - D M)^-1 C x and x+ = (A + B M (I - D M)^-1 C) x.
-    let solve = (SMatrix::<f64, 6, 6>::identity() - d * m).try_inverse()?;
+    let solve = (SMatrix::<f64, 11, 11>::identity() - d * m).try_inverse()?;
     let mut closed = a + b * m * solve * c;
     if closed.iter().any(|v| !v.is_finite()) {
         return None;
@@ -818,6 +943,47 @@ fn compensated_return_ratio(hc: Option<&Tf>, f: &Tf, q: &Tf, h: &Tf, gn: &Tf, p:
         Some(hc) => {
             let first = hc.num.checked_mul(&f.num)?.checked_mul(&q.den)?.checked_mul(obs_char)?.checked_mul(&p.den)?;
             Some(Tf { num: first.sub(&hc.den.checked_mul(&num)?), den: hc.den.checked_mul(&den)? })
+        }
+    }
+}
+
+/// The return ratio of a compensated loop with the stiffened observer,
+/// `L = H_c F - Q M` with `M` of [`Blocks::observer_gain`], as one rational
+/// function (`H_c` absent in open loop). With `P = N_P / (D_G A_d)`,
+/// `P_S = N_PS / (D_GS A_d)` and `F = N_F / D_F`, `D_F = D_mech A_d`:
+/// `M = (N_B N_H (N_P D_F - N_F D_P) D_HS D_GS + N_HS T_2 D_B O_N) / (D_B O_N A_d D_F O_S)`
+/// with `O_N`, `O_S` the two observers' characteristic polynomials and
+/// `T_2 = ratio (N_PS D_F - N_F D_PS) + N_GS (voltage N_A D_mech + position N_F) A_d`.
+/// `None` if its degree exceeds the capacity.
+fn stiffened_return_ratio(hc: Option<&Tf>, b: &Blocks, q: &Tf, s: &Stiffened) -> Option<Tf> {
+    let (f, h, gn, p) = (&b.f, &b.h, &b.gn, &b.p);
+    let ad = &s.amplifier.den;
+    let obs_n = h.den.checked_mul(&gn.den)?.add(&h.num.checked_mul(&gn.num)?);
+    let obs_s = s.h.den.checked_mul(&s.g.den)?.add(&s.h.num.checked_mul(&s.g.num)?);
+    let pf = p.num.checked_mul(&f.den)?.sub(&f.num.checked_mul(&p.den)?);
+    let psf = s.p.num.checked_mul(&f.den)?.sub(&f.num.checked_mul(&s.p.den)?);
+    let direct = s.amplifier.num.checked_mul(&s.mech_den)?.scale(s.voltage).add(&f.num.scale(s.position));
+    let t2 = psf.scale(s.ratio).add(&s.g.num.checked_mul(&direct)?.checked_mul(ad)?);
+    let m_num = s
+        .blend
+        .num
+        .checked_mul(&h.num)?
+        .checked_mul(&pf)?
+        .checked_mul(&s.h.den)?
+        .checked_mul(&s.g.den)?
+        .add(&s.h.num.checked_mul(&t2)?.checked_mul(&s.blend.den)?.checked_mul(&obs_n)?);
+    // M's denominator without D_F (which F's numerator shares with H_c F).
+    let m_den_f = s.blend.den.checked_mul(&obs_n)?.checked_mul(ad)?.checked_mul(&obs_s)?;
+    let m_den = m_den_f.checked_mul(&f.den)?;
+    let qm_num = q.num.checked_mul(&m_num)?;
+    match hc {
+        None => Some(Tf { num: qm_num.scale(-1.0), den: q.den.checked_mul(&m_den)? }),
+        Some(hc) => {
+            let first = hc.num.checked_mul(&f.num)?.checked_mul(&q.den)?.checked_mul(&m_den_f)?;
+            Some(Tf {
+                num: first.sub(&hc.den.checked_mul(&qm_num)?),
+                den: hc.den.checked_mul(&q.den)?.checked_mul(&m_den)?,
+            })
         }
     }
 }
@@ -862,6 +1028,10 @@ pub struct Analysis {
     pub learning_compensated_position: Option<LoopReport>,
     /// The same on the small-signal plant.
     pub small_signal_learning_compensated_position: Option<LoopReport>,
+    /// The stiffened observer's own loop, `1 + H_S G_S = 0` (`None`: no
+    /// `[observer_model]`). Its coupling with the nominal observer and the rig
+    /// is in the compensated loops.
+    pub stiffened_observer: Option<LoopReport>,
 }
 
 /// The stack as small, fast motions see it. For an increment, (*) of
@@ -889,6 +1059,12 @@ impl Analysis {
         let [_, small_signal_position, small_signal_compensated_open_loop, small_signal_compensated_position, ss_pid] =
             Self::loops(kernel, &small_signal_plant(plant));
         let configured = kernel.pid.is_some();
+        let stiffened_observer = kernel.observer_model.map(|m| {
+            let ts = kernel.sample_time_s;
+            let fg = LowPass::gain_for(kernel.filter.velocity_cutoff_hz, ts);
+            let (h, g) = (law(&m.gains(), ts, fg), nominal_tf(&m.stiffened(&kernel.nominal), ts));
+            report(&h.den.mul(&g.den).add(&h.num.mul(&g.num)), Some(&h.series(&g)), ts)
+        });
         let learning = kernel.learning.and_then(|l| l.controller).map(|_| {
             let k = learning_kernel(kernel);
             let [_, pos, _, comp, _] = Self::loops(&k, plant);
@@ -909,6 +1085,7 @@ impl Analysis {
             small_signal_compensated_position,
             pid_position: configured.then_some(pid),
             small_signal_pid_position: configured.then_some(ss_pid),
+            stiffened_observer,
         }
     }
 
@@ -923,13 +1100,23 @@ impl Analysis {
         // with the stack's poles in it twice, are ill-conditioned for a slow mode
         // sampled fast).
         let mut open_poles = [Complex::new(0.0, 0.0); N];
-        let n_open = interconnected_poles(None, f, &b.q_open, h, gn, p, &mut open_poles);
+        let st = b.stiffened.as_ref();
+        let n_open = interconnected_poles(None, f, &b.q_open, h, gn, p, st, &mut open_poles);
         let mut comp_poles = [Complex::new(0.0, 0.0); N];
-        let n_comp = interconnected_poles(Some(hc), f, &b.q_pos, h, gn, p, &mut comp_poles);
+        let n_comp = interconnected_poles(Some(hc), f, &b.q_pos, h, gn, p, st, &mut comp_poles);
         let l_obs = h.series(gn);
         let l_pos = hc.series(f);
-        let l_open = compensated_return_ratio(None, f, &b.q_open, h, gn, p, &obs_char);
-        let l_comp = compensated_return_ratio(Some(hc), f, &b.q_pos, h, gn, p, &obs_char);
+        let (l_open, l_comp) = match st {
+            None => (
+                compensated_return_ratio(None, f, &b.q_open, h, gn, p, &obs_char),
+                compensated_return_ratio(Some(hc), f, &b.q_pos, h, gn, p, &obs_char),
+            ),
+            Some(s) => {
+                (stiffened_return_ratio(None, &b, &b.q_open, s), stiffened_return_ratio(Some(hc), &b, &b.q_pos, s))
+            }
+        };
+        let open = report_with_poles(open_poles, n_open, l_open.as_ref(), ts);
+        let comp = report_with_poles(comp_poles, n_comp, l_comp.as_ref(), ts);
         let pid = b.pid.map(|c| {
             let char = c.den.mul(&f.den).add(&c.num.mul(&f.num));
             report(&char, Some(&c.series(f)), ts)
@@ -937,8 +1124,8 @@ impl Analysis {
         [
             report(&obs_char, Some(&l_obs), ts),
             report(&pos_char, Some(&l_pos), ts),
-            report_with_poles(open_poles, n_open, l_open.as_ref(), ts),
-            report_with_poles(comp_poles, n_comp, l_comp.as_ref(), ts),
+            open,
+            comp,
             pid.unwrap_or(EMPTY_REPORT),
         ]
     }
@@ -977,6 +1164,7 @@ impl Analysis {
             ("small-signal learning position", &self.small_signal_learning_position),
             ("learning compensated position", &self.learning_compensated_position),
             ("small-signal learning compensated position", &self.small_signal_learning_compensated_position),
+            ("stiffened observer", &self.stiffened_observer),
         ] {
             if let Some(r) = r.filter(|r| !r.is_stable()) {
                 return Err(UnstableLoop { loop_name: name, spectral_radius: r.spectral_radius });
@@ -1047,9 +1235,49 @@ mod tests {
         assert_eq!((num[N], den[N - 1], den[N]), (k, 1.0, -1.0));
     }
 
+    /// The default configuration without `[observer_model]`, with the round-3
+    /// gains and filters (docs/gains.md), which are stable without it.
+    fn round_3() -> crate::config::Config {
+        let mut cfg = crate::config::Config::default_config().expect("valid");
+        cfg.observer_model = None;
+        cfg.observer = SmcGains { c: 10500.0, d: 20800.0, k_u: 0.0103 };
+        cfg.controller = SmcGains { c: 296000.0, d: 200000.0, k_u: 2.15e-5 };
+        cfg.filter.velocity_cutoff_hz = 2050.0;
+        cfg.filter.compensation_cutoff_hz = 695.0;
+        cfg.filter.position_compensation_cutoff_hz = 176.0;
+        cfg.filter.compensation_lead_s = 2.3e-5;
+        cfg.filter.compensation_lead_cutoff_hz = 466.0;
+        cfg.validate().expect("the round-3 configuration is valid");
+        cfg
+    }
+
+    #[test]
+    fn stiffened_return_ratios_equal_the_blocks() {
+        let cfg = crate::config::Config::default_config().expect("valid");
+        assert!(cfg.observer_model.is_some());
+        for delay in [0.0, 0.5e-4, 1e-4] {
+            let mut k = cfg.kernel_params();
+            k.delay_s = delay;
+            for plant in [cfg.plant, small_signal_plant(&cfg.plant)] {
+                let b = Blocks::new(&k, &plant);
+                let s = b.stiffened.as_ref().expect("stiffened");
+                for (position, hc, q) in [(false, None, &b.q_open), (true, Some(&b.hc), &b.q_pos)] {
+                    let l = stiffened_return_ratio(hc, &b, q, s).expect("within the capacity");
+                    for f_hz in [1.0, 37.0, 600.0, 2000.0, 4900.0] {
+                        let w = 2.0 * core::f64::consts::PI * f_hz * k.sample_time_s;
+                        let z = Complex::new(libm::cos(w), libm::sin(w));
+                        let (a, e) = (l.eval(z), b.compensated_return_ratio_at(position, z));
+                        // Near z = 1 the expanded polynomials lose a few digits.
+                        assert!(modulus(a - e) <= 1e-4 * (1.0 + modulus(e)), "{delay} {position} {f_hz}: {a} vs {e}");
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn compensated_return_ratios_carry_the_closed_loop_poles() {
-        let cfg = crate::config::Config::default_config().expect("valid");
+        let cfg = round_3();
         let a = cfg.analysis();
         for r in [
             &a.compensated_position,
@@ -1142,6 +1370,7 @@ mod tests {
         // in F, P and G_N, cluster near z = 1 (docs/tuning.md, "slow modes sampled fast").
         let cfg = crate::config::Config::default_config().expect("valid");
         let mut kernel = cfg.kernel_params();
+        kernel.observer_model = None;
         let ts = 2.0e-5;
         kernel.sample_time_s = ts;
         let (m, k, t) = (0.1, 1.0e6, 1.33);
@@ -1175,7 +1404,7 @@ mod tests {
         let zero = Tf { num: Poly::from_asc(&[0.0]), den: Poly::one() };
         for (hc, name) in [(Some(&hc), "compensated position"), (None, "compensated open loop")] {
             let mut poles = [Complex::new(0.0, 0.0); N];
-            let n = interconnected_poles(hc, &f, &q, &h, &gn, &p, &mut poles).expect("computable");
+            let n = interconnected_poles(hc, &f, &q, &h, &gn, &p, None, &mut poles).expect("computable");
             let radius = poles[..n].iter().fold(0.0f64, |a, z| a.max(modulus(*z)));
             let rate = simulated_rate(&[&h, hc.unwrap_or(&zero), &q, &f, &p, &gn], 400_000, 200_000);
             assert!(radius < 1.0, "{name}: {radius}");

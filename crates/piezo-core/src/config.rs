@@ -11,8 +11,8 @@ use crate::analysis::{learning_convergence, Analysis, UnstableLoop};
 use crate::kernel::Mode;
 use crate::learning::LearningParams;
 use crate::params::{
-    AmplifierParams, FilterParams, KernelParams, LimitsParams, LoopParams, ParamError, PlantParams, Prefix, RigParams,
-    SensorParams, SimulatorParams, SmcGains,
+    AmplifierParams, FilterParams, KernelParams, LimitsParams, LoopParams, ObserverModelParams, ParamError,
+    PlantParams, Prefix, RigParams, SensorParams, SimulatorParams, SmcGains,
 };
 use crate::pid::PidParams;
 use crate::plant::ExternalForce;
@@ -339,6 +339,9 @@ pub struct Config {
     /// The learned feed-forward, optional.
     #[serde(default)]
     pub learning: Option<LearningParams>,
+    /// The stiffened observer blended above the nominal one (default: none).
+    #[serde(default)]
+    pub observer_model: Option<ObserverModelParams>,
     /// Scenarios by name.
     #[serde(default)]
     pub scenario: BTreeMap<String, ScenarioConfig>,
@@ -475,6 +478,7 @@ impl Config {
             limits: self.limits,
             pid: self.pid,
             learning: self.learning,
+            observer_model: self.observer_model,
         }
     }
 

@@ -134,6 +134,8 @@ pub struct Kernel {
     mode: Mode,
     compensation: bool,
     observer: DisturbanceObserver,
+    /// The stiffened observer and the blend's low-pass (`[observer_model]`).
+    stiffened: Option<(DisturbanceObserver, LowPass)>,
     hysteresis: HysteresisEstimator,
     hysteresis_input: LowPass,
     compensation_filter: LowPass,
@@ -195,14 +197,22 @@ impl Kernel {
             params,
             mode,
             compensation,
-            observer: DisturbanceObserver::new(
-                n,
-                amp.time_constant_s,
-                params.observer,
-                ts,
-                params.filter.velocity_cutoff_hz,
-            )
-            .with_delay(params.delay_s),
+            observer: DisturbanceObserver::new(n, amp.time_constant_s, params.observer, ts, filter.velocity_cutoff_hz)
+                .with_delay(params.delay_s),
+            stiffened: params.observer_model.map(|m| {
+                (
+                    DisturbanceObserver::stiffened(
+                        n,
+                        &m,
+                        amp.time_constant_s,
+                        m.gains(),
+                        ts,
+                        filter.velocity_cutoff_hz,
+                    )
+                    .with_delay(params.delay_s),
+                    LowPass::new(m.blend_cutoff_hz, ts),
+                )
+            }),
             hysteresis: HysteresisEstimator::new(Duhem {
                 params: n.hysteresis,
                 capacitance_f: n.capacitance_f,
@@ -338,6 +348,10 @@ impl Kernel {
     /// Clears a fault or a stop and restarts all estimators from the next measurement.
     pub fn reset(&mut self) {
         self.observer.reset();
+        if let Some((o, l)) = &mut self.stiffened {
+            o.reset();
+            l.reset();
+        }
         self.hysteresis.reset();
         self.hysteresis_input.reset();
         self.compensation_filter.reset();
@@ -454,7 +468,15 @@ impl Kernel {
         }
 
         // Disturbance observer and the estimates that hang on it.
-        let obs = self.observer.update(x, v, self.last_output_v);
+        let mut obs = self.observer.update(x, v, self.last_output_v);
+        if let Some((stiff, blend)) = &mut self.stiffened {
+            // u_c = u_S + LP(u_N - u_S): the nominal observer's u_c below the
+            // blend's cut-off, the stiffened one's above it.
+            let prior = blend.update(obs.u_c_v);
+            let s = stiff.update_with_prior(x, v, self.last_output_v, prior);
+            obs.u_c_v = s.u_c_v;
+            obs.f_d_hat_n = s.f_d_hat_n;
+        }
         telemetry.observer = obs;
         let x_hys = self.hysteresis_input.update(x);
         // The v_h estimate only feeds the force estimate: an ill-posed state is a

@@ -53,7 +53,7 @@ use nalgebra::Vector2;
 
 use crate::discrete::{AmplifiedMechanics, Mechanics};
 use crate::filter::VelocityEstimator;
-use crate::params::{PlantParams, SmcGains};
+use crate::params::{ObserverModelParams, PlantParams, SmcGains};
 use crate::smc::IncrementalSmc;
 
 /// What the observer yields each period.
@@ -81,11 +81,27 @@ pub struct DisturbanceObserver {
     nominal_amplifier_tau_s: f64,
     sample_time_s: f64,
     nominal: PlantParams,
+    transformer_ratio_n_per_v: f64,
     c: f64,
     law: IncrementalSmc,
     velocity: VelocityEstimator,
     state: Vector2<f64>,
     started: bool,
+    rebuild: Option<Rebuild>,
+    /// The model's input over the period that just ended besides `v`: the
+    /// law's output plus the prior (a stiffened observer's).
+    model_u: f64,
+    /// Whether the observer runs with a prior (`update_with_prior`).
+    with_prior: bool,
+}
+
+/// How a stiffened observer rebuilds `u_c` from its law's output `u'` and the
+/// measurements: `u_c = voltage v + position x + ratio u'`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Rebuild {
+    voltage: f64,
+    position: f64,
+    ratio: f64,
 }
 
 /// Largest `|u_c|` the observer accumulates, in V (anti-windup bound).
@@ -113,12 +129,42 @@ impl DisturbanceObserver {
             nominal_amplifier_tau_s: amplifier_tau_s,
             sample_time_s,
             nominal,
+            transformer_ratio_n_per_v: nominal.transformer_ratio_n_per_v,
             c: gains.c,
             law: IncrementalSmc::new(gains, sample_time_s, -U_C_LIMIT_V, U_C_LIMIT_V),
             velocity: VelocityEstimator::new(velocity_cutoff_hz, sample_time_s),
             state: Vector2::zeros(),
             started: false,
+            rebuild: None,
+            model_u: 0.0,
+            with_prior: false,
         }
+    }
+
+    /// An observer whose model is the nominal model stiffened by the hysteresis
+    /// at `model` (see [`ObserverModelParams`]): it runs (9) with
+    /// `k' = k + T^2/den`, `T' = T (1 - C/den)`, its law drives `x_hat` to `x`
+    /// with `u'`, and it yields `u_c = (C v + T x)/den + (T'/T) u'`, so that
+    /// `T_N u_c` is the lumped disturbance `F_d` of (8) as with the nominal model.
+    pub fn stiffened(
+        nominal: PlantParams,
+        model: &ObserverModelParams,
+        amplifier_tau_s: f64,
+        gains: SmcGains,
+        sample_time_s: f64,
+        velocity_cutoff_hz: f64,
+    ) -> Self {
+        let stiff = model.stiffened(&nominal);
+        let den = model.small_signal_den_f;
+        let mut obs = Self::new(stiff, amplifier_tau_s, gains, sample_time_s, velocity_cutoff_hz);
+        let t = nominal.transformer_ratio_n_per_v;
+        obs.rebuild = Some(Rebuild {
+            voltage: nominal.capacitance_f / den,
+            position: t / den,
+            ratio: stiff.transformer_ratio_n_per_v / t,
+        });
+        obs.transformer_ratio_n_per_v = t;
+        obs
     }
 
     /// The same observer for a rig whose commands take effect `delay_s` after
@@ -136,6 +182,7 @@ impl DisturbanceObserver {
     pub fn reset(&mut self) {
         self.started = false;
         self.law.reset_to(0.0);
+        self.model_u = 0.0;
         self.velocity.reset();
         self.state = Vector2::zeros();
     }
@@ -147,6 +194,7 @@ impl DisturbanceObserver {
         self.last_v = v_v;
         self.previous_command_v = v_v;
         self.law.reset_to(u_c_v);
+        self.model_u = u_c_v;
         self.velocity.reset();
         self.started = true;
     }
@@ -161,7 +209,7 @@ impl DisturbanceObserver {
                 + self.voltage_gain * self.last_v
                 + self.command_gain * last_command_v
                 + self.delayed_command_gain * self.previous_command_v
-                - self.mech.gamma * self.law.output();
+                - self.mech.gamma * self.model_u;
             self.last_v = v_v;
             self.previous_command_v = last_command_v;
         } else {
@@ -171,18 +219,51 @@ impl DisturbanceObserver {
             // the static disturbance v - k x / T.
             self.started = true;
             self.state = Vector2::new(x_m, 0.0);
-            let u0 = v_v - self.nominal.stiffness_n_per_m / self.nominal.transformer_ratio_n_per_v * x_m;
+            // With a prior (`update_with_prior`) the prior carries that value.
+            let u0 = if self.with_prior {
+                0.0
+            } else {
+                v_v - self.nominal.stiffness_n_per_m / self.nominal.transformer_ratio_n_per_v * x_m
+            };
             self.law.reset_to(u0);
         }
         let e = x_m - self.state[0];
         let sigma = self.velocity.update(e) + self.c * e;
-        let u_c = self.law.update(sigma, -1.0);
+        let u = self.law.update(sigma, -1.0);
+        self.model_u = u;
+        let u_c = match self.rebuild {
+            Some(r) => r.voltage * v_v + r.position * x_m + r.ratio * u,
+            None => u,
+        };
         ObserverOutput {
             x_hat_m: self.state[0],
             u_c_v: u_c,
-            f_d_hat_n: self.nominal.transformer_ratio_n_per_v * u_c,
+            f_d_hat_n: self.transformer_ratio_n_per_v * u_c,
             sigma_m_per_s: sigma,
         }
+    }
+}
+
+impl DisturbanceObserver {
+    /// One period of a stiffened observer with a prior estimate `prior_u_c_v`
+    /// of `u_c` (in V, e.g. the nominal observer's, low-passed): the model's
+    /// input is the prior rewritten for the stiffened model,
+    /// `(prior - (C v + T x)/den) / (T'/T)`, plus the law's output `u''`, so the
+    /// law only tracks the prior's error and `u_c = prior + (T'/T) u''`. On an
+    /// observer of the nominal model the prior is added as it is.
+    #[inline]
+    pub fn update_with_prior(&mut self, x_m: f64, v_v: f64, last_command_v: f64, prior_u_c_v: f64) -> ObserverOutput {
+        self.with_prior = true;
+        let mut out = self.update(x_m, v_v, last_command_v);
+        let (prior, ratio) = match self.rebuild {
+            Some(r) => ((prior_u_c_v - r.voltage * v_v - r.position * x_m) / r.ratio, r.ratio),
+            None => (prior_u_c_v, 1.0),
+        };
+        // update() set model_u to the law's output and u_c to its rebuild.
+        self.model_u += prior;
+        out.u_c_v = prior_u_c_v + ratio * self.law.output();
+        out.f_d_hat_n = self.transformer_ratio_n_per_v * out.u_c_v;
+        out
     }
 }
 
@@ -240,5 +321,40 @@ mod tests {
         assert!((u_c - 12.0).abs() < 1e-6, "u_c recovers the disturbance: {u_c}");
         let (_, last_bad, _) = run(false);
         assert!(last_bad.is_nan() || last_bad >= 1e-6, "the opposite sign diverges: {last_bad}");
+    }
+
+    /// A stiffened observer on a rig that is its stiffened model plus a constant
+    /// disturbance, started 1 um off and with a wrong prior: `x_hat` converges to
+    /// `x` and `u_c = prior + (T'/T) u''` to the disturbance in the nominal model's
+    /// volts, `(C v + T x)/den + (T'/T) delta`.
+    #[test]
+    fn stiffened_observer_with_a_prior_converges_to_the_disturbance() {
+        let ts = 1e-4;
+        let p = nominal();
+        let model = ObserverModelParams {
+            small_signal_den_f: 7.5e-6,
+            c: 11060.0,
+            d: 21550.0,
+            k_u: 0.0045,
+            blend_cutoff_hz: 600.0,
+        };
+        let stiff = model.stiffened(&p);
+        let mech = Mechanics::zoh(&stiff, ts);
+        let mut obs = DisturbanceObserver::stiffened(p, &model, 20e-6, model.gains(), ts, 2318.0);
+        let (v, delta) = (60.0, 5.0);
+        let x_eq = stiff.transformer_ratio_n_per_v * (v - delta) / stiff.stiffness_n_per_m;
+        let den = model.small_signal_den_f;
+        let ratio = stiff.transformer_ratio_n_per_v / p.transformer_ratio_n_per_v;
+        let expected = (p.capacitance_f * v + p.transformer_ratio_n_per_v * x_eq) / den + ratio * delta;
+        let mut s = Vector2::new(x_eq, 0.0);
+        obs.start_at(x_eq + 1.0e-6, 0.0, v);
+        let mut out = ObserverOutput::default();
+        for _ in 0..4000 {
+            s = mech.phi * s + mech.gamma * (v - delta);
+            out = obs.update_with_prior(s[0], v, v, 0.0);
+        }
+        assert!((s[0] - out.x_hat_m).abs() < 1e-12, "x_hat converges: {}", s[0] - out.x_hat_m);
+        assert!((out.u_c_v - expected).abs() < 1e-6, "u_c {} against {expected}", out.u_c_v);
+        assert!((out.f_d_hat_n - p.transformer_ratio_n_per_v * expected).abs() < 1e-5);
     }
 }

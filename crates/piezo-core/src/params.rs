@@ -378,6 +378,7 @@ impl SmcGains {
             GainTable::LearningController => {
                 ("learning.controller.c", "learning.controller.d", "learning.controller.k_u")
             }
+            GainTable::ObserverModel => ("observer_model.c", "observer_model.d", "observer_model.k_u"),
         };
         limit::RATE_PER_S.check(c, self.c)?;
         limit::RATE_PER_S.check(d, self.d)?;
@@ -396,6 +397,8 @@ pub enum GainTable {
     ForceController,
     /// `[learning.controller]`
     LearningController,
+    /// `[observer_model]`
+    ObserverModel,
 }
 
 /// Measurement filtering: the paper's "cut-off filter" and the velocity estimate.
@@ -627,6 +630,76 @@ pub struct KernelParams {
     pub pid: Option<crate::pid::PidParams>,
     /// The learned feed-forward (`None`: not configured).
     pub learning: Option<crate::learning::LearningParams>,
+    /// The stiffened observer blended above the nominal one (`[observer_model]`;
+    /// `None`: the nominal observer (9)-(14) alone).
+    pub observer_model: Option<ObserverModelParams>,
+}
+
+/// A second, stiffened disturbance observer (`[observer_model]`, docs/gains.md,
+/// "round 4"), blended above the nominal one.
+///
+/// While the Duhem state moves, an increment obeys `dv_h = (C dv + T dx) / den`
+/// ((*) of [`crate::duhem`]), so the stack is the small-signal plant with
+/// `k' = k + T^2/den` and `T' = T (1 - C/den)`: its mode (11-12 kHz on the
+/// reference rig) aliases to 1.6-2 kHz, where the nominal model (9) has nothing,
+/// and the nominal observer puts that mismatch into `u_c`. The stiffened observer
+/// runs (9)-(14) on that plant at a fixed `den = small_signal_den_f`, with its own
+/// law (`c`, `d`, `k_u`). Its prior is the nominal observer's `u_c` low-passed at
+/// `blend_cutoff_hz`, `pi`, rewritten for the stiffened model through the measured
+/// `v` and `x`: the model's input is `(pi - (C v + T x)/den) / (T'/T) + u''`, and
+/// `u_c = pi + (T'/T) u''` (an exact rewrite of the force `T (v - v_h)`). So below
+/// the blend's cut-off `u_c` is the nominal observer's, above it the stiffened
+/// one's, whose law only tracks the prior's error. `T_N u_c` stays `F_d` of (8).
+/// The loop analysis models both observers and the blend, and refuses gains that
+/// make any loop unstable (the stiffened observer's own loop included).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+pub struct ObserverModelParams {
+    /// The Duhem coefficient `den` (F) at which the model is stiffened; must
+    /// exceed the nominal capacitance (so that `T' > 0`).
+    pub small_signal_den_f: f64,
+    /// The stiffened observer's law (14): `c` (1/s), `d` (1/s), `k_u` (V s^2/m).
+    pub c: f64,
+    /// See `c`.
+    pub d: f64,
+    /// See `c`.
+    pub k_u: f64,
+    /// Cut-off (Hz) of the complementary blend: below it the compensation
+    /// follows the nominal observer's `u_c`, above it the stiffened one's.
+    pub blend_cutoff_hz: f64,
+}
+
+impl ObserverModelParams {
+    /// Checks `small_signal_den_f` against the nominal capacitance.
+    pub fn validate(&self, nominal: &PlantParams) -> Result<(), ParamError> {
+        let den = self.small_signal_den_f;
+        if !(den.is_finite() && den > nominal.capacitance_f && den < 1.0) {
+            return Err(ParamError {
+                field: "observer_model.small_signal_den_f",
+                reason: "must be finite, above nominal.capacitance_f (T' = T (1 - C/den) > 0) and below 1 F",
+                value: den,
+            });
+        }
+        SmcGains { c: self.c, d: self.d, k_u: self.k_u }.validate(GainTable::ObserverModel)?;
+        limit::CUTOFF_HZ.check("observer_model.blend_cutoff_hz", self.blend_cutoff_hz)?;
+        Ok(())
+    }
+
+    /// The stiffened observer's gains.
+    pub fn gains(&self) -> SmcGains {
+        SmcGains { c: self.c, d: self.d, k_u: self.k_u }
+    }
+
+    /// The nominal model stiffened at `den`: `k + T^2/den`, `T (1 - C/den)`.
+    pub fn stiffened(&self, nominal: &PlantParams) -> PlantParams {
+        let den = self.small_signal_den_f;
+        let t = nominal.transformer_ratio_n_per_v;
+        PlantParams {
+            transformer_ratio_n_per_v: t * (1.0 - nominal.capacitance_f / den),
+            stiffness_n_per_m: nominal.stiffness_n_per_m + t * t / den,
+            ..*nominal
+        }
+    }
 }
 
 impl KernelParams {
@@ -640,6 +713,9 @@ impl KernelParams {
         self.controller.validate(GainTable::Controller)?;
         self.force_controller.validate(GainTable::ForceController)?;
         self.filter.validate(self.sample_time_s)?;
+        if let Some(m) = &self.observer_model {
+            m.validate(&self.nominal)?;
+        }
         if let Some(pid) = &self.pid {
             pid.validate(self.sample_time_s)?;
         }

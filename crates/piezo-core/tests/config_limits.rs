@@ -44,7 +44,7 @@ fn extreme_values_are_refused_by_name() {
         ("time_constant_s", "1e-300", "amplifier.time_constant_s"),
         ("compensation_cutoff_hz", "nan", "filter.compensation_cutoff_hz"),
         ("compensation_cutoff_hz", "-inf", "filter.compensation_cutoff_hz"),
-        ("c = 10500.0", "1e300", "observer.c"),
+        ("c = 9206.0", "1e300", "observer.c"),
         ("sample_time_s", "1e-300", "loop.sample_time_s"),
         ("slew_rate_v_per_s", "inf", "limits.slew_rate_v_per_s"),
     ] {
@@ -60,8 +60,15 @@ fn loop_delay_is_at_most_one_period() {
     let ts = Config::default_config().unwrap().loop_.sample_time_s;
     for ok in [0.0, 0.5 * ts, ts] {
         let text = with_line("sample_time_s", &format!("sample_time_s = {ts:e}\ndelay_s = {ok:e}"));
-        let cfg = Config::from_toml_str(&text).unwrap_or_else(|e| panic!("delay {ok}: {e}"));
-        assert_eq!(cfg.loop_.delay_s, ok);
+        match Config::from_toml_str(&text) {
+            Ok(cfg) => assert_eq!(cfg.loop_.delay_s, ok),
+            // The default gains are chosen for no delay: at one period the loop
+            // analysis refuses them (gains for each delay: docs/gains.md), not the range.
+            Err(e) => {
+                let msg = e.to_string();
+                assert!(ok == ts && msg.contains("unstable") && !msg.contains("loop.delay_s"), "delay {ok}: {msg}");
+            }
+        }
     }
     for bad in ["-1e-9", "2.0e-4", "nan", "inf"] {
         let msg = error_of(&with_line("sample_time_s", &format!("sample_time_s = {ts:e}\ndelay_s = {bad}")));

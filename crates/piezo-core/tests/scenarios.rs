@@ -50,7 +50,8 @@ fn invalid_value_names_the_field_and_reason() {
 
 #[test]
 fn unstable_gains_are_refused() {
-    let text = DEFAULT_CONFIG_TOML.replace("k_u = 0.0103 ", "k_u = 0.5 ");
+    let text = DEFAULT_CONFIG_TOML.replace("k_u = 0.01103 ", "k_u = 0.5 ");
+    assert_ne!(text, DEFAULT_CONFIG_TOML);
     let msg = Config::from_toml_str(&text).expect_err("unstable").to_string();
     assert!(msg.contains("unstable"), "{msg}");
 }

@@ -97,7 +97,8 @@ impl PyConfig {
 }
 
 /// Every loop of an analysis with its Python name (the PID baseline's loops
-/// only with `[pid]`, the learning gains' loops only with `[learning.controller]`).
+/// only with `[pid]`, the learning gains' loops only with `[learning.controller]`,
+/// the stiffened observer's only with `[observer_model]`).
 fn analysis_loops(a: &piezo_core::analysis::Analysis) -> Vec<(&'static str, LoopReport)> {
     let mut loops = vec![
         ("observer", a.observer),
@@ -122,6 +123,9 @@ fn analysis_loops(a: &piezo_core::analysis::Analysis) -> Vec<(&'static str, Loop
         loops.push(("small_signal_learning_position", a2));
         loops.push(("learning_compensated_position", a3));
         loops.push(("small_signal_learning_compensated_position", a4));
+    }
+    if let Some(r) = a.stiffened_observer {
+        loops.push(("stiffened_observer", r));
     }
     loops
 }
