@@ -245,6 +245,7 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     import pytest
 
     pytest.importorskip("mcap")
+    from piezo_smc import mcaplog
     from test_hw_slcan import _binary
 
     # The data path is under test here, not this shared machine's timing: the link's
@@ -268,6 +269,8 @@ def test_round_trip_over_the_hardware_path(tmp_path):
             str(cfg),
             "--scenario",
             "identification",
+            "--trace",
+            str(tmp_path / "plant.csv"),
         ],
         stdout=subprocess.PIPE,
         text=True,
@@ -280,10 +283,36 @@ def test_round_trip_over_the_hardware_path(tmp_path):
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         summary = json.loads(r.stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
+        # The rig's counters line comes when the connection has ended and its plant
+        # timeline is written (--once: then it exits).
+        stats = json.loads(emu.communicate(timeout=60)[0].strip().splitlines()[-1])
     finally:
         emu.kill()
         emu.wait()
     data = idn.load_data(log)
+    # What the emulated plant did (--trace), against what the log says. Every command
+    # sent reached the plant, in order, with the logged value (5 mV on the wire); the
+    # log's samples are the plant's positions (3 nm of gauge noise); and the plant ran
+    # periods on its own clock only where the log shows the loop late (skipped periods
+    # or a late command: out of the timing contract, left out of the fit).
+    plant = np.genfromtxt(tmp_path / "plant.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert stats["commands"] == summary["commands_sent"]
+    commanded = np.flatnonzero(plant["kind"] == "command")
+    assert len(commanded) == summary["commands_sent"]
+    raw = mcaplog.load(log)
+    n_log = len(raw["t_s"])
+    assert np.abs(plant["command_v"][commanded[1:n_log]] - raw["command_v"][: n_log - 1]).max() < 5e-3
+    fresh = (raw["flags"].astype(int) & 0b1) != 0  # FLAG_FRESH (docs/mcap-log.md)
+    seen = plant["x_m"][commanded[:n_log]]
+    assert np.abs(raw["position_m"][fresh] - seen[fresh]).max() < 10 * 3e-9
+    free_before = np.diff(commanded[:n_log]) - 1
+    send_s = raw["period"] * 1e-3 + raw["jitter_us"] * 1e-6
+    late = np.diff(send_s) > (1.0 + idn.LATE_COMMAND_FRACTION) * 1e-3
+    assert not np.any((free_before > 0) & ~late), np.flatnonzero((free_before > 0) & ~late)
+    # load_data's timeline holds as many periods as the plant ran up to the last logged
+    # sample, give or take one at each late command (whether the rig ran a period of its
+    # own depends on when the command arrived, which the log cannot say to the period).
+    assert abs(len(data.t_s) - (commanded[n_log - 1] + 1)) <= np.count_nonzero(late)
     assert data.fit_from_s == 0.02 and abs(data.sample_time_s - 1e-3) < 1e-9
     # A loop more than a period behind skips periods of the schedule and counts them
     # (this machine's load, not the path); load_data fills them in with the held command,

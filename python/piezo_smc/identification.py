@@ -611,22 +611,30 @@ def _force_input(t_s: np.ndarray, force: np.ndarray, noise: float, ts: float) ->
     corners there); every stretch in between whose force stays within
     :data:`STEADY_LOAD_NOISE` noise levels of its median is held at its mean (a steady
     load, no noise replayed; the mean, not the median, of readings quantised near their
-    noise level is the load)."""
+    noise level is the load). Where the force is not low-passed (low rates), the steady
+    stretches reach up to the change itself: the guard is left out of the fit, but its
+    force is held too (the load cell's noise replayed at the foot of a ramp ratchets
+    the model's hysteresis)."""
     from scipy.ndimage import binary_dilation, label
     from scipy.signal import butter, filtfilt
 
     ok = np.isfinite(force)
     f = np.where(ok, force, np.interp(t_s, t_s[ok], force[ok]))
-    if FORCE_SMOOTHING_HZ < FORCE_SMOOTHING_FRACTION / ts:
+    smoothed = FORCE_SMOOTHING_HZ < FORCE_SMOOTHING_FRACTION / ts
+    if smoothed:
         fb, fa = butter(2, FORCE_SMOOTHING_HZ * 2.0 * ts)
         smooth = filtfilt(fb, fa, f)
     else:
         smooth = f.copy()
     rate = np.abs(np.gradient(smooth))
-    changing = binary_dilation(
-        rate > LOAD_CHANGE_FRACTION * rate.max(), iterations=max(1, round(LOAD_CHANGE_GUARD_S / ts))
-    )
-    runs, n = label(~changing)
+    core = rate > LOAD_CHANGE_FRACTION * rate.max()
+    changing = binary_dilation(core, iterations=max(1, round(LOAD_CHANGE_GUARD_S / ts)))
+    # The guard either side is left out of the fit. Its force is held at the steady
+    # level too where the force was not low-passed (nothing rounded its corners there):
+    # replayed raw, the load cell's noise at the foot of each ramp would ratchet the
+    # model's hysteresis as the true, steady load does not, and bias a and alpha by
+    # about a percent at 1 kHz for each noise draw (docs/identify.md).
+    runs, n = label(~(changing if smoothed else core))
     level = STEADY_LOAD_NOISE * max(noise if math.isfinite(noise) else 0.0, 1e-12)
     for i in range(1, n + 1):
         run = runs == i

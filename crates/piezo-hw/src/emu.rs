@@ -110,6 +110,10 @@ pub struct EmuOptions {
     pub latency: Duration,
     /// Largest random extra latency of an answer (uniform, seeded by `seed`).
     pub jitter: Duration,
+    /// Write the plant's timeline of each connection to this CSV file at its
+    /// end ([`TRACE_HEADER`]; one row per period the plant ran): what the
+    /// emulated plant did, to compare with what a log says.
+    pub trace: Option<std::path::PathBuf>,
 }
 
 impl EmuOptions {
@@ -127,6 +131,7 @@ impl EmuOptions {
             sample_phase: SAMPLE_PHASE,
             latency: Duration::ZERO,
             jitter: Duration::ZERO,
+            trace: None,
         }
     }
 }
@@ -207,6 +212,28 @@ const SUPPORTED: u16 = Capabilities::VOLTAGE_SETPOINT
     | Capabilities::VOLTAGE_MONITOR
     | Capabilities::RIG_TIMESTAMPS
     | Capabilities::WATCHDOG;
+
+/// Header of the plant-timeline CSV ([`EmuOptions::trace`]): `period` the
+/// plant's period (0, 1, ...; plant time `(period + 1) x T` at its end), `kind`
+/// `command` (a command took effect: the period that its sample ends) or
+/// `free` (a period on the rig's own clock, the last command held, no
+/// sample sent), `cmd_seq` the command's seq (-1 for a free period),
+/// `command_v` the voltage held over the period, `wall_s` the rig's clock
+/// since the session started when the period was run (a command's arrival),
+/// `x_m` the true position and `force_n` the true external force at the
+/// period's end (the sampling instant of a command period).
+pub const TRACE_HEADER: &str = "period,kind,cmd_seq,command_v,wall_s,x_m,force_n";
+
+/// One period the plant ran.
+#[derive(Debug, Clone, Copy)]
+struct TraceRow {
+    free: bool,
+    cmd_seq: i32,
+    command_v: f64,
+    wall_s: f64,
+    x_m: f64,
+    force_n: f64,
+}
 
 /// Highest sample rate the emulator grants, Hz.
 pub const MAX_RATE_HZ: u32 = 100_000;
@@ -298,6 +325,8 @@ pub struct Emulator<S: TimeoutStream> {
     closed: bool,
     /// State of the answer-jitter generator (xorshift64*).
     rng: u64,
+    /// The plant's timeline, when [`EmuOptions::trace`] is set.
+    trace: Vec<TraceRow>,
 }
 
 fn counts(value: f64, info: &SensorInfo) -> u16 {
@@ -328,6 +357,7 @@ impl<S: TimeoutStream> Emulator<S> {
             adapter_error_sent: false,
             closed: false,
             rng,
+            trace: Vec::new(),
         }
     }
 
@@ -352,7 +382,21 @@ impl<S: TimeoutStream> Emulator<S> {
             self.on_peer_lost();
         }
         self.snapshot();
-        r.map(|()| self.stats)
+        let w = self.write_trace();
+        r.and_then(|()| w.map_err(TransportError::Io)).map(|()| self.stats)
+    }
+
+    /// Write the plant's timeline ([`TRACE_HEADER`]).
+    fn write_trace(&mut self) -> io::Result<()> {
+        use std::io::Write;
+        let Some(path) = self.opts.trace.as_ref() else { return Ok(()) };
+        let mut w = io::BufWriter::new(std::fs::File::create(path)?);
+        writeln!(w, "{TRACE_HEADER}")?;
+        for (i, r) in self.trace.iter().enumerate() {
+            let kind = if r.free { "free" } else { "command" };
+            writeln!(w, "{i},{kind},{},{},{},{:e},{}", r.cmd_seq, r.command_v, r.wall_s, r.x_m, r.force_n)?;
+        }
+        w.flush()
     }
 
     /// The peer is gone: while enabled, run the watchdog path on the rig's
@@ -378,6 +422,11 @@ impl<S: TimeoutStream> Emulator<S> {
             }
             s.free_period(wd, slew, safe);
             self.stats.free_periods += 1;
+            if self.opts.trace.is_some() {
+                let wall_s = self.started.elapsed().as_secs_f64();
+                let (x_m, force_n) = (s.rig.state().x_m, s.rig.external_force_n());
+                self.trace.push(TraceRow { free: true, cmd_seq: -1, command_v: s.held_v, wall_s, x_m, force_n });
+            }
         }
         self.stats.watchdog |= s.watchdog;
         self.stats.plant_time_s = s.rig.time_s();
@@ -678,6 +727,12 @@ impl<S: TimeoutStream> Emulator<S> {
         }
         self.stats.plant_time_s = s.rig.time_s();
         let m = s.rig.measure();
+        if self.opts.trace.is_some() {
+            let wall_s = self.started.elapsed().as_secs_f64();
+            let (x_m, force_n) = (s.rig.state().x_m, s.rig.external_force_n());
+            let cmd_seq = i32::from(p.cmd_seq);
+            self.trace.push(TraceRow { free: false, cmd_seq, command_v: s.held_v, wall_s, x_m, force_n });
+        }
         let mut status = p.status;
         let mut pos = counts(m.position_m, &s.infos[0]);
         if stuck_now {
@@ -770,6 +825,11 @@ impl<S: TimeoutStream> Emulator<S> {
                 s.last_command += s.period;
                 s.free_period(wd, slew, safe);
                 self.stats.free_periods += 1;
+                if self.opts.trace.is_some() {
+                    let wall_s = self.started.elapsed().as_secs_f64();
+                    let (x_m, force_n) = (s.rig.state().x_m, s.rig.external_force_n());
+                    self.trace.push(TraceRow { free: true, cmd_seq: -1, command_v: s.held_v, wall_s, x_m, force_n });
+                }
                 if std::env::var_os("PIEZO_EMU_DEBUG").is_some() {
                     eprintln!("free period {} at {:?} after {:?}", s.free_periods, now, now - s.last_command);
                 }

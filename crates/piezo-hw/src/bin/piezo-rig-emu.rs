@@ -115,6 +115,11 @@ struct Cli {
     /// do not try SCHED_FIFO / mlockall
     #[arg(long)]
     no_rt: bool,
+    /// write the plant's timeline (one CSV row per period the plant ran: command or
+    /// free-running, the voltage held, the true position and force) to FILE when a
+    /// connection ends
+    #[arg(long, value_name = "FILE", allow_hyphen_values = true)]
+    trace: Option<std::path::PathBuf>,
 }
 
 fn parse_protocol(s: &str) -> Result<Protocol, String> {
@@ -179,6 +184,7 @@ impl Cli {
         opts.sample_phase = phase;
         opts.latency = std::time::Duration::from_micros(self.latency_us.unwrap_or(0));
         opts.jitter = std::time::Duration::from_micros(self.jitter_us.unwrap_or(0));
+        opts.trace = self.trace.clone();
         opts
     }
 }
