@@ -107,7 +107,7 @@ impl PositionController {
     }
 
     /// One period: reference `r` (m) and measured position `x_m`.
-    #[inline]
+    #[inline(always)]
     pub fn update(&mut self, r: &Setpoint, x_m: f64) -> ControllerOutput {
         let e = r.value - x_m;
         let sigma = self.velocity.update(e) + self.c * e;
@@ -150,7 +150,7 @@ impl ForceController {
     }
 
     /// One period: force reference `r` (N) and force estimate `f_n`.
-    #[inline]
+    #[inline(always)]
     pub fn update(&mut self, r: &Setpoint, f_n: f64) -> ControllerOutput {
         let e = r.value - f_n;
         let sigma = self.velocity.update(e) + self.c * e;

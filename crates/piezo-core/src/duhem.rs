@@ -358,6 +358,7 @@ impl HysteresisEstimator {
     ///
     /// # Errors
     /// As [`Duhem::rate`]; the state is left unchanged on error.
+    #[inline(always)]
     pub fn update(&mut self, v: f64, x: f64) -> Result<f64, DuhemError> {
         if !(v.is_finite() && x.is_finite()) {
             return Err(DuhemError::NonFinite);

@@ -8,6 +8,21 @@ use core::f64::consts::PI;
 /// physical signal, far above the subnormal range, where arithmetic is slow).
 pub const TINY: f64 = 1.0e-200;
 
+/// `x` clamped to `[lo, hi]` (for `lo <= hi`), NaN kept NaN, as `f64::clamp`
+/// but without its assertion on the bounds (a panic path, and a call the
+/// compiler did not inline into the kernel's step); for `lo > hi` it gives
+/// `hi` or `lo`, never a panic.
+#[inline(always)]
+pub fn clamp(x: f64, lo: f64, hi: f64) -> f64 {
+    if x < lo {
+        lo
+    } else if x > hi {
+        hi
+    } else {
+        x
+    }
+}
+
 /// A first-order low-pass, discretised exactly for a held input:
 /// `y(k) = y(k-1) + g (u(k) - y(k-1))` with `g = 1 - exp(-2 pi f_c Ts)`.
 #[derive(Debug, Clone, Copy, PartialEq)]

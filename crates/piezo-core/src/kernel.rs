@@ -16,7 +16,7 @@ use serde::Deserialize;
 use crate::controller::{ForceController, PositionController};
 use crate::discrete::{dc_group_delay_s, AmplifiedMechanics, Mechanics};
 use crate::duhem::{Duhem, HysteresisEstimator};
-use crate::filter::{LowPass, VelocityEstimator};
+use crate::filter::{clamp, LowPass, VelocityEstimator};
 use crate::learning::Learning;
 use crate::observer::{DisturbanceObserver, ObserverOutput};
 use crate::params::{KernelParams, ParamError};
@@ -424,7 +424,7 @@ impl Kernel {
         if self.state == State::Stopping {
             let max_step = limits.slew_rate_v_per_s * self.params.sample_time_s;
             let safe = limits.safe_voltage_v;
-            self.last_output_v = safe.clamp(self.last_output_v - max_step, self.last_output_v + max_step);
+            self.last_output_v = clamp(safe, self.last_output_v - max_step, self.last_output_v + max_step);
             if (self.last_output_v - safe).abs() <= f64::EPSILON * 1e3 {
                 self.state = State::Stopped;
             }
@@ -435,16 +435,18 @@ impl Kernel {
     /// Runs one control period on `measurement` with `setpoint` (V, m or N by
     /// mode) and returns the command.
     pub fn step(&mut self, measurement: &Measurement, setpoint: &Setpoint) -> Output {
-        let limits = self.params.limits;
-        let mut telemetry = Telemetry::default();
         if let State::Faulted(_) = self.state {
-            return Output { voltage_v: limits.safe_voltage_v, state: self.state, telemetry };
+            return Output {
+                voltage_v: self.params.limits.safe_voltage_v,
+                state: self.state,
+                telemetry: Telemetry::default(),
+            };
         }
         if let Err(f) = self.check(measurement) {
-            return self.safe(f, telemetry);
+            return self.safe(f, Telemetry::default());
         }
         if !(setpoint.value.is_finite() && setpoint.rate.is_finite() && setpoint.accel.is_finite()) {
-            return self.safe(Fault::NonFiniteSetpoint, telemetry);
+            return self.safe(Fault::NonFiniteSetpoint, Telemetry::default());
         }
         let x = measurement.position_m;
         let v = measurement.voltage_v;
@@ -452,27 +454,38 @@ impl Kernel {
             self.started = true;
             self.last_output_v = v;
         }
+        // The telemetry is assembled once, at the end (or at a fault), from the
+        // period's values: building it field by field in memory cost more
+        // (stores read back at another width) than all of its arithmetic.
+        let mut telemetry = Telemetry::default();
 
         // Disturbance observer and the estimates that hang on it.
         let obs = self.observer.update(x, v, self.last_output_v);
-        telemetry.observer = obs;
         let x_hys = self.hysteresis_input.update(x);
         // The v_h estimate only feeds the force estimate: an ill-posed state is a
         // fault in force mode; elsewhere the estimate holds and is flagged.
-        let v_h = match self.hysteresis.update(v, x_hys) {
-            Ok(v_h) => v_h,
-            Err(e) if self.mode == Mode::Force => return self.safe(Fault::Model(e), telemetry),
-            Err(_) => {
-                telemetry.hysteresis_held = true;
-                self.hysteresis.hold(v, x_hys)
+        let (v_h, hysteresis_held) = match self.hysteresis.update(v, x_hys) {
+            Ok(v_h) => (v_h, false),
+            Err(e) if self.mode == Mode::Force => {
+                telemetry.observer = obs;
+                return self.safe(Fault::Model(e), telemetry);
             }
+            Err(_) => (self.hysteresis.hold(v, x_hys), true),
         };
-        let t_n = self.params.nominal.transformer_ratio_n_per_v;
-        telemetry.v_h_hat_v = v_h;
-        telemetry.f_hys_hat_n = t_n * v_h;
-        telemetry.f_ext_hat_n = obs.f_d_hat_n - telemetry.f_hys_hat_n;
+        let f_hys_hat_n = self.params.nominal.transformer_ratio_n_per_v * v_h;
+        let f_ext_hat_n = obs.f_d_hat_n - f_hys_hat_n;
+        let partial = |learned_m: f64| Telemetry {
+            observer: obs,
+            v_h_hat_v: v_h,
+            f_hys_hat_n,
+            f_ext_hat_n,
+            hysteresis_held,
+            learned_m,
+            ..Telemetry::default()
+        };
 
         // Controller.
+        let mut learned_m = 0.0;
         let ctr = match self.mode {
             Mode::OpenLoop => {
                 // The amplifier lags by tau: lead the (smooth, known) setpoint by it.
@@ -482,12 +495,10 @@ impl Kernel {
             Mode::Position | Mode::PositionPid => {
                 // The learned feed-forward corrects the reference; the following
                 // error is checked against the reference itself.
-                let learned = match &mut self.learning {
-                    Some(l) => l.update(setpoint.value, x),
-                    None => 0.0,
-                };
-                telemetry.learned_m = learned;
-                let corrected = Setpoint { value: setpoint.value + learned, ..*setpoint };
+                if let Some(l) = &mut self.learning {
+                    learned_m = l.update(setpoint.value, x);
+                }
+                let corrected = Setpoint { value: setpoint.value + learned_m, ..*setpoint };
                 let out = match &mut self.pid {
                     Some(pid) if self.mode == Mode::PositionPid => {
                         let p = pid.update(corrected.value, x);
@@ -497,30 +508,30 @@ impl Kernel {
                     }
                     _ => self.position.update(&corrected, x),
                 };
-                let following = setpoint.value - x;
+                let following = (setpoint.value - x).abs();
+                let limit_m = self.params.limits.following_error_max_m;
                 // A commanded stop leaves the setpoint on purpose: not a fault.
-                if self.state == State::Running && following.abs() > limits.following_error_max_m {
-                    return self.safe(
-                        Fault::FollowingError { error_m: following.abs(), limit_m: limits.following_error_max_m },
-                        telemetry,
-                    );
+                if following > limit_m && self.state == State::Running {
+                    return self.safe(Fault::FollowingError { error_m: following, limit_m }, partial(learned_m));
                 }
                 out
             }
             Mode::Force => {
-                let out = self.force.update(setpoint, telemetry.f_ext_hat_n);
-                if self.state == State::Running && out.error.abs() > limits.force_error_max_n {
-                    return self.safe(
-                        Fault::ForceError { error_n: out.error.abs(), limit_n: limits.force_error_max_n },
-                        telemetry,
-                    );
+                let out = self.force.update(setpoint, f_ext_hat_n);
+                let limit_n = self.params.limits.force_error_max_n;
+                if out.error.abs() > limit_n && self.state == State::Running {
+                    return self.safe(Fault::ForceError { error_n: out.error.abs(), limit_n }, partial(learned_m));
                 }
                 out
             }
         };
-        telemetry.v_ctr_v = ctr.v_ctr_v;
-        telemetry.sigma_ctr = ctr.sigma;
-        telemetry.error = ctr.error;
+        let telemetry = |limited: bool| Telemetry {
+            v_ctr_v: ctr.v_ctr_v,
+            sigma_ctr: ctr.sigma,
+            error: ctr.error,
+            limited,
+            ..partial(learned_m)
+        };
 
         // Compensation (15): Q-filtered u_c with a lead on its slope and, in open
         // loop, the model matching of the setpoint's path (see `Kernel::new`).
@@ -528,21 +539,22 @@ impl Kernel {
         let u_comp = q_u_c + self.compensation_lead_s * self.compensation_slope.update(q_u_c);
         let matching = if self.mode == Mode::OpenLoop { -self.model_matching_lag_s * setpoint.rate } else { 0.0 };
         let wanted = if self.compensation { ctr.v_ctr_v + u_comp + matching } else { ctr.v_ctr_v };
+        let safe_v = self.params.limits.safe_voltage_v;
         let lead = match self.state {
-            State::Stopping | State::Stopped => limits.safe_voltage_v,
+            State::Stopping | State::Stopped => safe_v,
             _ => wanted,
         };
         if !lead.is_finite() {
-            return self.safe(Fault::NonFiniteCommand, telemetry);
+            return self.safe(Fault::NonFiniteCommand, telemetry(false));
         }
 
         // Limits: slew rate, then the amplifier range.
-        let amp = self.params.amplifier;
-        let max_step = limits.slew_rate_v_per_s * self.params.sample_time_s;
-        let slewed = lead.clamp(self.last_output_v - max_step, self.last_output_v + max_step);
-        let out = slewed.clamp(amp.voltage_min_v, amp.voltage_max_v);
-        telemetry.limited = out != lead;
-        if telemetry.limited {
+        let amp = &self.params.amplifier;
+        let max_step = self.params.limits.slew_rate_v_per_s * self.params.sample_time_s;
+        let slewed = clamp(lead, self.last_output_v - max_step, self.last_output_v + max_step);
+        let out = clamp(slewed, amp.voltage_min_v, amp.voltage_max_v);
+        let limited = out != lead;
+        if limited {
             // Anti-windup: what the limits removed is removed from the law too.
             match self.mode {
                 Mode::Position => self.position.unwind(lead - out),
@@ -556,10 +568,10 @@ impl Kernel {
             }
         }
         self.last_output_v = out;
-        if self.state == State::Stopping && (out - limits.safe_voltage_v).abs() <= f64::EPSILON * 1e3 {
+        if self.state == State::Stopping && (out - safe_v).abs() <= f64::EPSILON * 1e3 {
             self.state = State::Stopped;
         }
-        Output { voltage_v: out, state: self.state, telemetry }
+        Output { voltage_v: out, state: self.state, telemetry: telemetry(limited) }
     }
 }
 

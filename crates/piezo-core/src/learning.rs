@@ -304,18 +304,25 @@ impl Learning {
     /// One period: the reference value `reference_m` and the measured position
     /// `x_m` (both finite). Learns from `reference_m - x_m` and returns the
     /// correction to add to the reference in this period, in m.
-    #[inline]
+    #[inline(always)]
     pub fn update(&mut self, reference_m: f64, x_m: f64) -> f64 {
-        let mut out = self.fade_m;
+        let out = self.fade_m;
         self.fade_m *= self.fade_factor;
         if libm::fabs(self.fade_m) < crate::filter::TINY {
             self.fade_m = 0.0;
         }
-        let p = self.period;
-        if p == 0 {
+        if self.period == 0 {
             self.last_m = out;
             return out;
         }
+        self.update_armed(reference_m, x_m, out)
+    }
+
+    /// [`Learning::update`] while a period is armed (kept out of line: the
+    /// kernel's step inlines the unarmed path).
+    #[inline(never)]
+    fn update_armed(&mut self, reference_m: f64, x_m: f64, mut out: f64) -> f64 {
+        let p = self.period;
         let recorded = self.samples >= p as u64;
         let tol = self.params.reference_tolerance_m;
         let stored = self.reference.get(self.phase).map_or(0.0, |r| f64::from(*r));

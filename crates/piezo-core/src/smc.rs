@@ -65,7 +65,7 @@ impl IncrementalSmc {
     #[inline]
     pub fn update(&mut self, sigma: f64, sign: f64) -> f64 {
         let du = self.increment(sigma);
-        self.u = (self.u + sign * du).clamp(self.u_min, self.u_max);
+        self.u = crate::filter::clamp(self.u + sign * du, self.u_min, self.u_max);
         self.u
     }
 
@@ -87,12 +87,12 @@ impl IncrementalSmc {
 
     /// Sets the accumulated output (anti-windup), keeping `sigma(k-1)`.
     pub fn set_output(&mut self, u: f64) {
-        self.u = u.clamp(self.u_min, self.u_max);
+        self.u = crate::filter::clamp(u, self.u_min, self.u_max);
     }
 
     /// Sets the output (for bumpless start) and forgets `sigma(k-1)`.
     pub fn reset_to(&mut self, u: f64) {
-        self.u = u.clamp(self.u_min, self.u_max);
+        self.u = crate::filter::clamp(u, self.u_min, self.u_max);
         self.started = false;
         self.sigma_prev = 0.0;
     }
