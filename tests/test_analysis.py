@@ -9,7 +9,8 @@ import pytest
 from conftest import run_cli
 from piezo_smc import analysis as an
 
-LOOPS = set(an.LOOPS) | set(an.PID_LOOPS)  # the default config has [pid]
+# The default config has [pid], [learning.controller] and [observer_model].
+LOOPS = set(an.LOOPS) | set(an.PID_LOOPS) | set(an.LEARNING_LOOPS) | set(an.STIFFENED_LOOPS)
 
 
 def test_margins_are_consistent_with_the_frequency_response(default_config):

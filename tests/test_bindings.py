@@ -106,7 +106,8 @@ def test_kernel_nan_setpoint_faults(default_config):
 
 def test_analysis(default_config):
     a = default_config.analysis()
-    assert tuple(a) == analysis.LOOPS + analysis.PID_LOOPS  # the default config has [pid]
+    # The default config has [pid], [learning.controller] and [observer_model].
+    assert tuple(a) == analysis.LOOPS + analysis.PID_LOOPS + analysis.LEARNING_LOOPS + analysis.STIFFENED_LOOPS
     for r in a.values():
         assert r["stable"] is True
         assert 0 <= r["spectral_radius"] < 1

@@ -79,8 +79,9 @@ def test_missing_file_names_the_path(tmp_path):
 def test_check_config_prints_readable_numbers(root):
     p = run_cli("check-config", str(root / "configs" / "pst150.toml"))
     assert p.returncode == 0, p.stderr
-    longest = max(len(tok) for line in p.stdout.splitlines()[1:] for tok in line.split())
-    assert longest < 40, p.stdout
+    # The numbers, not the loop names (small_signal_learning_compensated_position is 42 long).
+    numbers = [tok for line in p.stdout.splitlines()[1:] for tok in line.split() if not re.fullmatch(r"[a-z_]+", tok)]
+    assert max(len(tok) for tok in numbers) < 40, p.stdout
 
 
 @pytest.mark.parametrize(
