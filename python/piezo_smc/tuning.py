@@ -1324,6 +1324,9 @@ def tune_toml(
         )
     note = "piezo tune"
     full = without_tables(original, ("pid.notch_1", "pid.notch_2")) if want_pid else original
+    # The stiffened observer and the slower law while learning are designed for the reference
+    # rig (docs/gains.md, round 4): the tuned configuration runs what the tuner designed.
+    full = without_tables(full, ("observer_model", "learning.controller"))
     tuned = set_values(full, {**values, **baselines}, note=note)
     header = (
         f"# Gains and filters marked `{note}` were chosen by `piezo tune` from [nominal], the amplifier and\n"

@@ -184,6 +184,9 @@ fn observer_predicts_through_the_delay() {
         kernel_params.delay_s = kernel_delay_s;
         kernel_params.nominal =
             PlantParams { hysteresis: kernel_params.nominal.hysteresis, ..small_signal_plant(&rig_params.plant) };
+        // The observer (9)-(14) alone: the stiffened one ([observer_model]) runs another
+        // model than this linear rig and has a disturbance to report here.
+        kernel_params.observer_model = None;
         let mut rig = SimulatedRig::new(rig_params, ExternalForce::None, 1).expect("valid");
         let mut kernel = Kernel::new(kernel_params, Mode::OpenLoop, false).expect("valid");
         let (mut u_c, mut x_err) = (0.0f64, 0.0f64);

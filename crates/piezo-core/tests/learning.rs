@@ -59,6 +59,8 @@ fn accepted_learning_converges_and_refused_learning_diverges() {
     let l = bad.learning.as_mut().expect("learning");
     l.lead_periods = 12;
     l.q_cutoff_hz = 1000.0;
+    // With [controller]'s fast law while learning (the divergence is then quick to show).
+    l.controller = None;
     let reports = learning_convergence(&bad.kernel_params(), &bad.plant, sc.mode, sc.compensation, sc.feedforward)
         .expect("learning configured");
     assert!(reports.iter().any(|r| !r.converges()), "{reports:?}");
@@ -147,7 +149,9 @@ fn the_learning_gains_switch_in_and_out_and_are_analysed() {
         assert!(r.spectral_radius <= 0.9 && r.modulus_margin >= 0.5 && r.phase_margin_deg >= 30.0, "{r:?}");
     }
     assert!(a.learning_compensated_position.expect("analysed").is_stable());
-    assert!(Config::default_config().expect("default").analysis().learning_position.is_none());
+    let mut plain = rig();
+    plain.learning.as_mut().expect("learning").controller = None;
+    assert!(plain.analysis().learning_position.is_none());
     // Arming switches to them, stopping, a fault and a reset switch back.
     let s = cfg.scenario("e3_learned").expect("exists").scenario();
     let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &s).expect("valid");
@@ -167,9 +171,13 @@ fn the_learning_gains_switch_in_and_out_and_are_analysed() {
     sim.kernel.reset();
     assert_eq!(*sim.kernel.position_gains(), cfg.controller);
     // The slower law passes less sensor noise: the learned error after 20 periods is lower
-    // (seed 1: 2.40 nm against 3.22 nm, docs/gains.md).
+    // than with [controller]'s law and lead 3 (seed 1: 2.4 nm against 4.7 nm, docs/gains.md).
     let slow = per_cycle_rms(&cfg, 20)[20];
-    let fast = per_cycle_rms(&rig(), 20)[20];
+    let mut fast_cfg = rig();
+    let l = fast_cfg.learning.as_mut().expect("learning");
+    l.controller = None;
+    l.lead_periods = 3;
+    let fast = per_cycle_rms(&fast_cfg, 20)[20];
     assert!(slow < 0.9 * fast, "{slow:e} vs {fast:e}");
     // Learning gains the analysis finds unstable are refused by name.
     let mut bad = cfg.clone();
