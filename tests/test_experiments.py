@@ -44,11 +44,9 @@ def test_learned_feedforward_runs_its_cycles(results, default_config):
     assert results["e3_learned"]["rms_error_m"] <= 10e-9
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 8: e3_learned is 3.2-3.8 nm on seeds 1-6 with the round-3 position gains (docs/gains.md)",
-)
 def test_learned_feedforward_bound(results):
+    # issue 8's must, with the [learning] and [learning.controller] that `piezo tune` designs
+    # (seeds 1-6: 2.56-2.80 nm, docs/gains.md).
     assert results["e3_learned"]["rms_error_m"] <= 3e-9
 
 

@@ -61,6 +61,8 @@ def _check_tuned(text: str, report: tuning.TuneReport):
     for name, r in report.analysis.items():
         assert r["spectral_radius"] <= report.pole_radius + 1e-12, name
     loops = tuning.MODULUS_LOOPS + (tuning.PID_MODULUS_LOOPS if "pid" in cfg.to_dict() else ())
+    if "learning_position" in report.analysis:  # the position law while learning
+        loops += tuning.LEARNING_LAW_MODULUS_LOOPS
     for name in loops:
         assert report.analysis[name]["modulus_margin"] >= report.margins.modulus_margin, name
     data = tuning.tomllib.loads(text)

@@ -31,8 +31,9 @@ from __future__ import annotations
 import math
 import re
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -582,6 +583,64 @@ def _search_moves(best: Mapping[str, Value], step: float, stack: Stack) -> List[
     return moves
 
 
+def _point(values: Mapping[str, Value]) -> Tuple[Tuple[str, str], ...]:
+    return tuple(sorted((k, repr(v)) for k, v in values.items()))
+
+
+def coordinate_search(
+    start: Mapping[str, Value],
+    start_scored: Tuple[float, Any],
+    steps: Sequence[float],
+    moves: Callable[[Mapping[str, Value], float], List[Dict[str, Value]]],
+    feasible: Callable[[Mapping[str, Value]], bool],
+    evaluate: Callable[[Mapping[str, Value]], Tuple[float, Any]],
+    max_evaluations: int,
+    evaluations: int = 0,
+    progress: Optional[Progress] = None,
+    label: str = "cost",
+    terms: int = 1,
+) -> Tuple[Dict[str, Value], Any, float, int]:
+    """The deterministic first-improvement coordinate search of every simulation stage
+    (the sliding-mode design, the PID, the learned feed-forward).
+
+    From ``start`` (whose ``(cost, result)`` is ``start_scored``), for each step size of
+    ``steps`` in turn: the candidate changes ``moves(best, step)`` are tried in order;
+    a change whose point is ``feasible`` (the analysis' margins) is simulated,
+    ``evaluate(point) -> (cost, result)``, and the first that lowers the cost by more
+    than 1e-3 becomes the best, the moves starting again from it; the next step size
+    when no move helps. At most ``max_evaluations`` candidates in all (``evaluations``
+    already spent); a point met again (the way back from a move) counts against that
+    budget but is not simulated again (``evaluate`` is deterministic, its result is
+    remembered). Progress lines show the change
+    and ``exp(cost / terms)`` after ``label``. Returns the best point, its result, its
+    cost and the evaluations spent."""
+    best, (best_cost, best_res) = dict(start), start_scored
+    known = {_point(best): start_scored}
+    for step in steps:
+        improved = True
+        while improved and evaluations < max_evaluations:
+            improved = False
+            for change in moves(best, step):
+                if evaluations >= max_evaluations:
+                    break
+                trial = dict(best)
+                trial.update(change)
+                if not feasible(trial):
+                    continue
+                point = _point(trial)
+                if point not in known:
+                    known[point] = evaluate(trial)
+                c, res = known[point]
+                evaluations += 1
+                if c < best_cost - 1e-3:
+                    best, best_res, best_cost, improved = trial, res, c, True
+                    if progress:
+                        shown = ", ".join(f"{k} = {v:.4g}" for k, v in change.items())
+                        progress(f"  {shown}: {label} x {math.exp(c / max(terms, 1)):.3f}")
+                    break
+    return best, best_res, best_cost, evaluations
+
+
 def design_by_simulation(
     ev: _Evaluator,
     start: Dict[str, Value],
@@ -616,31 +675,26 @@ def design_by_simulation(
         logs = [math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()]
         return float(sum(logs) + WORSENING_WEIGHT * sum(max(0.0, x) for x in logs))
 
-    best, best_res, best_cost = dict(start), first, 0.0
-    evaluations = 1
     if not base:
-        return best, first, best_res, evaluations
-    for step in (2.0, 1.4, 1.15):
-        improved = True
-        while improved and evaluations < max_evaluations:
-            improved = False
-            for change in _search_moves(best, step, ev.stack):
-                if evaluations >= max_evaluations:
-                    break
-                trial = dict(best)
-                trial.update(change)
-                if not ev.feasible(trial):
-                    continue
-                res = evaluate(trial)
-                evaluations += 1
-                c = cost(res) if res is not None else math.inf
-                if c < best_cost - 1e-3:
-                    best, best_res, best_cost = trial, res, c  # type: ignore[assignment]
-                    improved = True
-                    if progress:
-                        shown = ", ".join(f"{k} = {v:.4g}" for k, v in change.items())
-                        progress(f"  {shown}: weighted errors x {math.exp(c / len(base)):.3f} (geometric mean)")
-                    break
+        return dict(start), first, first, 1
+
+    def scored(values: Mapping[str, Value]) -> Tuple[float, Any]:
+        res = evaluate(values)
+        return (cost(res) if res is not None else math.inf), res
+
+    best, best_res, _, evaluations = coordinate_search(
+        start,
+        (0.0, first),
+        (2.0, 1.4, 1.15),
+        lambda best, step: _search_moves(best, step, ev.stack),
+        ev.feasible,
+        scored,
+        max_evaluations,
+        evaluations=1,
+        progress=progress,
+        label=f"weighted errors (geometric mean of {len(base)})",
+        terms=len(base),
+    )
     return best, first, best_res, evaluations
 
 
@@ -664,12 +718,25 @@ PID_EVALUATIONS = 60
 #: The learned feed-forward: every learning scenario's loop keeps
 #: ``sup |Q (1 - L e^(jw lead) G)| <= LEARNING_FACTOR_MAX`` on the nominal and the
 #: small-signal plant (and on the configuration's own [plant]).
-LEARNING_FACTOR_MAX = 0.5
+LEARNING_FACTOR_MAX = 0.8
 #: Learning gains tried, and leads (loop periods) from 0 to LEARNING_LEAD_MAX.
 LEARNING_GAINS = (0.75, 1.0, 1.25)
 LEARNING_LEAD_MAX = 10
-#: Simulated runs of the learning scenarios (full length) in its search at most.
-LEARNING_EVALUATIONS = 12
+#: Simulated sets of the learning scenarios (full length, each at LEARNING_SEEDS noise seeds)
+#: in its search at most, the laws' starts included.
+LEARNING_EVALUATIONS = 80
+#: Noise seeds each learning candidate is simulated at: the scenario's own and the next ones
+#: (the learned error varies by about 10 % from seed to seed; one seed would steer the search).
+LEARNING_SEEDS = 2
+#: The position law while learning (``[learning.controller]``): the tuned ``[controller]`` law
+#: with its manifold slope ``C`` divided by these factors (stage 1, :func:`learning_laws`).
+LEARNING_LAW_SLOWDOWN = (1.0, 2.0, 4.0, 8.0)
+#: The law's keys in the search.
+LEARNING_LAW_KEYS = ("learning.controller.k_u", "learning.controller.c", "learning.controller.d")
+#: The loops with the law while learning, each within the pole radius (both plants,
+#: uncompensated and compensated), and those that also keep the modulus margin.
+LEARNING_LAW_LOOPS = analysis.LEARNING_LOOPS
+LEARNING_LAW_MODULUS_LOOPS = ("learning_position", "small_signal_learning_position")
 #: The Q-filter's cut-off: scanned down from this fraction of the Nyquist frequency.
 _LEARNING_Q_TOP = 0.25
 #: The reference rig's learning error window (1 um) as a fraction of its position scale
@@ -883,27 +950,23 @@ def design_pid_by_simulation(
             return math.inf
         return float(sum(math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()))
 
-    best, best_res, best_cost, evaluations = dict(start), first, 0.0, len(starts)
-    for step in (1.4, 1.15):
-        improved = True
-        while improved and evaluations < max_evaluations:
-            improved = False
-            for change in _pid_moves(best, step, ev.stack):
-                if evaluations >= max_evaluations:
-                    break
-                trial = dict(best)
-                trial.update(change)
-                if not ev.pid_ok(trial):
-                    continue
-                res = evaluate(trial)
-                evaluations += 1
-                c = cost(res)
-                if c < best_cost - 1e-3:
-                    best, best_res, best_cost, improved = trial, res, c, True  # type: ignore[assignment]
-                    if progress:
-                        shown = ", ".join(f"{k} = {v:.4g}" for k, v in change.items())
-                        progress(f"  {shown}: PID errors x {math.exp(c / len(base)):.3f} (geometric mean)")
-                    break
+    def scored(values: Mapping[str, Value]) -> Tuple[float, Any]:
+        res = evaluate(values)  # type: ignore[arg-type]
+        return cost(res), res
+
+    best, best_res, _, evaluations = coordinate_search(
+        start,
+        (0.0, first),
+        (1.4, 1.15),
+        lambda best, step: _pid_moves(best, step, ev.stack),  # type: ignore[arg-type]
+        ev.pid_ok,  # type: ignore[arg-type]
+        scored,
+        max_evaluations,
+        evaluations=len(starts),
+        progress=progress,
+        label=f"PID errors (geometric mean of {len(base)})",
+        terms=len(base),
+    )
     return (
         best,
         {n: r.error for n, r in first.items()},
@@ -1032,89 +1095,204 @@ def _learning_values(stack: Stack, gain: float, lead: int, q_hz: float) -> Dict[
     }
 
 
+def _learning_start(
+    cfgs: List[Config], loops: List[Tuple[str, bool, bool]], stack: Stack
+) -> Optional[Tuple[Tuple[float, int, float], float]]:
+    """The learning's start from the analysis (:func:`design_learning_by_analysis`): the
+    middle gain of :data:`LEARNING_GAINS` at its lead with the highest Q cut-off, at half
+    that cut-off (the highest learns the sensor noise too), confirmed by the Rust check;
+    ``((gain, lead, q_hz), factor)``, None where no setting keeps the margin."""
+    candidates = design_learning_by_analysis(cfgs, loops, stack)
+    q_max: Dict[Tuple[float, int], float] = {(g, lead): q for g, lead, q, _ in candidates}
+    if not q_max:
+        return None
+    gains = sorted({g for g, _ in q_max})
+    g0 = min(gains, key=lambda g: abs(g - LEARNING_GAINS[len(LEARNING_GAINS) // 2]))
+    lead0 = max((lead for g, lead in q_max if g == g0), key=lambda lead: (q_max[(g0, lead)], -lead))
+    q_lo = _learning_q_min(stack)
+    start = (g0, lead0, float(f"{max(q_max[(g0, lead0)] / 2.0, q_lo * 1.01):.3g}"))
+    while start[2] > q_lo:
+        factor = learning_factor(cfgs, loops, *start)  # the Rust check
+        if factor <= LEARNING_FACTOR_MAX:
+            return start, factor
+        start = (g0, lead0, float(f"{start[2] / 1.25:.3g}"))
+    return None
+
+
+def _learning_q_min(stack: Stack) -> float:
+    """The lowest Q cut-off the kernel's filter holds (64 taps a side)."""
+    return 0.0084 / stack.sample_time_s * 1.001
+
+
+def learning_laws(controller: Mapping[str, Value]) -> List[Dict[str, float]]:
+    """The candidate position laws while learning (``[learning.controller]``) in stage 1:
+    the tuned ``[controller]`` law with its manifold slope ``C`` divided by each factor of
+    :data:`LEARNING_LAW_SLOWDOWN` (a lower integral gain ``K_u C D`` and proportional gain
+    ``K_u (C + D)``: the learned table carries the repeating error, the feedback need only
+    hold what does not repeat, and a slower law passes less sensor noise to the stack)."""
+    c, d, k_u = (float(controller[f"controller.{k}"]) for k in ("c", "d", "k_u"))  # type: ignore[arg-type]
+    return [
+        {"learning.controller.c": c / s, "learning.controller.d": d, "learning.controller.k_u": k_u}
+        for s in LEARNING_LAW_SLOWDOWN
+    ]
+
+
+def _learning_moves(best: Mapping[str, Value], step: float) -> List[Dict[str, Value]]:
+    """The learning search's moves from ``best``: the Q cut-off x/÷ 1.25, the lead +-1, the
+    neighbouring gains of :data:`LEARNING_GAINS`, and (with a law while learning) each of its
+    gains x/÷ ``step`` and the trades of its ``K_u`` against ``C`` or ``D`` at a constant ``K_u C D``."""
+    g, lead, q = float(best["learning.gain"]), int(best["learning.lead_periods"]), float(best["learning.q_cutoff_hz"])  # type: ignore[arg-type]
+    moves: List[Dict[str, Value]] = [
+        {"learning.q_cutoff_hz": float(f"{q * 1.25:.3g}")},
+        {"learning.q_cutoff_hz": float(f"{q / 1.25:.3g}")},
+        {"learning.lead_periods": lead + 1},
+    ]
+    if lead > 0:
+        moves.append({"learning.lead_periods": lead - 1})
+    k = min(range(len(LEARNING_GAINS)), key=lambda i: abs(LEARNING_GAINS[i] - g))
+    moves += [{"learning.gain": LEARNING_GAINS[i]} for i in (k - 1, k + 1) if 0 <= i < len(LEARNING_GAINS)]
+    if "learning.controller.k_u" in best:
+        for key in LEARNING_LAW_KEYS:
+            value = float(best[key])  # type: ignore[arg-type]
+            moves += [{key: value * step}, {key: value / step}]
+        k_u = float(best["learning.controller.k_u"])  # type: ignore[arg-type]
+        for other in ("learning.controller.c", "learning.controller.d"):
+            o = float(best[other])  # type: ignore[arg-type]
+            moves += [{"learning.controller.k_u": k_u * f, other: o / f} for f in (step, 1.0 / step)]
+    return moves
+
+
 def design_learning(
-    cfgs: List[Config],
+    texts: Tuple[str, str],
+    ev: _Evaluator,
+    controller: Mapping[str, Value],
     loops: List[Tuple[str, bool, bool]],
-    stack: Stack,
     sim_text: Optional[str],
     scenarios: List[str],
     max_evaluations: int = LEARNING_EVALUATIONS,
     progress: Optional[Progress] = None,
 ) -> Tuple[Dict[str, Value], float, Dict[str, float], int]:
-    """The learned feed-forward. The analysis (:func:`design_learning_by_analysis`) gives,
-    for each gain and lead, the highest Q-filter cut-off within the convergence margin;
-    the start is the middle gain of :data:`LEARNING_GAINS` at its lead with the highest
-    cut-off, at half that cut-off (the highest cut-off learns the sensor noise too). With
-    ``sim_text`` and learning ``scenarios``: a coordinate search in simulation (full length)
-    over the cut-off (x/÷ 1.25), the lead (+-1) and the gain (its neighbours in
-    :data:`LEARNING_GAINS`), each candidate within the margin (the Rust check) and fault-free,
-    on the sum of the scenarios' log errors, ``max_evaluations`` runs at most.
-    Returns the values, the convergence factor, the scenarios' errors and the runs."""
-    candidates = design_learning_by_analysis(cfgs, loops, stack)
-    q_max = {(g, lead): q for g, lead, q, _ in candidates}
-    if not q_max:
+    """The learned feed-forward ``[learning]`` and, where a learning scenario runs the
+    sliding-mode position loop, the position law while learning ``[learning.controller]``.
+
+    ``texts``: the tuned design on the nominal plant and on the configuration's own
+    ``[plant]`` (without the learning scenarios); ``controller``: the tuned ``[controller]``.
+
+    1. Analysis: each law of :func:`learning_laws` whose loops (``analysis.LEARNING_LOOPS``,
+       nominal and small-signal plant) keep the pole radius of ``ev`` and whose position
+       loops (:data:`LEARNING_LAW_MODULUS_LOOPS`) keep its modulus margin, and which the
+       configuration's own ``[plant]`` accepts; for each, the learning's start
+       (:func:`_learning_start`: convergence factor within :data:`LEARNING_FACTOR_MAX`).
+       Without simulation: the slowest such law.
+    2. With ``sim_text`` and learning ``scenarios``: each law at its start in simulation (full
+       length, :data:`LEARNING_SEEDS` noise seeds), then :func:`coordinate_search` from the best
+       (:func:`_learning_moves`, the law's steps x/÷ 1.4, 1.15) on the sum over scenarios and
+       seeds of ``log(error / error at the start)``, each candidate within the margins above
+       (the Rust checks) and fault-free, ``max_evaluations`` simulated sets at most.
+
+    Returns the values, the convergence factor, the scenarios' errors (at their own seed)
+    and the simulated sets."""
+    stack = ev.stack
+    with_law = any(mode == "position" for mode, _, _ in loops)
+    q_lo = _learning_q_min(stack)
+    placeholder = _learning_values(stack, 1.0, 0, max(0.1 * stack.nyquist_hz, q_lo * 1.01))
+    configs: Dict[Tuple[Tuple[str, str], ...], Optional[List[Config]]] = {}
+
+    def configs_of(law: Mapping[str, Value]) -> Optional[List[Config]]:
+        """The design and the checked configuration with the law (None: refused or out of the margins)."""
+        key = _point(law)
+        if key not in configs:
+            try:
+                cfgs = [Config.from_toml(set_values(t, {**placeholder, **law})) for t in texts]
+            except ConfigError:
+                cfgs = None
+            margins = (LEARNING_LAW_LOOPS, LEARNING_LAW_MODULUS_LOOPS)
+            if cfgs is not None and law and not ev.meets(cfgs[0].analysis(), *margins):
+                cfgs = None
+            configs[key] = cfgs
+        return configs[key]
+
+    def law_of(point: Mapping[str, Value]) -> Dict[str, Value]:
+        return {k: v for k, v in point.items() if k.startswith("learning.controller.")}
+
+    def setting(point: Mapping[str, Value]) -> Tuple[float, int, float]:
+        return (
+            float(point["learning.gain"]),  # type: ignore[arg-type]
+            int(point["learning.lead_periods"]),  # type: ignore[arg-type]
+            float(point["learning.q_cutoff_hz"]),  # type: ignore[arg-type]
+        )
+
+    def factor_of(point: Mapping[str, Value]) -> float:
+        cfgs = configs_of(law_of(point))
+        g, lead, q = setting(point)
+        if cfgs is None or not (q >= q_lo and 0 <= lead <= LEARNING_LEAD_MAX):
+            return math.inf
+        return learning_factor(cfgs, loops, g, lead, q)
+
+    starts: List[Tuple[Dict[str, Value], float]] = []
+    for law in learning_laws(controller) if with_law else [{}]:
+        cfgs = configs_of(law)
+        found = _learning_start(cfgs, loops, stack) if cfgs is not None else None
+        if found is not None:
+            (g, lead, q), factor = found
+            starts.append(({**law, **_learning_values(stack, g, lead, q)}, factor))
+    if not starts:
         raise TuneError(
             f"no learning gain, lead and Q-filter cut-off keep the learned feed-forward's convergence factor "
             f"within {LEARNING_FACTOR_MAX:g} on the nominal model"
         )
-    gains = sorted({g for g, _ in q_max})
-    g0 = min(gains, key=lambda g: abs(g - LEARNING_GAINS[len(LEARNING_GAINS) // 2]))
-    lead0 = max((lead for g, lead in q_max if g == g0), key=lambda lead: (q_max[(g0, lead)], -lead))
-    q_lo = 0.0084 / stack.sample_time_s * 1.001
-
-    def feasible(c: Tuple[float, int, float]) -> Optional[float]:
-        g, lead, q = c
-        if (g, lead) not in q_max or not (q_lo <= q <= q_max[(g, lead)]):
-            return None
-        factor = learning_factor(cfgs, loops, g, lead, q)  # the Rust check
-        return factor if factor <= LEARNING_FACTOR_MAX else None
-
-    start = (g0, lead0, float(f"{max(q_max[(g0, lead0)] / 2.0, q_lo * 1.01):.3g}"))
-    while feasible(start) is None and start[2] > q_lo:
-        start = (g0, lead0, float(f"{start[2] / 1.25:.3g}"))
-    factor0 = feasible(start)
-    if factor0 is None:
-        raise TuneError("the learning designs from the analysis fail the convergence check")
+    if progress and with_law:
+        progress(f"  laws while learning within the margins: {len(starts)} of {len(LEARNING_LAW_SLOWDOWN)}")
     if sim_text is None or not scenarios:
-        return _learning_values(stack, *start), factor0, {}, 0
+        best, factor = starts[-1]
+        return best, factor, {}, 0
+    seed0 = {n: int(tomllib.loads(sim_text)["scenario"][n].get("seed", 1)) for n in scenarios}
+    runs = [(n, seed0[n] + j) for n in scenarios for j in range(LEARNING_SEEDS)]
 
-    def evaluate(c: Tuple[float, int, float]) -> float:
-        try:
-            cfg = Config.from_toml(set_values(sim_text, _learning_values(stack, *c)))
-        except ConfigError:
-            return math.inf
-        res = run_scenarios(cfg, scenarios)
-        if any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
-            return math.inf
-        errors[c] = {n: r.error for n, r in res.items()}
-        return float(sum(math.log(max(r.error, 1e-300)) for r in res.values()))
+    def simulate_point(point: Mapping[str, Value]) -> Optional[Dict[Tuple[str, int], float]]:
+        def one(run: Tuple[str, int]) -> float:
+            name, seed = run
+            try:
+                cfg = Config.from_toml(set_values(sim_text, {**point, f"scenario.{name}.seed": seed}))
+            except ConfigError:
+                return math.inf
+            r = run_scenarios(cfg, [name])[name]
+            return r.error if r.fault is None and math.isfinite(r.error) else math.inf
 
-    errors: Dict[Tuple[float, int, float], Dict[str, float]] = {}
-    best, best_cost, runs = start, evaluate(start), 1
-    if not math.isfinite(best_cost):
+        with ThreadPoolExecutor(max_workers=len(runs)) as pool:  # simulate releases the GIL
+            errors = dict(zip(runs, pool.map(one, runs)))
+        return errors if all(math.isfinite(e) for e in errors.values()) else None
+
+    base: Dict[Tuple[str, int], float] = {}
+
+    def scored(point: Mapping[str, Value]) -> Tuple[float, Any]:
+        errors = simulate_point(point)
+        if errors is None:
+            return math.inf, None
+        return float(sum(math.log(max(e, 1e-300) / base[r]) for r, e in errors.items())), errors
+
+    first = [(p, f, simulate_point(p)) for p, f in starts]
+    ok = [(p, e) for p, _, e in first if e is not None]
+    if not ok:
         raise TuneError("the learned feed-forward from the analysis faults in its scenarios")
-    tried = {start}
-    improved = True
-    while improved and runs < max_evaluations:
-        improved = False
-        g, lead, q = best
-        k = gains.index(g)
-        moves = [(g, lead, float(f"{q * 1.25:.3g}")), (g, lead, float(f"{q / 1.25:.3g}")), (g, lead + 1, q)]
-        moves += [(g, lead - 1, q)] if lead > 0 else []
-        moves += [(gains[i], lead, q) for i in (k - 1, k + 1) if 0 <= i < len(gains)]
-        for c in moves:
-            if runs >= max_evaluations or c in tried or feasible(c) is None:
-                continue
-            tried.add(c)
-            cost = evaluate(c)
-            runs += 1
-            if cost < best_cost - 1e-3:
-                best, best_cost, improved = c, cost, True
-                if progress:
-                    shown = ", ".join(f"{n} {e:.3g}" for n, e in errors[c].items())
-                    progress(f"  learning gain {c[0]:g}, lead {c[1]}, Q {c[2]:g} Hz: {shown}")
-                break
-    return _learning_values(stack, *best), float(feasible(best) or 0.0), errors[best], runs
+    base.update({r: max(e, 1e-300) for r, e in ok[0][1].items()})
+    start, start_errors = min(ok, key=lambda pe: sum(math.log(e / base[r]) for r, e in pe[1].items()))
+    start_cost = float(sum(math.log(max(e, 1e-300) / base[r]) for r, e in start_errors.items()))
+    best, errors, _, n = coordinate_search(
+        start,
+        (start_cost, start_errors),
+        (2.0, 1.4, 1.15),
+        _learning_moves,
+        lambda point: factor_of(point) <= LEARNING_FACTOR_MAX,
+        scored,
+        max_evaluations,
+        evaluations=len(starts),
+        progress=progress,
+        label=f"learning errors (geometric mean of {len(runs)} runs)",
+        terms=len(runs),
+    )
+    own = {name: errors[(name, seed0[name])] for name in scenarios}
+    return best, factor_of(best), own, n
 
 
 # --- the public entry points ---------------------------------------------------
@@ -1170,6 +1348,12 @@ class TuneReport:
                 f"{self.values.get('learning.lead_periods', math.nan):g} periods, Q "
                 f"{self.values.get('learning.q_cutoff_hz', math.nan):g} Hz, convergence factor "
                 f"{self.learning_factor:.3f} (<= {LEARNING_FACTOR_MAX:g})"
+                + (
+                    f"; law while learning C {self.values['learning.controller.c']:.4g}, D "
+                    f"{self.values['learning.controller.d']:.4g}, K_u {self.values['learning.controller.k_u']:.4g}"
+                    if "learning.controller.c" in self.values
+                    else ""
+                )
                 + "".join(f"; {n} {e:.4g}" for n, e in self.learning_errors.items())
             )
         lines.append(f"{self.analyses} analyses, {self.simulations} simulated scenario sets")
@@ -1333,8 +1517,8 @@ def tune_toml(
     tuned = header + tuned
     cfg = Config.from_toml(tuned)  # the result must pass check-config
     report.values = {k: float(v) for k, v in {**values, **baselines}.items()}  # type: ignore[arg-type]
-    pid_only = {k: v for k, v in baselines.items() if k.startswith("pid.")}
-    report.analysis = Config.from_toml(set_values(ev.text, {**values, **pid_only})).analysis()
+    # The analysis of the result: the PID's loops and the law while learning's with the rest.
+    report.analysis = Config.from_toml(set_values(ev.text, {**values, **baselines})).analysis()
     report.analyses += ev.analyses
     if simulation:
         report.faults = {n: r.fault for n, r in run_scenarios(cfg).items() if r.fault is not None}
@@ -1389,14 +1573,11 @@ def _tune_baselines(
         if progress:
             progress(f"learned feed-forward: convergence factor <= {LEARNING_FACTOR_MAX:g}")
         pid_values = {k: v for k, v in out.items()}
-        cfgs = [
-            Config.from_toml(set_values(smc_design, pid_values)),
-            Config.from_toml(set_values(smc_text, pid_values)),
-        ]
+        texts = (set_values(smc_design, pid_values), set_values(smc_text, pid_values))
         names = learning_scenarios(data)
         sim = set_values(_only_scenarios(original, data, names), values) if simulation and names else None
         learning, factor, errors, n = design_learning(
-            cfgs, _learning_loops(data), stack, sim, names, min(LEARNING_EVALUATIONS, budget), progress
+            texts, ev, values, _learning_loops(data), sim, names, min(LEARNING_EVALUATIONS, budget), progress
         )
         report.learning_factor, report.learning_errors = factor, errors
         report.simulations += n

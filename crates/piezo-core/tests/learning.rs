@@ -123,20 +123,24 @@ fn a_changed_or_stopped_reference_restarts_the_table() {
     assert!(corrections[99].abs() < 1e-15, "{}", corrections[99]);
 }
 
-/// The default configuration with the slower position law while learning of docs/gains.md
-/// (`[learning.controller]`, lead 6 periods).
-fn with_learning_law() -> Config {
+/// The default configuration's learning on the `[controller]` law instead of its
+/// `[learning.controller]` (the settings shipped before `piezo tune` designed that law:
+/// gain 1, lead 3 periods, Q at 350 Hz; docs/gains.md).
+fn without_learning_law() -> Config {
     let mut cfg = rig();
     let l = cfg.learning.as_mut().expect("learning");
-    l.controller = Some(piezo_core::params::SmcGains { c: 100_000.0, d: 200_000.0, k_u: 2.15e-5 });
-    l.lead_periods = 6;
+    l.controller = None;
+    l.gain = 1.0;
+    l.lead_periods = 3;
+    l.q_cutoff_hz = 350.0;
     cfg.validate().expect("analysed and accepted");
     cfg
 }
 
 #[test]
 fn the_learning_gains_switch_in_and_out_and_are_analysed() {
-    let cfg = with_learning_law();
+    // The default configuration has a slower law while learning (designed by `piezo tune`).
+    let cfg = rig();
     let learning_gains = cfg.learning.and_then(|l| l.controller).expect("[learning.controller] configured");
     assert_ne!(learning_gains, cfg.controller);
     // The position loop with the learning gains meets the margins the [controller] gains
@@ -147,7 +151,7 @@ fn the_learning_gains_switch_in_and_out_and_are_analysed() {
         assert!(r.spectral_radius <= 0.9 && r.modulus_margin >= 0.5 && r.phase_margin_deg >= 30.0, "{r:?}");
     }
     assert!(a.learning_compensated_position.expect("analysed").is_stable());
-    assert!(Config::default_config().expect("default").analysis().learning_position.is_none());
+    assert!(without_learning_law().analysis().learning_position.is_none());
     // Arming switches to them, stopping, a fault and a reset switch back.
     let s = cfg.scenario("e3_learned").expect("exists").scenario();
     let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &s).expect("valid");
@@ -167,9 +171,9 @@ fn the_learning_gains_switch_in_and_out_and_are_analysed() {
     sim.kernel.reset();
     assert_eq!(*sim.kernel.position_gains(), cfg.controller);
     // The slower law passes less sensor noise: the learned error after 20 periods is lower
-    // (seed 1: 2.40 nm against 3.22 nm, docs/gains.md).
+    // (seed 1: 2.65 nm against 3.22 nm, docs/gains.md).
     let slow = per_cycle_rms(&cfg, 20)[20];
-    let fast = per_cycle_rms(&rig(), 20)[20];
+    let fast = per_cycle_rms(&without_learning_law(), 20)[20];
     assert!(slow < 0.9 * fast, "{slow:e} vs {fast:e}");
     // Learning gains the analysis finds unstable are refused by name.
     let mut bad = cfg.clone();
