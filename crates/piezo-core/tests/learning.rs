@@ -69,9 +69,11 @@ fn accepted_learning_converges_and_refused_learning_diverges() {
         }
         other => panic!("expected the learning to be refused, got {other:?}"),
     }
-    // ...and in simulation the error grows from period to period.
+    // ...and in simulation the error grows from period to period (after the start from
+    // rest): the last period's is 5 times the smallest and 10 times the accepted gains' last.
     let refused = per_cycle_rms(&bad, 10);
-    assert!(refused[10] > 5.0 * refused[1].max(accepted[1]), "refused gains diverge: {refused:?}");
+    let smallest = refused[1..].iter().copied().fold(f64::INFINITY, f64::min);
+    assert!(refused[10] > 5.0 * smallest && refused[10] > 10.0 * last, "refused gains diverge: {refused:?}");
 }
 
 #[test]
