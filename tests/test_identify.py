@@ -236,11 +236,15 @@ def test_a_log_on_the_rigs_timeline_with_the_command_in_effect():
 
 
 def test_round_trip_over_the_hardware_path(tmp_path):
-    """The excitation through piezo-rt on the emulated rig (TCP, SLCAN, 1 kHz), the MCAP
-    log, `piezo identify`. Skips without the
+    """The excitation through piezo-rt on the emulated rig (TCP, SLCAN, 1 kHz), with the
+    target stalled now and then, the MCAP log, `piezo identify`. Skips without the
     `mcap` package or the built binaries (cargo build --release -p piezo-hw)."""
     import json
+    import os
+    import signal
     import subprocess
+    import threading
+    import time
 
     import pytest
 
@@ -280,9 +284,35 @@ def test_round_trip_over_the_hardware_path(tmp_path):
         addr = emu.stdout.readline().strip().split(" ", 1)[1]
         cmd = [str(_binary("piezo-rt")), "--config", str(cfg), "--scenario", "identification"]
         cmd += ["--link", f"tcp://{addr}", "--log", str(log), "--dead-after", "300"]
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stderr
-        summary = json.loads(r.stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
+        rt = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # Stalls of the target as a loaded machine makes them, injected: stopped for
+        # 3 ms every 0.4 s (late commands, skipped periods, missing measurements; the
+        # rig runs periods on its own clock). What is asserted below holds however many
+        # of them land, and wherever.
+        done = threading.Event()
+
+        def stall():
+            while not done.wait(0.4):
+                try:
+                    os.kill(rt.pid, signal.SIGSTOP)
+                    time.sleep(3e-3)
+                    os.kill(rt.pid, signal.SIGCONT)
+                except ProcessLookupError:
+                    return
+
+        staller = threading.Thread(target=stall, daemon=True)
+        staller.start()
+        try:
+            stdout, stderr = rt.communicate(timeout=120)
+        finally:
+            done.set()
+            staller.join()
+            if rt.poll() is None:
+                os.kill(rt.pid, signal.SIGCONT)
+                rt.kill()
+                rt.wait()
+        assert rt.returncode == 0, stderr
+        summary = json.loads(stdout.split("piezo-rt summary ", 1)[1].splitlines()[0])
         # The rig's counters line comes when the connection has ended and its plant
         # timeline is written (--once: then it exits).
         stats = json.loads(emu.communicate(timeout=60)[0].strip().splitlines()[-1])
@@ -335,6 +365,16 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     assert run_cli("check-config", str(out)).returncode == 0
     got = idn.tomllib.loads(out.read_text())["nominal"]
     true = idn.tomllib.loads(cfg.read_text())["plant"]
+    errors = {k: got[k] / true[k] - 1 for k in ("stiffness_n_per_m", "transformer_ratio_n_per_v")}
+    errors.update({k: got["hysteresis"][k] / true["hysteresis"][k] - 1 for k in ("a_f", "b_f", "alpha_per_v")})
+    print(
+        "round trip:",
+        summary["skipped_periods"],
+        "skipped,",
+        stats["free_periods"],
+        "free periods of the rig,",
+        {k: f"{100 * e:+.2f} %" for k, e in errors.items()},
+    )
     for key in ("stiffness_n_per_m", "transformer_ratio_n_per_v"):
         assert abs(got[key] / true[key] - 1) < 0.03, key
     # At 1 kHz the excitation's sweeps run longer (identification.SWEEP_SAMPLES), so the
