@@ -235,6 +235,21 @@ struct TraceRow {
     force_n: f64,
 }
 
+impl TraceRow {
+    /// The period the plant of `s` just ran: a command's (`cmd_seq`) or one on
+    /// the rig's own clock (`None`); wall time since `started`.
+    fn of(s: &Session, started: Instant, cmd_seq: Option<u16>) -> TraceRow {
+        TraceRow {
+            free: cmd_seq.is_none(),
+            cmd_seq: cmd_seq.map_or(-1, i32::from),
+            command_v: s.held_v,
+            wall_s: started.elapsed().as_secs_f64(),
+            x_m: s.rig.state().x_m,
+            force_n: s.rig.external_force_n(),
+        }
+    }
+}
+
 /// Highest sample rate the emulator grants, Hz.
 pub const MAX_RATE_HZ: u32 = 100_000;
 
@@ -423,9 +438,7 @@ impl<S: TimeoutStream> Emulator<S> {
             s.free_period(wd, slew, safe);
             self.stats.free_periods += 1;
             if self.opts.trace.is_some() {
-                let wall_s = self.started.elapsed().as_secs_f64();
-                let (x_m, force_n) = (s.rig.state().x_m, s.rig.external_force_n());
-                self.trace.push(TraceRow { free: true, cmd_seq: -1, command_v: s.held_v, wall_s, x_m, force_n });
+                self.trace.push(TraceRow::of(s, self.started, None));
             }
         }
         self.stats.watchdog |= s.watchdog;
@@ -728,10 +741,7 @@ impl<S: TimeoutStream> Emulator<S> {
         self.stats.plant_time_s = s.rig.time_s();
         let m = s.rig.measure();
         if self.opts.trace.is_some() {
-            let wall_s = self.started.elapsed().as_secs_f64();
-            let (x_m, force_n) = (s.rig.state().x_m, s.rig.external_force_n());
-            let cmd_seq = i32::from(p.cmd_seq);
-            self.trace.push(TraceRow { free: false, cmd_seq, command_v: s.held_v, wall_s, x_m, force_n });
+            self.trace.push(TraceRow::of(s, self.started, Some(p.cmd_seq)));
         }
         let mut status = p.status;
         let mut pos = counts(m.position_m, &s.infos[0]);
@@ -826,9 +836,7 @@ impl<S: TimeoutStream> Emulator<S> {
                 s.free_period(wd, slew, safe);
                 self.stats.free_periods += 1;
                 if self.opts.trace.is_some() {
-                    let wall_s = self.started.elapsed().as_secs_f64();
-                    let (x_m, force_n) = (s.rig.state().x_m, s.rig.external_force_n());
-                    self.trace.push(TraceRow { free: true, cmd_seq: -1, command_v: s.held_v, wall_s, x_m, force_n });
+                    self.trace.push(TraceRow::of(s, self.started, None));
                 }
                 if std::env::var_os("PIEZO_EMU_DEBUG").is_some() {
                     eprintln!("free period {} at {:?} after {:?}", s.free_periods, now, now - s.last_command);
