@@ -1,9 +1,19 @@
-//! Replays e3's closed-loop commands open loop through the simulator, for
-//! instruction counts with `valgrind --tool=callgrind --toggle-collect='*advance_count*'`
-//! (per simulated period: the count divided by the periods printed).
+//! Replays e3's closed-loop commands open loop through the simulator, and
+//! through the plain RK4 baseline of the benchmark (`benches/baseline/plain_rk4.rs`)
+//! at 36 steps per period, for instruction counts with
+//! `valgrind --tool=callgrind --toggle-collect='*advance_count*'` (simulator) or
+//! `--toggle-collect='*plain_count*'` (baseline): per simulated period, the
+//! count divided by the periods printed.
 //! `cargo run --release -p piezo-core --example sim_period_count -- [scenario] [repeats]`
 use piezo_core::config::Config;
 use piezo_core::plant::SimulatedRig;
+
+#[allow(dead_code, missing_docs)]
+#[path = "../benches/baseline/plain_rk4.rs"]
+mod plain_rk4;
+
+/// As in `benches/kernel.rs`: the steps per period the plain RK4 needs for 1 nm on e3.
+const PLAIN_RK4_STEPS_1NM: u32 = 36;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = Config::default_config()?;
@@ -12,12 +22,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let sc = cfg.scenario(&name)?.scenario();
     let mut commands = Vec::new();
     piezo_core::scenario::run(cfg.rig_params(), cfg.kernel_params(), &sc, |r| commands.push(r.voltage_command_v))?;
-    let mut x = 0.0;
+    let (mut x, mut y) = (0.0, 0.0);
     for _ in 0..repeats {
         let mut sim = SimulatedRig::new(cfg.rig_params(), sc.external_force, 0)?;
         x += advance_count(&mut sim, &commands)?;
+        let mut p = plain_rk4::PlainRk4::new(cfg.rig_params());
+        y += plain_count(&mut p, &commands);
     }
-    println!("{} periods, {x}", commands.len() * repeats);
+    println!("{} periods, {x} {y}", commands.len() * repeats);
     Ok(())
 }
 
@@ -27,4 +39,12 @@ fn advance_count(sim: &mut SimulatedRig, commands: &[f64]) -> Result<f64, piezo_
         sim.advance(c)?;
     }
     Ok(sim.state().x_m)
+}
+
+#[inline(never)]
+fn plain_count(p: &mut plain_rk4::PlainRk4, commands: &[f64]) -> f64 {
+    for &c in commands {
+        p.advance(c, PLAIN_RK4_STEPS_1NM);
+    }
+    p.y[0]
 }
