@@ -40,6 +40,8 @@ def test_learned_feedforward_runs_its_cycles(results, default_config):
 
 
 def test_learned_feedforward_bound(results):
+    # issue 8's must, with the [learning] and [learning.controller] that `piezo tune` designs
+    # (seeds 1-6: 2.56-2.80 nm, docs/gains.md).
     assert results["e3_learned"]["rms_error_m"] <= 3e-9
 
 
