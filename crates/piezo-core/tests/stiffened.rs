@@ -16,6 +16,7 @@ fn with_model_k_u(k_u: &str) -> String {
 fn e2_error(cfg: &Config, duration_s: f64) -> (f64, bool) {
     let mut s = cfg.scenario("e2_compensated_open_loop").expect("e2").scenario();
     s.duration_s = duration_s;
+    s.metric_from_s = 0.02; // the shipped 0.2 s lies beyond the shortened run
     let mut worst: f64 = 0.0;
     let summary = run(cfg.rig_params(), cfg.kernel_params(), &s, |r| {
         if r.time_s >= 0.02 {
