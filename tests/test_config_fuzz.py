@@ -92,7 +92,9 @@ INTEGER_KEYS = {
 # Tables that may be left out, and keys with a documented default (docs/config.md).
 OPTIONAL_TABLES = {"force_controller", "filter", "limits", "simulator", "sensors.voltage"}
 # Tables that may be left out but whose keys are required when they are there.
-OPTIONAL_KEYED_TABLES = {"pid", "pid.notch_1", "pid.notch_2", "learning", "learning.controller"}
+OPTIONAL_KEYED_TABLES = {"pid", "pid.notch_1", "pid.notch_2", "learning", "learning.controller", "observer_model"}
+# Required keys whose valid values depend on other keys (not plain intervals; a changed value is uncertain).
+REQUIRED_KEYS = {"observer_model.small_signal_den_f", "observer_model.blend_cutoff_hz"}
 DEFAULTED_KEYS = {"nominal.hysteresis.step_relaxation_per_v", "plant.hysteresis.step_relaxation_per_v"}
 DEFAULTED_KEYS |= {
     "pid.notch_1.depth",
@@ -212,7 +214,7 @@ def judge(doc: Dict[str, Any]) -> Verdict:
                         out.uncertain = True
                 elif path in OPTIONAL_TABLES or full in DEFAULTED_KEYS:
                     pass
-                elif full in RANGES or full in INTEGER_KEYS:
+                elif full in RANGES or full in INTEGER_KEYS or full in REQUIRED_KEYS:
                     out.bad(full, "required key missing")
                 else:
                     out.uncertain = True
