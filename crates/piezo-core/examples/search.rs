@@ -5,6 +5,7 @@
 //! spectral radius <= `RADIUS`, default 0.9247). Prints the best point and its e1-e5 on seeds 1-6.
 //! `START=CONFIG RADIUS=0.9 STEP=0.1 cargo run --release -p piezo-core --example search -- [EVALS] [SEEDS]`.
 #![allow(clippy::unwrap_used, missing_docs)]
+use piezo_core::analysis::Analysis;
 use piezo_core::config::Config;
 use piezo_core::plant::ExternalForce;
 use piezo_core::scenario::{run, Scenario};
@@ -91,6 +92,24 @@ fn set(cfg: &mut Config, p: &[f64; P]) {
     cfg.filter.compensation_lead_cutoff_hz = p[10];
 }
 
+/// How far the seven loops' spectral radii, and the stiffened observer's where it is
+/// configured, exceed `bound`, summed (10 more for each non-finite one).
+fn radius_excess(a: &Analysis, bound: f64) -> f64 {
+    [
+        &a.observer,
+        &a.position,
+        &a.compensated_open_loop,
+        &a.compensated_position,
+        &a.small_signal_position,
+        &a.small_signal_compensated_open_loop,
+        &a.small_signal_compensated_position,
+    ]
+    .into_iter()
+    .chain(&a.stiffened_observer)
+    .map(|r| (r.spectral_radius - bound).max(0.0) + if r.spectral_radius.is_finite() { 0.0 } else { 10.0 })
+    .sum()
+}
+
 fn margins(cfg: &Config) -> Result<String, f64> {
     if cfg.validate().is_err() {
         return Err(100.0);
@@ -102,45 +121,14 @@ fn margins(cfg: &Config) -> Result<String, f64> {
     v += (0.5 - a.small_signal_position.modulus_margin).max(0.0);
     if let Some(r) = &a.stiffened_observer {
         v += (0.45 - r.modulus_margin).max(0.0);
-        v += (r.spectral_radius - radius()).max(0.0);
     }
-    for r in [
-        &a.observer,
-        &a.position,
-        &a.compensated_open_loop,
-        &a.compensated_position,
-        &a.small_signal_position,
-        &a.small_signal_compensated_open_loop,
-        &a.small_signal_compensated_position,
-    ] {
-        v += (r.spectral_radius - radius()).max(0.0);
-        if !r.spectral_radius.is_finite() {
-            v += 10.0;
-        }
-    }
+    v += radius_excess(&a, radius());
     // DELAY_CHECK=1: the same gains must stay stable at loop delays Ts/2 and Ts.
     if std::env::var("DELAY_CHECK").is_ok() {
         for frac in [0.5, 1.0] {
             let mut d = cfg.clone();
             d.loop_.delay_s = frac * d.loop_.sample_time_s;
-            let a = d.analysis();
-            for r in [
-                &a.observer,
-                &a.position,
-                &a.compensated_open_loop,
-                &a.compensated_position,
-                &a.small_signal_position,
-                &a.small_signal_compensated_open_loop,
-                &a.small_signal_compensated_position,
-            ] {
-                v += (r.spectral_radius - 0.97).max(0.0);
-                if !r.spectral_radius.is_finite() {
-                    v += 10.0;
-                }
-            }
-            if let Some(r) = &a.stiffened_observer {
-                v += (r.spectral_radius - 0.97).max(0.0);
-            }
+            v += radius_excess(&d.analysis(), 0.97);
         }
     }
     if v > 0.0 {
