@@ -15,7 +15,11 @@ to check the result and to run the scenarios. It works in two stages:
    coupled (compensated) loops keep the pole radius.
 2. **Simulation** of the configuration's scenarios (``simulate``, in Rust),
    shortened to their metric window: a deterministic coordinate search, in log
-   steps, on the scenarios' errors, every step re-checked with the analysis.
+   steps, on the scenarios' errors, every step re-checked with the analysis. Half
+   way, the stiffened observer ``[observer_model]`` (docs/gains.md, round 4) is
+   designed on top (:func:`design_stiffened`: its model's ``den`` from the nominal
+   Duhem parameters, its law within the margins) and kept, and searched on, only
+   where it lowers the scenarios' errors (:attr:`TuneReport.observer_model` says which).
 
 The result is the input configuration's text with the tuned keys replaced
 (comments and scenarios kept), validated by ``Config.from_toml`` (what
@@ -237,6 +241,25 @@ class Stack:
         return self.transformer_ratio_n_per_v / self.stiffness_n_per_m * span * self.centre_line_gain
 
     @property
+    def small_signal_den_range_f(self) -> Tuple[float, float]:
+        """The range of the Duhem coefficient ``den`` of ``dv_h/dt`` (``piezo_core::duhem``,
+        ``den = b + C + alpha s (a v_h - q)``) that the stiffened model may sit at, in F.
+
+        On the loop's centre line it is ``b + C``; along a branch it tends to ``a + C``,
+        and right after a reversal from a saturated branch to ``2 b + C - a``
+        (``../shared/paper-notes.md`` note 10). The stiffened plant needs ``den > C``
+        (``T' = T (1 - C/den) > 0``), so the lower end is at least ``C + b / 2``."""
+        h, c = self.hysteresis, self.capacitance_f
+        a, b = h["a_f"], h["b_f"]
+        return max(2.0 * b + c - a, c + 0.5 * b), a + c
+
+    @property
+    def centre_line_den_f(self) -> float:
+        """The Duhem coefficient on the hysteresis loop's centre line, ``b + C`` (F): the
+        small-signal plant of the loop analysis (``piezo_core::analysis::small_signal_plant``)."""
+        return self.hysteresis["b_f"] + self.capacitance_f
+
+    @property
     def blocked_force_n(self) -> float:
         """The nominal blocked force over the amplifier range, ``T (v_max - v_min)``."""
         return self.transformer_ratio_n_per_v * (self.voltage_max_v - self.voltage_min_v)
@@ -257,6 +280,14 @@ SEARCH_KEYS = (
     "filter.position_compensation_cutoff_hz",
     "filter.compensation_lead_s",
     "filter.compensation_lead_cutoff_hz",
+)
+#: The stiffened observer's keys (``[observer_model]``), searched after ``SEARCH_KEYS`` where it is designed.
+STIFFENED_KEYS = (
+    "observer_model.small_signal_den_f",
+    "observer_model.k_u",
+    "observer_model.c",
+    "observer_model.d",
+    "observer_model.blend_cutoff_hz",
 )
 
 
@@ -306,9 +337,12 @@ class _Evaluator:
         return all(a[name]["modulus_margin"] >= self.margins.modulus_margin for name in modulus)
 
     def feasible(self, values: Mapping[str, Value]) -> bool:
-        """Every loop within the margins on the nominal plant, and the checked
-        configurations (the user's, with its own [plant]) accepted."""
-        if not self.meets(self.analysis(values), ALL_LOOPS, MODULUS_LOOPS):
+        """Every loop within the margins on the nominal plant (the stiffened observer's
+        too, where ``[observer_model]`` is designed), and the checked configurations (the
+        user's, with its own [plant]) accepted."""
+        a = self.analysis(values)
+        stiffened = tuple(n for n in analysis.STIFFENED_LOOPS if a is not None and n in a)
+        if not self.meets(a, ALL_LOOPS + stiffened, MODULUS_LOOPS + stiffened):
             return False
         for text in self.check_texts:
             try:
@@ -456,16 +490,21 @@ def design_by_analysis(ev: _Evaluator, progress: Optional[Progress] = None) -> D
 
 
 def _q_filters(
-    ev: _Evaluator, designed: Dict[str, Value], q_slow: float, progress: Optional[Progress]
+    ev: _Evaluator,
+    designed: Dict[str, Value],
+    q_slow: float,
+    progress: Optional[Progress],
+    fractions: Tuple[float, ...] = _Q_FRACTIONS,
 ) -> Optional[Dict[str, Value]]:
-    """The highest Q-filter cut-offs whose coupled loops keep the margins; where
-    there is none, both laws back off together. None if nothing works."""
+    """The highest Q-filter cut-offs (``fractions`` of the Nyquist frequency, descending)
+    whose coupled loops keep the margins; where there is none, both laws back off
+    together. None if nothing works."""
     nyq = ev.stack.nyquist_hz
     q_loops = (
         ("filter.compensation_cutoff_hz", ("compensated_open_loop", "small_signal_compensated_open_loop")),
         ("filter.position_compensation_cutoff_hz", ("compensated_position", "small_signal_compensated_position")),
     )
-    q_grid = [f for f in (frac * nyq for frac in _Q_FRACTIONS) if f > 1.05 * q_slow]
+    q_grid = [f for f in (frac * nyq for frac in fractions) if f > 1.05 * q_slow]
     for backoff in _BACKOFF:
         v = dict(designed)
         for key in ("observer.k_u", "controller.k_u"):
@@ -488,6 +527,82 @@ def _q_filters(
 
 #: Factors on both laws' gains tried when no Q-filter keeps the coupled loops within the margins.
 _BACKOFF = (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12)
+#: The stiffened observer's blend cut-off in stage 1, as a fraction of the Nyquist frequency.
+_BLEND_FRACTION = 0.1
+#: Q-filter cut-offs tried with the stiffened observer (it follows the fast mismatch the
+#: nominal observer leaves, so the coupled loops admit higher ones): the steps of
+#: ``_Q_FRACTIONS`` from 0.75 of the Nyquist frequency.
+_STIFFENED_Q_FRACTIONS = tuple(0.3 * 10.0 ** (0.1 * k) for k in range(4, -21, -1))
+
+
+#: The stiffened model's ``den`` in stage 1: the centre line's ``b + C`` times these factors
+#: (within :attr:`Stack.small_signal_den_range_f`), each a start of stage 2's second part.
+_DEN_FACTORS = (1.0 / 1.4, 1.0, 1.4)
+
+
+def design_stiffened(
+    ev: _Evaluator, design: Dict[str, Value], progress: Optional[Progress] = None
+) -> List[Dict[str, Value]]:
+    """The stiffened observer ``[observer_model]`` added to the sliding-mode ``design``
+    (the nominal structure after the first part of stage 2): the candidate designs,
+    best guess first.
+
+    The model is stiffened at the Duhem coefficient of the loop's centre line,
+    ``b + C`` (:attr:`Stack.centre_line_den_f`), and at its neighbours ``_DEN_FACTORS``, all
+    within :attr:`Stack.small_signal_den_range_f` (which also bounds the search); the blend's
+    cut-off at ``_BLEND_FRACTION`` of the Nyquist frequency. Its law (14) has the nominal
+    observer's manifold and reaching rate (``C``, ``D``) and the largest ``K_u``
+    (:func:`_largest_gain`) whose own loop (``stiffened_observer``) keeps the pole radius and
+    the modulus margin and whose compensated open loops keep the pole radius. With each
+    ``den``: the design's Q-filters, and the highest open-loop Q-filter cut-off (up to 0.75
+    Nyquist) that the coupled loops now admit; where the design's break a margin, both are
+    designed again (:func:`_q_filters`). Every candidate keeps every loop within the margins
+    (:meth:`_Evaluator.feasible`); an empty list where none does."""
+    stack = ev.stack
+    lo, hi = stack.small_signal_den_range_f
+    ts, nyq = stack.sample_time_s, stack.nyquist_hz
+    base = {k: x for k, x in design.items() if not k.startswith("observer_model.")}
+    c_n, d_n = float(base["observer.c"]) * ts, float(base["observer.d"]) * ts  # type: ignore[arg-type]
+    loops = ("stiffened_observer", "compensated_open_loop", "small_signal_compensated_open_loop")
+    q_slow = 1.0 / (2.0 * math.pi * ev.margins.slowest_time_constant_s)
+    out: List[Dict[str, Value]] = []
+    dens = sorted(
+        {min(max(stack.centre_line_den_f * f, lo), hi) for f in _DEN_FACTORS},
+        key=lambda d: abs(math.log(d / stack.centre_line_den_f)),
+    )
+    for den in dens:
+        v = dict(base)
+        v["observer_model.small_signal_den_f"] = den
+        v["observer_model.blend_cutoff_hz"] = _BLEND_FRACTION * nyq
+
+        def ok(kappa: float, v: Dict[str, Value] = v) -> bool:
+            return ev.meets(ev.analysis({**v, **_law("observer_model", stack, kappa, c_n, d_n)}), loops, loops[:1])
+
+        kappa = _largest_gain(ok)
+        if kappa <= 0.0:
+            continue
+        v.update(_law("observer_model", stack, kappa, c_n, d_n))
+        if not ev.feasible(v):
+            redesigned = _q_filters(ev, v, q_slow, None, _STIFFENED_Q_FRACTIONS)
+            if redesigned is not None:
+                out.append(redesigned)
+            continue
+        out.append(v)
+        key = "filter.compensation_cutoff_hz"
+        for frac in _STIFFENED_Q_FRACTIONS:
+            if frac * nyq <= float(v[key]):  # type: ignore[arg-type]
+                break
+            trial = {**v, key: frac * nyq}
+            if ev.feasible(trial):
+                out.append(trial)
+                break
+    if progress:
+        progress(
+            f"  stiffened observer: {len(out)} designs within the margins, den "
+            + ", ".join(f"{d:.3g}" for d in dens)
+            + f" F (range {lo:.3g} to {hi:.3g}), the observer's C and D"
+        )
+    return out
 
 
 def _design_text(text: str, data: Mapping[str, Any]) -> str:
@@ -562,18 +677,23 @@ def run_scenarios(cfg: Config, names: Optional[List[str]] = None) -> Dict[str, S
 
 
 def _search_moves(best: Mapping[str, Value], step: float, stack: Stack) -> List[Dict[str, float]]:
-    """The candidate moves from ``best`` at one step size: each key up and down
-    (the lead also to and from 0), and for each law the moves that trade ``K_u``
-    against ``C`` or ``D`` at a constant integral gain ``K_u C D``."""
+    """The candidate moves from ``best`` at one step size: each key of ``SEARCH_KEYS``
+    (and of ``STIFFENED_KEYS`` where ``best`` has them) up and down (the lead also to and
+    from 0, the stiffened model's ``den`` within :attr:`Stack.small_signal_den_range_f`),
+    and for each law the moves that trade ``K_u`` against ``C`` or ``D`` at a constant
+    integral gain ``K_u C D``."""
     moves: List[Dict[str, float]] = []
-    for key in SEARCH_KEYS:
+    den_lo, den_hi = stack.small_signal_den_range_f
+    for key in SEARCH_KEYS + tuple(k for k in STIFFENED_KEYS if k in best):
         value = float(best[key])  # type: ignore[arg-type]
         if key == "filter.compensation_lead_s":
             values = [stack.sample_time_s] if value <= 0.0 else [value * step, value / step, 0.0]
         else:
             values = [value * step, value / step]
-            if key.startswith("filter.") and key.endswith("_hz"):
+            if key.endswith("_hz"):
                 values = [_clip_below_nyquist(stack, f) for f in values]
+            if key == "observer_model.small_signal_den_f":
+                values = [f for f in (min(max(f, den_lo), den_hi) for f in values) if f != value]
         moves.extend({key: v} for v in values)
         if key.endswith(".k_u"):
             law = key[: -len(".k_u")]
@@ -594,11 +714,9 @@ def coordinate_search(
     moves: Callable[[Mapping[str, Value], float], List[Dict[str, Value]]],
     feasible: Callable[[Mapping[str, Value]], bool],
     evaluate: Callable[[Mapping[str, Value]], Tuple[float, Any]],
-    max_evaluations: int,
-    evaluations: int = 0,
+    budget: Tuple[int, int],
     progress: Optional[Progress] = None,
-    label: str = "cost",
-    terms: int = 1,
+    label: Tuple[str, int] = ("cost", 1),
 ) -> Tuple[Dict[str, Value], Any, float, int]:
     """The deterministic first-improvement coordinate search of every simulation stage
     (the sliding-mode design, the PID, the learned feed-forward).
@@ -608,12 +726,15 @@ def coordinate_search(
     a change whose point is ``feasible`` (the analysis' margins) is simulated,
     ``evaluate(point) -> (cost, result)``, and the first that lowers the cost by more
     than 1e-3 becomes the best, the moves starting again from it; the next step size
-    when no move helps. At most ``max_evaluations`` candidates in all (``evaluations``
-    already spent); a point met again (the way back from a move) counts against that
-    budget but is not simulated again (``evaluate`` is deterministic, its result is
-    remembered). Progress lines show the change
-    and ``exp(cost / terms)`` after ``label``. Returns the best point, its result, its
-    cost and the evaluations spent."""
+    when no move helps. ``budget = (max_evaluations, evaluations)``: at most
+    ``max_evaluations`` candidates in all, ``evaluations`` of them already spent; a point met
+    again (the way back from a move) counts against that budget but is not simulated again
+    (``evaluate`` is deterministic, its result is remembered). ``label = (what, terms)``:
+    progress lines show the change and ``exp(cost / terms)``, the geometric mean of
+    ``terms`` ratios, after ``what``. Returns the best point, its result, its cost and the
+    evaluations spent."""
+    max_evaluations, evaluations = budget
+    what, terms = label
     best, (best_cost, best_res) = dict(start), start_scored
     known = {_point(best): start_scored}
     for step in steps:
@@ -636,20 +757,26 @@ def coordinate_search(
                     best, best_res, best_cost, improved = trial, res, c, True
                     if progress:
                         shown = ", ".join(f"{k} = {v:.4g}" for k, v in change.items())
-                        progress(f"  {shown}: {label} x {math.exp(c / max(terms, 1)):.3f}")
+                        progress(f"  {shown}: {what} (geometric mean of {terms}) x {math.exp(c / max(terms, 1)):.3f}")
                     break
     return best, best_res, best_cost, evaluations
 
 
 def design_by_simulation(
     ev: _Evaluator,
-    start: Dict[str, Value],
+    starts: Sequence[Dict[str, Value]],
     sim_text: str,
     max_evaluations: int,
     progress: Optional[Progress] = None,
-) -> Tuple[Dict[str, Value], Dict[str, ScenarioResult], Dict[str, ScenarioResult], int]:
+) -> Tuple[Dict[str, Value], Dict[str, ScenarioResult], Dict[str, ScenarioResult], int, List[float]]:
     """Stage 2: a coordinate search on the scenarios' errors (sum of log ratios to
-    the stage-1 design), each candidate within the margins and fault-free."""
+    the stage-1 design), each candidate within the margins and fault-free.
+
+    ``starts``: the stage-1 designs (the nominal structure first, then the one with the
+    stiffened observer where it is designed). Each is simulated; the search starts from
+    the one of lowest cost relative to the first (a start that faults or is refused
+    costs infinity). Returns the best point, the chosen start's and the best point's
+    results, the simulated sets and each start's cost."""
 
     def evaluate(values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
         try:
@@ -658,44 +785,44 @@ def design_by_simulation(
             return None
         return run_scenarios(cfg, [n for n in cfg.scenario_names() if n not in NOT_SEARCHED])
 
-    first = evaluate(start)
+    firsts = [evaluate(s) for s in starts]
+    first = firsts[0]
     if first is None:
         raise TuneError("the stage-1 design is rejected by the configuration's own [plant]")
     faults = {n: r.fault for n, r in first.items() if r.fault is not None}
-    if faults:
+    if faults and all(f is None or any(r.fault is not None for r in f.values()) for f in firsts):
         raise TuneError(
             "with the gains from the analysis, scenarios fault: "
             + "; ".join(f"{n}: {f}" for n, f in sorted(faults.items()))
         )
-    base = {n: max(r.error, 1e-300) for n, r in first.items()}
+    base = {n: max(r.error, 1e-300) if r.fault is None else math.inf for n, r in first.items()}
 
-    def cost(res: Mapping[str, ScenarioResult]) -> float:
-        if any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
+    def cost(res: Optional[Mapping[str, ScenarioResult]]) -> float:
+        if res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
             return math.inf
         logs = [math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()]
         return float(sum(logs) + WORSENING_WEIGHT * sum(max(0.0, x) for x in logs))
 
+    costs = [cost(f) for f in firsts]
+    if faults:  # the nominal structure faults, another start does not: costs relative to that one
+        base = {n: max(r.error, 1e-300) for n, r in firsts[costs.index(min(costs))].items()}  # type: ignore[union-attr]
+        costs = [cost(f) for f in firsts]
+    chosen = min(range(len(starts)), key=lambda i: (costs[i], i))
+    start, first = dict(starts[chosen]), firsts[chosen]
+    assert first is not None
     if not base:
-        return dict(start), first, first, 1
+        return start, first, first, len(starts), costs
 
     def scored(values: Mapping[str, Value]) -> Tuple[float, Any]:
         res = evaluate(values)
         return (cost(res) if res is not None else math.inf), res
 
+    moves = lambda best, step: _search_moves(best, step, ev.stack)  # noqa: E731
+    budget, label = (max_evaluations, len(starts)), ("weighted errors", len(base))
     best, best_res, _, evaluations = coordinate_search(
-        start,
-        (0.0, first),
-        (2.0, 1.4, 1.15),
-        lambda best, step: _search_moves(best, step, ev.stack),
-        ev.feasible,
-        scored,
-        max_evaluations,
-        evaluations=1,
-        progress=progress,
-        label=f"weighted errors (geometric mean of {len(base)})",
-        terms=len(base),
+        start, (costs[chosen], first), (2.0, 1.4, 1.15), moves, ev.feasible, scored, budget, progress, label
     )
-    return best, first, best_res, evaluations
+    return best, first, best_res, evaluations, costs
 
 
 # --- the baselines: the PID and the learned feed-forward ------------------------
@@ -954,18 +1081,18 @@ def design_pid_by_simulation(
         res = evaluate(values)  # type: ignore[arg-type]
         return cost(res), res
 
+    moves = lambda best, step: _pid_moves(best, step, ev.stack)  # noqa: E731
+    budget, label = (max_evaluations, len(starts)), ("PID errors", len(base))
     best, best_res, _, evaluations = coordinate_search(
         start,
         (0.0, first),
         (1.4, 1.15),
-        lambda best, step: _pid_moves(best, step, ev.stack),  # type: ignore[arg-type]
-        ev.pid_ok,  # type: ignore[arg-type]
+        moves,
+        ev.pid_ok,
         scored,
-        max_evaluations,
-        evaluations=len(starts),
-        progress=progress,
-        label=f"PID errors (geometric mean of {len(base)})",
-        terms=len(base),
+        budget,
+        progress,
+        label,  # type: ignore[arg-type]
     )
     return (
         best,
@@ -1278,18 +1405,10 @@ def design_learning(
     base.update({r: max(e, 1e-300) for r, e in ok[0][1].items()})
     start, start_errors = min(ok, key=lambda pe: sum(math.log(e / base[r]) for r, e in pe[1].items()))
     start_cost = float(sum(math.log(max(e, 1e-300) / base[r]) for r, e in start_errors.items()))
+    within = lambda point: factor_of(point) <= LEARNING_FACTOR_MAX  # noqa: E731
+    budget, label = (max_evaluations, len(starts)), ("learning errors, runs", len(runs))
     best, errors, _, n = coordinate_search(
-        start,
-        (start_cost, start_errors),
-        (2.0, 1.4, 1.15),
-        _learning_moves,
-        lambda point: factor_of(point) <= LEARNING_FACTOR_MAX,
-        scored,
-        max_evaluations,
-        evaluations=len(starts),
-        progress=progress,
-        label=f"learning errors (geometric mean of {len(runs)} runs)",
-        terms=len(runs),
+        start, (start_cost, start_errors), (2.0, 1.4, 1.15), _learning_moves, within, scored, budget, progress, label
     )
     own = {name: errors[(name, seed0[name])] for name in scenarios}
     return best, factor_of(best), own, n
@@ -1324,6 +1443,8 @@ class TuneReport:
     #: The learned feed-forward's largest convergence factor, and its scenarios' errors (full length).
     learning_factor: Optional[float] = None
     learning_errors: Dict[str, float] = field(default_factory=dict)
+    #: Whether the stiffened observer ``[observer_model]`` is in the result, and why.
+    observer_model: str = ""
 
     def summary(self) -> str:
         """A few lines for the terminal."""
@@ -1356,6 +1477,8 @@ class TuneReport:
                 )
                 + "".join(f"; {n} {e:.4g}" for n, e in self.learning_errors.items())
             )
+        if self.observer_model:
+            lines.append(f"stiffened observer [observer_model]: {self.observer_model}")
         lines.append(f"{self.analyses} analyses, {self.simulations} simulated scenario sets")
         if self.faults:
             lines.append("FAULTS at full length: " + "; ".join(f"{n}: {f}" for n, f in self.faults.items()))
@@ -1396,15 +1519,17 @@ def default_evaluations(text: str) -> int:
     return int(min(EVALUATIONS_MAX, max(EVALUATIONS_MIN, SIMULATED_PERIODS // periods)))
 
 
-#: Tables designed for the reference rig only, with the scenarios that use them:
-#: the tuner does not design them, so a configuration for another stack drops them.
+#: Tables whose values come from the reference rig's hand tuning (docs/gains.md): the tuner
+#: drops the configuration's own and designs them anew for the stack (the PID and the learned
+#: feed-forward where the configuration uses them, the stiffened observer where it gains).
 BASELINE_TABLES = ("pid", "pid.notch_1", "pid.notch_2", "learning", "learning.controller", "observer_model")
 
 
 def without_baselines(text: str) -> str:
     """``text`` without the PID baseline, the learned feed-forward and the stiffened observer
     (``BASELINE_TABLES``) and without the scenarios that use them (mode ``position_pid``, ``learning_cycles``):
-    their gains come from the reference rig (docs/gains.md) and are refused on another stack."""
+    their gains come from the reference rig (docs/gains.md) and are refused on another stack; the
+    tuner designs them anew."""
     data = tomllib.loads(text)
     drop = set(BASELINE_TABLES)
     for name, sc in data.get("scenario", {}).items():
@@ -1478,18 +1603,13 @@ def tune_toml(
                 )
     margins = trial_margins
     report = TuneReport(margins, ev.radius, {}, {})
-    report.stage1_values = {k: float(v) for k, v in values.items()}  # type: ignore[arg-type]
     if simulation and data.get("scenario"):
-        if max_evaluations is None:
-            max_evaluations = default_evaluations(text)
-        if progress:
-            searched = [n for n in data["scenario"] if n not in NOT_SEARCHED]
-            progress(f"stage 2: simulation of {len(searched)} scenarios (up to {max_evaluations} runs)")
-        sim_text = _shortened(text, data, SEARCH_WINDOW_S)
-        values, first, last, n = design_by_simulation(ev, values, sim_text, max_evaluations, progress)
-        report.stage1_errors = {k: r.error for k, r in first.items()}
-        report.stage2_errors = {k: r.error for k, r in last.items()}
-        report.simulations = n
+        values = _stage_2(ev, values, text, data, max_evaluations, report, progress)
+    else:
+        report.stage1_values = {k: float(x) for k, x in values.items()}  # type: ignore[arg-type]
+        report.observer_model = "left out: without simulation its gain is not measured"
+    if progress:
+        progress(f"stiffened observer [observer_model]: {report.observer_model}")
     baselines: Dict[str, Value] = {}
     if want_pid or want_learning:
         baselines = _tune_baselines(
@@ -1508,9 +1628,7 @@ def tune_toml(
         )
     note = "piezo tune"
     full = without_tables(original, ("pid.notch_1", "pid.notch_2")) if want_pid else original
-    # The stiffened observer is designed for the reference rig (docs/gains.md, round 4): the
-    # tuned configuration runs the nominal structure the tuner designed.
-    full = without_tables(full, ("observer_model",))
+    full = without_tables(full, ("observer_model",))  # designed again where it is kept
     tuned = set_values(full, {**values, **baselines}, note=note)
     header = (
         f"# Gains and filters marked `{note}` were chosen by `piezo tune` from [nominal], the amplifier and\n"
@@ -1526,6 +1644,52 @@ def tune_toml(
     if simulation:
         report.faults = {n: r.fault for n, r in run_scenarios(cfg).items() if r.fault is not None}
     return tuned, report
+
+
+#: The share of stage 2's budget spent on the nominal structure before the stiffened
+#: observer is added; the rest searches on from the better of the two.
+NOMINAL_SHARE = 0.5
+
+
+def _stage_2(
+    ev: _Evaluator,
+    values: Dict[str, Value],
+    text: str,
+    data: Mapping[str, Any],
+    max_evaluations: Optional[int],
+    report: "TuneReport",
+    progress: Optional[Progress],
+) -> Dict[str, Value]:
+    """Stage 2 (:func:`design_by_simulation`) in two parts: the nominal structure from its
+    stage-1 design (:data:`NOMINAL_SHARE` of the budget), then, where the analysis admits
+    one, the stiffened observer added to that result (:func:`design_stiffened`); both are
+    simulated and the rest of the budget searches on from the better one (with the
+    stiffened observer, over its keys too). The stiffened observer is left out where it
+    does not lower the weighted errors."""
+    budget = max_evaluations if max_evaluations is not None else default_evaluations(text)
+    if progress:
+        searched = [n for n in data["scenario"] if n not in NOT_SEARCHED]
+        progress(f"stage 2: simulation of {len(searched)} scenarios (up to {budget} runs)")
+    report.stage1_values = {k: float(x) for k, x in values.items()}  # type: ignore[arg-type]
+    sim_text = _shortened(text, data, SEARCH_WINDOW_S)
+    first_part = max(1, int(round(NOMINAL_SHARE * budget)))
+    nominal, first, last, n, _ = design_by_simulation(ev, [values], sim_text, first_part, progress)
+    report.stage1_errors = {k: r.error for k, r in first.items()}
+    stiffened = design_stiffened(ev, nominal, progress)
+    starts = [nominal] + stiffened
+    values, _, last, m, costs = design_by_simulation(ev, starts, sim_text, max(len(starts), budget - n), progress)
+    report.stage2_errors = {k: r.error for k, r in last.items()}
+    report.simulations = n + m
+    if not stiffened:
+        report.observer_model = "left out: no stiffened observer keeps its loops within the margins"
+    else:
+        ratio = math.exp(min(costs[1:]) / max(len(last), 1)) if math.isfinite(min(costs[1:])) else math.inf
+        kept = "observer_model.k_u" in values
+        report.observer_model = (
+            f"{'kept' if kept else 'left out (no gain)'}: added to the nominal structure after "
+            f"{n} simulated sets, the weighted errors x {ratio:.3f} (the best of {len(stiffened)} designs)"
+        )
+    return values
 
 
 def _only_scenarios(text: str, data: Mapping[str, Any], keep: List[str]) -> str:
