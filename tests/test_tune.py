@@ -286,7 +286,9 @@ def test_small_signal_den_range_follows_the_duhem_parameters():
     ref = stack(5.0e-5, 6.4875e-6, 4.0e-6)  # the reference rig: locally well-posed only
     assert ref.small_signal_den_range_f == pytest.approx((4.0e-6 + 0.5 * 6.4875e-6, 5.4e-5))
     assert ref.centre_line_den_f == pytest.approx(1.04875e-5)
-    wp = stack(2.0e-5, 1.2e-5, 3.0e-6)  # well-posed everywhere: a < 2 b + C
-    assert wp.small_signal_den_range_f == pytest.approx((7.0e-6, 2.3e-5))
+    wp = stack(2.0e-5, 1.6e-5, 3.0e-6)  # well-posed everywhere: a < 2 b + C
+    assert wp.small_signal_den_range_f == pytest.approx((1.5e-5, 2.3e-5))
+    low = stack(2.0e-5, 1.2e-5, 3.0e-6)  # well-posed, but 2 b + C - a = 7 uF < C + b/2 = 9 uF
+    assert low.small_signal_den_range_f == pytest.approx((9.0e-6, 2.3e-5))
     lo, hi = wp.small_signal_den_range_f
     assert lo < wp.centre_line_den_f < hi
