@@ -56,8 +56,9 @@ def config_at(hz, tmp_path):
         repl = {
             "sample_time_s": f"sample_time_s = {1.0 / hz:e}",
             "substeps": f"substeps = {int(80_000 / hz)}",
-            # A shared 2-core CI machine can hold a process off the CPU for a few ms.
-            "stale_after_periods": "stale_after_periods = 20",
+            # A shared 2-core CI machine can hold a process off the CPU for tens of ms;
+            # these tests are not about the staleness limit (rt_emu.rs tests it).
+            "stale_after_periods": "stale_after_periods = 200",
         }
         if key.endswith("_cutoff_hz"):
             value = float(line.split("=")[1].split("#")[0])
@@ -73,6 +74,12 @@ def emu(tmp_path):
     procs = []
 
     def start(*args):
+        # The rig's command watchdog widened to 200 periods (1 s at 200 Hz) unless a
+        # test sets it: this non-real-time test process, on a loaded machine, leaves
+        # more than the default 5 periods between two commands now and then, and the
+        # rig then goes to its safe state (the watchdog's own tests are in rt_emu.rs).
+        if "--watchdog" not in args:
+            args = (*args, "--watchdog", "200")
         p = subprocess.Popen(
             [
                 str(_binary("piezo-rig-emu")),

@@ -253,14 +253,16 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     from test_hw_slcan import _binary
 
     # The data path is under test here, not this shared machine's timing: the link's
-    # staleness limit and the rig's command watchdog are widened to 200 periods (the 9 s
-    # excitation at 1 kHz otherwise meets a scheduling stall now and then under load).
+    # staleness limit, the rig's command watchdog and the dead-link limit are widened to
+    # 1000-2000 periods (1-2 s; the 9 s excitation at 1 kHz otherwise meets a scheduling
+    # stall now and then under load, and a shared 2-core CI machine stalls for tens to
+    # hundreds of ms). The tests of those limits are in crates/piezo-hw/tests/rt_emu.rs.
     # Where the load made periods run out of the timing contract (skipped, commands
     # late, measurements missing), load_data puts the log on the rig's timeline and the
     # fit leaves those periods out, and says how many.
     shipped = ROOT / "configs" / "pst150-1khz.toml"
     cfg = tmp_path / "pst150-1khz.toml"
-    cfg.write_text(tuning.set_values(shipped.read_text(), {"limits.stale_after_periods": 200}))
+    cfg.write_text(tuning.set_values(shipped.read_text(), {"limits.stale_after_periods": 1000}))
     emu = subprocess.Popen(
         [
             str(_binary("piezo-rig-emu")),
@@ -268,7 +270,7 @@ def test_round_trip_over_the_hardware_path(tmp_path):
             "127.0.0.1:0",
             "--once",
             "--watchdog",
-            "200",
+            "1000",
             "--config",
             str(cfg),
             "--scenario",
@@ -283,7 +285,7 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     try:
         addr = emu.stdout.readline().strip().split(" ", 1)[1]
         cmd = [str(_binary("piezo-rt")), "--config", str(cfg), "--scenario", "identification"]
-        cmd += ["--link", f"tcp://{addr}", "--log", str(log), "--dead-after", "300"]
+        cmd += ["--link", f"tcp://{addr}", "--log", str(log), "--dead-after", "2000"]
         rt = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         # Stalls of the target as a loaded machine makes them, injected: stopped for
         # 3 ms every 0.4 s (late commands, skipped periods, missing measurements; the
