@@ -28,14 +28,19 @@ def test_simulate_arrays(default_config):
 
 
 def test_simulate_releases_gil(default_config):
-    """simulate runs with the GIL released: the main thread keeps running meanwhile,
-    and two runs in threads give the same result as one in the main thread."""
-    expected = simulate(default_config, E3)["x_m"]
-    results = {}
+    """simulate runs with the GIL released: the main thread runs Python code while a
+    run is inside simulate, and two runs in threads give the same result as one in the
+    main thread. With the GIL held no main-thread tick could fall inside a run; the
+    5 s scenario makes each run long enough that one does however loaded the machine."""
+    long = default_config.replace({f"scenario.{E3}.duration_s": 5.0})
+    expected = simulate(long, E3)["x_m"]
+    results, spans = {}, {}
     ticks = []
 
     def worker(i):
-        results[i] = simulate(default_config, E3)["x_m"]
+        t0 = time.perf_counter()
+        results[i] = simulate(long, E3)["x_m"]
+        spans[i] = (t0, time.perf_counter())
 
     threads = [threading.Thread(target=worker, args=(i,)) for i in range(2)]
     for t in threads:
@@ -47,7 +52,8 @@ def test_simulate_releases_gil(default_config):
         t.join()
     for i in range(2):
         np.testing.assert_array_equal(results[i], expected)
-    assert len(ticks) >= 5, "the main thread was blocked during simulate (GIL held?)"
+    inside = [t for t in ticks if any(a < t < b for a, b in spans.values())]
+    assert inside, "the main thread was blocked during simulate (GIL held?)"
 
 
 def test_simulation_step_matches_simulate(default_config):

@@ -61,16 +61,25 @@ def test_simulate_rigs_is_independent_of_threads(cfg):
 
 
 def test_simulate_rigs_releases_the_gil():
-    cfg = ps.Config.default()
+    # With the GIL held no main-thread tick could fall inside the call; the 4 rigs of a
+    # 5 s scenario make it long enough that one does however loaded the machine.
+    cfg = ps.Config.default().replace({f"scenario.{E3}.duration_s": 5.0})
     rigs = rb.draw_rigs(cfg, 4, 0.05, 1)
-    ticks = []
-    t = threading.Thread(target=lambda: simulate_rigs(cfg, E3, rigs, threads=2))
+    ticks, span = [], []
+
+    def worker():
+        t0 = time.perf_counter()
+        simulate_rigs(cfg, E3, rigs, threads=2)
+        span.extend([t0, time.perf_counter()])
+
+    t = threading.Thread(target=worker)
     t.start()
     while t.is_alive():
         ticks.append(time.perf_counter())
         time.sleep(0.001)
     t.join()
-    assert len(ticks) >= 5, "the main thread was blocked during simulate_rigs (GIL held?)"
+    assert len(span) == 2
+    assert any(span[0] < x < span[1] for x in ticks), "the main thread was blocked during simulate_rigs (GIL held?)"
 
 
 def test_simulate_rigs_errors(cfg):
