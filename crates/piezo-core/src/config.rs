@@ -176,6 +176,45 @@ fn parse_error(text: &str, path: &str, error: &toml::de::Error) -> ConfigError {
     }
 }
 
+/// The keys whose values are arrays: the two-element sensor ranges and a
+/// reference's list of segments. Everything else is a value or a table.
+const ARRAY_KEYS: [&str; 3] = ["range_m", "range_n", "segments"];
+
+/// Refuses an array where the format has a table (`notch_1 = [1.0, 2.0]` for
+/// `[pid.notch_1]`, a segment written `["constant", 1.0, 0.1]`): serde reads a
+/// sequence into a struct or a tagged enum positionally, so without this such a
+/// file would load with its fields assigned by order. Runs after serde accepted
+/// the document (a value of the wrong type is serde's error, with its wording).
+fn refuse_positional_tables(table: &toml::Table, path: &str) -> Result<(), ConfigError> {
+    for (key, value) in table {
+        let at = if path.is_empty() { key.clone() } else { alloc::format!("{path}.{key}") };
+        match value {
+            toml::Value::Table(t) => refuse_positional_tables(t, &at)?,
+            toml::Value::Array(items) if key == "segments" => {
+                for (i, item) in items.iter().enumerate() {
+                    match item {
+                        toml::Value::Table(t) => refuse_positional_tables(t, &alloc::format!("{at}[{i}]"))?,
+                        _ => {
+                            return Err(ConfigError::Parse(alloc::format!(
+                                "`{at}[{i}]`: a segment is a table with a `kind` ({{ kind = \"constant\", ... }}), not a list of values"
+                            )))
+                        }
+                    }
+                }
+            }
+            toml::Value::Array(_) if ARRAY_KEYS.contains(&key.as_str()) => {}
+            toml::Value::Array(_) => {
+                return Err(ConfigError::Parse(alloc::format!(
+                    "`{at}`: this is a table (`[{at}]` with its keys), not an array; only {} hold arrays",
+                    "`range_m`, `range_n` and `segments`"
+                )))
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// The key inside the table at `path` whose value has the wrong type, for a
 /// type error (`invalid type: string "x", expected a number`) that serde
 /// reports at the table itself (the fields of an internally tagged enum, such
@@ -357,6 +396,9 @@ impl Config {
             toml::Deserializer::parse(text).map_err(|e| ConfigError::Parse(e.to_string().trim_end().to_string()))?;
         let cfg: Config =
             serde_path_to_error::deserialize(de).map_err(|e| parse_error(text, &e.path().to_string(), e.inner()))?;
+        if let Ok(table) = text.parse::<toml::Table>() {
+            refuse_positional_tables(&table, "")?;
+        }
         cfg.validate()?;
         Ok(cfg)
     }

@@ -332,3 +332,35 @@ fn optional_tables_may_be_left_out_whole() {
     let cfg = Config::from_toml_str(&toml::to_string(&t).unwrap()).unwrap();
     assert_eq!((cfg.sensors.voltage.noise_rms_v, cfg.sensors.voltage.adc_bits), (0.0, 16));
 }
+
+/// A table written as an array is refused by name (serde alone reads an array into
+/// a struct or a tagged enum positionally: `notch_1 = [1199.84, 0.58548, 0.46896]`
+/// loaded as a notch, found by the config fuzz test, seed 13).
+#[test]
+fn a_table_written_as_an_array_is_refused_by_name() {
+    let notch = DEFAULT_CONFIG_TOML
+        .replace("[pid.notch_1]", "[pid.notch_1_was]")
+        .replace("[pid]", "[pid]\nnotch_1 = [1199.84, 0.58548, 0.46896]");
+    // (the renamed table is then an unknown one: drop it)
+    let start = notch.find("[pid.notch_1_was]").unwrap();
+    let end = start + notch[start..].find("\n\n").unwrap();
+    let notch = format!("{}{}", &notch[..start], &notch[end..]);
+    let e = error_of(&notch);
+    assert!(e.contains("`pid.notch_1`") && e.contains("not an array"), "{e}");
+
+    let hysteresis = DEFAULT_CONFIG_TOML.replacen("[plant]", "[plant]\nhysteresis = [0.012, 5e-5, 6e-6]", 1);
+    let e = error_of(&hysteresis);
+    assert!(e.contains("plant.hysteresis"), "{e}");
+
+    let segment = DEFAULT_CONFIG_TOML.replacen(
+        "reference = { kind = \"sequence\", segments = [",
+        "reference = { kind = \"sequence\", segments = [[\"constant\", 0.1, 1e-6],",
+        1,
+    );
+    assert_ne!(segment, DEFAULT_CONFIG_TOML);
+    let e = error_of(&segment);
+    assert!(e.contains("segments[0]"), "{e}");
+
+    // The arrays of the format still load.
+    Config::from_toml_str(DEFAULT_CONFIG_TOML).unwrap();
+}
