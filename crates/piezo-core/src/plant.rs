@@ -209,36 +209,38 @@ pub const STEP_TOLERANCE_M: f64 = 1e-11;
 /// (a bounded cost); beyond it the period fails with [`SimError::StepLimit`].
 pub const MAX_STEPS_PER_PERIOD: u32 = 200_000;
 
-/// `x^(-1/5)` for the step-size rule, to 1e-8 relative for `x` in
-/// `[1e-30, 1e30]` (a first guess from the exponent bits, then four Newton
-/// steps on `y^-5 = x`): `libm::pow` was a third of the simulator's time.
+/// `x^(-1/5)` for the step-size rule, to 1e-5 relative for `x` in
+/// `[1e-30, 1e30]` (a first guess from the exponent bits, within 8 %, then
+/// three Newton steps on `y^-5 = x`, each taking the relative error `e` to about
+/// `3 e^2`: measured 2.6e-6): `libm::pow` was a third of the simulator's time. The rule clamps
+/// the factor to `[0.1, 4]` and the error estimate decides acceptance, so the
+/// step sizes need no more.
 #[inline(always)]
 fn inv_fifth_root(x: f64) -> f64 {
     let x = x.clamp(1.0e-30, 1.0e30);
-    // log2(y) = -log2(x) / 5, read off the biased exponent and mantissa bits.
-    const ONE: f64 = (1023u64 << 52) as f64;
-    let y0 = f64::from_bits((1.2 * ONE - 0.2 * x.to_bits() as f64) as u64);
+    // log2(y) = -log2(x) / 5, read off the biased exponent and mantissa bits
+    // (as i64: x > 0, and the signed conversions are single instructions).
+    const ONE: f64 = (1023i64 << 52) as f64;
+    let y0 = f64::from_bits((1.2 * ONE - 0.2 * x.to_bits() as i64 as f64) as i64 as u64);
     let newton = |y: f64| {
         let y2 = y * y;
         y * (1.2 - 0.2 * x * (y2 * y2 * y))
     };
-    newton(newton(newton(newton(y0))))
+    newton(newton(newton(y0)))
 }
 
-/// `exp(-x)` for `x >= 0`: the amplifier's decay over a sub-step. Its Taylor
-/// series to the tenth power where `x < 0.1` (the usual sub-step against the
-/// amplifier lag; the next term is below 3e-17), else `libm::exp`.
+/// `exp(-x)` for `x >= 0`: the amplifier's decay over a sub-step. Its [5/5]
+/// Padé approximant `(E - O) / (E + O)` (`E`, `O` the even and odd parts of
+/// `1 + x/2 + x^2/9 + x^3/72 + x^4/1008 + x^5/30240`) where `x < 0.1` (the
+/// usual sub-step against the amplifier lag; its error there is below 1e-22,
+/// so the result is exp(-x) to rounding), else `libm::exp`.
 #[inline(always)]
 fn decay(x: f64) -> f64 {
     if x < 0.1 {
-        const C: [f64; 10] =
-            [1.0 / 10.0, 1.0 / 9.0, 1.0 / 8.0, 1.0 / 7.0, 1.0 / 6.0, 1.0 / 5.0, 1.0 / 4.0, 1.0 / 3.0, 1.0 / 2.0, 1.0];
-        // Horner: 1 - x (1 - x/2 (1 - x/3 (...))).
-        let mut p = 1.0;
-        for c in C {
-            p = 1.0 - x * c * p;
-        }
-        p
+        let x2 = x * x;
+        let even = 1.0 + x2 * (1.0 / 9.0 + x2 * (1.0 / 1008.0));
+        let odd = x * (0.5 + x2 * (1.0 / 72.0 + x2 * (1.0 / 30240.0)));
+        (even - odd) / (even + odd)
     } else {
         libm::exp(-x)
     }
@@ -991,7 +993,7 @@ mod tests {
         let mut x = 1.0e-30;
         while x < 1.0e30 {
             let want = libm::pow(x, -0.2);
-            assert!((inv_fifth_root(x) - want).abs() <= 1e-8 * want, "{x}");
+            assert!((inv_fifth_root(x) - want).abs() <= 1e-5 * want, "{x}");
             x *= 1.37;
         }
     }
