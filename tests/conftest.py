@@ -1,4 +1,5 @@
 import math
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,15 @@ def default_config():
     import piezo_smc
 
     return piezo_smc.Config.default()
+
+
+def sigint_default() -> None:
+    """``preexec_fn`` for a child that a test interrupts with SIGINT: its SIGINT back to
+    the default, so that Python installs its KeyboardInterrupt handler. A shell that
+    starts the suite in the background without job control (``.ci/run &`` from a
+    script, nohup) leaves SIGINT ignored, children inherit that, and the signal would
+    not reach them at all."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:

@@ -10,7 +10,7 @@ import sys
 import time
 
 import pytest
-from conftest import run_cli
+from conftest import run_cli, sigint_default
 from piezo_smc import DEFAULT_CONFIG_TOML, Config, ConfigError
 
 
@@ -163,7 +163,13 @@ def test_ctrl_c_during_simulate_raises_keyboard_interrupt(tmp_path):
         "except KeyboardInterrupt:\n"
         "    print('interrupted', flush=True)\n"
     )
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-c", code],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=sigint_default,
+    )
     assert p.stdout.readline().strip() == "ready"
     time.sleep(0.3)
     p.send_signal(signal.SIGINT)

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+from conftest import sigint_default
 from piezo_smc import DEFAULT_CONFIG_TOML
 
 LONG_E3 = DEFAULT_CONFIG_TOML.replace(
@@ -21,7 +22,14 @@ def _interrupt(args, tmp_path, ready_on):
     "stderr": it is running), sends SIGINT 0.3 s later; its exit status and the
     rest of its output."""
     assert LONG_E3 != DEFAULT_CONFIG_TOML
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    p = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        preexec_fn=sigint_default,
+    )
     first = getattr(p, ready_on).readline()
     assert first, p.communicate(timeout=300)
     time.sleep(0.3)
