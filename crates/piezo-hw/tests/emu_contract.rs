@@ -8,10 +8,11 @@
 
 use piezo_core::config::Config;
 use piezo_core::SimulatedRig;
-use piezo_hw::emu::{EmuOptions, Emulator};
+use piezo_hw::emu::{EmuOptions, EmuStats, Emulator};
 use piezo_hw::link::Protocol;
 use piezo_hw::protocol::{
-    contract_delay_s, serial, Capabilities, Command, Hello, Msg, SensorInfo, Setpoint, SAMPLE_PHASE,
+    contract_delay_s, serial, Capabilities, Command, Hello, Msg, SensorInfo, Setpoint, Status,
+    COMMAND_WATCHDOG_PERIODS, SAMPLE_PHASE,
 };
 use std::io::{Read, Write};
 use std::os::unix::net::UnixStream;
@@ -40,9 +41,12 @@ fn next(s: &mut UnixStream, rx: &mut serial::StreamDecoder) -> Msg {
     }
 }
 
+/// The emulator's thread: its counters at the end of the session.
+type EmuThread = std::thread::JoinHandle<Option<EmuStats>>;
+
 /// The target's clean stop: a safe-state command (output disabled), answered;
-/// then the stream closes and the emulator ends (no dead-link path).
-fn stop(mut s: UnixStream, mut rx: serial::StreamDecoder, seq: u16, emu: std::thread::JoinHandle<()>) {
+/// then the stream closes and the emulator ends (no dead-link path). Its counters.
+fn stop(mut s: UnixStream, mut rx: serial::StreamDecoder, seq: u16, emu: EmuThread) -> EmuStats {
     send(
         &mut s,
         &Msg::Command(Command {
@@ -55,7 +59,7 @@ fn stop(mut s: UnixStream, mut rx: serial::StreamDecoder, seq: u16, emu: std::th
     );
     assert!(matches!(next(&mut s, &mut rx), Msg::Measurement(m) if m.cmd_seq == seq));
     drop(s);
-    emu.join().unwrap();
+    emu.join().unwrap().expect("the emulator's session failed")
 }
 
 fn command(seq: u16, v: f32) -> Msg {
@@ -69,9 +73,13 @@ fn command(seq: u16, v: f32) -> Msg {
 }
 
 /// Run an emulator with `phase` on one end of a socket pair; open the session.
-fn session(phase: f64) -> (UnixStream, serial::StreamDecoder, std::thread::JoinHandle<()>, Config, [SensorInfo; 3]) {
+fn session(phase: f64) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
     session_with(HZ, phase, Duration::ZERO, Duration::ZERO)
 }
+
+/// Not the watchdog's tests: this test thread is not real-time, and a loaded
+/// machine holds it off the CPU for more than the default 5 periods.
+const WIDE_WATCHDOG: u32 = 2000;
 
 /// As [`session`], with an answer latency and jitter.
 fn session_with(
@@ -79,7 +87,18 @@ fn session_with(
     phase: f64,
     latency: Duration,
     jitter: Duration,
-) -> (UnixStream, serial::StreamDecoder, std::thread::JoinHandle<()>, Config, [SensorInfo; 3]) {
+) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
+    session_full(hz, phase, latency, jitter, WIDE_WATCHDOG)
+}
+
+/// As [`session_with`], with a command watchdog of `watchdog_periods`.
+fn session_full(
+    hz: u32,
+    phase: f64,
+    latency: Duration,
+    jitter: Duration,
+    watchdog_periods: u32,
+) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
     let config = Config::default_config().unwrap();
     let (mut ours, theirs) = UnixStream::pair().unwrap();
     let mut opts = EmuOptions::new(config.clone());
@@ -87,12 +106,8 @@ fn session_with(
     opts.sample_phase = phase;
     opts.latency = latency;
     opts.jitter = jitter;
-    // Not the watchdog's test: this test thread is not real-time, and a loaded
-    // machine holds it off the CPU for more than the default 5 periods.
-    opts.watchdog_periods = 2000;
-    let emu = std::thread::spawn(move || {
-        let _ = Emulator::new(theirs, opts).run();
-    });
+    opts.watchdog_periods = watchdog_periods;
+    let emu = std::thread::spawn(move || Emulator::new(theirs, opts).run().ok());
     let mut rx = serial::StreamDecoder::new();
     let caps =
         Capabilities(Capabilities::VOLTAGE_SETPOINT | Capabilities::FORCE_SENSOR | Capabilities::VOLTAGE_MONITOR);
@@ -131,7 +146,7 @@ fn each_command_is_answered_once_at_its_sampling_instant_echoing_its_seq() {
         // Next command a period after this one (no extra answer comes meanwhile).
         std::thread::sleep(Duration::from_secs_f64(t));
     }
-    stop(s, rx, 21, emu);
+    let _ = stop(s, rx, 21, emu);
 }
 
 #[test]
@@ -142,46 +157,58 @@ fn the_plant_acts_on_a_command_one_minus_the_sample_phase_after_the_sample() {
     // rig without delay. The sample 0.2 ms after the command took effect, while
     // the stack still moves (at the contract's 2.5 ms it has settled).
     // At 100 Hz: this test thread is not real-time, and a command later than
-    // 1.5 periods would let the rig run a period on its own clock (no longer
-    // the same plant time as the simulation's).
+    // 1.5 periods lets the rig run a period on its own clock (its documented
+    // free-running, which the simulated rig does not model). A session in which
+    // the emulator counted such a period (a stall of a loaded machine) proves
+    // nothing either way: it is run again, at most ATTEMPTS times.
+    const ATTEMPTS: usize = 5;
     let hz = 100;
     let phase = 0.02;
-    let (mut s, mut rx, emu, cfg, infos) = session_with(hz, phase, Duration::ZERO, Duration::ZERO);
-    let mut rp = cfg.rig_params();
-    let h0 = rp.sample_time_s / f64::from(rp.simulator.substeps.max(1));
-    rp.sample_time_s = 1.0 / f64::from(hz);
-    rp.simulator.substeps = ((rp.sample_time_s / h0).ceil() as u32).max(1);
-    let mut delayed = rp;
-    delayed.delay_s = (1.0 - phase) / f64::from(hz);
-    assert_eq!(contract_delay_s(f64::from(hz)), (1.0 - SAMPLE_PHASE) / f64::from(hz));
-    let mut undelayed = rp;
-    undelayed.delay_s = 0.0;
-    let mut with = SimulatedRig::new(delayed, Default::default(), 1).unwrap();
-    let mut without = SimulatedRig::new(undelayed, Default::default(), 1).unwrap();
-    let counts = |x: f64| ((x - infos[0].min_si()) / (infos[0].max_si() - infos[0].min_si()) * 65535.0).round();
-    let (mut same, mut differs) = (0, 0);
-    for seq in 1..=10u16 {
-        let v = if seq <= 2 { 0.0 } else { 5.0 };
-        send(&mut s, &command(seq, v));
-        let m = match next(&mut s, &mut rx) {
-            Msg::Measurement(m) => m,
-            m => panic!("unexpected {m:?}"),
-        };
-        with.advance(f64::from(v)).unwrap();
-        without.advance(f64::from(v)).unwrap();
-        let a = counts(with.measure().position_m);
-        let b = counts(without.measure().position_m);
-        let got = f64::from(m.position);
-        assert_eq!(m.cmd_seq, seq);
-        assert!((got - a).abs() <= 1.0, "period {seq}: emulator {got}, delayed rig {a}, undelayed {b}");
-        same += 1;
-        if (a - b).abs() > 1.0 {
-            differs += 1;
+    for attempt in 1..=ATTEMPTS {
+        let (mut s, mut rx, emu, cfg, infos) = session_with(hz, phase, Duration::ZERO, Duration::ZERO);
+        let mut rp = cfg.rig_params();
+        let h0 = rp.sample_time_s / f64::from(rp.simulator.substeps.max(1));
+        rp.sample_time_s = 1.0 / f64::from(hz);
+        rp.simulator.substeps = ((rp.sample_time_s / h0).ceil() as u32).max(1);
+        let mut delayed = rp;
+        delayed.delay_s = (1.0 - phase) / f64::from(hz);
+        assert_eq!(contract_delay_s(f64::from(hz)), (1.0 - SAMPLE_PHASE) / f64::from(hz));
+        let mut undelayed = rp;
+        undelayed.delay_s = 0.0;
+        let mut with = SimulatedRig::new(delayed, Default::default(), 1).unwrap();
+        let mut without = SimulatedRig::new(undelayed, Default::default(), 1).unwrap();
+        let counts = |x: f64| ((x - infos[0].min_si()) / (infos[0].max_si() - infos[0].min_si()) * 65535.0).round();
+        let (mut mismatches, mut differs) = (Vec::new(), 0);
+        for seq in 1..=10u16 {
+            let v = if seq <= 2 { 0.0 } else { 5.0 };
+            send(&mut s, &command(seq, v));
+            let m = match next(&mut s, &mut rx) {
+                Msg::Measurement(m) => m,
+                m => panic!("unexpected {m:?}"),
+            };
+            with.advance(f64::from(v)).unwrap();
+            without.advance(f64::from(v)).unwrap();
+            let a = counts(with.measure().position_m);
+            let b = counts(without.measure().position_m);
+            let got = f64::from(m.position);
+            assert_eq!(m.cmd_seq, seq);
+            if (got - a).abs() > 1.0 {
+                mismatches.push(format!("period {seq}: emulator {got}, delayed rig {a}, undelayed {b}"));
+            }
+            if (a - b).abs() > 1.0 {
+                differs += 1;
+            }
         }
+        let stats = stop(s, rx, 11, emu);
+        if stats.free_periods > 0 && attempt < ATTEMPTS {
+            eprintln!("attempt {attempt}: the emulator free-ran {} periods (a stall): again", stats.free_periods);
+            continue;
+        }
+        assert_eq!(stats.free_periods, 0, "the emulator free-ran in each of {ATTEMPTS} sessions");
+        assert!(mismatches.is_empty(), "{mismatches:?}");
+        assert!(differs >= 1, "the step must tell the delays apart ({differs} periods did)");
+        return;
     }
-    assert_eq!(same, 10);
-    assert!(differs >= 1, "the step must tell the delays apart ({differs} periods did)");
-    stop(s, rx, 11, emu);
 }
 
 #[test]
@@ -204,5 +231,57 @@ fn latency_and_jitter_delay_each_answer_past_its_sampling_instant() {
         assert!(after >= SAMPLE_PHASE * t + latency.as_secs_f64(), "answered after {after} s");
         std::thread::sleep(Duration::from_secs_f64(t));
     }
-    stop(s, rx, 11, emu);
+    let _ = stop(s, rx, 11, emu);
+}
+
+#[test]
+fn the_default_watchdog_fires_after_its_periods_on_the_rig_clock_never_before() {
+    // The documented watchdog: COMMAND_WATCHDOG_PERIODS periods on the rig's own
+    // clock, which starts 1.5 T after the last command took effect, so never
+    // before (COMMAND_WATCHDOG_PERIODS + 0.5) T of wall time without a command.
+    // A command sooner than that finds no WATCHDOG; one after a wait of twice
+    // that finds it (a stall only lengthens the wait). If this test thread was
+    // held off the CPU so that the short gap was not short, that attempt proves
+    // nothing about "never before" and is run again (at most ATTEMPTS times).
+    const ATTEMPTS: usize = 5;
+    let t = 1.0 / f64::from(HZ);
+    let fires_after_s = (f64::from(COMMAND_WATCHDOG_PERIODS) + 0.5) * t;
+    let status = |s: &mut UnixStream, rx: &mut serial::StreamDecoder, seq: u16| match next(s, rx) {
+        Msg::Measurement(m) => {
+            assert_eq!(m.cmd_seq, seq);
+            m.status
+        }
+        m => panic!("unexpected {m:?}"),
+    };
+    for attempt in 1..=ATTEMPTS {
+        let (mut s, mut rx, emu, _cfg, _infos) =
+            session_full(HZ, SAMPLE_PHASE, Duration::ZERO, Duration::ZERO, COMMAND_WATCHDOG_PERIODS);
+        send(&mut s, &command(1, 10.0));
+        let first = Instant::now();
+        assert!(!status(&mut s, &mut rx, 1).contains(Status::WATCHDOG));
+        // A gap of 2 periods: well within the watchdog.
+        std::thread::sleep(Duration::from_secs_f64(2.0 * t));
+        let gap = first.elapsed().as_secs_f64();
+        send(&mut s, &command(2, 10.0));
+        let early = status(&mut s, &mut rx, 2);
+        let short = first.elapsed().as_secs_f64() < fires_after_s - 0.5 * t;
+        if !short && attempt < ATTEMPTS {
+            eprintln!("attempt {attempt}: the short gap took {gap} s (a stall): again");
+            let _ = stop(s, rx, 3, emu);
+            continue;
+        }
+        assert!(short, "the short gap was longer than the watchdog in each of {ATTEMPTS} attempts");
+        assert!(!early.contains(Status::WATCHDOG), "WATCHDOG {gap} s after a command, before {fires_after_s} s");
+        // No command for twice the watchdog's time: it has fired.
+        let last = Instant::now();
+        std::thread::sleep(Duration::from_secs_f64(2.0 * fires_after_s));
+        let waited = last.elapsed().as_secs_f64();
+        send(&mut s, &command(3, 10.0));
+        let late = status(&mut s, &mut rx, 3);
+        assert!(late.contains(Status::WATCHDOG), "no WATCHDOG after {waited} s without a command");
+        let stats = stop(s, rx, 4, emu);
+        assert!(stats.watchdog, "{}", stats.to_json());
+        assert!(stats.free_periods >= u64::from(COMMAND_WATCHDOG_PERIODS), "{}", stats.to_json());
+        return;
+    }
 }

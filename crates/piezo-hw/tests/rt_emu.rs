@@ -30,12 +30,21 @@ fn config_1khz() -> PathBuf {
     config_at(1000.0)
 }
 
+/// The limits of the tests that are not about them, in periods: the stale limit
+/// (`limits.stale_after_periods`), `piezo-rt --dead-after` and the emulator's
+/// `--watchdog`. A fresh, loaded 2-core CI machine holds a process (even a
+/// SCHED_FIFO one) off the CPU for tens of ms now and then; these tests assert
+/// counts and orderings, and such a stall must not end them. The tests of the
+/// stale fault, the dead link and the watchdog set their limits themselves
+/// ([`config_strict`], `--dead-after 10`, `--watchdog N`).
+const WIDE_PERIODS: u32 = 1000;
+/// [`WIDE_PERIODS`] as an argument.
+const WIDE: &str = "1000";
+
 /// The default config at `hz` (<= 2 kHz), without `[pid]` and `[learning]`: filters at most 0.3 x rate, sub-step
-/// kept at 12.5 us, 20 stale periods allowed: on this shared 2-core VM even
-/// SCHED_FIFO processes are now and then not run for 6-7 ms under load. The
-/// tests of the stale fault use [`config_strict`].
+/// kept at 12.5 us, the stale limit widened to [`WIDE_PERIODS`].
 fn config_at(hz: f64) -> PathBuf {
-    config_with(hz, 20, "")
+    config_with(hz, WIDE_PERIODS, "")
 }
 
 /// The 1 kHz config with the stale limit at [`STALE`] periods.
@@ -96,42 +105,56 @@ fn write_atomically(p: &std::path::Path, text: &str) {
 struct Emu {
     child: Child,
     out: BufReader<std::process::ChildStdout>,
-    addr: String,
+    /// `piezo-rt --link` to it.
+    link: String,
 }
 
-/// An emulator with `args`. Its command watchdog is 50 periods unless
-/// `args` say otherwise: on this shared 2-core VM even a SCHED_FIFO target
-/// is now and then not run for 6-7 ms under load, which trips the
-/// documented 5-period watchdog at 1 kHz; the tests of the watchdog set it.
-fn emu(args: &[&str]) -> Emu {
+/// `args` with the emulator's command watchdog widened to [`WIDE`] periods
+/// unless they set it (the documented 5 periods are 5 ms at 1 kHz, less than
+/// a stall of a loaded machine); the tests of the watchdog set it.
+fn wide_watchdog<'a>(args: &[&'a str]) -> Vec<&'a str> {
     let mut a = args.to_vec();
     if !a.contains(&"--watchdog") {
-        a.extend(["--watchdog", "50"]);
+        a.extend(["--watchdog", WIDE]);
     }
-    spawn_emu(&a, Stdio::inherit())
+    a
 }
 
+/// An emulator on TCP with the 1 kHz config and `args` (watchdog widened).
+fn emu(args: &[&str]) -> Emu {
+    spawn_emu_with(&config_1khz(), &wide_watchdog(args), Stdio::inherit())
+}
+
+/// An emulator on TCP with the 1 kHz config and exactly `args`.
 fn spawn_emu(args: &[&str], stderr: Stdio) -> Emu {
     spawn_emu_with(&config_1khz(), args, stderr)
 }
 
+/// An emulator with `cfg` and exactly `args`, on loopback TCP (`addr`: `HOST:PORT`)
+/// or, with `--pty` in `args`, on a pseudo-terminal (`addr`: its path).
 fn spawn_emu_with(cfg: &std::path::Path, args: &[&str], stderr: Stdio) -> Emu {
-    let mut child = Command::new(EMU)
-        .args(["--listen", "127.0.0.1:0", "--once", "--config"])
-        .arg(cfg)
-        .args(args)
-        .stdout(Stdio::piped())
-        .stderr(stderr)
-        .spawn()
-        .unwrap();
+    let pty = args.contains(&"--pty");
+    let mut cmd = Command::new(EMU);
+    if !pty {
+        cmd.args(["--listen", "127.0.0.1:0", "--once"]);
+    }
+    let mut child = cmd.arg("--config").arg(cfg).args(args).stdout(Stdio::piped()).stderr(stderr).spawn().unwrap();
     let mut out = BufReader::new(child.stdout.take().unwrap());
     let mut line = String::new();
     out.read_line(&mut line).unwrap();
-    let addr = line.trim().strip_prefix("listening ").unwrap().to_string();
-    Emu { child, out, addr }
+    let prefix = if pty { "pty " } else { "listening " };
+    let addr = line.trim().strip_prefix(prefix).unwrap().to_string();
+    let link = if pty { format!("pty:{addr}") } else { format!("tcp://{addr}") };
+    Emu { child, out, link }
 }
 
 impl Emu {
+    /// Kill and reap the emulator (its counters not wanted).
+    fn kill(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
     fn stats(mut self) -> Value {
         let mut rest = String::new();
         self.out.read_to_string(&mut rest).unwrap();
@@ -217,19 +240,10 @@ fn config_hold() -> PathBuf {
     p
 }
 
-/// `piezo-rt` on the emulator at `addr`, open loop at [`HOLD_V`], logging to `log`.
-fn spawn_rt(addr: &str, duration_s: &str, log: &std::path::Path) -> Reap {
-    Reap(Some(
-        Command::new(RT)
-            .arg("--config")
-            .arg(config_hold())
-            .args(["--link", &format!("tcp://{addr}"), "--duration", duration_s, "--log", log.to_str().unwrap()])
-            .args(["--scenario", "hold_100v"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
-    ))
+/// `piezo-rt` on the emulator `e`, open loop at [`HOLD_V`], logging to `log`.
+fn spawn_rt(e: &Emu, duration_s: &str, log: &std::path::Path) -> Reap {
+    let args = ["--duration", duration_s, "--log", log.to_str().unwrap(), "--scenario", "hold_100v"];
+    Reap(Some(rt_command(&config_hold(), &e.link, &args)))
 }
 
 fn f(v: &Value, k: &str) -> f64 {
@@ -270,29 +284,40 @@ fn wait_output(mut child: Child, limit: Duration) -> RtResult {
     }
 }
 
-/// The dead-link limit for the tests not about it: a shared, loaded 2-core machine can
-/// hold the emulator off the CPU for more than the default 10 periods. The tests of the
-/// dead link pass `--dead-after 10` (the default) themselves.
+/// The dead-link limit for the tests not about it: [`WIDE`] periods (a loaded
+/// machine holds the emulator off the CPU for more than the default 10). The
+/// tests of the dead link pass `--dead-after 10` (the default) themselves.
 fn dead_after(args: &[&str]) -> &'static [&'static str] {
     if args.contains(&"--dead-after") {
         &[]
     } else {
-        &["--dead-after", "100"]
+        &["--dead-after", WIDE]
     }
 }
 
-fn rt(link: &str, extra: &[&str]) -> RtResult {
-    let child = Command::new(RT)
+/// `piezo-rt --config cfg --link link args` (the dead-link limit widened unless
+/// `args` set it), stdout and stderr piped.
+fn rt_command(cfg: &std::path::Path, link: &str, args: &[&str]) -> Child {
+    Command::new(RT)
         .arg("--config")
-        .arg(config_1khz())
+        .arg(cfg)
         .args(["--link", link])
-        .args(extra)
-        .args(dead_after(extra))
+        .args(args)
+        .args(dead_after(args))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap();
-    wait_output(child, Duration::from_secs(60))
+        .unwrap()
+}
+
+/// [`rt_command`] run to its end (at most 60 s).
+fn run_rt(cfg: &std::path::Path, link: &str, args: &[&str]) -> RtResult {
+    wait_output(rt_command(cfg, link, args), Duration::from_secs(60))
+}
+
+/// [`run_rt`] with the 1 kHz config.
+fn rt(link: &str, extra: &[&str]) -> RtResult {
+    run_rt(&config_1khz(), link, extra)
 }
 
 fn u(v: &Value, k: &str) -> u64 {
@@ -352,20 +377,9 @@ fn e3_closed_loop_over_tcp_slcan_with_log() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let e = emu(&[]);
     let log = tmp("e3.mcap");
-    // The stale limit widened to 100 periods: this test is about the loop and its log;
-    // the stale fault has its own tests (a loaded machine stalls a process for 10 ms
-    // and more now and then).
-    let cfg = config_with(1000.0, 100, "_stale100");
-    let child = Command::new(RT)
-        .arg("--config")
-        .arg(&cfg)
-        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "2", "--log", log.to_str().unwrap()])
-        .args(["--dead-after", "100"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let r = wait_output(child, Duration::from_secs(60));
+    // This test is about the loop and its log: the limits widened (the stale
+    // fault, the dead link and the watchdog have their own tests).
+    let r = rt(&e.link, &["--duration", "2", "--log", log.to_str().unwrap()]);
     let es = e.stats();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     let s = &r.summary;
@@ -391,7 +405,8 @@ fn e3_closed_loop_over_tcp_slcan_with_log() {
     let last = c.samples.last().unwrap();
     assert_eq!(last.command_v, 0.0);
     assert_eq!(last.state, 2);
-    assert!(c.sample_json.len() >= 1900, "1 kHz JSON channel: {}", c.sample_json.len());
+    // At 1 kHz the JSON channel carries every sample (decimation 1).
+    assert_eq!(c.sample_json.len(), c.samples.len(), "1 kHz JSON channel");
     let j: Value = serde_json::from_str(&c.sample_json[100]).unwrap();
     assert!(j["position_m"].is_number());
 }
@@ -405,17 +420,9 @@ fn a_stalled_rig_costs_its_periods_and_winds_nothing_up() {
     // 23 um after 6 ms stalls, a following-error fault after 12 ms ones.)
     let e = emu(&[]);
     let log = tmp("e3_rig_stall.mcap");
-    let cfg = config_with(1000.0, 100, "_stale100");
-    let child = Command::new(RT)
-        .arg("--config")
-        .arg(&cfg)
-        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "2", "--log", log.to_str().unwrap()])
-        .args(["--dead-after", "100"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(400));
+    let child = rt_command(&config_1khz(), &e.link, &["--duration", "2", "--log", log.to_str().unwrap()]);
+    // The loop under way (in the log), not a fixed sleep: a loaded machine starts it late.
+    wait_for_samples(&log, 300);
     let pid = e.child.id() as i32;
     // SAFETY: kill(2) on the PID of a child we own and have not reaped.
     let kill = |sig| assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "kill({pid}, {sig})");
@@ -434,7 +441,8 @@ fn a_stalled_rig_costs_its_periods_and_winds_nothing_up() {
     let c = read_log(&log).unwrap();
     let run = longest_lost_run(&c.samples);
     assert!(run >= 5, "an 8 ms stall of the rig loses at least 5 periods: longest run {run}");
-    assert!(u(s, "measurements_missing") >= 6 * 5, "{s}");
+    // Lost as missing answers, or skipped if this loaded machine held the loop off too.
+    assert!(u(s, "measurements_missing") + u(s, "skipped_periods") >= 6 * 5, "{s}");
     // Every lost period held the command it followed.
     for w in c.samples.windows(2) {
         if w[1].flags & FLAG_FRESH == 0 && w[1].state == 0 && w[0].state == 0 {
@@ -448,7 +456,7 @@ fn a_stalled_rig_costs_its_periods_and_winds_nothing_up() {
 fn serial_framing_with_dropped_and_corrupted_measurements() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let e = emu(&["--protocol", "serial", "--drop-every", "50", "--corrupt-every", "77"]);
-    let r = rt(&format!("tcp://{}", e.addr), &["--protocol", "serial", "--duration", "1"]);
+    let r = rt(&e.link, &["--protocol", "serial", "--duration", "1"]);
     let es = e.stats();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     let s = &r.summary;
@@ -463,12 +471,10 @@ fn serial_framing_with_dropped_and_corrupted_measurements() {
 #[test]
 fn late_measurements_are_discarded_and_counted() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    // The rig's command watchdog (default 5 periods = 5 ms at 1 kHz) is not what
-    // this test is about; a late answer (1.5 ms) plus a scheduling stall of the
-    // non-real-time test process (up to ~10 ms seen on a loaded 2-core machine)
-    // could trip it, so it is widened here.
-    let e = emu(&["--late-every", "40", "--late-us", "1500", "--watchdog", "50"]);
-    let r = rt(&format!("tcp://{}", e.addr), &["--duration", "1"]);
+    // The rig's command watchdog, the stale limit and the dead link are not what
+    // this test is about: widened (a late answer plus a stall of a loaded machine).
+    let e = emu(&["--late-every", "40", "--late-us", "1500"]);
+    let r = rt(&e.link, &["--duration", "1"]);
     let es = e.stats();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     let s = &r.summary;
@@ -484,11 +490,9 @@ fn fault_case(emu_args: &[&str], expect_code: i32, expect_msg: &str) -> (RtResul
     let e = emu(emu_args);
     let name = format!("fault{}.mcap", emu_args.join("_").replace('-', ""));
     let log = tmp(&name);
-    let dead_after = if expect_code == 5 { "10" } else { "100" };
-    let r = rt(
-        &format!("tcp://{}", e.addr),
-        &["--duration", "2", "--log", log.to_str().unwrap(), "--dead-after", dead_after],
-    );
+    // The dead link's test keeps the default 10 periods; the others widen it.
+    let dead_after = if expect_code == 5 { "10" } else { WIDE };
+    let r = rt(&e.link, &["--duration", "2", "--log", log.to_str().unwrap(), "--dead-after", dead_after]);
     let _ = e.stats();
     assert_eq!(r.code, expect_code, "{}\n{}", r.stdout, r.stderr);
     assert!(r.stderr.contains(expect_msg), "stderr: {}", r.stderr);
@@ -573,13 +577,16 @@ fn no_rig_is_a_dead_link() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = l.local_addr().unwrap();
+    let (done, wait) = std::sync::mpsc::channel::<()>();
     let t = std::thread::spawn(move || {
-        // Accept and say nothing.
+        // Accept and say nothing, until piezo-rt has given up (however late a
+        // loaded machine starts it).
         let s = l.accept().unwrap();
-        std::thread::sleep(Duration::from_secs(3));
+        let _ = wait.recv_timeout(Duration::from_secs(60));
         drop(s);
     });
     let r = rt(&format!("tcp://{addr}"), &["--duration", "1", "--dead-after", "10"]);
+    drop(done);
     assert_eq!(r.code, 5, "{}", r.stderr);
     assert!(r.stderr.contains("HelloAck"), "{}", r.stderr);
     t.join().unwrap();
@@ -590,17 +597,12 @@ fn sigterm_ramps_to_safe_and_exits_0() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let e = emu(&[]);
     let log = tmp("sigterm.mcap");
-    let child = Command::new(RT)
-        .arg("--config")
-        .arg(config_1khz())
-        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "30", "--log", log.to_str().unwrap()])
-        // Open loop: the ramp does not depend on the position gains.
-        .args(["--scenario", "e1_observer_trapezoid"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(700));
+    // Open loop: the ramp does not depend on the position gains.
+    let args = ["--duration", "30", "--log", log.to_str().unwrap(), "--scenario", "e1_observer_trapezoid"];
+    let child = rt_command(&config_1khz(), &e.link, &args);
+    // The loop under way (its handler installed, samples in the log), however
+    // late a loaded machine starts it.
+    wait_for_samples(&log, 500);
     // SAFETY: kill on a child we own.
     unsafe {
         libc::kill(child.id() as i32, libc::SIGTERM);
@@ -636,14 +638,7 @@ fn sigkill_keeps_the_log_up_to_the_last_chunk() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let e = emu(&[]);
     let log = tmp("sigkill.mcap");
-    let mut child = Command::new(RT)
-        .arg("--config")
-        .arg(config_1khz())
-        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "30", "--log", log.to_str().unwrap()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = rt_command(&config_1khz(), &e.link, &["--duration", "30", "--log", log.to_str().unwrap()]);
     // Kill once 1 s of the run is in the log (not after a fixed time: a loaded
     // machine starts the run late).
     let seen = wait_for_samples(&log, 1000);
@@ -664,30 +659,12 @@ fn sigkill_keeps_the_log_up_to_the_last_chunk() {
 fn closed_loop_over_a_pty() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // 500 Hz: a pty adds a tty work-queue hop each way, which a loaded machine
-    // now and then does not run for milliseconds: the rig's watchdog widened to
-    // 50 periods, as in the other tests that are not about it.
+    // now and then does not run for milliseconds: the limits widened, as in the
+    // other tests that are not about them.
     let cfg = config_at(500.0);
-    let mut child = Command::new(EMU)
-        .args(["--pty", "--watchdog", "50", "--config"])
-        .arg(&cfg)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    let path = line.trim().strip_prefix("pty ").unwrap().to_string();
-    let child_rt = Command::new(RT)
-        .arg("--config")
-        .arg(&cfg)
-        .args(["--link", &format!("pty:{path}"), "--duration", "1"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let r = wait_output(child_rt, Duration::from_secs(30));
-    let _ = child.kill();
-    let _ = child.wait();
+    let e = spawn_emu_with(&cfg, &wide_watchdog(&["--pty"]), Stdio::inherit());
+    let r = run_rt(&cfg, &e.link, &["--duration", "1"]);
+    e.kill();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     accounted(&r.summary);
     // The loop tracks (rms far below the 24 um amplitude); how well it
@@ -699,17 +676,19 @@ fn closed_loop_over_a_pty() {
 #[test]
 fn sigstop_of_the_target_trips_the_rig_watchdog() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    // Default command watchdog: 5 periods = 5 ms at 1 kHz; the target is
-    // stopped for ~300 ms, 60 times that. Stopped only once its loop runs (300
+    // A command watchdog of WD periods (100 ms at 1 kHz, more than a stall of a
+    // loaded machine, which must not trip it before the stop); the target is
+    // stopped for at least 5 times that. Stopped only once its loop runs (300
     // samples in the log): on a loaded machine the start alone can take longer
     // than a fixed sleep, and a target stopped before it enables the rig trips
     // no watchdog.
-    let e = spawn_emu(&[], Stdio::piped());
+    const WD: u64 = 100;
+    let e = spawn_emu(&["--watchdog", &WD.to_string()], Stdio::piped());
     let log = tmp("sigstop.mcap");
-    let rt = spawn_rt(&e.addr, "10", &log);
+    let rt = spawn_rt(&e, "10", &log);
     wait_for_samples(&log, 300);
     rt.signal(libc::SIGSTOP);
-    std::thread::sleep(Duration::from_millis(300));
+    std::thread::sleep(Duration::from_millis(5 * WD));
     rt.signal(libc::SIGCONT);
     // Resumed, the target finds the rig's WATCHDOG status and faults.
     let r = wait_output(rt.take(), Duration::from_secs(60));
@@ -717,9 +696,9 @@ fn sigstop_of_the_target_trips_the_rig_watchdog() {
     eprintln!("emu stats: {es}\nemu stderr: {emu_err}");
     assert!(es["watchdog"].as_bool().unwrap(), "{es}\n{emu_err}");
     assert_eq!(u(&es, "fault"), 4, "{es}");
-    // Wall clock: at least the watchdog (5) plus the ramp (100 V at 10 V per
+    // Wall clock: at least the watchdog (WD) plus the ramp (100 V at 10 V per
     // period) ran on the rig's own clock while the target was stopped.
-    assert!(u(&es, "free_periods") >= 5 + 9, "{es}");
+    assert!(u(&es, "free_periods") >= WD + 9, "{es}");
     // It fired during the stop, not when the connection closed: every
     // command after it was held at the safe voltage, so the output was
     // already disabled at the close.
@@ -741,12 +720,13 @@ fn sigstop_of_the_target_trips_the_rig_watchdog() {
 #[test]
 fn sigkill_of_the_target_puts_the_rig_in_its_safe_state() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    // A 50-period watchdog, so that a scheduling stall of this non-real-time
-    // test process does not trip it before the kill: what is tested is that
-    // the lost peer (EOF / reset) itself runs the watchdog path.
-    let e = spawn_emu(&["--watchdog", "50"], Stdio::piped());
+    // A WD-period watchdog (200 ms at 1 kHz), so that a stall of a loaded
+    // machine does not trip it before the kill: what is tested is that the
+    // lost peer (EOF / reset) itself runs the watchdog path.
+    const WD: u64 = 200;
+    let e = spawn_emu(&["--watchdog", &WD.to_string()], Stdio::piped());
     let log = tmp("sigkill-safe.mcap");
-    let rt = spawn_rt(&e.addr, "30", &log);
+    let rt = spawn_rt(&e, "30", &log);
     // The hold at 100 V (from 50 ms on) well under way, in the log.
     wait_for_samples(&log, 300);
     rt.signal(libc::SIGKILL);
@@ -758,9 +738,9 @@ fn sigkill_of_the_target_puts_the_rig_in_its_safe_state() {
     assert!(es["peer_lost"].as_bool().unwrap(), "{es}\n{emu_err}");
     assert!(es["watchdog"].as_bool().unwrap(), "{es}\n{emu_err}");
     assert_eq!(u(&es, "fault"), 4, "{es}");
-    assert!(u(&es, "fault_reason") >= 50, "{es}");
-    // The watchdog (50 periods) plus the ramp from 100 V at 10 V per period.
-    assert!(u(&es, "free_periods") >= 50 + 9, "{es}");
+    assert!(u(&es, "fault_reason") >= WD, "{es}");
+    // The watchdog (WD periods) plus the ramp from 100 V at 10 V per period.
+    assert!(u(&es, "free_periods") >= WD + 9, "{es}");
     let safe = 0.0;
     assert_eq!(f(&es, "last_command_v"), safe, "{es}");
     assert!((f(&es, "output_v") - safe).abs() < 0.01, "{es}");
@@ -788,17 +768,7 @@ fn case(
     let e = emu(emu_args);
     let name = format!("case{}{}.mcap", emu_args.join("_"), rt_args.join("_")).replace(['-', '/', ':', '.'], "");
     let log = tmp(&name);
-    let child = Command::new(RT)
-        .arg("--config")
-        .arg(cfg)
-        .args(["--link", &format!("tcp://{}", e.addr), "--log", log.to_str().unwrap()])
-        .args(rt_args)
-        .args(dead_after(rt_args))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let r = wait_output(child, Duration::from_secs(60));
+    let r = run_rt(cfg, &e.link, &[&["--log", log.to_str().unwrap()], rt_args].concat());
     let es = e.stats();
     assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
     let c = if log.exists() { read_log(&log).unwrap() } else { piezo_hw::mcaplog::LogContents::default() };
@@ -826,7 +796,12 @@ fn a_lost_frame_costs_one_period_and_never_trips_the_rig_watchdog() {
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     let s = &r.summary;
     accounted(s);
-    assert!(u(&es, "dropped") >= 90, "{es}");
+    // One answer in 10 dropped (of the commands the loop sent: a loaded machine
+    // may skip periods of its schedule).
+    assert!(u(&es, "dropped") > 0 && u(&es, "dropped") + 1 >= u(&es, "commands") / 10, "{es}");
+    // (The emulator's watchdog is widened: a stall of this loaded machine must
+    // not trip it. That a lost frame leaves no gap in the commands, which is what
+    // keeps the documented 5-period watchdog quiet, is asserted below.)
     assert!(!es["watchdog"].as_bool().unwrap(), "{es}");
     assert_eq!(u(&es, "commands"), u(s, "commands_sent"), "{es}");
     // Each lost answer is one missing period; the next period starts on
@@ -834,7 +809,7 @@ fn a_lost_frame_costs_one_period_and_never_trips_the_rig_watchdog() {
     // watchdog sees no gap) and has its measurement.
     let missing: Vec<usize> =
         (0..c.samples.len()).filter(|&i| c.samples[i].flags & piezo_hw::mcaplog::FLAG_MISSING != 0).collect();
-    assert!(missing.len() as u64 >= u(&es, "dropped") - 2, "{} vs {es}", missing.len());
+    assert!(missing.len() as u64 >= u(&es, "dropped").saturating_sub(2), "{} vs {es}", missing.len());
     let followed_by_fresh = missing
         .iter()
         .filter(|&&i| {
@@ -859,11 +834,8 @@ fn a_lost_frame_costs_one_period_and_never_trips_the_rig_watchdog() {
 fn late_answers_are_counted_late_never_fresh_and_go_stale_in_wall_time() {
     // Every answer 1.5 periods late: none may be used; the stale fault comes
     // after the documented number of periods of wall time (+ at most 1).
-    let (r, _es, c) = case(
-        &["--late-every", "1", "--late-us", "1500", "--watchdog", "50"],
-        &["--duration", "1", "--dead-after", "10"],
-        &config_strict(),
-    );
+    let (r, _es, c) =
+        case(&["--late-every", "1", "--late-us", "1500"], &["--duration", "1", "--dead-after", "10"], &config_strict());
     // The stale fault (5 periods), then the dead link (no measurement for more than 10).
     assert_eq!(r.code, 5, "{}\n{}", r.stdout, r.stderr);
     let faulted = c.samples.iter().find(|x| x.state == 3).unwrap();
@@ -887,11 +859,17 @@ fn late_answers_are_counted_late_never_fresh_and_go_stale_in_wall_time() {
 #[test]
 fn a_silent_rig_goes_stale_after_the_documented_periods_in_wall_time() {
     let (r, _es, c) = case(&["--bus-off-after", "0.3"], &["--duration", "2", "--dead-after", "10"], &config_strict());
-    // Stale fault first (5 periods), then the dead link (10): exit 5.
-    assert_eq!(r.code, 5, "{}\n{}", r.stdout, r.stderr);
     let s = &r.summary;
     accounted(s);
     let k = safe_in_the_fault_period(&r, &c);
+    // Stale fault first (5 periods), then the dead link (10): exit 5. A loaded
+    // machine that holds the emulator off the CPU for 5 periods before it goes
+    // silent makes the same stale fault earlier (what is asserted below holds
+    // for it too); the run then ends with the fault (exit 4) unless the silence
+    // comes within the hold.
+    let silent_from = (0.3 * 1e3) as u32;
+    let early = k + 10 < silent_from;
+    assert!(r.code == 5 || (early && r.code == 4), "fault at {k}: {}\n{}", r.stdout, r.stderr);
     let i_fresh = c.samples.iter().rposition(|x| x.flags & FLAG_FRESH != 0 && x.period < k).unwrap();
     let i_fault = c.samples.iter().position(|x| x.period == k).unwrap();
     assert_eq!(c.samples[i_fault].fault_code, piezo_core::Fault::StaleMeasurement { periods: 0 }.code());
@@ -902,7 +880,10 @@ fn a_silent_rig_goes_stale_after_the_documented_periods_in_wall_time() {
     let periods = f64::from(k - c.samples[i_fresh].period);
     let after = f(s, "fault_after_fresh_s");
     assert!(after <= periods * 1e-3 + max_jitter_s(&r), "{after} s after the last fresh measurement");
-    assert!(after >= f64::from(STALE) * 1e-3 - 1e-4, "{after} s");
+    // Never early: at least STALE periods of wall time after the start of the last
+    // fresh period (which itself may have started late, by its logged jitter).
+    let fresh_late_s = f64::from(c.samples[i_fresh].jitter_us) * 1e-6;
+    assert!(after >= f64::from(STALE) * 1e-3 - fresh_late_s - 1e-6, "{after} s (last fresh {fresh_late_s} s late)");
 }
 
 #[test]
@@ -918,10 +899,16 @@ fn a_gauge_failed_low_faults_within_a_period_of_leaving_the_rail() {
     assert!(c.events.iter().any(|e| e.contains("sensor_failed_low")), "{:?}", c.events);
     // 1 um of expected rise is ~3.8 V of drive on this stack (with the factor 2
     // for hysteresis): detected in the period the measured voltage passed it.
+    // (The ramp is 1 V per period: a period a loaded machine lost before the
+    // detecting one adds its volt.)
     let at = c.samples.iter().find(|x| x.period == k).unwrap();
-    assert!(at.voltage_v < 6.0, "detected at {} V", at.voltage_v);
+    let prev_fresh = c.samples.iter().rev().find(|x| x.period < k && x.flags & FLAG_FRESH != 0).unwrap().period;
+    assert!(at.voltage_v < 5.0 + f64::from(k - prev_fresh), "detected at {} V", at.voltage_v);
     let crossed = c.samples.iter().find(|x| x.voltage_v > 3.8).unwrap().period;
-    assert!(k <= crossed + 1, "detected at {k}, drive crossed at {crossed}");
+    // Within a period of the crossing, or at the next fresh measurement after it.
+    let next_fresh =
+        c.samples.iter().find(|x| x.period > crossed && x.flags & FLAG_FRESH != 0).map_or(u32::MAX, |x| x.period);
+    assert!(k <= (crossed + 1).max(next_fresh), "detected at {k}, drive crossed at {crossed}");
 }
 
 #[test]
@@ -950,8 +937,11 @@ fn a_rig_heartbeat_in_state_3_without_a_fault_code_is_a_fault() {
         .find(|e| e["kind"] == "rig_safe_state")
         .unwrap();
     assert_eq!(u(&ev, "period"), u64::from(k), "safe voltage in the period the heartbeat was seen");
-    // Seen within a heartbeat period (100 ms) and a bit of the rig's time.
-    assert!(k <= 300 + 100 + 20, "fault at {k}");
+    // Seen within a heartbeat period (100 ms) and a bit of the rig's time, plus
+    // the periods a loaded machine lost (skipped by the loop, or without an
+    // answer: the rig's clock did not run for them).
+    let lost = u(&r.summary, "skipped_periods") + u(&r.summary, "measurements_missing");
+    assert!(u64::from(k) <= 300 + 100 + 20 + lost, "fault at {k}, {lost} periods lost");
 }
 
 #[test]
@@ -974,19 +964,10 @@ fn sigint_at_the_reference_peak_exits_0() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let e = emu(&[]);
     let log = tmp("sigint-peak.mcap");
-    let child = Command::new(RT)
-        .arg("--config")
-        .arg(config_1khz())
-        .args(["--link", &format!("tcp://{}", e.addr), "--duration", "30", "--log", log.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    // Wait for 0.45 s of the run in the log (the peak at 0.45 s), then SIGINT.
-    let t0 = Instant::now();
-    while read_log(&log).map_or(0, |c| c.samples.len()) < 440 && t0.elapsed() < Duration::from_secs(20) {
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let child = rt_command(&config_1khz(), &e.link, &["--duration", "30", "--log", log.to_str().unwrap()]);
+    // Wait for 0.44 s of the run in the log (the peak at 0.45 s), then SIGINT
+    // (on a loaded machine it may land later: a stop is a clean stop anywhere).
+    wait_for_samples(&log, 440);
     // SAFETY: kill on a child we own.
     unsafe {
         libc::kill(child.id() as i32, libc::SIGINT);
@@ -1010,8 +991,9 @@ fn a_lower_granted_rate_is_run_at_and_said() {
     accounted(s);
     assert_eq!(f(s, "rate_hz"), 500.0);
     assert_eq!(f(s, "requested_rate_hz"), 1000.0);
-    // One command per 2 ms period for 1 s, and the rig ran at 500 Hz.
-    assert!((500..=510).contains(&u(s, "periods")), "{s}");
+    // One command per 2 ms period for 1 s (and the stop ramp), and the rig ran at
+    // 500 Hz (periods a loaded machine made the loop skip are counted in them).
+    assert!((500..=510 + u(s, "skipped_periods")).contains(&u(s, "periods")), "{s}");
     let rig_periods = (u(&es, "commands") + u(&es, "free_periods")) as f64;
     assert!((f(&es, "plant_time_s") - rig_periods * 2e-3).abs() < 1e-6, "{es}");
     for smp in &c.samples {
@@ -1031,8 +1013,8 @@ fn a_granted_rate_the_loop_cannot_run_at_is_refused() {
 
 #[test]
 fn accounting_holds_when_the_adapter_answers_bel() {
-    let (r, es, _c) =
-        case(&["--adapter-error-after", "0.3"], &["--duration", "2", "--dead-after", "10"], &config_1khz());
+    // Not a dead-link test: the limits widened (the BEL itself ends the run).
+    let (r, es, _c) = case(&["--adapter-error-after", "0.3"], &["--duration", "2"], &config_1khz());
     assert_eq!(r.code, 5, "{}\n{}", r.stdout, r.stderr);
     assert!(r.stderr.contains("BEL"), "{}", r.stderr);
     accounted(&r.summary);
@@ -1044,7 +1026,7 @@ fn accounting_holds_when_the_rig_closes_the_link() {
     for proto in ["slcan", "serial"] {
         let (r, es, _c) = case(
             &["--close-after", "0.3", "--protocol", proto],
-            &["--duration", "2", "--protocol", proto, "--dead-after", "10"],
+            &["--duration", "2", "--protocol", proto],
             &config_1khz(),
         );
         assert_eq!(r.code, 5, "{proto}: {}\n{}", r.stdout, r.stderr);
@@ -1065,7 +1047,8 @@ fn the_target_heartbeat_counts_bad_frames() {
         );
         assert_eq!(r.code, 0, "{proto}: {}\n{}", r.stdout, r.stderr);
         let corrupted = u(&es, "corrupted");
-        assert!(corrupted >= 40, "{es}");
+        // Every 20th answer (of the commands sent: a loaded machine may skip periods).
+        assert!(corrupted >= 20 && corrupted + 1 >= u(&es, "commands") / 20, "{es}");
         // Every corrupted answer was received and failed to decode ...
         assert_eq!(u(&r.summary, "decode_errors"), corrupted, "{proto}: {} vs {es}", r.summary);
         // ... and the target's last heartbeat (sent at the end) says so.
@@ -1077,9 +1060,28 @@ fn the_target_heartbeat_counts_bad_frames() {
 
 const E3: &str = "e3_closed_loop_compensated";
 
-/// The repository's 1 kHz configuration (what the README's rig example runs).
+/// The repository's 1 kHz configuration (what the README's rig example runs),
+/// its stale limit widened to [`WIDE_PERIODS`] (this is not the stale fault's test).
 fn repo_config_1khz() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/pst150-1khz.toml")
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/pst150-1khz.toml");
+    let text: String = std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            if l.split('=').next().unwrap_or("").trim() == "stale_after_periods" {
+                format!("stale_after_periods = {WIDE_PERIODS}\n")
+            } else {
+                format!("{l}\n")
+            }
+        })
+        .collect();
+    assert!(
+        text.contains(&format!("stale_after_periods = {WIDE_PERIODS}")),
+        "no stale_after_periods in the repo config"
+    );
+    let out = tmp("pst150-1khz-wide.toml");
+    write_atomically(&out, &text);
+    out
 }
 
 /// Periods left out after a period without a fresh measurement (the observer
@@ -1131,22 +1133,12 @@ fn simulated_rms(cfg: &std::path::Path, hz: f64, until_s: f64) -> (f64, f64) {
 /// `link`, for `duration_s`, against the simulation of the contract's delay.
 fn e3_against_simulation(cfg: &std::path::Path, hz: f64, link: &str, proto: &str, duration_s: f64, emu: Emu) {
     let log = tmp(&format!("e3-contract-{proto}-{hz}.mcap"));
-    let child = Command::new(RT)
-        .arg("--config")
-        .arg(cfg)
-        .args(["--scenario", E3, "--link", link, "--protocol", proto, "--log", log.to_str().unwrap()])
-        .args(["--duration", &duration_s.to_string()])
-        // Not a dead-link test: a loaded machine can hold the emulator off for more
-        // than the default 10 periods (11 at 2 kHz seen in .ci/run under load).
-        .args(["--dead-after", "100"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let r = wait_output(child, Duration::from_secs(60));
-    let mut emu = emu.child;
-    let _ = emu.kill();
-    let _ = emu.wait();
+    // Not a dead-link test: the limit widened (a loaded machine can hold the
+    // emulator off for more than the default 10 periods).
+    let d = duration_s.to_string();
+    let r =
+        run_rt(cfg, link, &["--scenario", E3, "--protocol", proto, "--log", log.to_str().unwrap(), "--duration", &d]);
+    emu.kill();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     accounted(&r.summary);
     // The kernel ran with the contract's delay (the configuration's, or raised
@@ -1174,40 +1166,32 @@ fn e3_against_simulation(cfg: &std::path::Path, hz: f64, link: &str, proto: &str
 fn e3_over_tcp_under_the_timing_contract_agrees_with_the_simulation() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let cfg = repo_config_1khz();
-    let e = spawn_emu_with(&cfg, &["--scenario", E3, "--watchdog", "50"], Stdio::inherit());
-    let link = format!("tcp://{}", e.addr);
+    let e = spawn_emu_with(&cfg, &wide_watchdog(&["--scenario", E3]), Stdio::inherit());
+    let link = e.link.clone();
     e3_against_simulation(&cfg, 1000.0, &link, "slcan", 2.0, e);
 }
 
 #[test]
 fn e3_over_a_pty_serial_under_the_timing_contract_agrees_with_the_simulation() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    // 500 Hz and 20 stale periods allowed: a pty adds a tty work-queue hop each
-    // way, which this loaded 2-core machine now and then does not run for
+    // 500 Hz and the limits widened: a pty adds a tty work-queue hop each way,
+    // which this loaded 2-core machine now and then does not run for
     // milliseconds (the highest rate it holds is measured in docs/protocol.md).
     let cfg = config_at(500.0);
-    let mut child = Command::new(EMU)
-        .args(["--pty", "--protocol", "serial", "--scenario", E3, "--watchdog", "50", "--config"])
-        .arg(&cfg)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    let path = line.trim().strip_prefix("pty ").unwrap().to_string();
-    let e = Emu { child, out, addr: String::new() };
-    e3_against_simulation(&cfg, 500.0, &format!("pty:{path}"), "serial", 3.0, e);
+    let e =
+        spawn_emu_with(&cfg, &wide_watchdog(&["--pty", "--protocol", "serial", "--scenario", E3]), Stdio::inherit());
+    let link = e.link.clone();
+    e3_against_simulation(&cfg, 500.0, &link, "serial", 3.0, e);
 }
 
 #[test]
 fn e3_over_tcp_serial_at_2_khz_under_the_timing_contract_agrees_with_the_simulation() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // The highest rate this machine holds over the serial framing (docs/protocol.md, "Measured").
-    // Stale after 100 periods (50 ms): the periods lost to a loaded machine are left
-    // out of the comparison, they must not end the run.
-    let cfg = config_with(2000.0, 100, "_lenient");
-    let e = spawn_emu_with(&cfg, &["--scenario", E3, "--watchdog", "50", "--protocol", "serial"], Stdio::inherit());
-    let link = format!("tcp://{}", e.addr);
+    // The limits widened: the periods lost to a loaded machine are left out of the
+    // comparison, they must not end the run.
+    let cfg = config_at(2000.0);
+    let e = spawn_emu_with(&cfg, &wide_watchdog(&["--scenario", E3, "--protocol", "serial"]), Stdio::inherit());
+    let link = e.link.clone();
     e3_against_simulation(&cfg, 2000.0, &link, "serial", 2.0, e);
 }
