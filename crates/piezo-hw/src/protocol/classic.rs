@@ -25,10 +25,8 @@
 //! * `Hello`, `HelloAck`, `SensorInfo`, `Heartbeat` (8 bytes): shared
 //!   layout, see `docs/protocol.md`.
 
-use super::{
-    check_in, check_out, decode_small, encode_small, get_u16, get_u32, put_u16, put_u32, Command, DecodeError,
-    EncodeError, Measurement, Msg, MsgKind, Setpoint, Status,
-};
+use super::framing::{self, CommandLayout, Field, Layout, MeasurementLayout};
+use super::{check_out, DecodeError, EncodeError, Msg, MsgKind};
 use crate::can::CanFrame;
 
 /// Payload length of every classic CAN message.
@@ -68,64 +66,33 @@ pub fn parse_can_id(id: u32) -> Option<(MsgKind, u8)> {
     MsgKind::ALL.iter().find(|k| id_base(**k) == base).map(|k| (*k, node))
 }
 
+/// The classic payload layouts (see the module docs).
+const LAYOUT: Layout = Layout {
+    command: CommandLayout { len: FRAME_LEN, seq: Field::u8(0), flags: 1, setpoint: 2, timestamp: 4 },
+    measurement: MeasurementLayout {
+        len: FRAME_LEN,
+        seq: None,
+        cmd_seq: Field::u8(6),
+        timestamp: None,
+        position: 0,
+        force: 2,
+        voltage: 4,
+        status: Field::u8(7),
+    },
+};
+
 /// Encode `msg` for rig `node` into `out` (at least 8 bytes). Returns the
 /// CAN id and the payload length (always 8).
 pub fn encode(msg: &Msg, node: u8, out: &mut [u8]) -> Result<(u16, usize), EncodeError> {
     let id = can_id(msg.kind(), node)?;
     check_out(out, FRAME_LEN)?;
-    let n = match msg {
-        Msg::Command(c) => {
-            let (sp, is_v) = c.setpoint.to_wire()?;
-            out[0] = c.seq as u8;
-            out[1] = c.flags(is_v);
-            put_u16(out, 2, sp);
-            put_u32(out, 4, c.target_timestamp_us);
-            FRAME_LEN
-        }
-        Msg::Measurement(m) => {
-            put_u16(out, 0, m.position);
-            put_u16(out, 2, m.force);
-            put_u16(out, 4, m.voltage);
-            out[6] = m.cmd_seq as u8;
-            out[7] = m.status.0 as u8;
-            FRAME_LEN
-        }
-        _ => encode_small(msg, out)?,
-    };
-    Ok((id, n))
+    Ok((id, LAYOUT.encode(msg, out)?))
 }
 
 /// Decode the payload `data` of a frame with 11-bit id `id`. Returns the
 /// node id and the message. Bytes past the 8th are ignored.
 pub fn decode(id: u32, data: &[u8]) -> Result<(u8, Msg), DecodeError> {
-    let (kind, node) = parse_can_id(id).ok_or(DecodeError::UnknownCanId(id))?;
-    let msg = match kind {
-        MsgKind::Command => {
-            check_in(kind, data, FRAME_LEN)?;
-            let flags = data[1];
-            Msg::Command(Command {
-                seq: u16::from(data[0]),
-                setpoint: Setpoint::from_wire(get_u16(data, 2), flags & super::command_flags::VOLTAGE != 0),
-                enable: flags & super::command_flags::ENABLE != 0,
-                safe_state: flags & super::command_flags::SAFE_STATE != 0,
-                target_timestamp_us: get_u32(data, 4),
-            })
-        }
-        MsgKind::Measurement => {
-            check_in(kind, data, FRAME_LEN)?;
-            Msg::Measurement(Measurement {
-                seq: u16::from(data[6]),
-                cmd_seq: u16::from(data[6]),
-                rig_timestamp_us: 0,
-                position: get_u16(data, 0),
-                force: get_u16(data, 2),
-                voltage: get_u16(data, 4),
-                status: Status(u16::from(data[7])),
-            })
-        }
-        _ => decode_small(kind, data)?,
-    };
-    Ok((node, msg))
+    framing::decode_with(&LAYOUT, id, data)
 }
 
 /// Encode `msg` for rig `node` as a classic CAN data frame.
@@ -138,16 +105,13 @@ pub fn encode_frame(msg: &Msg, node: u8) -> Result<CanFrame, EncodeError> {
 /// Decode a classic (or FD-on-classic-layout) frame. Extended, remote and
 /// unknown ids are errors.
 pub fn decode_frame(frame: &CanFrame) -> Result<(u8, Msg), DecodeError> {
-    if frame.extended || frame.remote {
-        return Err(DecodeError::UnknownCanId(frame.id));
-    }
-    decode(frame.id, frame.payload())
+    framing::decode_frame(frame, decode)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::protocol::{FaultCode, Heartbeat, Origin, State};
+    use crate::protocol::{FaultCode, Heartbeat, Measurement, Origin, State, Status};
 
     #[test]
     fn measurement_layout_is_exactly_eight_bytes() {

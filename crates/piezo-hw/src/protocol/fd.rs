@@ -13,11 +13,9 @@
 //!
 //! The serial link uses these same payloads, unpadded.
 
-use super::classic::{can_id, parse_can_id};
-use super::{
-    check_in, check_out, command_flags, decode_small, encode_small, get_u16, get_u32, put_u16, put_u32, Command,
-    DecodeError, EncodeError, Measurement, Msg, MsgKind, Setpoint, Status,
-};
+use super::classic::can_id;
+use super::framing::{self, CommandLayout, Field, Layout, MeasurementLayout};
+use super::{check_out, DecodeError, EncodeError, Msg, MsgKind};
 use crate::can::{fd_padded_len, CanFrame, FD_MAX_LEN};
 
 /// Unpadded payload length of a `Command`.
@@ -27,71 +25,35 @@ pub const MEASUREMENT_LEN: usize = 16;
 /// Largest unpadded payload of any message.
 pub const MAX_PAYLOAD_LEN: usize = 16;
 
+/// The FD (and serial) payload layouts (see the module docs).
+const LAYOUT: Layout = Layout {
+    command: CommandLayout { len: COMMAND_LEN, seq: Field::u16(0), flags: 2, setpoint: 3, timestamp: 5 },
+    measurement: MeasurementLayout {
+        len: MEASUREMENT_LEN,
+        seq: Some(Field::u16(0)),
+        cmd_seq: Field::u16(2),
+        timestamp: Some(4),
+        position: 8,
+        force: 10,
+        voltage: 12,
+        status: Field::u16(14),
+    },
+};
+
 /// Unpadded payload length of a message kind.
 pub const fn payload_len(kind: MsgKind) -> usize {
-    match kind {
-        MsgKind::Command => COMMAND_LEN,
-        MsgKind::Measurement => MEASUREMENT_LEN,
-        _ => super::SMALL_PAYLOAD_LEN,
-    }
+    LAYOUT.payload_len(kind)
 }
 
 /// Encode the unpadded payload of `msg` into `out`; returns its length.
 pub fn encode_payload(msg: &Msg, out: &mut [u8]) -> Result<usize, EncodeError> {
-    match msg {
-        Msg::Command(c) => {
-            check_out(out, COMMAND_LEN)?;
-            let (sp, is_v) = c.setpoint.to_wire()?;
-            put_u16(out, 0, c.seq);
-            out[2] = c.flags(is_v);
-            put_u16(out, 3, sp);
-            put_u32(out, 5, c.target_timestamp_us);
-            Ok(COMMAND_LEN)
-        }
-        Msg::Measurement(m) => {
-            check_out(out, MEASUREMENT_LEN)?;
-            put_u16(out, 0, m.seq);
-            put_u16(out, 2, m.cmd_seq);
-            put_u32(out, 4, m.rig_timestamp_us);
-            put_u16(out, 8, m.position);
-            put_u16(out, 10, m.force);
-            put_u16(out, 12, m.voltage);
-            put_u16(out, 14, m.status.0);
-            Ok(MEASUREMENT_LEN)
-        }
-        _ => encode_small(msg, out),
-    }
+    LAYOUT.encode(msg, out)
 }
 
 /// Decode the payload of a message of kind `kind`. Trailing bytes (FD
 /// padding, minor-version extensions) are ignored.
 pub fn decode_payload(kind: MsgKind, data: &[u8]) -> Result<Msg, DecodeError> {
-    match kind {
-        MsgKind::Command => {
-            check_in(kind, data, COMMAND_LEN)?;
-            let flags = data[2];
-            Ok(Msg::Command(Command {
-                seq: get_u16(data, 0),
-                setpoint: Setpoint::from_wire(get_u16(data, 3), flags & command_flags::VOLTAGE != 0),
-                enable: flags & command_flags::ENABLE != 0,
-                safe_state: flags & command_flags::SAFE_STATE != 0,
-                target_timestamp_us: get_u32(data, 5),
-            }))
-        }
-        MsgKind::Measurement => {
-            check_in(kind, data, MEASUREMENT_LEN)?;
-            Ok(Msg::Measurement(Measurement {
-                seq: get_u16(data, 0),
-                cmd_seq: get_u16(data, 2),
-                rig_timestamp_us: get_u32(data, 4),
-                position: get_u16(data, 8),
-                force: get_u16(data, 10),
-                voltage: get_u16(data, 12),
-                status: Status(get_u16(data, 14)),
-            }))
-        }
-        _ => decode_small(kind, data),
-    }
+    LAYOUT.decode(kind, data)
 }
 
 /// Encode `msg` for rig `node` into `out` (at least the padded length,
@@ -107,8 +69,7 @@ pub fn encode(msg: &Msg, node: u8, out: &mut [u8]) -> Result<(u16, usize), Encod
 
 /// Decode the payload `data` of an FD frame with 11-bit id `id`.
 pub fn decode(id: u32, data: &[u8]) -> Result<(u8, Msg), DecodeError> {
-    let (kind, node) = parse_can_id(id).ok_or(DecodeError::UnknownCanId(id))?;
-    Ok((node, decode_payload(kind, data)?))
+    framing::decode_with(&LAYOUT, id, data)
 }
 
 /// Encode `msg` for rig `node` as a CAN FD frame with bit-rate switch.
@@ -120,15 +81,13 @@ pub fn encode_frame(msg: &Msg, node: u8) -> Result<CanFrame, EncodeError> {
 
 /// Decode a CAN FD frame. Extended, remote and unknown ids are errors.
 pub fn decode_frame(frame: &CanFrame) -> Result<(u8, Msg), DecodeError> {
-    if frame.extended || frame.remote {
-        return Err(DecodeError::UnknownCanId(frame.id));
-    }
-    decode(frame.id, frame.payload())
+    framing::decode_frame(frame, decode)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::protocol::{Command, Setpoint};
 
     #[test]
     fn command_layout() {

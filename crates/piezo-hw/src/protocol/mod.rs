@@ -13,6 +13,7 @@ pub mod classic;
 pub mod cobs;
 pub mod crc;
 pub mod fd;
+mod framing;
 pub mod serial;
 
 use core::time::Duration;
