@@ -16,6 +16,7 @@
 //! * [`link`] — a transport from a `--link` address and a protocol name.
 //! * [`rt`] — the real-time loop of `piezo-rt` (kernel + transport + log).
 //! * [`emu`] — the emulated rig of `piezo-rig-emu`.
+//! * [`cli`] — the command lines of `piezo-rt` and `piezo-rig-emu`.
 //! * [`mcaplog`] — MCAP logging off the real-time thread.
 //! * [`sys`] — pseudo-terminals and the real-time thread set-up (Linux).
 //!
@@ -40,6 +41,7 @@
 
 pub mod busload;
 pub mod can;
+pub mod cli;
 pub mod emu;
 pub mod link;
 pub mod mcaplog;
