@@ -11,7 +11,7 @@ use piezo_core::SimulatedRig;
 use piezo_hw::emu::{EmuOptions, EmuStats, Emulator};
 use piezo_hw::link::Protocol;
 use piezo_hw::protocol::{
-    contract_delay_s, serial, Capabilities, Command, Hello, Msg, SensorInfo, Setpoint, Status,
+    contract_delay_s, serial, Capabilities, Command, FaultCode, Hello, Msg, SensorInfo, Setpoint, Status,
     COMMAND_WATCHDOG_PERIODS, SAMPLE_PHASE,
 };
 use std::io::{Read, Write};
@@ -239,12 +239,15 @@ fn the_default_watchdog_fires_after_its_periods_on_the_rig_clock_never_before() 
     // The documented watchdog: COMMAND_WATCHDOG_PERIODS periods on the rig's own
     // clock, which starts 1.5 T after the last command took effect, so never
     // before (COMMAND_WATCHDOG_PERIODS + 0.5) T of wall time without a command.
-    // A command sooner than that finds no WATCHDOG; one after a wait of twice
-    // that finds it (a stall only lengthens the wait). If this test thread was
-    // held off the CPU so that the short gap was not short, that attempt proves
-    // nothing about "never before" and is run again (at most ATTEMPTS times).
+    // At 100 Hz (55 ms): a command 2 periods after the last finds no WATCHDOG;
+    // with no command after that the rig's heartbeat reports the watchdog fault,
+    // never sooner than 55 ms after the last command (however late a stall of a
+    // loaded machine makes it). If this test thread was held off the CPU so that
+    // the short gap was not short, that attempt proves nothing about "never
+    // before" and is run again (at most ATTEMPTS times).
     const ATTEMPTS: usize = 5;
-    let t = 1.0 / f64::from(HZ);
+    let hz = 100;
+    let t = 1.0 / f64::from(hz);
     let fires_after_s = (f64::from(COMMAND_WATCHDOG_PERIODS) + 0.5) * t;
     let status = |s: &mut UnixStream, rx: &mut serial::StreamDecoder, seq: u16| match next(s, rx) {
         Msg::Measurement(m) => {
@@ -255,31 +258,37 @@ fn the_default_watchdog_fires_after_its_periods_on_the_rig_clock_never_before() 
     };
     for attempt in 1..=ATTEMPTS {
         let (mut s, mut rx, emu, _cfg, _infos) =
-            session_full(HZ, SAMPLE_PHASE, Duration::ZERO, Duration::ZERO, COMMAND_WATCHDOG_PERIODS);
+            session_full(hz, SAMPLE_PHASE, Duration::ZERO, Duration::ZERO, COMMAND_WATCHDOG_PERIODS);
         send(&mut s, &command(1, 10.0));
         let first = Instant::now();
         assert!(!status(&mut s, &mut rx, 1).contains(Status::WATCHDOG));
-        // A gap of 2 periods: well within the watchdog.
         std::thread::sleep(Duration::from_secs_f64(2.0 * t));
-        let gap = first.elapsed().as_secs_f64();
+        // (Taken before the send: the command cannot arrive earlier.)
+        let last = Instant::now();
         send(&mut s, &command(2, 10.0));
         let early = status(&mut s, &mut rx, 2);
-        let short = first.elapsed().as_secs_f64() < fires_after_s - 0.5 * t;
-        if !short && attempt < ATTEMPTS {
+        // An upper bound of the gap between the two commands' arrivals.
+        let gap = first.elapsed().as_secs_f64();
+        if gap >= fires_after_s - 0.5 * t {
+            assert!(attempt < ATTEMPTS, "the short gap was longer than the watchdog in each of {ATTEMPTS} attempts");
             eprintln!("attempt {attempt}: the short gap took {gap} s (a stall): again");
             let _ = stop(s, rx, 3, emu);
             continue;
         }
-        assert!(short, "the short gap was longer than the watchdog in each of {ATTEMPTS} attempts");
         assert!(!early.contains(Status::WATCHDOG), "WATCHDOG {gap} s after a command, before {fires_after_s} s");
-        // No command for twice the watchdog's time: it has fired.
-        let last = Instant::now();
-        std::thread::sleep(Duration::from_secs_f64(2.0 * fires_after_s));
-        let waited = last.elapsed().as_secs_f64();
-        send(&mut s, &command(3, 10.0));
-        let late = status(&mut s, &mut rx, 3);
-        assert!(late.contains(Status::WATCHDOG), "no WATCHDOG after {waited} s without a command");
-        let stats = stop(s, rx, 4, emu);
+        // No command from now on: the rig's heartbeat reports the watchdog.
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut b = [0u8; 1];
+        let fired = loop {
+            assert_eq!(s.read(&mut b).unwrap(), 1, "the emulator closed the stream");
+            if let Some(Ok(Msg::Heartbeat(h))) = rx.push(b[0]) {
+                if h.fault == FaultCode::WATCHDOG {
+                    break last.elapsed().as_secs_f64();
+                }
+            }
+        };
+        assert!(fired >= fires_after_s, "watchdog reported {fired} s after the last command, before {fires_after_s} s");
+        let stats = stop(s, rx, 3, emu);
         assert!(stats.watchdog, "{}", stats.to_json());
         assert!(stats.free_periods >= u64::from(COMMAND_WATCHDOG_PERIODS), "{}", stats.to_json());
         return;

@@ -418,11 +418,7 @@ fn a_stalled_rig_costs_its_periods_and_winds_nothing_up() {
     // not at all, the loop holds its command through those periods. (Stepping the
     // kernel on the held measurement instead wound the observer and the law up:
     // 23 um after 6 ms stalls, a following-error fault after 12 ms ones.)
-    let e = emu(&[]);
-    let log = tmp("e3_rig_stall.mcap");
-    let child = rt_command(&config_1khz(), &e.link, &["--duration", "2", "--log", log.to_str().unwrap()]);
-    // The loop under way (in the log), not a fixed sleep: a loaded machine starts it late.
-    wait_for_samples(&log, 300);
+    let (e, child, log) = running("e3_rig_stall.mcap", &["--duration", "2"], 300);
     let pid = e.child.id() as i32;
     // SAFETY: kill(2) on the PID of a child we own and have not reaped.
     let kill = |sig| assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "kill({pid}, {sig})");
@@ -595,14 +591,8 @@ fn no_rig_is_a_dead_link() {
 #[test]
 fn sigterm_ramps_to_safe_and_exits_0() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let e = emu(&[]);
-    let log = tmp("sigterm.mcap");
     // Open loop: the ramp does not depend on the position gains.
-    let args = ["--duration", "30", "--log", log.to_str().unwrap(), "--scenario", "e1_observer_trapezoid"];
-    let child = rt_command(&config_1khz(), &e.link, &args);
-    // The loop under way (its handler installed, samples in the log), however
-    // late a loaded machine starts it.
-    wait_for_samples(&log, 500);
+    let (e, child, log) = running("sigterm.mcap", &["--duration", "30", "--scenario", "e1_observer_trapezoid"], 500);
     // SAFETY: kill on a child we own.
     unsafe {
         libc::kill(child.id() as i32, libc::SIGTERM);
@@ -621,6 +611,19 @@ fn sigterm_ramps_to_safe_and_exits_0() {
     }
 }
 
+/// `piezo-rt` (1 kHz config, `args`, logging to `log_name`) on an emulator (the
+/// limits widened), returned once at least `n` samples are in the log: the
+/// loop under way (its signal handlers installed), however late a loaded
+/// machine started it, not after a fixed sleep. (After 30 s without them it
+/// is returned anyway, and the test's assertions tell.)
+fn running(log_name: &str, args: &[&str], n: usize) -> (Emu, Child, PathBuf) {
+    let e = emu(&[]);
+    let log = tmp(log_name);
+    let child = rt_command(&config_1khz(), &e.link, &[&["--log", log.to_str().unwrap()], args].concat());
+    wait_for_samples(&log, n);
+    (e, child, log)
+}
+
 /// Wait (at most 30 s) until the log at `path` holds at least `n` samples; the count seen.
 fn wait_for_samples(path: &std::path::Path, n: usize) -> usize {
     let t0 = Instant::now();
@@ -636,12 +639,9 @@ fn wait_for_samples(path: &std::path::Path, n: usize) -> usize {
 #[test]
 fn sigkill_keeps_the_log_up_to_the_last_chunk() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let e = emu(&[]);
-    let log = tmp("sigkill.mcap");
-    let mut child = rt_command(&config_1khz(), &e.link, &["--duration", "30", "--log", log.to_str().unwrap()]);
-    // Kill once 1 s of the run is in the log (not after a fixed time: a loaded
-    // machine starts the run late).
-    let seen = wait_for_samples(&log, 1000);
+    // Kill once 1 s of the run is in the log.
+    let (e, mut child, log) = running("sigkill.mcap", &["--duration", "30"], 1000);
+    let seen = read_log(&log).unwrap().samples.len();
     child.kill().unwrap();
     let _ = child.wait();
     let es = e.stats();
@@ -673,6 +673,30 @@ fn closed_loop_over_a_pty() {
     assert!(rms < 5e-6, "rms {rms:e}\n{}", r.stderr);
 }
 
+/// An emulator with a `wd`-period command watchdog (stderr piped) and
+/// `piezo-rt` holding [`HOLD_V`] on it for `duration_s`, logging to `log_name`:
+/// returned once the hold is well under way (300 samples in the log, the hold
+/// from 50 ms on), however late a loaded machine started it.
+fn holding_with_watchdog(wd: u64, duration_s: &str, log_name: &str) -> (Emu, Reap, PathBuf) {
+    let e = spawn_emu(&["--watchdog", &wd.to_string()], Stdio::piped());
+    let log = tmp(log_name);
+    let rt = spawn_rt(&e, duration_s, &log);
+    wait_for_samples(&log, 300);
+    (e, rt, log)
+}
+
+/// The emulator's counters `es` (and stderr) say its watchdog fired (fault 4)
+/// and ramped the output to the safe voltage (0 V) on the rig's own clock: at
+/// least the watchdog's `wd` periods plus the ramp from 100 V at 10 V per period.
+fn the_watchdog_ramped_to_safe(es: &Value, emu_err: &str, wd: u64) {
+    eprintln!("emu stats: {es}\nemu stderr: {emu_err}");
+    assert!(es["watchdog"].as_bool().unwrap(), "{es}\n{emu_err}");
+    assert_eq!(u(es, "fault"), 4, "{es}");
+    assert!(u(es, "free_periods") >= wd + 9, "{es}");
+    assert!(f(es, "output_v").abs() < 0.01, "{es}");
+    assert_eq!(f(es, "last_command_v"), 0.0, "{es}");
+}
+
 #[test]
 fn sigstop_of_the_target_trips_the_rig_watchdog() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
@@ -683,29 +707,19 @@ fn sigstop_of_the_target_trips_the_rig_watchdog() {
     // than a fixed sleep, and a target stopped before it enables the rig trips
     // no watchdog.
     const WD: u64 = 100;
-    let e = spawn_emu(&["--watchdog", &WD.to_string()], Stdio::piped());
-    let log = tmp("sigstop.mcap");
-    let rt = spawn_rt(&e, "10", &log);
-    wait_for_samples(&log, 300);
+    let (e, rt, log) = holding_with_watchdog(WD, "10", "sigstop.mcap");
     rt.signal(libc::SIGSTOP);
     std::thread::sleep(Duration::from_millis(5 * WD));
     rt.signal(libc::SIGCONT);
     // Resumed, the target finds the rig's WATCHDOG status and faults.
     let r = wait_output(rt.take(), Duration::from_secs(60));
     let (es, emu_err) = e.stats_within(Duration::from_secs(30));
-    eprintln!("emu stats: {es}\nemu stderr: {emu_err}");
-    assert!(es["watchdog"].as_bool().unwrap(), "{es}\n{emu_err}");
-    assert_eq!(u(&es, "fault"), 4, "{es}");
-    // Wall clock: at least the watchdog (WD) plus the ramp (100 V at 10 V per
-    // period) ran on the rig's own clock while the target was stopped.
-    assert!(u(&es, "free_periods") >= WD + 9, "{es}");
+    // While the target was stopped (on the rig's own clock).
+    the_watchdog_ramped_to_safe(&es, &emu_err, WD);
     // It fired during the stop, not when the connection closed: every
     // command after it was held at the safe voltage, so the output was
     // already disabled at the close.
     assert!(!es["peer_lost"].as_bool().unwrap(), "{es}\n{emu_err}");
-    let safe = 0.0;
-    assert!((f(&es, "output_v") - safe).abs() < 0.01, "{es}");
-    assert_eq!(f(&es, "last_command_v"), safe, "{es}");
     assert_eq!(r.code, 4, "{}\n{}", r.stdout, r.stderr);
     assert!(r.stderr.contains("watchdog"), "{}", r.stderr);
     accounted(&r.summary);
@@ -724,26 +738,15 @@ fn sigkill_of_the_target_puts_the_rig_in_its_safe_state() {
     // machine does not trip it before the kill: what is tested is that the
     // lost peer (EOF / reset) itself runs the watchdog path.
     const WD: u64 = 200;
-    let e = spawn_emu(&["--watchdog", &WD.to_string()], Stdio::piped());
-    let log = tmp("sigkill-safe.mcap");
-    let rt = spawn_rt(&e, "30", &log);
-    // The hold at 100 V (from 50 ms on) well under way, in the log.
-    wait_for_samples(&log, 300);
+    let (e, rt, log) = holding_with_watchdog(WD, "30", "sigkill-safe.mcap");
     rt.signal(libc::SIGKILL);
     let mut child = rt.take();
     let st = child.wait().unwrap();
     assert_eq!(std::os::unix::process::ExitStatusExt::signal(&st), Some(libc::SIGKILL));
     let (es, emu_err) = e.stats_within(Duration::from_secs(30));
-    eprintln!("emu stats: {es}\nemu stderr: {emu_err}");
     assert!(es["peer_lost"].as_bool().unwrap(), "{es}\n{emu_err}");
-    assert!(es["watchdog"].as_bool().unwrap(), "{es}\n{emu_err}");
-    assert_eq!(u(&es, "fault"), 4, "{es}");
     assert!(u(&es, "fault_reason") >= WD, "{es}");
-    // The watchdog (WD periods) plus the ramp from 100 V at 10 V per period.
-    assert!(u(&es, "free_periods") >= WD + 9, "{es}");
-    let safe = 0.0;
-    assert_eq!(f(&es, "last_command_v"), safe, "{es}");
-    assert!((f(&es, "output_v") - safe).abs() < 0.01, "{es}");
+    the_watchdog_ramped_to_safe(&es, &emu_err, WD);
     assert!(emu_err.contains("peer lost") && emu_err.contains("fault 4 watchdog"), "{emu_err}");
     // The output was held at 100 V when the target died (the log is flushed
     // every 100 ms: its last sample is from the hold).
@@ -962,12 +965,9 @@ fn the_end_of_the_run_at_the_reference_peak_is_a_clean_stop() {
 #[test]
 fn sigint_at_the_reference_peak_exits_0() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let e = emu(&[]);
-    let log = tmp("sigint-peak.mcap");
-    let child = rt_command(&config_1khz(), &e.link, &["--duration", "30", "--log", log.to_str().unwrap()]);
-    // Wait for 0.44 s of the run in the log (the peak at 0.45 s), then SIGINT
-    // (on a loaded machine it may land later: a stop is a clean stop anywhere).
-    wait_for_samples(&log, 440);
+    // 0.44 s of the run in the log (the peak at 0.45 s), then SIGINT (on a loaded
+    // machine it may land later: a stop is a clean stop anywhere).
+    let (e, child, log) = running("sigint-peak.mcap", &["--duration", "30"], 440);
     // SAFETY: kill on a child we own.
     unsafe {
         libc::kill(child.id() as i32, libc::SIGINT);
