@@ -1129,9 +1129,40 @@ fn simulated_rms(cfg: &std::path::Path, hz: f64, until_s: f64) -> (f64, f64) {
     ((e2 / n as f64).sqrt(), sc.metric_from_s)
 }
 
-/// e3 over the emulated rig (keeping the timing contract on the wall clock) on
-/// `link`, for `duration_s`, against the simulation of the contract's delay.
-fn e3_against_simulation(cfg: &std::path::Path, hz: f64, link: &str, proto: &str, duration_s: f64, emu: Emu) {
+/// e3 over the emulated rig (keeping the timing contract on the wall clock) with
+/// `cfg` and `emu_args` (the watchdog widened), for `duration_s`, against the
+/// simulation of the contract's delay. The comparison needs a quarter second of
+/// the loop in contract; a run in which a loaded machine broke the contract
+/// more often than that is counted and run again, at most [`CONTRACT_ATTEMPTS`] times.
+fn e3_against_simulation(cfg: &std::path::Path, hz: f64, emu_args: &[&str], proto: &str, duration_s: f64) {
+    for attempt in 1..=CONTRACT_ATTEMPTS {
+        let emu = spawn_emu_with(
+            cfg,
+            &wide_watchdog(&[&["--scenario", E3, "--protocol", proto], emu_args].concat()),
+            Stdio::inherit(),
+        );
+        if e3_run_against_simulation(cfg, hz, proto, duration_s, emu, attempt == CONTRACT_ATTEMPTS) {
+            return;
+        }
+        eprintln!("attempt {attempt}: too few periods in contract (a loaded machine): again");
+    }
+}
+
+/// Runs of [`e3_against_simulation`] at the most.
+const CONTRACT_ATTEMPTS: usize = 3;
+
+/// One run of [`e3_against_simulation`] on `emu`; false if it had too few periods
+/// in contract to compare (a failure if `last`).
+fn e3_run_against_simulation(
+    cfg: &std::path::Path,
+    hz: f64,
+    proto: &str,
+    duration_s: f64,
+    emu: Emu,
+    last: bool,
+) -> bool {
+    let link = emu.link.clone();
+    let link = link.as_str();
     let log = tmp(&format!("e3-contract-{proto}-{hz}.mcap"));
     // Not a dead-link test: the limit widened (a loaded machine can hold the
     // emulator off for more than the default 10 periods).
@@ -1158,17 +1189,19 @@ fn e3_against_simulation(cfg: &std::path::Path, hz: f64, link: &str, proto: &str
     // At least a quarter second of the loop in contract, more than one period of
     // e3's reference (under heavy load of this 2-core machine a pty misses up to
     // ~12 % of the periods, and each costs SETTLE more).
-    assert!(n as f64 >= 0.25 * hz, "{n} samples in contract of {}", c.samples.len());
+    let enough = n as f64 >= 0.25 * hz;
+    if !enough && !last {
+        return false;
+    }
+    assert!(enough, "{n} samples in contract of {} in each of {CONTRACT_ATTEMPTS} runs", c.samples.len());
     assert!(rms <= 2.0 * sim && rms >= 0.5 * sim, "e3 over the rig {rms:e} m rms, simulated {sim:e} m");
+    true
 }
 
 #[test]
 fn e3_over_tcp_under_the_timing_contract_agrees_with_the_simulation() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let cfg = repo_config_1khz();
-    let e = spawn_emu_with(&cfg, &wide_watchdog(&["--scenario", E3]), Stdio::inherit());
-    let link = e.link.clone();
-    e3_against_simulation(&cfg, 1000.0, &link, "slcan", 2.0, e);
+    e3_against_simulation(&repo_config_1khz(), 1000.0, &[], "slcan", 2.0);
 }
 
 #[test]
@@ -1177,11 +1210,7 @@ fn e3_over_a_pty_serial_under_the_timing_contract_agrees_with_the_simulation() {
     // 500 Hz and the limits widened: a pty adds a tty work-queue hop each way,
     // which this loaded 2-core machine now and then does not run for
     // milliseconds (the highest rate it holds is measured in docs/protocol.md).
-    let cfg = config_at(500.0);
-    let e =
-        spawn_emu_with(&cfg, &wide_watchdog(&["--pty", "--protocol", "serial", "--scenario", E3]), Stdio::inherit());
-    let link = e.link.clone();
-    e3_against_simulation(&cfg, 500.0, &link, "serial", 3.0, e);
+    e3_against_simulation(&config_at(500.0), 500.0, &["--pty"], "serial", 3.0);
 }
 
 #[test]
@@ -1190,8 +1219,5 @@ fn e3_over_tcp_serial_at_2_khz_under_the_timing_contract_agrees_with_the_simulat
     // The highest rate this machine holds over the serial framing (docs/protocol.md, "Measured").
     // The limits widened: the periods lost to a loaded machine are left out of the
     // comparison, they must not end the run.
-    let cfg = config_at(2000.0);
-    let e = spawn_emu_with(&cfg, &wide_watchdog(&["--scenario", E3, "--protocol", "serial"]), Stdio::inherit());
-    let link = e.link.clone();
-    e3_against_simulation(&cfg, 2000.0, &link, "serial", 2.0, e);
+    e3_against_simulation(&config_at(2000.0), 2000.0, &[], "serial", 2.0);
 }
