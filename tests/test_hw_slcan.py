@@ -27,14 +27,17 @@ def _module(name):
 hw = _module("hw")
 
 
-def _binary(name):
+def _binary(name, profiles=("debug", "release")):
+    """The built binary ``name`` from the first of ``profiles`` that has it, in
+    ``$CARGO_TARGET_DIR`` or target/; skips the test when none has."""
     for d in [os.environ.get("CARGO_TARGET_DIR"), str(ROOT / "target")]:
         if d:
-            for profile in ("debug", "release"):
+            for profile in profiles:
                 p = pathlib.Path(d) / profile / name
                 if p.exists():
                     return p
-    pytest.skip(f"{name} not built (cargo build -p piezo-hw)")
+    flag = " --release" if tuple(profiles) == ("release",) else ""
+    pytest.skip(f"{name} not built (cargo build{flag} -p piezo-hw)")
 
 
 def config_at(hz, tmp_path):

@@ -250,7 +250,14 @@ def test_round_trip_over_the_hardware_path(tmp_path):
 
     pytest.importorskip("mcap")
     from piezo_smc import mcaplog
-    from test_hw_slcan import _binary
+    from test_hw_slcan import _binary as _any_binary
+
+    # The release builds only (.ci/run builds them): the debug emulator, unoptimised,
+    # falls behind the 1 kHz clock it must hold on a loaded machine and runs periods of
+    # its own that no late command in the log explains (the check below failed so with
+    # the debug binaries in .ci/run; the release ones passed 3 of 3 runs at load ~10).
+    def _binary(name):
+        return _any_binary(name, profiles=("release",))
 
     # The data path is under test here, not this shared machine's timing: the link's
     # staleness limit, the rig's command watchdog and the dead-link limit are widened to
