@@ -347,11 +347,22 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     free_before = np.diff(commanded[:n_log]) - 1
     send_s = raw["period"] * 1e-3 + raw["jitter_us"] * 1e-6
     late = np.diff(send_s) > (1.0 + idn.LATE_COMMAND_FRACTION) * 1e-3
-    assert not np.any((free_before > 0) & ~late), np.flatnonzero((free_before > 0) & ~late)
+    # The rig runs a period of its own when no command has arrived 1.5 periods after the
+    # last one on its clock; the log marks a command late when the target sent it more
+    # than 1.5 periods after the last. The two gaps differ by the delivery jitter (the
+    # emulator is a process on this loaded machine too), so now and then a free period
+    # comes at a command the log could not see late: 1 in about 9000 commands in three
+    # clean-clone CI runs. Bounded, not excluded; the next step is the rig's period
+    # counter in the measurement (issue 10).
+    unexplained = np.flatnonzero((free_before > 0) & ~late)
+    gaps_ms = np.diff(send_s)[unexplained] * 1e3
+    print("free periods at commands not late in the log:", len(unexplained), "send gaps (ms):", gaps_ms)
+    assert len(unexplained) <= max(5, n_log // 1000), (unexplained, gaps_ms)
     # load_data's timeline holds as many periods as the plant ran up to the last logged
     # sample, give or take one at each late command (whether the rig ran a period of its
     # own depends on when the command arrived, which the log cannot say to the period).
-    assert abs(len(data.t_s) - (commanded[n_log - 1] + 1)) <= np.count_nonzero(late)
+    slack = np.count_nonzero(late) + int(free_before[unexplained].sum())
+    assert abs(len(data.t_s) - (commanded[n_log - 1] + 1)) <= slack
     assert data.fit_from_s == 0.02 and abs(data.sample_time_s - 1e-3) < 1e-9
     # A loop more than a period behind skips periods of the schedule and counts them
     # (this machine's load, not the path); load_data fills them in with the held command,
