@@ -228,31 +228,28 @@ def reference_experiments(reference_rig):
     return default, mine
 
 
-#: Where the tuned reference rig is still more than 10 % short of the hand-tuned default
-#: (docs/tuning.md, "Measured"): e4, the uncompensated closed loop, 34.9 nm against 29.0 nm.
-SHORT_OF_THE_DEFAULT = ("e4_closed_loop_uncompensated",)
-
-
 def test_tuned_reference_rig_is_within_10_percent_of_the_defaults_on_every_experiment(reference_experiments):
     # The issue's must: `piezo tune configs/pst150.toml` (default margins and budget) does at
     # least as well as the hand-tuned shipped default (docs/gains.md, round 4, with its
     # stiffened observer), within 10 %, on every experiment the configuration has (e1..e5,
-    # e3_pid_baseline, e3_learned; full length), without a fault. The experiments still short
-    # are held to it in the next test, which is expected to fail until they are not.
+    # e3_pid_baseline, e3_learned; full length), without a fault.
     default, mine = reference_experiments
     for name, metrics in default.items():
-        if name in SHORT_OF_THE_DEFAULT:
-            continue
         key = next(iter(metrics))
         assert mine[name][key] <= 1.1 * metrics[key], (name, key, mine[name][key], metrics[key])
 
 
-@pytest.mark.xfail(strict=True, reason="e4 is 21 % above the hand-tuned default (docs/tuning.md)")
-def test_tuned_reference_rig_is_within_10_percent_of_the_default_on_e4(reference_experiments):
-    default, mine = reference_experiments
-    for name in SHORT_OF_THE_DEFAULT:
-        key = next(iter(default[name]))
-        assert mine[name][key] <= 1.1 * default[name][key], (name, key, mine[name][key], default[name][key])
+def test_tuned_reference_rig_balances_the_position_law(reference_rig):
+    # The position law is balanced between the compensated (e3) and the uncompensated (e4)
+    # closed loop: the chosen law's worse group is within the candidates' best (its summary says
+    # how far each is from the best among them), and the compensated loops keep the margins.
+    _, tuned, report = reference_rig
+    assert tuning.position_scenarios(tuning.tomllib.loads(tuned)) == (
+        ["e3_closed_loop_compensated"],
+        ["e4_closed_loop_uncompensated"],
+    )
+    assert report.position_balance.startswith("K_u C D x"), report.position_balance
+    assert set(report.stage2_errors) >= {"e3_closed_loop_compensated", "e4_closed_loop_uncompensated"}
 
 
 def test_tuned_reference_rig_designs_the_stiffened_observer(reference_rig):

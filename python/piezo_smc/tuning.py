@@ -317,6 +317,22 @@ class _Evaluator:
         self.check_texts = check_texts
         self.analyses = 0
         self._cache: Dict[Tuple[Tuple[str, float], ...], Optional[Dict[str, Dict[str, Any]]]] = {}
+        self._configs: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional[Config]] = {}
+        #: Each simulated (text, point)'s scenario results (the searches of stage 2 meet points again).
+        self.results: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional[Dict[str, ScenarioResult]]] = {}
+
+    def config(self, text: str, values: Mapping[str, Value]) -> Optional[Config]:
+        """``Config.from_toml`` of ``text`` with ``values`` (None where it is refused), the last
+        few remembered: the check of a candidate and its simulation use the same configuration."""
+        key = (text, _point(values))
+        if key not in self._configs:
+            if len(self._configs) >= 8:
+                self._configs.pop(next(iter(self._configs)))
+            try:
+                self._configs[key] = Config.from_toml(set_values(text, values))
+            except ConfigError:
+                self._configs[key] = None
+        return self._configs[key]
 
     def analysis(self, values: Mapping[str, Value]) -> Optional[Dict[str, Dict[str, Any]]]:
         """The loop analysis on the nominal plant, or None if a loop is unstable."""
@@ -344,12 +360,7 @@ class _Evaluator:
         stiffened = tuple(n for n in analysis.STIFFENED_LOOPS if a is not None and n in a)
         if not self.meets(a, ALL_LOOPS + stiffened, MODULUS_LOOPS + stiffened):
             return False
-        for text in self.check_texts:
-            try:
-                Config.from_toml(set_values(text, values))
-            except ConfigError:
-                return False
-        return True
+        return all(self.config(text, values) is not None for text in self.check_texts)
 
 
 #: The loops every design keeps within the pole radius.
@@ -762,6 +773,16 @@ def coordinate_search(
     return best, best_res, best_cost, evaluations
 
 
+def weighted_cost(res: Optional[Mapping[str, ScenarioResult]], base: Mapping[str, float]) -> float:
+    """Stage 2's cost of a scenario set's results: the sum over scenarios of ``log(error /
+    base error)``, each increase counted ``1 + WORSENING_WEIGHT`` times; infinite where a
+    scenario faults or the candidate is refused (``res`` None)."""
+    if res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
+        return math.inf
+    logs = [math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()]
+    return float(sum(logs) + WORSENING_WEIGHT * sum(max(0.0, x) for x in logs))
+
+
 def design_by_simulation(
     ev: _Evaluator,
     starts: Sequence[Dict[str, Value]],
@@ -779,11 +800,12 @@ def design_by_simulation(
     results, the simulated sets and each start's cost."""
 
     def evaluate(values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
-        try:
-            cfg = Config.from_toml(set_values(sim_text, values))
-        except ConfigError:
-            return None
-        return run_scenarios(cfg, [n for n in cfg.scenario_names() if n not in NOT_SEARCHED])
+        point = (sim_text, _point(values))
+        if point not in ev.results:
+            cfg = ev.config(sim_text, values)
+            names = [n for n in cfg.scenario_names() if n not in NOT_SEARCHED] if cfg is not None else []
+            ev.results[point] = run_scenarios(cfg, names) if cfg is not None else None
+        return ev.results[point]
 
     firsts = [evaluate(s) for s in starts]
     first = firsts[0]
@@ -798,10 +820,7 @@ def design_by_simulation(
     base = {n: max(r.error, 1e-300) if r.fault is None else math.inf for n, r in first.items()}
 
     def cost(res: Optional[Mapping[str, ScenarioResult]]) -> float:
-        if res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
-            return math.inf
-        logs = [math.log(max(r.error, 1e-300) / base[n]) for n, r in res.items()]
-        return float(sum(logs) + WORSENING_WEIGHT * sum(max(0.0, x) for x in logs))
+        return weighted_cost(res, base)
 
     costs = [cost(f) for f in firsts]
     if faults:  # the nominal structure faults, another start does not: costs relative to that one
@@ -1445,6 +1464,8 @@ class TuneReport:
     learning_errors: Dict[str, float] = field(default_factory=dict)
     #: Whether the stiffened observer ``[observer_model]`` is in the result, and why.
     observer_model: str = ""
+    #: How the position law was balanced between the compensated and uncompensated closed loops.
+    position_balance: str = ""
 
     def summary(self) -> str:
         """A few lines for the terminal."""
@@ -1479,6 +1500,8 @@ class TuneReport:
             )
         if self.observer_model:
             lines.append(f"stiffened observer [observer_model]: {self.observer_model}")
+        if self.position_balance:
+            lines.append(f"position law balanced: {self.position_balance}")
         lines.append(f"{self.analyses} analyses, {self.simulations} simulated scenario sets")
         if self.faults:
             lines.append("FAULTS at full length: " + "; ".join(f"{n}: {f}" for n, f in self.faults.items()))
@@ -1660,27 +1683,69 @@ def _stage_2(
     report: "TuneReport",
     progress: Optional[Progress],
 ) -> Dict[str, Value]:
-    """Stage 2 (:func:`design_by_simulation`) in two parts: the nominal structure from its
-    stage-1 design (:data:`NOMINAL_SHARE` of the budget), then, where the analysis admits
-    one, the stiffened observer added to that result (:func:`design_stiffened`); both are
-    simulated and the rest of the budget searches on from the better one (with the
-    stiffened observer, over its keys too). The stiffened observer is left out where it
-    does not lower the weighted errors."""
+    """Stage 2 (:func:`design_by_simulation`): the nominal structure from its stage-1 design
+    (:data:`NOMINAL_SHARE` of the budget), then, where the analysis admits one, the stiffened
+    observer added to that result (:func:`design_stiffened`); both are simulated and the rest
+    of the budget searches on from the better one (with the stiffened observer, over its keys
+    too). The nominal structure's search also goes on to the whole budget; the stiffened
+    observer is kept only where its search ends at a lower weighted cost (relative to the
+    stage-1 design) than that. Then the position law is balanced between the compensated and
+    the uncompensated closed loops (:func:`balance_position_law`)."""
     budget = max_evaluations if max_evaluations is not None else default_evaluations(text)
     if progress:
         searched = [n for n in data["scenario"] if n not in NOT_SEARCHED]
         progress(f"stage 2: simulation of {len(searched)} scenarios (up to {budget} runs)")
     report.stage1_values = {k: float(x) for k, x in values.items()}  # type: ignore[arg-type]
     sim_text = _shortened(text, data, SEARCH_WINDOW_S)
+    # The candidates are checked on the text they are simulated with (the scenarios shortened,
+    # the same [plant]): one configuration for the check and the runs.
+    checked = ev.check_texts
+    ev.check_texts = [sim_text if t == text else t for t in checked]
     first_part = max(1, int(round(NOMINAL_SHARE * budget)))
-    nominal, first, last, n, _ = design_by_simulation(ev, [values], sim_text, first_part, progress)
+    stage1 = values
+    nominal, first, half, n, _ = design_by_simulation(ev, [stage1], sim_text, first_part, progress)
     report.stage1_errors = {k: r.error for k, r in first.items()}
     stiffened = design_stiffened(ev, nominal, progress)
-    starts = [nominal] + stiffened
-    values, _, last, m, costs = design_by_simulation(ev, starts, sim_text, max(len(starts), budget - n), progress)
+    rest = max(len(stiffened) + 1, budget - n)
+    values, last, costs, m = nominal, half, [0.0], 0
+    if stiffened:
+        values, _, last, m, costs = design_by_simulation(ev, [nominal] + stiffened, sim_text, rest, progress)
+    # The nominal structure's own search with the whole budget (its first part is the search
+    # above, remembered, so only the rest is simulated): where the search with the stiffened
+    # observer went on from a start that was better half way, it must also end better than
+    # this, on stage 2's cost relative to the stage-1 design; otherwise the nominal one is kept.
+    if progress:
+        progress("  the nominal structure searched on to the whole budget")
+    alone, _, alone_last, _, _ = design_by_simulation(ev, [stage1], sim_text, n + rest, progress)
+    report.simulations = len(ev.results)  # the distinct scenario sets simulated
+    dropped = ""
+    if "observer_model.k_u" in values:
+        base = {k: max(r.error, 1e-300) for k, r in first.items()}
+        with_model, without = weighted_cost(last, base), weighted_cost(alone_last, base)
+        if without < with_model:
+            terms = max(len(base), 1)
+            dropped = (
+                f"left out: the nominal structure searched on to the same budget ends lower (weighted errors "
+                f"x {math.exp(without / terms):.3f} of the stage-1 design's against x "
+                f"{math.exp(with_model / terms):.3f} with it)"
+            )
+            values, last = alone, alone_last
+    else:
+        values, last = alone, alone_last
     report.stage2_errors = {k: r.error for k, r in last.items()}
-    report.simulations = n + m
-    if not stiffened:
+    compensated, uncompensated = position_scenarios(data)
+    if compensated and uncompensated:
+        values, balanced, k, summary = balance_position_law(ev, values, sim_text, compensated, uncompensated)
+        report.stage2_errors.update(balanced)
+        report.simulations += k
+        report.position_balance = summary
+        if progress:
+            progress(f"  position law balanced: {summary}")
+    else:
+        report.position_balance = "not needed: no pair of compensated and uncompensated position scenarios"
+    if dropped:
+        report.observer_model = dropped
+    elif not stiffened:
         report.observer_model = "left out: no stiffened observer keeps its loops within the margins"
     else:
         ratio = math.exp(min(costs[1:]) / max(len(last), 1)) if math.isfinite(min(costs[1:])) else math.inf
@@ -1689,7 +1754,113 @@ def _stage_2(
             f"{'kept' if kept else 'left out (no gain)'}: added to the nominal structure after "
             f"{n} simulated sets, the weighted errors x {ratio:.3f} (the best of {len(stiffened)} designs)"
         )
+    ev.check_texts = checked
     return values
+
+
+def position_scenarios(data: Mapping[str, Any]) -> Tuple[List[str], List[str]]:
+    """The searched closed-loop position scenarios (mode ``position``, not learning) of a parsed
+    configuration: those with the compensation (e3-type) and those without (e4-type)."""
+    out: Tuple[List[str], List[str]] = ([], [])
+    for name, sc in data.get("scenario", {}).items():
+        if name in NOT_SEARCHED or sc.get("mode") != "position" or int(sc.get("learning_cycles", 0)) > 0:
+            continue
+        out[0 if sc.get("compensation", False) else 1].append(name)
+    return out
+
+
+#: The balance of the position law after stage 2 (:func:`balance_position_law`): its integral
+#: gain ``K_u C D`` times ``BALANCE_GAIN_STEP ** j`` for ``|j| <= BALANCE_GAIN_STEPS`` ...
+BALANCE_GAIN_STEP = 1.05
+BALANCE_GAIN_STEPS = 3
+#: ... at each, ``C`` traded against ``D`` at that integral gain (``C`` times these, ``D`` over them) ...
+BALANCE_TRADES = (1.0, 0.5, 2.0)
+#: ... each with the position-mode Q-filter's cut-off times ``BALANCE_Q_STEP ** i`` for
+#: ``i`` in ``BALANCE_Q_RANGE`` (a higher position gain couples more with the compensation,
+#: which a lower cut-off separates).
+BALANCE_Q_STEP = 1.25
+BALANCE_Q_RANGE = range(1, -4, -1)
+
+
+def _geometric_mean(errors: Sequence[float]) -> float:
+    return float(math.exp(sum(math.log(max(e, 1e-300)) for e in errors) / len(errors)))
+
+
+def balance_position_law(
+    ev: _Evaluator,
+    values: Dict[str, Value],
+    sim_text: str,
+    compensated: List[str],
+    uncompensated: List[str],
+) -> Tuple[Dict[str, Value], Dict[str, float], int, str]:
+    """The position law balanced between the compensated and the uncompensated closed loop,
+    after stage 2 (whose sum of log errors is nearly flat along this trade, so where its
+    search stops along it is arbitrary).
+
+    The position law's integral gain ``K_u C D`` is what the two trade: a higher one rejects
+    more of the hysteresis by feedback alone (the uncompensated scenarios, e4-type) but couples
+    more with the compensation (the compensated ones, e3-type). The candidates: ``K_u`` times
+    ``BALANCE_GAIN_STEP ** j``, ``|j| <= BALANCE_GAIN_STEPS``, at each ``C`` times and ``D``
+    over each factor of ``BALANCE_TRADES`` (the same integral gain, another proportional
+    gain), each with the position-mode Q-filter cut-off (``filter.position_compensation_cutoff_hz``,
+    which only the compensated loop has) times ``BALANCE_Q_STEP ** i``, ``i`` in
+    ``BALANCE_Q_RANGE``, that gives the compensated scenarios the lowest error; every candidate
+    within the margins (:meth:`_Evaluator.feasible`) and fault-free on the search's
+    (shortened) runs. Each group's error is the geometric mean of its scenarios' errors.
+    Chosen: the candidate whose worse group is closest to the best that group reaches among
+    the candidates, ``min max_g (error_g / min_candidates error_g)`` (ties: the smaller
+    change). The stage-2 result is a candidate. Returns the values, the chosen candidate's
+    errors, the simulated sets and a summary line."""
+    k0, c0, d0 = (float(values[f"controller.{k}"]) for k in ("k_u", "c", "d"))  # type: ignore[arg-type]
+    q0 = float(values["filter.position_compensation_cutoff_hz"])  # type: ignore[arg-type]
+    runs = 0
+
+    def errors(trial: Mapping[str, Value], names: List[str]) -> Optional[Dict[str, float]]:
+        nonlocal runs
+        cfg = ev.config(sim_text, trial)
+        if cfg is None:
+            return None
+        runs += 1
+        res = run_scenarios(cfg, names)
+        if any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
+            return None
+        return {n: r.error for n, r in res.items()}
+
+    candidates: List[Tuple[Tuple[int, float], Dict[str, Value], Dict[str, float], float, float]] = []
+    for j in range(-BALANCE_GAIN_STEPS, BALANCE_GAIN_STEPS + 1):
+        for t in BALANCE_TRADES:
+            law = {"controller.k_u": k0 * BALANCE_GAIN_STEP**j, "controller.c": c0 * t, "controller.d": d0 / t}
+            best: Optional[Tuple[float, Dict[str, Value], Dict[str, float]]] = None
+            for i in BALANCE_Q_RANGE:
+                trial = {**values, **law}
+                if i:
+                    q = _clip_below_nyquist(ev.stack, q0 * BALANCE_Q_STEP**i)
+                    trial["filter.position_compensation_cutoff_hz"] = q
+                if not ev.feasible(trial):
+                    continue
+                e = errors(trial, compensated)
+                if e is not None and (best is None or _geometric_mean(list(e.values())) < best[0]):
+                    best = (_geometric_mean(list(e.values())), trial, e)
+            if best is None:
+                continue
+            e_u = errors(best[1], uncompensated)  # the uncompensated loop has no position Q-filter
+            if e_u is not None:
+                mean_u = _geometric_mean(list(e_u.values()))
+                candidates.append(((j, t), best[1], {**best[2], **e_u}, best[0], mean_u))
+    if not candidates:  # cannot happen: the stage-2 result is feasible and fault-free
+        return values, {}, runs, "kept the search's law (no candidate)"
+    best_c = min(c[3] for c in candidates)
+    best_u = min(c[4] for c in candidates)
+    (j, t), chosen, errs, e_c, e_u = min(
+        candidates, key=lambda c: (max(c[3] / best_c, c[4] / best_u), abs(c[0][0]), abs(math.log(c[0][1])))
+    )
+    q = float(chosen["filter.position_compensation_cutoff_hz"])  # type: ignore[arg-type]
+    summary = (
+        f"K_u C D x {BALANCE_GAIN_STEP**j:.3g}, C x {t:g}, D / {t:g}, position Q-filter {q:.4g} Hz (was "
+        f"{q0:.4g}): compensated x {e_c / best_c:.3f}, uncompensated x {e_u / best_u:.3f} of the best of "
+        f"{len(candidates)} laws"
+    )
+    return chosen, errs, runs, summary
 
 
 def _only_scenarios(text: str, data: Mapping[str, Any], keep: List[str]) -> str:
