@@ -1,13 +1,14 @@
 """`piezo tune` on a spread of generated stacks (docs/tuning.md, "Other stacks").
 
-    python benchmarks/tune_spread.py [--quick] [--out DIR]
+    python benchmarks/tune_spread.py [--quick] [--out DIR] [--stacks NAME ...]
 
 For each stack: a configuration built from the reference rig with the stack's
 mechanics as both [plant] and [nominal], e1..e5 scaled to it (`--scale-experiments`),
 tuned with the default margins, validated (what check-config runs), every scenario
 simulated at full length; prints the margins reached, the first fault (must be none)
 and the scaled e1..e5, e3_pid_baseline and e3_learned (the PID's loops keep the margins too,
-the learning its convergence factor). `--quick`: analysis only and short scenarios (no search).
+the learning its convergence factor). `--quick`: analysis only and short scenarios (no
+search); `--stacks`: only these (names of `STACKS`, e.g. to run the spread in two processes).
 Exit status 1 if a stack cannot be tuned, violates a margin or faults.
 """
 
@@ -72,19 +73,22 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", metavar="DIR")
+    p.add_argument("--stacks", nargs="+", metavar="NAME", choices=[s[0] for s in STACKS])
     args = p.parse_args()
     base = (Path(__file__).resolve().parent.parent / "configs" / "pst150.toml").read_text()
     failed = []
     for name, m, k, stroke, cap, ts, zeta in STACKS:
+        if args.stacks and name not in args.stacks:
+            continue
         text = tuning.scale_experiments(stack_config(base, m, k, stroke, cap, ts, zeta))
-        t0 = time.time()
+        t0, c0 = time.time(), time.process_time()
         try:
             tuned, rep = tuning.tune_toml(text, simulation=not args.quick)
         except tuning.TuneError as e:
             print(f"{name}: cannot tune: {e}")
             failed.append(name)
             continue
-        dt = time.time() - t0
+        dt, cpu = time.time() - t0, time.process_time() - c0
         if args.out:
             Path(args.out).mkdir(parents=True, exist_ok=True)
             (Path(args.out) / f"{name}.toml").write_text(tuned)
@@ -104,7 +108,8 @@ def main() -> int:
         st = tuning.Stack.of(tuning.tomllib.loads(tuned))
         print(
             f"{name}: mode {st.first_mode_hz:.0f} Hz at {1 / ts:.0f} Hz, stroke {st.stroke_m * 1e6:.0f} um; "
-            f"tuned in {dt:.0f} s; modulus margin {mm:.3f} (>= {rep.margins.modulus_margin}), radius {radius:.4f} "
+            f"tuned in {dt:.0f} s ({cpu:.0f} s of CPU); modulus margin {mm:.3f} (>= {rep.margins.modulus_margin}), "
+            f"radius {radius:.4f} "
             f"(<= {rep.pole_radius:.4f}); learning factor {rep.learning_factor or float('nan'):.3f}; "
             f"faults: {'; '.join(faults) or 'none'}; " + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()),
             flush=True,

@@ -392,6 +392,15 @@ impl Config {
     /// # Errors
     /// The first problem found, naming the key and the reason.
     pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
+        Self::from_toml_str_analysed(text).map(|(cfg, _)| cfg)
+    }
+
+    /// [`Config::from_toml_str`], also returning the loop analysis the validation computed
+    /// (the same as [`Config::analysis`], without computing it again).
+    ///
+    /// # Errors
+    /// As [`Config::from_toml_str`].
+    pub fn from_toml_str_analysed(text: &str) -> Result<(Self, Analysis), ConfigError> {
         let de =
             toml::Deserializer::parse(text).map_err(|e| ConfigError::Parse(e.to_string().trim_end().to_string()))?;
         let cfg: Config =
@@ -399,8 +408,8 @@ impl Config {
         if let Ok(table) = text.parse::<toml::Table>() {
             refuse_positional_tables(&table, "")?;
         }
-        cfg.validate()?;
-        Ok(cfg)
+        let analysis = cfg.validate_analysed()?;
+        Ok((cfg, analysis))
     }
 
     /// The default configuration (the reference rig).
@@ -416,6 +425,14 @@ impl Config {
     /// # Errors
     /// The first problem found.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_analysed().map(|_| ())
+    }
+
+    /// [`Config::validate`], returning the loop analysis it checked.
+    ///
+    /// # Errors
+    /// As [`Config::validate`].
+    pub fn validate_analysed(&self) -> Result<Analysis, ConfigError> {
         self.plant.validate(Prefix::Plant)?;
         self.rig_params().validate()?;
         self.kernel_params().validate()?;
@@ -467,7 +484,8 @@ impl Config {
                 }
             }
         }
-        self.analysis().check()?;
+        let analysis = self.analysis();
+        analysis.check()?;
         for (name, s) in &self.scenario {
             if s.learning_cycles == 0 {
                 continue;
@@ -485,7 +503,7 @@ impl Config {
                 }
             }
         }
-        Ok(())
+        Ok(analysis)
     }
 
     /// The loop analysis of this configuration.

@@ -88,6 +88,8 @@ fn state_name(s: State) -> &'static str {
 struct PyConfig {
     inner: Config,
     text: String,
+    /// The loop analysis the validation computed (`analysis()` returns it).
+    analysed: piezo_core::analysis::Analysis,
 }
 
 impl PyConfig {
@@ -154,17 +156,17 @@ impl PyConfig {
     /// Parses and validates a TOML document. Raises ConfigError.
     #[staticmethod]
     fn from_toml(text: &str) -> PyResult<Self> {
-        let inner = Config::from_toml_str(text).map_err(config_err)?;
-        Ok(Self { inner, text: text.to_owned() })
+        let (inner, analysed) = Config::from_toml_str_analysed(text).map_err(config_err)?;
+        Ok(Self { inner, text: text.to_owned(), analysed })
     }
 
     /// Reads, parses and validates a TOML file. Raises OSError or ConfigError.
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<Self> {
         let text = std::fs::read_to_string(&path).map_err(|e| os_err(&e, &path))?;
-        let inner =
-            Config::from_toml_str(&text).map_err(|e| ConfigError::new_err(format!("{}: {e}", path.display())))?;
-        Ok(Self { inner, text })
+        let (inner, analysed) = Config::from_toml_str_analysed(&text)
+            .map_err(|e| ConfigError::new_err(format!("{}: {e}", path.display())))?;
+        Ok(Self { inner, text, analysed })
     }
 
     /// The default configuration (configs/pst150.toml, built in).
@@ -230,7 +232,7 @@ impl PyConfig {
     /// phase_margin_deg, crossover_hz, bandwidth_hz, sensitivity_peak, sensitivity_peak_hz, poles, stable}}.
     fn analysis<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        for (name, r) in analysis_loops(&self.inner.analysis()) {
+        for (name, r) in analysis_loops(&self.analysed) {
             d.set_item(name, loop_dict(py, &r)?)?;
         }
         Ok(d)
@@ -361,7 +363,7 @@ impl PyConfig {
             )));
         }
         let d = PyDict::new(py);
-        for (name, r) in analysis_loops(&self.inner.analysis()) {
+        for (name, r) in analysis_loops(&self.analysed) {
             let Some(_) = r.open_loop_response(1.0) else { continue };
             let l: Vec<numpy::Complex64> = freqs
                 .iter()
@@ -388,7 +390,7 @@ impl PyConfig {
     /// python-control's `TransferFunction(num, den, dt)` or SciPy's `dlti`.
     fn loop_transfer_functions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        for (name, r) in analysis_loops(&self.inner.analysis()) {
+        for (name, r) in analysis_loops(&self.analysed) {
             let Some((num, den)) = r.open_loop_coefficients() else { continue };
             // Drop the leading zeros (keep at least one coefficient).
             let trim = |c: &[f64]| -> Vec<f64> {
@@ -410,8 +412,8 @@ impl PyConfig {
     /// (naming the key) if the result is not a valid configuration.
     fn replace(&self, changes: &Bound<'_, PyDict>) -> PyResult<Self> {
         let text = toml_py::replace(&self.text, changes)?;
-        let inner = Config::from_toml_str(&text).map_err(config_err)?;
-        Ok(Self { inner, text })
+        let (inner, analysed) = Config::from_toml_str_analysed(&text).map_err(config_err)?;
+        Ok(Self { inner, text, analysed })
     }
 
     /// The configuration's TOML tables as nested dicts (keys the text leaves out
