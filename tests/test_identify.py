@@ -236,9 +236,13 @@ def test_a_log_on_the_rigs_timeline_with_the_command_in_effect():
 
 
 def test_round_trip_over_the_hardware_path(tmp_path):
-    """The excitation through piezo-rt on the emulated rig (TCP, SLCAN, 1 kHz), with the
-    target stalled now and then, the MCAP log, `piezo identify`. Skips without the
-    `mcap` package or the built binaries (cargo build --release -p piezo-hw)."""
+    """The excitation through piezo-rt on the emulated rig (TCP, the serial framing,
+    1 kHz), with the target stalled now and then, the MCAP log, `piezo identify`. Skips
+    without the `mcap` package or the built binaries (cargo build --release -p piezo-hw).
+    The serial framing carries the rig's own seq, its period counter (RIG_PERIOD_SEQ,
+    docs/protocol.md), so the log's timeline is checked against the plant's exactly;
+    classic CAN has no room for it (the inference from the send times alone is tested
+    in test_late_commands_put_the_log_on_the_rigs_timeline and the tests above)."""
     import json
     import os
     import signal
@@ -282,6 +286,8 @@ def test_round_trip_over_the_hardware_path(tmp_path):
             str(cfg),
             "--scenario",
             "identification",
+            "--protocol",
+            "serial",
             "--trace",
             str(tmp_path / "plant.csv"),
         ],
@@ -292,7 +298,7 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     try:
         addr = emu.stdout.readline().strip().split(" ", 1)[1]
         cmd = [str(_binary("piezo-rt")), "--config", str(cfg), "--scenario", "identification"]
-        cmd += ["--link", f"tcp://{addr}", "--log", str(log), "--dead-after", "2000"]
+        cmd += ["--link", f"tcp://{addr}", "--protocol", "serial", "--log", str(log), "--dead-after", "2000"]
         rt = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         # Stalls of the target as a loaded machine makes them, injected: stopped for
         # 3 ms every 0.4 s (late commands, skipped periods, missing measurements; the
@@ -344,25 +350,49 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     fresh = (raw["flags"].astype(int) & 0b1) != 0  # FLAG_FRESH (docs/mcap-log.md)
     seen = plant["x_m"][commanded[:n_log]]
     assert np.abs(raw["position_m"][fresh] - seen[fresh]).max() < 10 * 3e-9
-    free_before = np.diff(commanded[:n_log]) - 1
+    # The rig's period counter (its seq, RIG_PERIOD_SEQ over the serial framing) is in
+    # every fresh sample of the log: the index of the plant's period it ended, mod 2^16,
+    # the plant's own periods (no command for 1.5 periods) included.
+    assert raw["meta"][0]["rig_seq_counts_periods"] is True
+    assert np.array_equal(raw["rig_seq"][fresh], commanded[:n_log][fresh] % 65536)
+    # load_data builds its timeline from it: every fresh sample lands in the period of
+    # the plant that took it, so every period the plant ran on its own clock up to the
+    # last fresh sample is on the timeline, where it ran (the send times alone cannot
+    # say that: the rig's and the target's gaps differ by the delivery jitter).
+    assert data.rig_seq_timeline
+    rows = np.flatnonzero(fresh)
+    assert np.array_equal(data.position_m[commanded[rows]], raw["position_m"][rows])
+    last = rows[-1]
+    free_in_plant = int(np.count_nonzero(plant["kind"][: commanded[last] + 1] == "free"))
+    # On the timeline: the periods before the last fresh sample, less the logged rows.
+    free_on_timeline = int(np.flatnonzero(np.isfinite(data.position_m))[-1]) - last
+    assert free_on_timeline == free_in_plant, (free_on_timeline, free_in_plant)
+    # ... and each with the command the plant held in it: over every step between two
+    # consecutive fresh rows (where the counter says exactly where the free periods were).
+    steps = rows[1:][np.diff(rows) == 1]
+    periods = np.concatenate([np.arange(commanded[b - 1] + 1, commanded[b] + 1) for b in steps])
+    assert np.abs(data.command_v[periods - 1] - plant["command_v"][periods]).max() < 5e-3
+    # Up to the end of the log: exactly as many periods as the plant ran (the rows after
+    # the last fresh sample, if any, are placed by the send times).
     send_s = raw["period"] * 1e-3 + raw["jitter_us"] * 1e-6
-    late = np.diff(send_s) > (1.0 + idn.LATE_COMMAND_FRACTION) * 1e-3
-    # The rig runs a period of its own when no command has arrived 1.5 periods after the
-    # last one on its clock; the log marks a command late when the target sent it more
-    # than 1.5 periods after the last. The two gaps differ by the delivery jitter (the
-    # emulator is a process on this loaded machine too), so now and then a free period
-    # comes at a command the log could not see late: 1 in about 9000 commands in three
-    # clean-clone CI runs. Bounded, not excluded; the next step is the rig's period
-    # counter in the measurement (issue 10).
-    unexplained = np.flatnonzero((free_before > 0) & ~late)
-    gaps_ms = np.diff(send_s)[unexplained] * 1e3
-    print("free periods at commands not late in the log:", len(unexplained), "send gaps (ms):", gaps_ms)
-    assert len(unexplained) <= max(5, n_log // 1000), (unexplained, gaps_ms)
-    # load_data's timeline holds as many periods as the plant ran up to the last logged
-    # sample, give or take one at each late command (whether the rig ran a period of its
-    # own depends on when the command arrived, which the log cannot say to the period).
-    slack = np.count_nonzero(late) + int(free_before[unexplained].sum())
-    assert abs(len(data.t_s) - (commanded[n_log - 1] + 1)) <= slack
+    late_tail = int(np.count_nonzero(np.diff(send_s)[last:] > (1.0 + idn.LATE_COMMAND_FRACTION) * 1e-3))
+    assert abs(len(data.t_s) - (commanded[n_log - 1] + 1)) <= late_tail
+    # What the send times alone would have said (the timeline of classic CAN and of older
+    # logs), for the record: the free periods they put elsewhere.
+    report = {}
+    ts_log = 1e-3
+    idn._applied(
+        raw["period"], ts_log, raw["command_v"], (), ~fresh, raw["jitter_us"] * 1e-6, raw["rig_seq"], raw["cmd_seq"], report
+    )
+    print(
+        "free periods of the plant:",
+        int(np.count_nonzero(plant["kind"] == "free")),
+        "up to the last fresh sample:",
+        free_in_plant,
+        "moved from the send-time inference by the rig's seq:",
+        report,
+    )
+    assert report["unexplained"] == 0
     assert data.fit_from_s == 0.02 and abs(data.sample_time_s - 1e-3) < 1e-9
     # A loop more than a period behind skips periods of the schedule and counts them
     # (this machine's load, not the path); load_data fills them in with the held command,

@@ -227,6 +227,11 @@ class Data:
     #: or a late command; see :func:`_applied`), or None: all in contract. The fit
     #: leaves them out, with the plant's settling time after each.
     out_of_contract: Optional[np.ndarray] = None
+    #: True when the rig's period counter (its ``Measurement.seq`` under
+    #: ``RIG_PERIOD_SEQ``, the log's ``rig_seq``; docs/protocol.md) placed every fresh
+    #: sample on the rig's timeline; False: the timeline is inferred from the send times
+    #: alone (classic CAN, an older log or rig; see :func:`_applied`).
+    rig_seq_timeline: bool = False
 
     @property
     def sample_time_s(self) -> float:
@@ -281,7 +286,55 @@ LATE_COMMAND_FRACTION = 0.25
 RIG_FREE_RUN_PERIODS = 1.5
 
 
-def _applied(period, ts, command_v, channels, held, jitter_s):
+#: The rig's seq and the commands' seq are 16-bit counters.
+SEQ_MODULUS = 1 << 16
+
+
+def _seq_free(free, gap, fresh, rig_seq, cmd_seq):
+    """Correct the inferred free periods ``free`` (before each logged row after the
+    first; ``gap``: the send gaps in periods) with the rig's period counter.
+
+    Between two fresh rows ``a < b`` the rig ran ``rig_seq[b] - rig_seq[a]`` periods
+    (mod 2^16), of them one per command it got (``cmd_seq[b] - cmd_seq[a]``, all of them
+    on a link that loses none); the rest are periods on its own clock. Where the inferred
+    count between them differs, the difference goes to (or comes from) the send gaps
+    nearest to the 1.5-period threshold: the rig saw that gap on the other side of it
+    (delivery jitter). An interval that the counter cannot explain (fewer periods than
+    commands: commands lost on the way) keeps the inference.
+
+    Returns ``(free, moved, unexplained)``: the corrected counts, the number of free
+    periods added or removed, and the number of intervals left to the inference."""
+    free = free.copy()
+    rows = np.flatnonzero(fresh)
+    moved = unexplained = 0
+    for a, b in zip(rows[:-1], rows[1:]):
+        d_rig = (int(rig_seq[b]) - int(rig_seq[a])) % SEQ_MODULUS
+        d_cmd = (int(cmd_seq[b]) - int(cmd_seq[a])) % SEQ_MODULUS
+        own = d_rig - d_cmd
+        span = slice(a, b)  # free[j] is before row j + 1
+        diff = own - int(free[span].sum())
+        if own < 0 or d_cmd != b - a:
+            unexplained += 1
+            continue
+        if diff == 0:
+            continue
+        g, f = gap[span], free[span]
+        if diff > 0:
+            # Distance of each gap below the threshold of one more free period.
+            order = np.argsort((RIG_FREE_RUN_PERIODS + f) - g, kind="stable")
+            for i in range(diff):
+                f[order[i % len(order)]] += 1
+        else:
+            # Distance above the threshold of the last free period counted.
+            cand = np.flatnonzero(f > 0)
+            order = cand[np.argsort(g[cand] - (RIG_FREE_RUN_PERIODS + f[cand] - 1), kind="stable")]
+            for i in range(-diff):
+                f[order[i % len(order)]] -= 1
+        moved += abs(diff)
+    return free, moved, unexplained
+
+
+def _applied(period, ts, command_v, channels, held, jitter_s, rig_seq=None, cmd_seq=None, report=None):
     """A piezo-rt log on the rig's timeline, with the command in effect in each period.
 
     ``period``: the logged periods (increasing; gaps where the loop skipped periods,
@@ -303,13 +356,25 @@ def _applied(period, ts, command_v, channels, held, jitter_s):
     ``out_of_contract[j]`` marks the samples that may not be what those commands
     give (no fresh measurement, a period without a command, or a command more than
     :data:`LATE_COMMAND_FRACTION` of a period later than one period after the one
-    before it); ``free`` counts the inserted periods."""
+    before it); ``free`` counts the inserted periods.
+
+    ``rig_seq`` and ``cmd_seq`` (a log of a rig that granted ``RIG_PERIOD_SEQ``: its
+    period counter in each fresh measurement, and the seq of each logged command) make
+    the timeline exact between fresh samples: the free periods are those the rig counted
+    (:func:`_seq_free`), every fresh sample lands in the period the rig took it in, and a
+    row after free periods the send times did not show is marked out of contract too.
+    ``report``, a dict, gets ``moved`` and ``unexplained`` from :func:`_seq_free`."""
     period = np.asarray(period, dtype=np.int64)
     command_v = np.asarray(command_v, dtype=float)
     n = len(period)
     send_s = period * ts + np.asarray(jitter_s, dtype=float)
     gap = np.diff(send_s) / ts if n > 1 else np.zeros(0)
     free = np.where(gap >= RIG_FREE_RUN_PERIODS, np.floor(gap - RIG_FREE_RUN_PERIODS) + 1, 0).astype(np.int64)
+    fresh = ~np.asarray(held, dtype=bool)
+    if rig_seq is not None and cmd_seq is not None and n > 1:
+        free, moved, unexplained = _seq_free(free, gap, fresh, rig_seq, cmd_seq)
+        if report is not None:
+            report.update(moved=moved, unexplained=unexplained)
     # The sample of logged period i sits at q[i]; the command it answers acts in
     # period q[i] - 1, the free periods before it hold the one before that.
     q = np.concatenate([[0], np.cumsum(free + 1)]) if n > 1 else np.zeros(1, dtype=np.int64)
@@ -330,7 +395,7 @@ def _applied(period, ts, command_v, channels, held, jitter_s):
     out = np.ones(n_full, dtype=bool)
     out[q] = np.asarray(held, dtype=bool)
     if n > 1:
-        out[q[1:]] |= gap > 1.0 + LATE_COMMAND_FRACTION
+        out[q[1:]] |= (gap > 1.0 + LATE_COMMAND_FRACTION) | (free > 0)
     t_s = (period[0] + np.arange(n_full)) * ts
     return t_s, command, filled, out, int(n_full - n)
 
@@ -371,11 +436,32 @@ def load_data(path, scenario: Optional[str] = None) -> Data:
         t_log = d["t_s"].astype(float)
         ts_log = float(np.median(np.diff(t_log) / np.diff(period))) if len(period) > 1 else 0.0
         jitter_s = d["jitter_us"].astype(float) * 1e-6 if "jitter_us" in d else np.zeros(len(period))
+        # The rig's period counter, where the rig granted it (docs/mcap-log.md: the
+        # `rig_seq` field and `rig_seq_counts_periods` in /piezo/meta); older logs and
+        # classic CAN have none.
+        by_seq = bool(meta.get("rig_seq_counts_periods")) and "rig_seq" in d and "cmd_seq" in d
         t_s, command, (pos, volt, force), out, skipped = _applied(
-            period, ts_log, d["command_v"], (pos, volt, force), held, jitter_s
+            period,
+            ts_log,
+            d["command_v"],
+            (pos, volt, force),
+            held,
+            jitter_s,
+            rig_seq=d["rig_seq"] if by_seq else None,
+            cmd_seq=d["cmd_seq"] if by_seq else None,
         )
         return Data(
-            t_s, command, pos, volt, force, source, fit_from, text, skipped_periods=skipped, out_of_contract=out
+            t_s,
+            command,
+            pos,
+            volt,
+            force,
+            source,
+            fit_from,
+            text,
+            skipped_periods=skipped,
+            out_of_contract=out,
+            rig_seq_timeline=by_seq,
         )
     if suffix == ".npz":
         with np.load(path, allow_pickle=False) as z:

@@ -22,6 +22,12 @@
 //! configured slew limit, sets `WATCHDOG` and reports fault 4 in its
 //! heartbeat until the next `Hello`.
 //!
+//! **The rig's seq.** Over the serial framing the emulator grants
+//! `Capabilities::RIG_PERIOD_SEQ` when asked: each `Measurement.seq` is then
+//! the index of the period it ends among all the periods the plant ran (the
+//! row of [`EmuOptions::trace`], mod 2^16), its own periods included;
+//! otherwise `seq` counts the measurements it sent (a dropped one included).
+//!
 //! **A lost peer is a dead link.** When the stream ends (EOF) or is reset
 //! while the output is enabled, [`Emulator::run`] first runs the same
 //! watchdog path on the rig's clock (no sleeping: plant time only) until the
@@ -259,6 +265,11 @@ struct Session {
     ts: f64,
     infos: [SensorInfo; 3],
     meas_seq: u16,
+    /// The rig's period counter: every period run, on a command or on the
+    /// rig's own clock (the `Measurement.seq` under `RIG_PERIOD_SEQ`).
+    periods: u16,
+    /// `Capabilities::RIG_PERIOD_SEQ` granted: `seq` is `periods`, else `meas_seq`.
+    period_seq: bool,
     held_v: f64,
     enabled: bool,
     watchdog: bool,
@@ -292,6 +303,7 @@ impl Session {
     /// `safe` at `slew` V/s.
     fn free_period(&mut self, wd: u32, slew: f64, safe: f64) {
         self.free_periods += 1;
+        self.periods = self.periods.wrapping_add(1);
         if self.enabled && self.free_periods >= wd {
             self.watchdog = true;
         }
@@ -614,7 +626,13 @@ impl<S: TimeoutStream> Emulator<S> {
     fn on_hello(&mut self, h: &Hello) -> Result<(), TransportError> {
         let max = self.opts.faults.max_rate_hz.unwrap_or(MAX_RATE_HZ).min(MAX_RATE_HZ);
         let rate = if (1..=MAX_RATE_HZ).contains(&h.sample_rate_hz) { h.sample_rate_hz.min(max) } else { 0 };
-        let ack = negotiate(h, Capabilities(SUPPORTED), rate);
+        // The rig's seq is its period counter where the measurement carries it
+        // (the serial framing; classic CAN over SLCAN has no room for it).
+        let supported = match self.opts.protocol {
+            Protocol::Serial => SUPPORTED | Capabilities::RIG_PERIOD_SEQ,
+            Protocol::Slcan => SUPPORTED,
+        };
+        let ack = negotiate(h, Capabilities(supported), rate);
         self.send(&Msg::HelloAck(ack))?;
         if ack.sample_rate_hz == 0 {
             self.session = None;
@@ -647,6 +665,8 @@ impl<S: TimeoutStream> Emulator<S> {
             ts: rp.sample_time_s,
             infos,
             meas_seq: 0,
+            periods: 0,
+            period_seq: ack.capabilities.contains(Capabilities::RIG_PERIOD_SEQ),
             held_v: safe,
             enabled: false,
             watchdog: false,
@@ -767,7 +787,7 @@ impl<S: TimeoutStream> Emulator<S> {
             status |= Status::WATCHDOG;
         }
         let meas = Measurement {
-            seq: s.meas_seq,
+            seq: if s.period_seq { s.periods } else { s.meas_seq },
             cmd_seq: p.cmd_seq,
             rig_timestamp_us: sampled_at.saturating_duration_since(self.started).as_micros() as u32,
             position: pos,
@@ -776,6 +796,7 @@ impl<S: TimeoutStream> Emulator<S> {
             status: Status(status),
         };
         s.meas_seq = s.meas_seq.wrapping_add(1);
+        s.periods = s.periods.wrapping_add(1);
         let n = p.n;
         if faults.drop_every.is_some_and(|k| k > 0 && n % k == 0) {
             self.stats.dropped += 1;

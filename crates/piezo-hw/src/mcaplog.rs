@@ -31,8 +31,11 @@ use std::time::{Duration, Instant};
 
 /// Samples per `/piezo/batch` message.
 pub const BATCH_LEN: usize = 100;
-/// Bytes of one packed sample record in `/piezo/batch`.
-pub const SAMPLE_RECORD_LEN: usize = 104;
+/// Bytes of one packed sample record in `/piezo/batch` (112; logs written
+/// before `rig_seq` was added have 104-byte records, read with `rig_seq` 0).
+pub const SAMPLE_RECORD_LEN: usize = 112;
+/// Bytes of a record in logs written before `rig_seq` (the shortest record read).
+pub const SAMPLE_RECORD_LEN_V1_0: usize = 104;
 /// Bytes of the `/piezo/batch` message header (`first_period` u64, `count` u32, `record_len` u32).
 pub const BATCH_HEADER_LEN: usize = 16;
 /// Longest time between two chunk flushes.
@@ -41,7 +44,7 @@ pub const FLUSH_INTERVAL: Duration = Duration::from_millis(100);
 pub const BATCH_ENCODING: &str = "piezo-sample-batch-v1";
 
 /// The packed record layout of `/piezo/batch`: `(name, type, byte offset)`.
-pub const SAMPLE_FIELDS: [(&str, &str, usize); 19] = [
+pub const SAMPLE_FIELDS: [(&str, &str, usize); 20] = [
     ("t_s", "f64", 0),
     ("reference", "f64", 8),
     ("position_m", "f64", 16),
@@ -61,6 +64,7 @@ pub const SAMPLE_FIELDS: [(&str, &str, usize); 19] = [
     ("jitter_us", "f32", 92),
     ("rtt_us", "f32", 96),
     ("compute_us", "f32", 100),
+    ("rig_seq", "u16", 104),
 ];
 
 /// [`Sample::flags`]: a fresh measurement arrived in time this period.
@@ -113,6 +117,10 @@ pub struct Sample {
     pub rtt_us: f32,
     /// Loop computation without I/O (kernel step, bookkeeping, log push), us.
     pub compute_us: f32,
+    /// The rig's `Measurement.seq` of the fresh measurement of this period (0
+    /// without one): its period counter when the rig granted
+    /// `RIG_PERIOD_SEQ` (`rig_seq_counts_periods` in `/piezo/meta`).
+    pub rig_seq: u16,
 }
 
 impl Sample {
@@ -141,11 +149,15 @@ impl Sample {
         for v in [self.jitter_us, self.rtt_us, self.compute_us] {
             out.extend_from_slice(&v.to_le_bytes());
         }
+        out.extend_from_slice(&self.rig_seq.to_le_bytes());
+        out.extend_from_slice(&[0u8; SAMPLE_RECORD_LEN - SAMPLE_RECORD_LEN_V1_0 - 2]);
     }
 
-    /// Decode one packed record (the inverse of [`Sample::write_record`]).
+    /// Decode one packed record (the inverse of [`Sample::write_record`]); a
+    /// record of an older log, without `rig_seq` ([`SAMPLE_RECORD_LEN_V1_0`]
+    /// bytes), reads with `rig_seq` 0. `None` if `b` is shorter than that.
     pub fn read_record(b: &[u8]) -> Option<Sample> {
-        if b.len() < SAMPLE_RECORD_LEN {
+        if b.len() < SAMPLE_RECORD_LEN_V1_0 {
             return None;
         }
         let f64_at = |o: usize| {
@@ -179,6 +191,7 @@ impl Sample {
             jitter_us: f32_at(92),
             rtt_us: f32_at(96),
             compute_us: f32_at(100),
+            rig_seq: if b.len() >= 106 { u16_at(104) } else { 0 },
         })
     }
 
@@ -190,7 +203,7 @@ impl Sample {
             "{{\"t_s\":{},\"reference\":{:e},\"position_m\":{:e},\"force_n\":{},\"voltage_v\":{},\
              \"command_v\":{},\"x_hat_m\":{:e},\"u_c_v\":{},\"f_ext_hat_n\":{},\"error\":{:e},\
              \"period\":{},\"rig_status\":{},\"flags\":{},\"state\":{},\"fault_code\":{},\
-             \"jitter_us\":{},\"rtt_us\":{},\"compute_us\":{}}}",
+             \"jitter_us\":{},\"rtt_us\":{},\"compute_us\":{},\"rig_seq\":{}}}",
             num(self.t_s),
             num(self.reference),
             num(self.position_m),
@@ -209,6 +222,7 @@ impl Sample {
             num(f64::from(self.jitter_us)),
             num(f64::from(self.rtt_us)),
             num(f64::from(self.compute_us)),
+            self.rig_seq,
         );
     }
 }
@@ -500,7 +514,7 @@ struct Channels {
     events: u16,
 }
 
-const SAMPLE_JSON_SCHEMA: &str = r#"{"type":"object","title":"piezo.Sample","properties":{"t_s":{"type":"number"},"reference":{"type":"number"},"position_m":{"type":"number"},"force_n":{"type":"number"},"voltage_v":{"type":"number"},"command_v":{"type":"number"},"x_hat_m":{"type":"number"},"u_c_v":{"type":"number"},"f_ext_hat_n":{"type":"number"},"error":{"type":"number"},"period":{"type":"integer"},"rig_status":{"type":"integer"},"flags":{"type":"integer"},"state":{"type":"integer"},"fault_code":{"type":"integer"},"jitter_us":{"type":"number"},"rtt_us":{"type":"number"},"compute_us":{"type":"number"}}}"#;
+const SAMPLE_JSON_SCHEMA: &str = r#"{"type":"object","title":"piezo.Sample","properties":{"t_s":{"type":"number"},"reference":{"type":"number"},"position_m":{"type":"number"},"force_n":{"type":"number"},"voltage_v":{"type":"number"},"command_v":{"type":"number"},"x_hat_m":{"type":"number"},"u_c_v":{"type":"number"},"f_ext_hat_n":{"type":"number"},"error":{"type":"number"},"period":{"type":"integer"},"rig_status":{"type":"integer"},"flags":{"type":"integer"},"state":{"type":"integer"},"fault_code":{"type":"integer"},"jitter_us":{"type":"number"},"rtt_us":{"type":"number"},"compute_us":{"type":"number"},"rig_seq":{"type":"integer"}}}"#;
 const EVENT_JSON_SCHEMA: &str = r#"{"type":"object","title":"piezo.Event","properties":{"period":{"type":"integer"},"t_s":{"type":"number"},"kind":{"type":"string"},"code":{"type":"integer"},"name":{"type":"string"},"reason":{}}}"#;
 const META_JSON_SCHEMA: &str = r#"{"type":"object","title":"piezo.Meta"}"#;
 

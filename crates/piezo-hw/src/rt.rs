@@ -553,13 +553,25 @@ impl Link {
     }
 }
 
-/// Open the session: the sensors and the granted sample rate.
-fn session(link: &mut Link, rate_hz: f64) -> Result<([SensorInfo; 3], u32), RunReport> {
+/// What the rig granted in its `HelloAck`.
+#[derive(Debug, Clone, Copy)]
+struct Granted {
+    /// The sample rate, Hz.
+    rate_hz: u32,
+    /// The capabilities (the intersection with those asked for).
+    capabilities: Capabilities,
+}
+
+/// Open the session: the sensors and what the rig granted. `period_seq`: ask
+/// for [`Capabilities::RIG_PERIOD_SEQ`] (links whose measurement carries the
+/// rig's seq).
+fn session(link: &mut Link, rate_hz: f64, period_seq: bool) -> Result<([SensorInfo; 3], Granted), RunReport> {
     let caps = Capabilities(
         Capabilities::VOLTAGE_SETPOINT
             | Capabilities::FORCE_SENSOR
             | Capabilities::VOLTAGE_MONITOR
-            | Capabilities::WATCHDOG,
+            | Capabilities::WATCHDOG
+            | if period_seq { Capabilities::RIG_PERIOD_SEQ } else { 0 },
     );
     let dead = |m: String| RunReport::early(ExitCode::DeadLink, m);
     link.t
@@ -578,7 +590,7 @@ fn session(link: &mut Link, rate_hz: f64) -> Result<([SensorInfo; 3], u32), RunR
                 if a.sample_rate_hz == 0 {
                     return Err(dead(format!("rig refused the loop rate {rate_hz} Hz")));
                 }
-                granted = Some(a.sample_rate_hz);
+                granted = Some(Granted { rate_hz: a.sample_rate_hz, capabilities: a.capabilities });
             }
             Ok(Msg::SensorInfo(i)) => {
                 let k = match i.channel {
@@ -622,9 +634,16 @@ fn state_code(s: State) -> u8 {
     }
 }
 
-fn meta_json(opts: &RtOptions, p: &Prepared, rt: &crate::sys::RtSetup, start_unix_ns: u64, asked_hz: f64) -> String {
+fn meta_json(
+    opts: &RtOptions,
+    p: &Prepared,
+    rt: &crate::sys::RtSetup,
+    start_unix_ns: u64,
+    asked_hz: f64,
+    rig_caps: Capabilities,
+) -> String {
     format!(
-        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"requested_rate_hz\":{},\"loop_delay_s\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"batch_len\":{},\"record_len\":{},\"config_toml\":{}}}",
+        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"requested_rate_hz\":{},\"loop_delay_s\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"batch_len\":{},\"record_len\":{},\"rig_capabilities\":{},\"rig_seq_counts_periods\":{},\"config_toml\":{}}}",
         env!("CARGO_PKG_VERSION"),
         crate::protocol::PROTOCOL_MAJOR,
         crate::protocol::PROTOCOL_MINOR,
@@ -641,6 +660,8 @@ fn meta_json(opts: &RtOptions, p: &Prepared, rt: &crate::sys::RtSetup, start_uni
         rt.mlock.is_ok(),
         mcaplog::BATCH_LEN,
         mcaplog::SAMPLE_RECORD_LEN,
+        rig_caps.0,
+        rig_caps.contains(Capabilities::RIG_PERIOD_SEQ),
         mcaplog::json_str(&opts.config_text),
     )
 }
@@ -700,13 +721,18 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         t0: Instant::now(),
         next_heartbeat_ns: 0,
     };
-    let (infos, granted) = match session(&mut link, p.rate_hz) {
-        Ok(i) => i,
+    // Only a full (16-bit) measurement carries the rig's own seq: ask for
+    // it as the rig's period counter there.
+    let period_seq = link.seq_mask == 0xFFFF;
+    let (infos, granted) = match session(&mut link, p.rate_hz, period_seq) {
+        Ok((i, g)) => (i, g),
         Err(mut r) => {
             r.stats = stats;
             return r;
         }
     };
+    let rig_caps = granted.capabilities;
+    let granted = granted.rate_hz;
     // The rig samples at the rate it granted: run at that rate, or refuse.
     if f64::from(granted) != p.rate_hz.round() {
         let mut at = opts.clone();
@@ -763,7 +789,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             if opts.json_decimation > 0 { opts.json_decimation } else { ((p.rate_hz / 1000.0).round() as u32).max(1) };
         let lc = LoggerConfig {
             decimation: dec,
-            meta_json: meta_json(opts, &p, &rt, start_unix_ns, asked_hz),
+            meta_json: meta_json(opts, &p, &rt, start_unix_ns, asked_hz, rig_caps),
             start_unix_ns: Some(start_unix_ns),
             ..LoggerConfig::default()
         };
@@ -850,6 +876,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             flags |= mcaplog::FLAG_LATE_DISCARDED;
         }
         let mut rig_status = 0u16;
+        let mut rig_seq = 0u16;
         let mut rtt_us = f32::NAN;
         match got {
             Got::Fresh(m) => {
@@ -861,6 +888,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 kseq = kseq.wrapping_add(1);
                 last_m = to_si(&m, &infos, kseq);
                 rig_status = m.status.0;
+                rig_seq = m.seq;
                 if m.position == stuck.0 {
                     stuck.1 += 1;
                     stuck.2 = stuck.2.min(u);
@@ -997,6 +1025,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 jitter_us: jit as f32,
                 rtt_us,
                 compute_us: compute_us as f32,
+                rig_seq,
             });
         }
         k += 1;

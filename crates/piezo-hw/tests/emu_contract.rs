@@ -99,6 +99,37 @@ fn session_full(
     jitter: Duration,
     watchdog_periods: u32,
 ) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
+    let caps = Capabilities::VOLTAGE_SETPOINT | Capabilities::FORCE_SENSOR | Capabilities::VOLTAGE_MONITOR;
+    session_caps(hz, phase, latency, jitter, watchdog_periods, caps, None)
+}
+
+/// As [`session_full`], asking for the capabilities `caps` (the answer's
+/// granted ones are returned), with the plant's timeline written to `trace`.
+fn session_caps(
+    hz: u32,
+    phase: f64,
+    latency: Duration,
+    jitter: Duration,
+    watchdog_periods: u32,
+    caps: u16,
+    trace: Option<std::path::PathBuf>,
+) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
+    let (s, rx, emu, config, infos, _granted) =
+        session_granted(hz, phase, latency, jitter, watchdog_periods, caps, trace);
+    (s, rx, emu, config, infos)
+}
+
+/// As [`session_caps`], also returning the granted capabilities.
+#[allow(clippy::type_complexity)]
+fn session_granted(
+    hz: u32,
+    phase: f64,
+    latency: Duration,
+    jitter: Duration,
+    watchdog_periods: u32,
+    caps: u16,
+    trace: Option<std::path::PathBuf>,
+) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3], Capabilities) {
     let config = Config::default_config().unwrap();
     let (mut ours, theirs) = UnixStream::pair().unwrap();
     let mut opts = EmuOptions::new(config.clone());
@@ -107,20 +138,80 @@ fn session_full(
     opts.latency = latency;
     opts.jitter = jitter;
     opts.watchdog_periods = watchdog_periods;
+    opts.trace = trace;
     let emu = std::thread::spawn(move || Emulator::new(theirs, opts).run().ok());
     let mut rx = serial::StreamDecoder::new();
-    let caps =
-        Capabilities(Capabilities::VOLTAGE_SETPOINT | Capabilities::FORCE_SENSOR | Capabilities::VOLTAGE_MONITOR);
-    send(&mut ours, &Msg::Hello(Hello::new(caps, hz)));
+    send(&mut ours, &Msg::Hello(Hello::new(Capabilities(caps), hz)));
     let mut infos = Vec::new();
+    let mut granted = Capabilities(0);
     while infos.len() < 3 {
         match next(&mut ours, &mut rx) {
-            Msg::HelloAck(a) => assert_eq!(a.sample_rate_hz, hz),
+            Msg::HelloAck(a) => {
+                assert_eq!(a.sample_rate_hz, hz);
+                granted = a.capabilities;
+            }
             Msg::SensorInfo(i) => infos.push(i),
             m => panic!("unexpected {m:?}"),
         }
     }
-    (ours, rx, emu, config, [infos[0], infos[1], infos[2]])
+    (ours, rx, emu, config, [infos[0], infos[1], infos[2]], granted)
+}
+
+/// The rig's seq of measurements answering commands 1..=`n` sent `gaps[i]`
+/// periods apart (`gaps` cycles), at `hz`; and the plant timeline's rows.
+fn seqs_and_trace(hz: u32, caps: u16, n: u16, gaps: &[f64]) -> (Vec<u16>, Vec<String>, Capabilities) {
+    let trace = std::env::temp_dir().join(format!("piezo-emu-seq-{}-{caps}.csv", std::process::id()));
+    let (mut s, mut rx, emu, _cfg, _infos, granted) =
+        session_granted(hz, SAMPLE_PHASE, Duration::ZERO, Duration::ZERO, WIDE_WATCHDOG, caps, Some(trace.clone()));
+    let t = 1.0 / f64::from(hz);
+    let mut seqs = Vec::new();
+    for seq in 1..=n {
+        send(&mut s, &command(seq, 10.0));
+        match next(&mut s, &mut rx) {
+            Msg::Measurement(m) => {
+                assert_eq!(m.cmd_seq, seq);
+                seqs.push(m.seq);
+            }
+            m => panic!("unexpected {m:?}"),
+        }
+        std::thread::sleep(Duration::from_secs_f64(gaps[usize::from(seq) % gaps.len()] * t));
+    }
+    let _ = stop(s, rx, n + 1, emu);
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let _ = std::fs::remove_file(&trace);
+    (seqs, text.lines().skip(1).map(str::to_string).collect(), granted)
+}
+
+#[test]
+fn the_rigs_seq_counts_every_period_it_ran_under_rig_period_seq() {
+    // Commands a period apart and, every third, 3.2 periods after the last (the rig
+    // runs periods on its own clock after 1.5 T): with RIG_PERIOD_SEQ granted each
+    // measurement's seq is the index of its period among all the plant ran (its
+    // trace row), free ones included, whatever the scheduling of this loaded machine
+    // made of the gaps.
+    let caps = Capabilities::VOLTAGE_SETPOINT | Capabilities::RIG_PERIOD_SEQ;
+    let (seqs, rows, granted) = seqs_and_trace(100, caps, 12, &[1.0, 1.0, 3.2]);
+    assert!(granted.contains(Capabilities::RIG_PERIOD_SEQ), "{granted:?}");
+    let commanded: Vec<u16> = rows
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.split(',').nth(1) == Some("command"))
+        .map(|(i, _)| i as u16)
+        .collect();
+    let free = rows.iter().filter(|r| r.split(',').nth(1) == Some("free")).count();
+    assert!(free >= 4 * 2, "{free} free periods: the 3.2 T gaps run two each at least");
+    assert_eq!(seqs, commanded[..seqs.len()].to_vec(), "seq = the period's row in the plant's timeline");
+}
+
+#[test]
+fn without_rig_period_seq_the_rigs_seq_counts_its_measurements() {
+    // A target that does not ask for RIG_PERIOD_SEQ (protocol 1.0 without it) gets
+    // the seq of 1.0: one per measurement sent, free periods not counted.
+    let caps = Capabilities::VOLTAGE_SETPOINT;
+    let (seqs, rows, granted) = seqs_and_trace(100, caps, 6, &[1.0, 3.2]);
+    assert!(!granted.contains(Capabilities::RIG_PERIOD_SEQ));
+    assert!(rows.iter().any(|r| r.split(',').nth(1) == Some("free")));
+    assert_eq!(seqs, (0..6).collect::<Vec<u16>>());
 }
 
 #[test]

@@ -221,6 +221,13 @@ impl Capabilities {
     pub const WATCHDOG: u16 = 1 << 5;
     /// The link is CAN FD (full measurement with time stamp in one frame).
     pub const CAN_FD: u16 = 1 << 6;
+    /// The rig's `Measurement.seq` is its period counter: it counts every
+    /// period the rig runs, those it runs on its own clock without a command
+    /// included, so a gap in it beyond the gap in `cmd_seq` is the number of
+    /// such periods. Without it, `seq` counts the measurements the rig sent.
+    /// Only on links whose `Measurement` carries the rig's seq (CAN FD,
+    /// serial), never on classic CAN.
+    pub const RIG_PERIOD_SEQ: u16 = 1 << 7;
 
     /// True if every bit of `bits` is set.
     pub const fn contains(self, bits: u16) -> bool {
