@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import piezo_smc as ps
+import pytest
 from conftest import run_cli, stack_text
 from piezo_smc import identification as idn
 from piezo_smc import tuning
@@ -235,6 +236,124 @@ def test_a_log_on_the_rigs_timeline_with_the_command_in_effect():
     assert free == 0 and list(command) == list(cmd[:4]) and not out.any()
 
 
+def test_the_rigs_period_counter_places_the_free_periods():
+    # The log of the test above, from a rig that counts its periods in its seq
+    # (RIG_PERIOD_SEQ): it did not see period 7's command late (1.6 T after the one
+    # before it on the target's clock, less on the rig's: the delivery jitter) but saw
+    # period 6's (1.3 T, not late to the target) 1.5 T after the last, and ran a period
+    # of its own there. The counter moves that free period from before the sample of
+    # period 7 to before that of period 6; the number of periods stays 10.
+    ts = 1e-3
+    period = np.array([0, 1, 2, 5, 6, 7, 8])
+    cmd = np.array([10.0, 11.0, 12.0, 15.0, 16.0, 17.0, 18.0])
+    pos = np.array([0.0, 1.0, np.nan, 5.0, 6.0, 7.0, 8.0])
+    held = np.array([False, False, True, False, False, False, False])
+    jitter = np.array([0.0, 0.0, 0.0, 0.0, 0.3e-3, 0.9e-3, 0.0])
+    cmd_seq = np.arange(1, 8)
+    rig_seq = np.array([0, 1, 0, 5, 7, 8, 9])  # 0 where no fresh measurement came
+    report = {}
+    t, command, (x,), out, free = idn._applied(period, ts, cmd, (pos,), held, jitter, rig_seq, cmd_seq, report)
+    assert free == 3 and np.allclose(t, np.arange(10) * ts) and report == {"moved": 2, "unexplained": 0}
+    assert list(np.flatnonzero(np.isfinite(x))) == [0, 1, 5, 7, 8, 9]
+    assert list(x[[5, 7, 8, 9]]) == [5.0, 6.0, 7.0, 8.0]
+    assert list(command) == [10.0, 11.0, 11.0, 11.0, 12.0, 12.0, 15.0, 16.0, 17.0, 18.0]
+    assert list(np.flatnonzero(out)) == [2, 3, 4, 5, 6, 7, 8]
+    # A free period where the send times show none at all (every command on time to
+    # the target): the counter inserts it, and the sample after it is out of contract.
+    n = 6
+    rig_seq = np.array([0, 1, 2, 4, 5, 6])
+    t, command, (x,), out, free = idn._applied(
+        np.arange(n), ts, cmd[:n], (pos[[0, 1, 3, 4, 5, 6]],), np.zeros(n, bool), np.zeros(n), rig_seq, np.arange(n)
+    )
+    assert free == 1 and len(t) == 7 and list(np.flatnonzero(np.isfinite(x))) == [0, 1, 2, 4, 5, 6]
+    assert list(command[:5]) == [10.0, 11.0, 11.0, 12.0, 15.0] and list(np.flatnonzero(out)) == [3, 4]
+    # Fewer rig periods than commands (a command lost on the way): not explained by the
+    # counter, the send times decide, and the report says so.
+    report = {}
+    rig_seq = np.array([0, 1, 2, 3, 3, 4])
+    t, *_, free = idn._applied(
+        np.arange(n), ts, cmd[:n], (), np.zeros(n, bool), np.zeros(n), rig_seq, np.arange(n), report
+    )
+    assert free == 0 and len(t) == n and report == {"moved": 0, "unexplained": 1}
+
+
+_OLD_FIELDS = (
+    "t_s:f64:0,reference:f64:8,position_m:f64:16,force_n:f64:24,voltage_v:f64:32,command_v:f64:40,"
+    "x_hat_m:f64:48,u_c_v:f64:56,f_ext_hat_n:f64:64,error:f64:72,period:u32:80,rig_status:u16:84,"
+    "flags:u8:86,state:u8:87,fault_code:u16:88,cmd_seq:u16:90,jitter_us:f32:92,rtt_us:f32:96,"
+    "compute_us:f32:100"
+)
+
+
+def _write_log(path, rows, with_rig_seq):
+    """A piezo-rt MCAP log of ``rows`` (dict of arrays), in the layout before
+    ``rig_seq`` (104-byte records, no ``rig_seq_counts_periods``) or after it."""
+    import json
+    import struct
+
+    from mcap.writer import Writer
+    from piezo_smc import mcaplog
+
+    fields, record_len = _OLD_FIELDS, 104
+    if with_rig_seq:
+        fields, record_len = fields + ",rig_seq:u16:104", 112
+    dtype = mcaplog._dtype(fields, record_len)
+    n = len(rows["t_s"])
+    rec = np.zeros(n, dtype=dtype)
+    for k, v in rows.items():
+        rec[k] = v
+    meta = {"program": "piezo-rt", "scenario": "identification", "rate_hz": 1000.0}
+    if with_rig_seq:
+        meta["rig_seq_counts_periods"] = True
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        md = {"fields": fields, "record_len": str(record_len), "header_len": "16"}
+        batch = w.register_channel("/piezo/batch", "piezo-sample-batch-v1", 0, md)
+        meta_ch = w.register_channel("/piezo/meta", "json", 0)
+        w.add_message(meta_ch, 0, json.dumps(meta).encode(), 0)
+        header = struct.pack("<QII", 0, n, record_len)
+        w.add_message(batch, 0, header + rec.tobytes(), 0)
+        w.finish()
+
+
+def test_load_data_reads_old_logs_and_uses_the_rigs_counter_in_new_ones(tmp_path):
+    # 200 periods at 1 kHz, every command on time to the target, every measurement
+    # fresh; the rig ran one period of its own before the sample of row 100 (its
+    # counter jumps by 2 there), which the send times cannot show.
+    pytest.importorskip("mcap")
+    from piezo_smc import mcaplog
+
+    n = 200
+    k = np.arange(n)
+    rows = {
+        "t_s": k * 1e-3,
+        "position_m": 1e-6 * np.sin(k / 10.0),
+        "command_v": 10.0 + np.sin(k / 7.0),
+        "period": k,
+        "flags": np.ones(n),
+        "cmd_seq": k + 1,
+        "jitter_us": np.full(n, 20.0),
+    }
+    old = tmp_path / "old.mcap"
+    _write_log(old, rows, with_rig_seq=False)
+    assert "rig_seq" not in mcaplog.load(old)
+    d = idn.load_data(old)
+    assert not d.rig_seq_timeline and len(d.t_s) == n and d.skipped_periods == 0
+    new = tmp_path / "new.mcap"
+    _write_log(new, dict(rows, rig_seq=k + (k >= 100)), with_rig_seq=True)
+    raw = mcaplog.load(new)
+    assert list(raw["rig_seq"][98:102]) == [98, 99, 101, 102]
+    d = idn.load_data(new)
+    assert d.rig_seq_timeline and len(d.t_s) == n + 1 and d.skipped_periods == 1
+    assert np.isnan(d.position_m[100]) and d.position_m[101] == rows["position_m"][100]
+    assert d.out_of_contract[100] and d.out_of_contract[101] and np.count_nonzero(d.out_of_contract) == 2
+    # The free period (99, from sample 99 to the inserted 100) held the command in effect
+    # before it; the late command acts in period 100, answered by the sample at 101.
+    assert d.command_v[99] == d.command_v[98] == rows["command_v"][98]
+    assert d.command_v[100] == rows["command_v"][99]
+
+
 def test_round_trip_over_the_hardware_path(tmp_path):
     """The excitation through piezo-rt on the emulated rig (TCP, the serial framing,
     1 kHz), with the target stalled now and then, the MCAP log, `piezo identify`. Skips
@@ -382,7 +501,15 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     report = {}
     ts_log = 1e-3
     idn._applied(
-        raw["period"], ts_log, raw["command_v"], (), ~fresh, raw["jitter_us"] * 1e-6, raw["rig_seq"], raw["cmd_seq"], report
+        raw["period"],
+        ts_log,
+        raw["command_v"],
+        (),
+        ~fresh,
+        raw["jitter_us"] * 1e-6,
+        raw["rig_seq"],
+        raw["cmd_seq"],
+        report,
     )
     print(
         "free periods of the plant:",

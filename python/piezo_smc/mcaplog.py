@@ -3,7 +3,10 @@
 ``load(path)`` returns one numpy array per field of the full-rate
 ``/piezo/batch`` channel (``t_s``, ``position_m``, ``command_v``, ...), plus
 ``events`` and ``meta`` (lists of dicts, as object arrays). A file cut short
-by a crash (SIGKILL) loads up to its last complete chunk.
+by a crash (SIGKILL) loads up to its last complete chunk. The record layout comes
+from the channel's ``fields`` metadata, so older logs load too: those written
+before ``rig_seq`` (the rig's seq per sample, its period counter where
+``meta[0]["rig_seq_counts_periods"]``) have no ``rig_seq`` array.
 
 ``recover(src, dst)`` (``piezo log recover RUN.mcap --out FIXED.mcap``)
 copies every complete message of a damaged or truncated MCAP file into a new,

@@ -400,6 +400,8 @@ fn e3_closed_loop_over_tcp_slcan_with_log() {
     let meta: Value = serde_json::from_str(&c.meta[0]).unwrap();
     assert!(meta["config_toml"].as_str().unwrap().contains("[scenario.e3_closed_loop_compensated]"));
     assert_eq!(meta["rate_hz"].as_f64(), Some(1000.0));
+    // Classic CAN has no room for the rig's seq: not asked for, not granted.
+    assert_eq!(meta["rig_seq_counts_periods"], Value::Bool(false), "{meta}");
     assert!(c.events.iter().any(|e| e.contains("\"stop_requested\"")));
     assert!(c.events.iter().any(|e| e.contains("\"stopped\"")));
     let last = c.samples.last().unwrap();
@@ -452,11 +454,28 @@ fn a_stalled_rig_costs_its_periods_and_winds_nothing_up() {
 fn serial_framing_with_dropped_and_corrupted_measurements() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let e = emu(&["--protocol", "serial", "--drop-every", "50", "--corrupt-every", "77"]);
-    let r = rt(&e.link, &["--protocol", "serial", "--duration", "1"]);
+    let log = tmp("serial_dropped.mcap");
+    let r = rt(&e.link, &["--protocol", "serial", "--duration", "1", "--log", log.to_str().unwrap()]);
     let es = e.stats();
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     let s = &r.summary;
     accounted(s);
+    // The serial framing carries the rig's seq: granted as its period counter
+    // (RIG_PERIOD_SEQ) and logged with each fresh sample. Between two fresh samples
+    // the rig ran one period per command (a dropped or corrupted answer's too) and
+    // its own periods besides, never fewer; those add up to at most its free periods.
+    let c = read_log(&log).unwrap();
+    let meta: Value = serde_json::from_str(&c.meta[0]).unwrap();
+    assert_eq!(meta["rig_seq_counts_periods"], Value::Bool(true), "{meta}");
+    let fresh: Vec<_> = c.samples.iter().filter(|s| s.flags & FLAG_FRESH != 0).collect();
+    let mut own = 0u64;
+    for w in fresh.windows(2) {
+        let d_rig = w[1].rig_seq.wrapping_sub(w[0].rig_seq);
+        let d_cmd = w[1].cmd_seq.wrapping_sub(w[0].cmd_seq);
+        assert!(d_rig >= d_cmd, "periods {} -> {}: rig seq +{d_rig}, commands +{d_cmd}", w[0].period, w[1].period);
+        own += u64::from(d_rig - d_cmd);
+    }
+    assert!(own <= u(&es, "free_periods"), "{own} own periods between fresh samples, {es}");
     assert!(u(&es, "dropped") >= 15 && u(&es, "corrupted") >= 10, "{es}");
     // Every dropped or corrupted answer is a missing measurement, except for
     // answers to commands sent after the last counted period (the stop).
