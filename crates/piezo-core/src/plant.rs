@@ -415,19 +415,6 @@ impl SimulatedRig {
         p.capacitance_f * (u - v) * self.inv_tau + p.transformer_ratio_n_per_v * xd
     }
 
-    /// The hysteresis branch for a sub-step from `s` in direction `sign`: the
-    /// current one while it runs that way and the drive is near its start,
-    /// else a new one from `s`.
-    #[inline(always)]
-    fn branch_for(&self, current: Option<Branch>, s: &PlantState, sign: f64) -> Result<Branch, DuhemError> {
-        let p = &self.params.plant;
-        let w = p.capacitance_f * s.voltage_v + p.transformer_ratio_n_per_v * s.x_m;
-        match current {
-            Some(b) if b.sign() == sign && b.near(w) => Ok(b),
-            _ => self.duhem.branch(s.v_h_v, w, sign),
-        }
-    }
-
     /// One sub-step over `span` from `s` under command `u`, with the hysteresis
     /// on `branch`. With `watch = Some((r0, dir, floor))` (the drive at the
     /// start, the direction of the branch, a negligible drive), a drive against
@@ -656,7 +643,14 @@ impl SimulatedRig {
             } else {
                 -1.0
             };
-            let branch = self.branch_for(*current, &s, dir)?;
+            // The hysteresis branch: the current one while it runs that way and
+            // the drive is near its start, else a new one from `s` (made in
+            // place: a rejected sub-step would make the same one again).
+            let w = cap * s.voltage_v + tr * s.x_m;
+            if !matches!(current, Some(b) if b.sign() == dir && b.near(w)) {
+                *current = Some(self.duhem.branch(s.v_h_v, w, dir)?);
+            }
+            let Some(branch) = current.as_ref() else { return Err(SimError::NonFiniteState { time_s: t }) };
             let r6 = |h: f64| {
                 if (h - h_max).abs() <= 1.0e-12 * h_max {
                     self.r6
@@ -670,7 +664,7 @@ impl SimulatedRig {
             // except after two reversals of zero length in a row (a tangency:
             // the drive touches zero and goes on).
             let watch = (zero_reversals < 2).then_some((r0, dir, self.drive_floor));
-            let (step, reversal) = match self.substep_any(contact, exact, &s, &branch, span, u, watch) {
+            let (step, reversal) = match self.substep_any(contact, exact, &s, branch, span, u, watch) {
                 Ok(step) => (step, false),
                 Err(theta) => {
                     // A reversal inside the sub-step: step to where the drive
@@ -680,7 +674,7 @@ impl SimulatedRig {
                     t_end = t + h_try;
                     let first = Span { t, h: h_try, r6: r6(h_try), force_until };
                     // (Without a watch the sub-step always ends.)
-                    let step = self.substep_any(contact, exact, &s, &branch, first, u, None);
+                    let step = self.substep_any(contact, exact, &s, branch, first, u, None);
                     (step.unwrap_or(Step { state: s, rk_err_m: 0.0, branch_err_m: 0.0 }), true)
                 }
             };
@@ -713,7 +707,6 @@ impl SimulatedRig {
                 just_reversed = true;
                 zero_reversals = if h_try < h_min { zero_reversals + 1 } else { 0 };
             } else {
-                *current = Some(branch);
                 just_reversed = false;
                 zero_reversals = 0;
                 if h_try < h_max {
