@@ -1734,7 +1734,12 @@ def _stage_2(
         values, last = alone, alone_last
     report.stage2_errors = {k: r.error for k, r in last.items()}
     compensated, uncompensated = position_scenarios(data)
-    if compensated and uncompensated:
+    if compensated and uncompensated and budget < BALANCE_MIN_EVALUATIONS:
+        report.position_balance = (
+            f"left out: stage 2's budget of {budget} sets is under {BALANCE_MIN_EVALUATIONS} (a short search "
+            "stops short of the trade it balances)"
+        )
+    elif compensated and uncompensated:
         values, balanced, k, summary = balance_position_law(ev, values, sim_text, compensated, uncompensated)
         report.stage2_errors.update(balanced)
         report.simulations += k
@@ -1780,6 +1785,9 @@ BALANCE_TRADES = (1.0, 0.5, 2.0)
 #: which a lower cut-off separates).
 BALANCE_Q_STEP = 1.25
 BALANCE_Q_RANGE = range(1, -4, -1)
+#: The balance runs where stage 2's budget is at least this many scenario sets (the default is
+#: 200 at 10 kHz; a shorter search, e.g. ``--max-evaluations 4``, stops short of the trade).
+BALANCE_MIN_EVALUATIONS = 50
 
 
 def _geometric_mean(errors: Sequence[float]) -> float:
