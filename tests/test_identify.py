@@ -277,6 +277,29 @@ def test_the_rigs_period_counter_places_the_free_periods():
     assert free == 0 and len(t) == n and report == {"moved": 0, "unexplained": 1}
 
 
+def test_the_rigs_period_counter_takes_away_more_free_periods_than_gaps():
+    # Three late sends (1.7, 2.8 and 1.6 periods: 1 + 2 + 1 free periods by the send
+    # times) between two fresh samples, where the rig counted none of its own (it got
+    # each command sooner after the last than the target sent it). All four go, one at
+    # a time, and no gap is left with a negative count: CI-K's round trip, where taking
+    # them round-robin over the gaps that had one gave -1, and a later row written over
+    # an earlier one.
+    ts = 1e-3
+    period = np.array([0, 1, 4, 6, 7, 8])  # sent at 0, 1.7, 4.5, 6.1, 7.1, 8.1 ms
+    jitter = np.array([0.0, 0.7, 0.5, 0.1, 0.1, 0.1]) * 1e-3
+    n = len(period)
+    held = np.array([False, True, True, True, False, False])
+    pos = np.where(held, np.nan, np.arange(n, dtype=float))
+    rig_seq = np.array([0, 0, 0, 0, 4, 5])  # 4 periods for the 4 commands: none of its own
+    report = {}
+    t, command, (x,), out, free = idn._applied(
+        period, ts, np.arange(n, dtype=float), (pos,), held, jitter, rig_seq, np.arange(n), report
+    )
+    assert report == {"moved": 4, "unexplained": 0} and free == 0 and len(t) == n
+    assert list(np.flatnonzero(np.isfinite(x))) == [0, 4, 5] and list(x[[4, 5]]) == [4.0, 5.0]
+    assert list(command) == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+
+
 _OLD_FIELDS = (
     "t_s:f64:0,reference:f64:8,position_m:f64:16,force_n:f64:24,voltage_v:f64:32,command_v:f64:40,"
     "x_hat_m:f64:48,u_c_v:f64:56,f_ext_hat_n:f64:64,error:f64:72,period:u32:80,rig_status:u16:84,"
@@ -491,11 +514,17 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     steps = rows[1:][np.diff(rows) == 1]
     periods = np.concatenate([np.arange(commanded[b - 1] + 1, commanded[b] + 1) for b in steps])
     assert np.abs(data.command_v[periods - 1] - plant["command_v"][periods]).max() < 5e-3
-    # Up to the end of the log: exactly as many periods as the plant ran (the rows after
-    # the last fresh sample, if any, are placed by the send times).
+    # Up to the end of the log: as many periods as the plant ran, but for the rows after
+    # the last fresh sample (if any), which only the send times place. There a late
+    # command's gap, as the rig saw it, differs from the sent one by the delivery
+    # jitter of both commands: it ran between none and one more than the free periods
+    # the send times give (CI-K: a 2.53-period send gap that the rig saw under 1.5).
     send_s = raw["period"] * 1e-3 + raw["jitter_us"] * 1e-6
-    late_tail = int(np.count_nonzero(np.diff(send_s)[last:] > (1.0 + idn.LATE_COMMAND_FRACTION) * 1e-3))
-    assert abs(len(data.t_s) - (commanded[n_log - 1] + 1)) <= late_tail
+    tail_gaps = np.diff(send_s)[last:] / 1e-3
+    tail_late = tail_gaps > 1.0 + idn.LATE_COMMAND_FRACTION
+    tail_free = np.where(tail_gaps >= idn.RIG_FREE_RUN_PERIODS, np.floor(tail_gaps - idn.RIG_FREE_RUN_PERIODS) + 1, 0)
+    tail_slack = int(np.sum(tail_free[tail_late] + 1))
+    assert abs(len(data.t_s) - (commanded[n_log - 1] + 1)) <= tail_slack, (tail_gaps, len(data.t_s))
     # What the send times alone would have said (the timeline of classic CAN and of older
     # logs), for the record: the free periods they put elsewhere.
     report = {}

@@ -319,17 +319,18 @@ def _seq_free(free, gap, fresh, rig_seq, cmd_seq):
         if diff == 0:
             continue
         g, f = gap[span], free[span]
-        if diff > 0:
-            # Distance of each gap below the threshold of one more free period.
-            order = np.argsort((RIG_FREE_RUN_PERIODS + f) - g, kind="stable")
-            for i in range(diff):
-                f[order[i % len(order)]] += 1
-        else:
-            # Distance above the threshold of the last free period counted.
-            cand = np.flatnonzero(f > 0)
-            order = cand[np.argsort(g[cand] - (RIG_FREE_RUN_PERIODS + f[cand] - 1), kind="stable")]
-            for i in range(-diff):
-                f[order[i % len(order)]] -= 1
+        # One period at a time, each to the gap nearest its threshold as the counts
+        # stand (a gap that got or lost one has its threshold moved by a period).
+        for _ in range(abs(diff)):
+            if diff > 0:
+                # The gap nearest below the threshold of one more free period.
+                f[int(np.argmin((RIG_FREE_RUN_PERIODS + f) - g))] += 1
+            else:
+                # Of the gaps with a free period counted (there are at least -diff
+                # periods among them: own >= 0), the one nearest above the threshold
+                # of its last one.
+                cand = np.flatnonzero(f > 0)
+                f[cand[int(np.argmin(g[cand] - (RIG_FREE_RUN_PERIODS + f[cand] - 1)))]] -= 1
         moved += abs(diff)
     return free, moved, unexplained
 
