@@ -969,8 +969,15 @@ fn a_rig_heartbeat_in_state_3_without_a_fault_code_is_a_fault() {
 #[test]
 fn the_end_of_the_run_at_the_reference_peak_is_a_clean_stop() {
     // e3's reference peaks (48 um) at 0.05 + 0.2 n s: stop there. The ramp
-    // down leaves the reference by more than the following-error limit (40 um).
-    let (r, _es, c) = case(&[], &["--duration", "1.25"], &config_1khz());
+    // down leaves the reference by about 40 um (39.8 um in a loaded CI run, where
+    // the stop came a period or two off the peak): with the following-error limit
+    // at 30 um here (the reference starts 24 um from rest), the stop leaves it by
+    // more than the limit, and that must not be a fault.
+    let text = std::fs::read_to_string(config_1khz()).unwrap();
+    assert!(text.contains("following_error_max_m = 40.0e-6"));
+    let cfg = tmp("stop_at_peak.toml");
+    std::fs::write(&cfg, text.replace("following_error_max_m = 40.0e-6", "following_error_max_m = 30.0e-6")).unwrap();
+    let (r, _es, c) = case(&[], &["--duration", "1.25"], &cfg);
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     accounted(&r.summary);
     assert_eq!(r.summary["fault_period"], Value::Null);
@@ -978,7 +985,7 @@ fn the_end_of_the_run_at_the_reference_peak_is_a_clean_stop() {
     assert_eq!((last.command_v, last.state), (0.0, 2));
     let stopping: Vec<_> = c.samples.iter().filter(|x| x.state == 1 || x.state == 2).collect();
     let worst = stopping.iter().map(|x| (x.reference - x.position_m).abs()).fold(0.0, f64::max);
-    assert!(worst > 40e-6, "the stop left the reference by {worst:e} m: the test must cover that");
+    assert!(worst > 30e-6, "the stop left the reference by {worst:e} m: the test must cover that");
 }
 
 #[test]
