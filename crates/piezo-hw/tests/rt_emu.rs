@@ -968,23 +968,32 @@ fn a_rig_heartbeat_in_state_3_without_a_fault_code_is_a_fault() {
 
 #[test]
 fn the_end_of_the_run_at_the_reference_peak_is_a_clean_stop() {
-    // e3's reference peaks (48 um) at 0.05 + 0.2 n s: stop there. The ramp
-    // down leaves the reference by about 40 um (39.8 um in a loaded CI run, where
-    // the stop came a period or two off the peak): with the following-error limit
-    // at 30 um here (the reference starts 24 um from rest), the stop leaves it by
-    // more than the limit, and that must not be a fault.
+    // The run ends on a reference held at 50 um (e3's sine replaced by a
+    // trapezoid that rises from rest over 0.2 s and holds for 10 s), with the
+    // following-error limit at 30 um: the stop ramps the drive to 0 V at the slew
+    // limit while the reference stays, so it leaves the reference by about 50 um,
+    // more than the limit, and that must not be a fault. A held reference makes
+    // this hold on a loaded machine too: on e3's sine the reference fell with
+    // the ramp, and periods the loop skipped (the reference moved on, the ramp
+    // did not) brought the deviation down to 18 um in a CI run.
     let text = std::fs::read_to_string(config_1khz()).unwrap();
-    assert!(text.contains("following_error_max_m = 40.0e-6"));
+    let sine = r#"reference = { kind = "sine", offset = 24.0e-6, amplitude = 24.0e-6, frequency_hz = 5.0 }"#;
+    let held = r#"reference = { kind = "trapezoid", low = 0.0, high = 50.0e-6, delay_s = 0.05, rise_s = 0.2, hold_s = 10.0, fall_s = 0.2, period_s = 20.0 }"#;
+    assert!(text.contains("following_error_max_m = 40.0e-6") && text.contains(sine));
+    let text =
+        text.replace("following_error_max_m = 40.0e-6", "following_error_max_m = 30.0e-6").replacen(sine, held, 1);
     let cfg = tmp("stop_at_peak.toml");
-    std::fs::write(&cfg, text.replace("following_error_max_m = 40.0e-6", "following_error_max_m = 30.0e-6")).unwrap();
-    let (r, _es, c) = case(&[], &["--duration", "1.25"], &cfg);
+    std::fs::write(&cfg, text).unwrap();
+    let (r, _es, c) = case(&[], &["--duration", "1.25", "--scenario", "e3_closed_loop_compensated"], &cfg);
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     accounted(&r.summary);
     assert_eq!(r.summary["fault_period"], Value::Null);
     let last = c.samples.last().unwrap();
     assert_eq!((last.command_v, last.state), (0.0, 2));
+    assert!(c.samples.iter().all(|x| x.state != 1 || (x.reference - 50e-6).abs() < 1e-12), "the stop is on the hold");
     let stopping: Vec<_> = c.samples.iter().filter(|x| x.state == 1 || x.state == 2).collect();
     let worst = stopping.iter().map(|x| (x.reference - x.position_m).abs()).fold(0.0, f64::max);
+    eprintln!("the stop left the reference by up to {worst:e} m");
     assert!(worst > 30e-6, "the stop left the reference by {worst:e} m: the test must cover that");
 }
 
