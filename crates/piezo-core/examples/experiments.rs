@@ -2,7 +2,9 @@
 //! `cargo run --release -p piezo-core --example experiments [CONFIG]`; overrides from the
 //! environment (docs/gains.md): `SEED`, `DELAY_S`, `NOISE` (position noise rms), the `OBS_*` and
 //! `CTL_*` gains, filters, `LEARN_GAIN`; `OBS_DEN` (0: no `[observer_model]`, else its
-//! `small_signal_den_f`, with `SOBS_C`, `SOBS_D`, `SOBS_KU`, `BLEND_FC`); `ANALYSIS_ONLY=1` prints the loops' radii.
+//! `small_signal_den_f`, with `SOBS_C`, `SOBS_D`, `SOBS_KU`, `BLEND_FC`); `ANALYSIS_ONLY=1` prints the loops' radii;
+//! `COMPACT=1` one line of one metric per scenario, with `DIGITS` decimals (default 1; e.g.
+//! `DIGITS=12` to compare two builds to rounding).
 use piezo_core::config::Config;
 use piezo_core::scenario::run;
 
@@ -165,7 +167,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 "e5_force_estimation" => (ss_f / n).sqrt(),
                 _ => (ss_trk / n).sqrt() * 1e9,
             };
-            print!("{} {:.1}  ", &name[..2], v);
+            let digits = env("DIGITS").map_or(1, |d| d as usize);
+            print!("{} {:.*}  ", &name[..2], digits, v);
             continue;
         }
         println!("{name}: sat {sat} trk rms(ref>8um) {:.2} nm | fault {:?} | max|x-xhat| {:.2} nm | max|x-xnom| {:.2} nm | trk rms {:.2} nm max {:.2} nm | F rms {:.3} N",

@@ -23,6 +23,8 @@ pub struct PositionController {
     /// `1 / T` of the nominal model, precomputed.
     inv_t_v_per_n: f64,
     lead_s: f64,
+    /// `0.5 * lead_s * lead_s`, precomputed (the same products, so the same value).
+    half_lead_sq_s2: f64,
     feedforward: bool,
 }
 
@@ -57,6 +59,7 @@ impl PositionController {
             nominal,
             inv_t_v_per_n: 1.0 / nominal.transformer_ratio_n_per_v,
             lead_s,
+            half_lead_sq_s2: 0.5 * lead_s * lead_s,
             feedforward: true,
         }
     }
@@ -100,7 +103,11 @@ impl PositionController {
     #[inline]
     pub fn feedforward_v(&self, r: &Setpoint) -> f64 {
         let l = self.lead_s;
-        let x = r.value + l * r.rate + 0.5 * l * l * r.accel;
+        // `0.5 * l * l * r.accel` is `((0.5 * l) * l) * r.accel`: the first two
+        // products are formed once, at construction. (Regrouping the whole sum by
+        // the reference's terms would change its rounding, and the compensated
+        // loops' metrics are sensitive to the last bit: see README, Benchmarks.)
+        let x = r.value + l * r.rate + self.half_lead_sq_s2 * r.accel;
         let v = r.rate + l * r.accel;
         let n = &self.nominal;
         (n.mass_kg * r.accel + n.damping_n_s_per_m * v + n.stiffness_n_per_m * x) * self.inv_t_v_per_n
@@ -114,6 +121,22 @@ impl PositionController {
         let u = self.law.update(sigma, 1.0);
         let ff = if self.feedforward { self.feedforward_v(r) } else { 0.0 };
         ControllerOutput { v_ctr_v: ff + u, sigma, error: e }
+    }
+
+    /// [`PositionController::update`] once its estimator and law have started
+    /// ([`PositionController::started`]): the same arithmetic without the tests.
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, r: &Setpoint, x_m: f64) -> ControllerOutput {
+        let e = r.value - x_m;
+        let sigma = self.velocity.update_started(e) + self.c * e;
+        let u = self.law.update_started(sigma, 1.0);
+        let ff = if self.feedforward { self.feedforward_v(r) } else { 0.0 };
+        ControllerOutput { v_ctr_v: ff + u, sigma, error: e }
+    }
+
+    /// Whether the velocity estimator and the law have started (had a sample).
+    pub(crate) fn started(&self) -> bool {
+        self.velocity.started() && self.law.started()
     }
 }
 

@@ -369,6 +369,30 @@ impl HysteresisEstimator {
             self.last_x = x;
             return Ok(self.v_h);
         }
+        self.advance(v, x)
+    }
+
+    /// [`HysteresisEstimator::update`] of an estimator that has started
+    /// ([`HysteresisEstimator::started`]; the kernel's step once every filter
+    /// has started): the same checks and arithmetic without the start.
+    ///
+    /// # Errors
+    /// As [`HysteresisEstimator::update`].
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, v: f64, x: f64) -> Result<f64, DuhemError> {
+        if !(v.is_finite() && x.is_finite()) {
+            return Err(DuhemError::NonFinite);
+        }
+        self.advance(v, x)
+    }
+
+    /// Whether the estimator has had its first sample.
+    pub(crate) fn started(&self) -> bool {
+        self.started
+    }
+
+    #[inline(always)]
+    fn advance(&mut self, v: f64, x: f64) -> Result<f64, DuhemError> {
         let m = &self.model;
         let q = m.charge_c(self.last_v, self.v_h, self.last_x);
         let dr = m.capacitance_f * (v - self.last_v) + m.transformer_ratio_n_per_v * (x - self.last_x);

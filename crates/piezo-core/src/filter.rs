@@ -52,17 +52,31 @@ impl LowPass {
     #[inline]
     pub fn update(&mut self, u: f64) -> f64 {
         if self.started {
-            self.y += self.gain * (u - self.y);
-            // A state decaying to zero (the velocity of a still stage) would reach
-            // subnormal numbers, on which arithmetic is many times slower: flush.
-            if self.y.abs() < TINY {
-                self.y = 0.0;
-            }
+            self.update_started(u)
         } else {
             self.y = u;
             self.started = true;
+            self.y
+        }
+    }
+
+    /// [`LowPass::update`] of a filter that has had its first sample (the
+    /// kernel's step once every filter has started; see `Kernel::step`): the
+    /// same arithmetic without the test.
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, u: f64) -> f64 {
+        self.y += self.gain * (u - self.y);
+        // A state decaying to zero (the velocity of a still stage) would reach
+        // subnormal numbers, on which arithmetic is many times slower: flush.
+        if self.y.abs() < TINY {
+            self.y = 0.0;
         }
         self.y
+    }
+
+    /// Whether the filter has had its first sample.
+    pub(crate) fn started(&self) -> bool {
+        self.started
     }
 
     /// The last output.
@@ -114,6 +128,21 @@ impl VelocityEstimator {
             self.lowpass.y = 0.0;
             self.lowpass.update(raw)
         }
+    }
+
+    /// [`VelocityEstimator::update`] of an estimator that has had its first
+    /// sample (as [`LowPass::update_started`]): the same arithmetic without the
+    /// tests.
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, u: f64) -> f64 {
+        let raw = (u - self.last) * self.inv_sample_time_s;
+        self.last = u;
+        self.lowpass.update_started(raw)
+    }
+
+    /// Whether the estimator has had its first sample.
+    pub(crate) fn started(&self) -> bool {
+        self.started && self.lowpass.started
     }
 
     /// The last estimate.

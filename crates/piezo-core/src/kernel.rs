@@ -151,6 +151,17 @@ pub struct Kernel {
     last_sequence: Option<u32>,
     stale_periods: u32,
     started: bool,
+    /// Whether every filter, estimator and law that [`Kernel::step`] updates
+    /// has had its first sample (set at the end of a whole step, cleared where
+    /// one of them restarts): then the step runs them without their start-up
+    /// tests ([`Kernel::run`]).
+    primed: bool,
+    /// The measurements' accepted ranges `[position, force, voltage]` as
+    /// `[min, max]` pairs ([`Kernel::check`]), each bound limited to the finite
+    /// numbers, so that a reading inside them is finite and in range.
+    measurement_bounds: [f64; 6],
+    /// The slew limit per period, `limits.slew_rate_v_per_s * sample_time_s`.
+    max_step_v: f64,
 }
 
 impl Kernel {
@@ -193,6 +204,19 @@ impl Kernel {
         let (p_num, p_den) = AmplifiedMechanics::zoh(&n, amp.time_constant_s, ts).position_tf();
         let lag = dc_group_delay_s(&gn_num, &gn_den, ts) - dc_group_delay_s(&p_num, &p_den, ts);
         let model_matching_lag_s = if lag.is_finite() { lag } else { 0.0 };
+        let measurement_bounds = {
+            let s = &params.sensors;
+            let v_margin = 0.05 * (amp.voltage_max_v - amp.voltage_min_v);
+            let finite = |b: f64| clamp(b, -f64::MAX, f64::MAX);
+            [
+                finite(s.position.range_m[0]),
+                finite(s.position.range_m[1]),
+                finite(s.force.range_n[0]),
+                finite(s.force.range_n[1]),
+                finite(amp.voltage_min_v - v_margin),
+                finite(amp.voltage_max_v + v_margin),
+            ]
+        };
         Ok(Self {
             params,
             mode,
@@ -245,6 +269,9 @@ impl Kernel {
             last_sequence: None,
             stale_periods: 0,
             started: false,
+            primed: false,
+            measurement_bounds,
+            max_step_v: params.limits.slew_rate_v_per_s * ts,
         })
     }
 
@@ -327,6 +354,8 @@ impl Kernel {
         };
         if *self.position.gains() != gains {
             self.position.set_gains(gains);
+            // The law forgets sigma(k-1): the next step starts it.
+            self.primed = false;
         }
     }
 
@@ -369,6 +398,7 @@ impl Kernel {
         self.last_sequence = None;
         self.stale_periods = 0;
         self.started = false;
+        self.primed = false;
     }
 
     /// Latches `fault` (from outside the kernel, e.g. a dead bus): the next and
@@ -382,7 +412,38 @@ impl Kernel {
         self.last_output_v = self.params.limits.safe_voltage_v;
     }
 
+    /// The measurement's checks: each channel finite and in its range, then
+    /// the sequence number's advance.
+    #[inline(always)]
     fn check(&mut self, m: &Measurement) -> Result<(), Fault> {
+        // One test for all three channels' finiteness and range (the bounds
+        // are finite); the faults themselves, by channel, from `check_values`.
+        let b = &self.measurement_bounds;
+        let inside = (m.position_m >= b[0])
+            & (m.position_m <= b[1])
+            & (m.force_n >= b[2])
+            & (m.force_n <= b[3])
+            & (m.voltage_v >= b[4])
+            & (m.voltage_v <= b[5]);
+        if !inside {
+            self.check_values(m)?;
+        }
+        if self.last_sequence == Some(m.sequence) {
+            self.stale_periods = self.stale_periods.saturating_add(1);
+            if self.stale_periods >= self.params.limits.stale_after_periods {
+                return Err(Fault::StaleMeasurement { periods: self.stale_periods });
+            }
+        } else {
+            self.stale_periods = 0;
+        }
+        self.last_sequence = Some(m.sequence);
+        Ok(())
+    }
+
+    /// The first channel that is not finite or out of its range, as a fault.
+    #[cold]
+    #[inline(never)]
+    fn check_values(&self, m: &Measurement) -> Result<(), Fault> {
         let s = &self.params.sensors;
         let a = &self.params.amplifier;
         let v_margin = 0.05 * (a.voltage_max_v - a.voltage_min_v);
@@ -399,15 +460,6 @@ impl Kernel {
                 return Err(Fault::OutOfRange { channel, value, min, max });
             }
         }
-        if self.last_sequence == Some(m.sequence) {
-            self.stale_periods = self.stale_periods.saturating_add(1);
-            if self.stale_periods >= self.params.limits.stale_after_periods {
-                return Err(Fault::StaleMeasurement { periods: self.stale_periods });
-            }
-        } else {
-            self.stale_periods = 0;
-        }
-        self.last_sequence = Some(m.sequence);
         Ok(())
     }
 
@@ -459,38 +511,82 @@ impl Kernel {
         if let Err(f) = self.check(measurement) {
             return self.safe(f, Telemetry::default());
         }
-        if !(setpoint.value.is_finite() && setpoint.rate.is_finite() && setpoint.accel.is_finite()) {
+        // x - x is 0 for a finite x and NaN for NaN or an infinity: one test for all three.
+        let sp = setpoint;
+        if !((sp.value - sp.value) + (sp.rate - sp.rate) + (sp.accel - sp.accel) == 0.0) {
             return self.safe(Fault::NonFiniteSetpoint, Telemetry::default());
         }
+        if self.primed {
+            self.run::<true>(measurement, setpoint)
+        } else {
+            self.run::<false>(measurement, setpoint)
+        }
+    }
+
+    /// Whether every filter, estimator and law that a whole step of this mode
+    /// updates has had its first sample (see `primed`).
+    fn all_started(&self) -> bool {
+        let position = match self.mode {
+            Mode::Position => self.position.started(),
+            Mode::PositionPid => self.pid.is_some() || self.position.started(),
+            Mode::OpenLoop | Mode::Force => true,
+        };
+        self.observer.started()
+            && self.stiffened.as_ref().is_none_or(|(o, l)| o.started_with_prior() && l.started())
+            && self.hysteresis.started()
+            && self.hysteresis_input.started()
+            && self.compensation_filter.started()
+            && self.compensation_slope.started()
+            && position
+    }
+
+    /// The step after the checks. `PRIMED` (the kernel is `primed`): the
+    /// filters, estimators and laws run without their start-up tests, the
+    /// same arithmetic as otherwise.
+    #[inline(always)]
+    fn run<const PRIMED: bool>(&mut self, measurement: &Measurement, setpoint: &Setpoint) -> Output {
         let x = measurement.position_m;
         let v = measurement.voltage_v;
-        if !self.started {
+        if !PRIMED && !self.started {
             self.started = true;
             self.last_output_v = v;
         }
         // The telemetry is assembled once, at the end (or at a fault), from the
         // period's values: building it field by field in memory cost more
         // (stores read back at another width) than all of its arithmetic.
-        let mut telemetry = Telemetry::default();
 
         // Disturbance observer and the estimates that hang on it.
-        let mut obs = self.observer.update(x, v, self.last_output_v);
+        let mut obs = if PRIMED {
+            self.observer.update_started(x, v, self.last_output_v)
+        } else {
+            self.observer.update(x, v, self.last_output_v)
+        };
         if let Some((stiff, blend)) = &mut self.stiffened {
             // The stiffened observer with the nominal observer's u_c, low-passed,
             // as its prior: u_c = prior + (T'/T) u'' (see `ObserverModelParams`).
-            let prior = blend.update(obs.u_c_v);
-            let s = stiff.update_with_prior(x, v, self.last_output_v, prior);
+            let s = if PRIMED {
+                let prior = blend.update_started(obs.u_c_v);
+                stiff.update_with_prior_started(x, v, self.last_output_v, prior)
+            } else {
+                let prior = blend.update(obs.u_c_v);
+                stiff.update_with_prior(x, v, self.last_output_v, prior)
+            };
             obs.u_c_v = s.u_c_v;
             obs.f_d_hat_n = s.f_d_hat_n;
         }
-        let x_hys = self.hysteresis_input.update(x);
+        let (x_hys, hysteresis) = if PRIMED {
+            let x_hys = self.hysteresis_input.update_started(x);
+            (x_hys, self.hysteresis.update_started(v, x_hys))
+        } else {
+            let x_hys = self.hysteresis_input.update(x);
+            (x_hys, self.hysteresis.update(v, x_hys))
+        };
         // The v_h estimate only feeds the force estimate: an ill-posed state is a
         // fault in force mode; elsewhere the estimate holds and is flagged.
-        let (v_h, hysteresis_held) = match self.hysteresis.update(v, x_hys) {
+        let (v_h, hysteresis_held) = match hysteresis {
             Ok(v_h) => (v_h, false),
             Err(e) if self.mode == Mode::Force => {
-                telemetry.observer = obs;
-                return self.safe(Fault::Model(e), telemetry);
+                return self.safe(Fault::Model(e), Telemetry { observer: obs, ..Telemetry::default() });
             }
             Err(_) => (self.hysteresis.hold(v, x_hys), true),
         };
@@ -528,6 +624,7 @@ impl Kernel {
                             if self.position.feedforward() { self.position.feedforward_v(&corrected) } else { 0.0 };
                         crate::controller::ControllerOutput { v_ctr_v: ff + p.v_v, sigma: 0.0, error: p.error_m }
                     }
+                    _ if PRIMED => self.position.update_started(&corrected, x),
                     _ => self.position.update(&corrected, x),
                 };
                 let following = (setpoint.value - x).abs();
@@ -557,8 +654,14 @@ impl Kernel {
 
         // Compensation (15): Q-filtered u_c with a lead on its slope and, in open
         // loop, the model matching of the setpoint's path (see `Kernel::new`).
-        let q_u_c = self.compensation_filter.update(obs.u_c_v);
-        let u_comp = q_u_c + self.compensation_lead_s * self.compensation_slope.update(q_u_c);
+        let (q_u_c, q_slope) = if PRIMED {
+            let q = self.compensation_filter.update_started(obs.u_c_v);
+            (q, self.compensation_slope.update_started(q))
+        } else {
+            let q = self.compensation_filter.update(obs.u_c_v);
+            (q, self.compensation_slope.update(q))
+        };
+        let u_comp = q_u_c + self.compensation_lead_s * q_slope;
         let matching = if self.mode == Mode::OpenLoop { -self.model_matching_lag_s * setpoint.rate } else { 0.0 };
         let wanted = if self.compensation { ctr.v_ctr_v + u_comp + matching } else { ctr.v_ctr_v };
         let safe_v = self.params.limits.safe_voltage_v;
@@ -572,7 +675,7 @@ impl Kernel {
 
         // Limits: slew rate, then the amplifier range.
         let amp = &self.params.amplifier;
-        let max_step = self.params.limits.slew_rate_v_per_s * self.params.sample_time_s;
+        let max_step = self.max_step_v;
         let slewed = clamp(lead, self.last_output_v - max_step, self.last_output_v + max_step);
         let out = clamp(slewed, amp.voltage_min_v, amp.voltage_max_v);
         let limited = out != lead;
@@ -592,6 +695,9 @@ impl Kernel {
         self.last_output_v = out;
         if self.state == State::Stopping && (out - safe_v).abs() <= f64::EPSILON * 1e3 {
             self.state = State::Stopped;
+        }
+        if !PRIMED {
+            self.primed = self.all_started();
         }
         Output { voltage_v: out, state: self.state, telemetry: telemetry(limited) }
     }

@@ -205,13 +205,7 @@ impl DisturbanceObserver {
     #[inline]
     pub fn update(&mut self, x_m: f64, v_v: f64, last_command_v: f64) -> ObserverOutput {
         if self.started {
-            self.state = self.mech.phi * self.state
-                + self.voltage_gain * self.last_v
-                + self.command_gain * last_command_v
-                + self.delayed_command_gain * self.previous_command_v
-                - self.mech.gamma * self.model_u;
-            self.last_v = v_v;
-            self.previous_command_v = last_command_v;
+            self.predict(v_v, last_command_v);
         } else {
             self.previous_command_v = last_command_v;
             self.last_v = v_v;
@@ -230,6 +224,41 @@ impl DisturbanceObserver {
         let e = x_m - self.state[0];
         let sigma = self.velocity.update(e) + self.c * e;
         let u = self.law.update(sigma, -1.0);
+        self.output(x_m, v_v, sigma, u)
+    }
+
+    /// [`DisturbanceObserver::update`] of an observer that has started
+    /// ([`DisturbanceObserver::started`]; the kernel's step once every filter
+    /// has started): the same arithmetic without the tests.
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, x_m: f64, v_v: f64, last_command_v: f64) -> ObserverOutput {
+        self.predict(v_v, last_command_v);
+        let e = x_m - self.state[0];
+        let sigma = self.velocity.update_started(e) + self.c * e;
+        let u = self.law.update_started(sigma, -1.0);
+        self.output(x_m, v_v, sigma, u)
+    }
+
+    /// Whether the observer, its velocity estimator and its law have started.
+    pub(crate) fn started(&self) -> bool {
+        self.started && self.velocity.started() && self.law.started()
+    }
+
+    /// The model over the period that just ended (see the module's "Timing").
+    #[inline(always)]
+    fn predict(&mut self, v_v: f64, last_command_v: f64) {
+        self.state = self.mech.phi * self.state
+            + self.voltage_gain * self.last_v
+            + self.command_gain * last_command_v
+            + self.delayed_command_gain * self.previous_command_v
+            - self.mech.gamma * self.model_u;
+        self.last_v = v_v;
+        self.previous_command_v = last_command_v;
+    }
+
+    /// Remembers the law's output `u` as the model's input and forms the outputs.
+    #[inline(always)]
+    fn output(&mut self, x_m: f64, v_v: f64, sigma: f64, u: f64) -> ObserverOutput {
         self.model_u = u;
         let u_c = match self.rebuild {
             Some(r) => r.voltage * v_v + r.position * x_m + r.ratio * u,
@@ -254,7 +283,31 @@ impl DisturbanceObserver {
     #[inline]
     pub fn update_with_prior(&mut self, x_m: f64, v_v: f64, last_command_v: f64, prior_u_c_v: f64) -> ObserverOutput {
         self.with_prior = true;
-        let mut out = self.update(x_m, v_v, last_command_v);
+        let out = self.update(x_m, v_v, last_command_v);
+        self.apply_prior(out, x_m, v_v, prior_u_c_v)
+    }
+
+    /// [`DisturbanceObserver::update_with_prior`] of an observer that has
+    /// started with a prior (as [`DisturbanceObserver::update_started`]).
+    #[inline(always)]
+    pub(crate) fn update_with_prior_started(
+        &mut self,
+        x_m: f64,
+        v_v: f64,
+        last_command_v: f64,
+        prior_u_c_v: f64,
+    ) -> ObserverOutput {
+        let out = self.update_started(x_m, v_v, last_command_v);
+        self.apply_prior(out, x_m, v_v, prior_u_c_v)
+    }
+
+    /// Whether the observer has started ([`DisturbanceObserver::started`]) with a prior.
+    pub(crate) fn started_with_prior(&self) -> bool {
+        self.with_prior && self.started()
+    }
+
+    #[inline(always)]
+    fn apply_prior(&mut self, mut out: ObserverOutput, x_m: f64, v_v: f64, prior_u_c_v: f64) -> ObserverOutput {
         let (prior, ratio) = match self.rebuild {
             Some(r) => ((prior_u_c_v - r.voltage * v_v - r.position * x_m) / r.ratio, r.ratio),
             None => (prior_u_c_v, 1.0),

@@ -69,6 +69,22 @@ impl IncrementalSmc {
         self.u
     }
 
+    /// [`IncrementalSmc::update`] of a law that has a previous `sigma` (the
+    /// kernel's step once every law has started): the same arithmetic without
+    /// the test.
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, sigma: f64, sign: f64) -> f64 {
+        let du = self.k_d * sigma + self.k_per_ts * (sigma - self.sigma_prev);
+        self.sigma_prev = sigma;
+        self.u = crate::filter::clamp(self.u + sign * du, self.u_min, self.u_max);
+        self.u
+    }
+
+    /// Whether the law has a previous `sigma`.
+    pub(crate) fn started(&self) -> bool {
+        self.started
+    }
+
     /// The current output.
     pub fn output(&self) -> f64 {
         self.u
