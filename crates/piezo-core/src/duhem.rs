@@ -335,8 +335,8 @@ impl HysteresisEstimator {
         if dr_c == 0.0 {
             return Ok(0.0);
         }
-        let sign = if dr_c > 0.0 { 1.0 } else { -1.0 };
-        let alpha_s = p.alpha_per_v * sign;
+        // alpha times the motion's sign (+1 or -1), exactly: a negation, not a product.
+        let alpha_s = if dr_c > 0.0 { p.alpha_per_v } else { -p.alpha_per_v };
         let den = self.bc + alpha_s * (p.a_f * v_h - q);
         if den <= self.limit_f {
             return Err(DuhemError::IllPosed { denominator_f: den, limit_f: self.limit_f, v_h_v: v_h, q_c: q });

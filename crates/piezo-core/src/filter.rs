@@ -11,15 +11,18 @@ pub const TINY: f64 = 1.0e-200;
 /// `x` clamped to `[lo, hi]` (for `lo <= hi`), NaN kept NaN, as `f64::clamp`
 /// but without its assertion on the bounds (a panic path, and a call the
 /// compiler did not inline into the kernel's step); for `lo > hi` it gives
-/// `hi` or `lo`, never a panic.
+/// `hi`, never a panic.
+///
+/// Written as two selects, each of which is one `maxsd` / `minsd` on x86-64
+/// (the nested `if x < lo .. else if x > hi` compiled to five instructions
+/// with masks); for `lo <= hi` the same value, NaN and signed zeros included.
 #[inline(always)]
 pub fn clamp(x: f64, lo: f64, hi: f64) -> f64 {
-    if x < lo {
-        lo
-    } else if x > hi {
+    let above = if x < lo { lo } else { x };
+    if above > hi {
         hi
     } else {
-        x
+        above
     }
 }
 

@@ -511,9 +511,7 @@ impl Kernel {
         if let Err(f) = self.check(measurement) {
             return self.safe(f, Telemetry::default());
         }
-        // x - x is 0 for a finite x and NaN for NaN or an infinity: one test for all three.
-        let sp = setpoint;
-        if !((sp.value - sp.value) + (sp.rate - sp.rate) + (sp.accel - sp.accel) == 0.0) {
+        if !(setpoint.value.is_finite() && setpoint.rate.is_finite() && setpoint.accel.is_finite()) {
             return self.safe(Fault::NonFiniteSetpoint, Telemetry::default());
         }
         if self.primed {
