@@ -530,7 +530,10 @@ impl Kernel {
             Mode::OpenLoop | Mode::Force => true,
         };
         self.observer.started()
-            && self.stiffened.as_ref().is_none_or(|(o, l)| o.started_with_prior() && l.started())
+            && match &self.stiffened {
+                Some((o, l)) => o.started_with_prior() && l.started(),
+                None => true,
+            }
             && self.hysteresis.started()
             && self.hysteresis_input.started()
             && self.compensation_filter.started()
@@ -857,6 +860,71 @@ mod tests {
         }
         assert_eq!(v, 0.0);
         assert_eq!(state, State::Stopped);
+    }
+
+    /// The primed step (filters without their start-up tests) computes what the
+    /// general step computes: a twin kept unprimed before every step gives the
+    /// same outputs bit for bit, in every mode, through a learning arm and a
+    /// stop (which change the position law's gains), a held period and a reset.
+    #[test]
+    fn the_primed_step_equals_the_general_step() {
+        let cfg = Config::default_config().expect("default config");
+        for (mode, compensation) in [
+            (Mode::OpenLoop, false),
+            (Mode::OpenLoop, true),
+            (Mode::Position, true),
+            (Mode::Position, false),
+            (Mode::Force, false),
+        ] {
+            let mut k = Kernel::new(cfg.kernel_params(), mode, compensation).expect("valid");
+            let mut twin = k.clone();
+            let mut primed_steps = 0;
+            for i in 0..3000u32 {
+                let t = f64::from(i) * 1e-4;
+                let x = 24e-6 + 2e-6 * libm::sin(37.0 * t) + 1e-8 * libm::sin(2100.0 * t);
+                let meas = Measurement {
+                    sequence: i,
+                    position_m: x,
+                    force_n: 5.0 * libm::sin(11.0 * t),
+                    voltage_v: 50.0 + 5.0 * libm::sin(23.0 * t),
+                };
+                let sp = match mode {
+                    Mode::OpenLoop => Setpoint {
+                        value: 50.0 + 5.0 * libm::sin(23.0 * t),
+                        rate: 115.0 * libm::cos(23.0 * t),
+                        accel: 0.0,
+                    },
+                    Mode::Force => {
+                        Setpoint { value: 0.5 * libm::sin(11.0 * t), rate: 5.5 * libm::cos(11.0 * t), accel: 0.0 }
+                    }
+                    _ => Setpoint { value: x + 1e-8, rate: 74e-6 * libm::cos(37.0 * t), accel: 0.0 },
+                };
+                match i {
+                    500 if mode == Mode::Position => {
+                        k.learn_reference(0.05).expect("arms");
+                        twin.learn_reference(0.05).expect("arms");
+                    }
+                    1500 => {
+                        k.request_stop();
+                        twin.request_stop();
+                    }
+                    2000 => {
+                        k.reset();
+                        twin.reset();
+                    }
+                    _ => {}
+                }
+                if i % 97 == 5 {
+                    assert_eq!(k.hold(), twin.hold(), "{mode:?} held period {i}");
+                }
+                primed_steps += usize::from(k.primed);
+                twin.primed = false;
+                let (a, b) = (k.step(&meas, &sp), twin.step(&meas, &sp));
+                assert_eq!(a.voltage_v.to_bits(), b.voltage_v.to_bits(), "{mode:?} step {i}");
+                assert_eq!(a, b, "{mode:?} step {i}");
+            }
+            assert!(primed_steps > 2500, "{mode:?}: the primed path ran {primed_steps} times");
+        }
     }
 
     #[test]
