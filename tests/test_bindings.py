@@ -21,7 +21,10 @@ def test_simulate_arrays(default_config):
         assert a.dtype == (np.uint16 if name == "fault_code" else np.float64), name
         assert np.all(np.isfinite(a)), name
     settings = {"scenario", "mode", "compensation", "feedforward", "seed", "sample_time_s"}
-    assert set(run) == set(piezo_smc.RECORD_FIELDS) | {"first_fault", "first_fault_time_s"} | settings
+    assert set(run) == set(piezo_smc.RECORD_FIELDS) | {"first_fault", "first_fault_time_s", "substeps"} | settings
+    # The simulator's work: at least the configured sub-steps in every period, deterministic.
+    assert isinstance(run["substeps"], int) and run["substeps"] >= n * default_config.to_dict()["simulator"]["substeps"]
+    assert piezo_smc.simulate(default_config, E3)["substeps"] == run["substeps"]
     assert run["scenario"] == E3 and run["sample_time_s"] == default_config.sample_time_s
     assert run["first_fault"] is None and run["first_fault_time_s"] is None
     assert np.allclose(np.diff(run["time_s"]), default_config.sample_time_s)

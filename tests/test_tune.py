@@ -187,7 +187,23 @@ SPREAD = ("heavy-503Hz", "soft-5kHz", "stiff-16kHz-20kHz", "fast-39kHz-50kHz", "
 def test_tuned_stacks_keep_the_margins_and_run_without_a_fault(name):
     text = short(_spread_stack(name), 0.3)
     tuned, report = tuning.tune_toml(text, max_evaluations=2)
-    _check_tuned(tuned, report)
+    cfg = _check_tuned(tuned, report)
+    # The simulated work stage 2 measured: at least the configured sub-steps in every period.
+    assert report.substeps_per_period >= cfg.to_dict()["simulator"]["substeps"]
+
+
+def test_budgets_shrink_with_the_simulated_work():
+    # The searches' budgets are simulated work (docs/tuning.md, stage 2): a stack whose simulation
+    # takes more sub-steps a period than SUBSTEPS_PER_PERIOD_BUDGETED gets proportionally fewer runs.
+    per_set = 28000  # periods of the reference rig's shortened stage-2 set at 10 kHz
+    assert tuning.work_evaluations(200, tuning.SIMULATED_SUBSTEPS, per_set, 19.4, least=10) == 200
+    assert tuning.work_evaluations(200, tuning.SIMULATED_SUBSTEPS, per_set, 83.5, least=10) == 61
+    assert tuning.work_evaluations(200, tuning.SIMULATED_SUBSTEPS, per_set, 1e4, least=10) == 10
+    learning_periods = tuning.LEARNING_SEEDS * 42000
+    assert tuning.work_evaluations(80, tuning.LEARNING_SIMULATED_SUBSTEPS, learning_periods, 19.4) == 80
+    assert tuning.work_evaluations(80, tuning.LEARNING_SIMULATED_SUBSTEPS, learning_periods, 83.5) == 22
+    assert tuning.work_evaluations(80, tuning.LEARNING_SIMULATED_SUBSTEPS, learning_periods, None) == 80
+    assert tuning.work_evaluations(60, tuning.PID_SIMULATED_SUBSTEPS, 6000, 1e4) == tuning.WORK_EVALUATIONS_MIN
 
 
 @pytest.mark.parametrize("delay_fraction", [0.5, 1.0])

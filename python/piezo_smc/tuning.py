@@ -660,6 +660,8 @@ class ScenarioResult:
 
     error: float
     fault: Optional[str]
+    #: The simulator's sub-steps over the run (its deterministic work; 0 where it failed).
+    substeps: int = 0
 
 
 def _shortened(text: str, data: Mapping[str, Any], window_s: float) -> str:
@@ -683,7 +685,7 @@ def run_scenarios(cfg: Config, names: Optional[List[str]] = None) -> Dict[str, S
             continue
         err = scenario_error(cfg, name, run)
         fault = run["first_fault"]
-        out[name] = ScenarioResult(err if math.isfinite(err) else math.inf, fault)
+        out[name] = ScenarioResult(err if math.isfinite(err) else math.inf, fault, int(run["substeps"]))
     return out
 
 
@@ -783,6 +785,17 @@ def weighted_cost(res: Optional[Mapping[str, ScenarioResult]], base: Mapping[str
     return float(sum(logs) + WORSENING_WEIGHT * sum(max(0.0, x) for x in logs))
 
 
+def _simulate_set(ev: "_Evaluator", sim_text: str, values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
+    """Stage 2's scenario set (the searched scenarios of ``sim_text``) with ``values``, each
+    (text, point) simulated once; None where the configuration refuses the values."""
+    point = (sim_text, _point(values))
+    if point not in ev.results:
+        cfg = ev.config(sim_text, values)
+        names = [n for n in cfg.scenario_names() if n not in NOT_SEARCHED] if cfg is not None else []
+        ev.results[point] = run_scenarios(cfg, names) if cfg is not None else None
+    return ev.results[point]
+
+
 def design_by_simulation(
     ev: _Evaluator,
     starts: Sequence[Dict[str, Value]],
@@ -800,12 +813,7 @@ def design_by_simulation(
     results, the simulated sets and each start's cost."""
 
     def evaluate(values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
-        point = (sim_text, _point(values))
-        if point not in ev.results:
-            cfg = ev.config(sim_text, values)
-            names = [n for n in cfg.scenario_names() if n not in NOT_SEARCHED] if cfg is not None else []
-            ev.results[point] = run_scenarios(cfg, names) if cfg is not None else None
-        return ev.results[point]
+        return _simulate_set(ev, sim_text, values)
 
     firsts = [evaluate(s) for s in starts]
     first = firsts[0]
@@ -859,8 +867,11 @@ _PID_D_RATIOS = (0.003, 0.03)
 _PID_CUTOFF_FRACTION = 0.2
 #: The notch's damping and depth tried at each candidate frequency.
 _NOTCH_SHAPES = ((0.2, 0.1), (0.2, 0.5), (0.6, 0.1), (0.6, 0.5))
-#: Stage 2 of the PID: simulated runs of its scenarios at most.
+#: Stage 2 of the PID: simulated runs of its scenarios at most ...
 PID_EVALUATIONS = 60
+#: ... and at most this many sub-steps of the simulator (60 runs of the reference rig's
+#: shortened e3_pid_baseline, 6000 periods, at ``SUBSTEPS_PER_PERIOD_BUDGETED``).
+PID_SIMULATED_SUBSTEPS = 60 * 6000 * 24
 #: The learned feed-forward: every learning scenario's loop keeps
 #: ``sup |Q (1 - L e^(jw lead) G)| <= LEARNING_FACTOR_MAX`` on the nominal and the
 #: small-signal plant (and on the configuration's own [plant]).
@@ -871,6 +882,9 @@ LEARNING_LEAD_MAX = 10
 #: Simulated sets of the learning scenarios (full length, each at LEARNING_SEEDS noise seeds)
 #: in its search at most, the laws' starts included.
 LEARNING_EVALUATIONS = 80
+#: ... and at most this many sub-steps of the simulator (80 points of the reference rig's
+#: e3_learned, 42000 periods at two seeds, at ``SUBSTEPS_PER_PERIOD_BUDGETED``).
+LEARNING_SIMULATED_SUBSTEPS = 80 * 2 * 42000 * 24
 #: Noise seeds each learning candidate is simulated at: the scenario's own and the next ones
 #: (the learned error varies by about 10 % from seed to seed; one seed would steer the search).
 LEARNING_SEEDS = 2
@@ -1396,14 +1410,19 @@ def design_learning(
     runs = [(n, seed0[n] + j) for n in scenarios for j in range(LEARNING_SEEDS)]
 
     def simulate_point(point: Mapping[str, Value]) -> Optional[Dict[Tuple[str, int], float]]:
+        try:  # one configuration for every run of the point: the seed is the run's, not the text's
+            cfg = Config.from_toml(set_values(sim_text, point))
+        except ConfigError:
+            return None
+
         def one(run: Tuple[str, int]) -> float:
             name, seed = run
             try:
-                cfg = Config.from_toml(set_values(sim_text, {**point, f"scenario.{name}.seed": seed}))
-            except ConfigError:
+                r = simulate(cfg, name, seed=seed)
+            except SimulationError:
                 return math.inf
-            r = run_scenarios(cfg, [name])[name]
-            return r.error if r.fault is None and math.isfinite(r.error) else math.inf
+            err = scenario_error(cfg, name, r)
+            return err if r["first_fault"] is None and math.isfinite(err) else math.inf
 
         with ThreadPoolExecutor(max_workers=len(runs)) as pool:  # simulate releases the GIL
             errors = dict(zip(runs, pool.map(one, runs)))
@@ -1466,6 +1485,9 @@ class TuneReport:
     observer_model: str = ""
     #: How the position law was balanced between the compensated and uncompensated closed loops.
     position_balance: str = ""
+    #: The simulator's sub-steps per control period on the stage-1 design's scenario set (the
+    #: simulated work the budgets are scaled by; None without simulation).
+    substeps_per_period: Optional[float] = None
 
     def summary(self) -> str:
         """A few lines for the terminal."""
@@ -1524,6 +1546,50 @@ WORSENING_WEIGHT = 3.0
 SIMULATED_PERIODS = 6_000_000
 #: Bounds on the number of simulated scenario sets from that budget.
 EVALUATIONS_MIN, EVALUATIONS_MAX = 10, 200
+#: The simulator's work per control period the budgets in periods are stated for, in
+#: sub-steps (``simulate``'s ``substeps`` over the periods run; the reference rig takes
+#: 19.4, so a change of the simulator by a fifth leaves its budget as it is). Where the
+#: stage-1 design's scenario set takes more per period (a mode far above the Nyquist
+#: frequency: 83.5 for a 40 kHz mode at 10 kHz), every budget of the simulations (stage 2,
+#: the PID's and the learning's searches) shrinks in proportion, so that the simulated work,
+#: and with it the time, stays bounded for any stack.
+SUBSTEPS_PER_PERIOD_BUDGETED = 24
+#: Stage 2's budget in sub-steps: :data:`SIMULATED_PERIODS` at that work per period.
+SIMULATED_SUBSTEPS = SIMULATED_PERIODS * SUBSTEPS_PER_PERIOD_BUDGETED
+#: The fewest runs a budget in sub-steps leaves the PID's and the learning's searches.
+WORK_EVALUATIONS_MIN = 4
+
+
+def substeps_per_period(cfg: Config, results: Mapping[str, ScenarioResult]) -> float:
+    """The simulator's sub-steps per control period over a scenario set's runs (deterministic:
+    the simulation is)."""
+    periods = sum(int(cfg.scenario_info(n)["periods"]) for n in results)
+    return sum(r.substeps for r in results.values()) / max(periods, 1)
+
+
+def work_evaluations(
+    evaluations: int, substeps: float, periods: float, per_period: Optional[float], least: int = WORK_EVALUATIONS_MIN
+) -> int:
+    """``evaluations`` cut to what a budget of ``substeps`` sub-steps pays for when each
+    evaluation simulates ``periods`` control periods at ``per_period`` sub-steps each (at
+    least ``least``; unchanged where the work per period is unknown)."""
+    if per_period is None or periods <= 0.0:
+        return evaluations
+    return int(min(evaluations, max(least, substeps // (periods * per_period))))
+
+
+def _periods(data: Mapping[str, Any], names: Sequence[str], window_s: Optional[float]) -> float:
+    """Control periods of the scenarios ``names`` of a parsed configuration, each cut to
+    ``window_s`` after its metric start where that is given."""
+    ts = float(data["loop"]["sample_time_s"])
+    total = 0.0
+    for name in names:
+        sc = data["scenario"][name]
+        d = float(sc["duration_s"])
+        if window_s is not None:
+            d = min(d, float(sc.get("metric_from_s", 0.0)) + window_s)
+        total += d / ts
+    return total
 
 
 def default_evaluations(text: str) -> int:
@@ -1647,6 +1713,7 @@ def tune_toml(
             want_learning,
             simulation,
             max_evaluations if max_evaluations is not None else EVALUATIONS_MAX,
+            max_evaluations is None,
             progress,
         )
     note = "piezo tune"
@@ -1692,15 +1759,26 @@ def _stage_2(
     stage-1 design) than that. Then the position law is balanced between the compensated and
     the uncompensated closed loops (:func:`balance_position_law`)."""
     budget = max_evaluations if max_evaluations is not None else default_evaluations(text)
-    if progress:
-        searched = [n for n in data["scenario"] if n not in NOT_SEARCHED]
-        progress(f"stage 2: simulation of {len(searched)} scenarios (up to {budget} runs)")
     report.stage1_values = {k: float(x) for k, x in values.items()}  # type: ignore[arg-type]
     sim_text = _shortened(text, data, SEARCH_WINDOW_S)
     # The candidates are checked on the text they are simulated with (the scenarios shortened,
     # the same [plant]): one configuration for the check and the runs.
     checked = ev.check_texts
     ev.check_texts = [sim_text if t == text else t for t in checked]
+    # The simulated work per period, from the stage-1 design's set (remembered: the search
+    # starts from it): where it exceeds SUBSTEPS_PER_PERIOD_BUDGETED, fewer sets.
+    first_set, cfg = _simulate_set(ev, sim_text, values), ev.config(sim_text, values)
+    if first_set and cfg is not None:
+        report.substeps_per_period = substeps_per_period(cfg, first_set)
+        if max_evaluations is None:
+            periods = sum(int(cfg.scenario_info(n)["periods"]) for n in first_set)
+            budget = work_evaluations(
+                budget, SIMULATED_SUBSTEPS, periods, report.substeps_per_period, least=EVALUATIONS_MIN
+            )
+    if progress:
+        searched = [n for n in data["scenario"] if n not in NOT_SEARCHED]
+        per = f", {report.substeps_per_period:.1f} simulator sub-steps a period" if report.substeps_per_period else ""
+        progress(f"stage 2: simulation of {len(searched)} scenarios (up to {budget} runs{per})")
     first_part = max(1, int(round(NOMINAL_SHARE * budget)))
     stage1 = values
     nominal, first, half, n, _ = design_by_simulation(ev, [stage1], sim_text, first_part, progress)
@@ -1889,12 +1967,16 @@ def _tune_baselines(
     want_learning: bool,
     simulation: bool,
     budget: int,
+    scaled: bool,
     progress: Optional[Progress],
 ) -> Dict[str, Value]:
     """The PID baseline (``[pid]``, one notch at most) and the learned feed-forward
     (``[learning]``) for the tuned sliding-mode design ``values``: the PID's loops
     within the same margins as the sliding-mode loops, the learning's convergence
-    factor within :data:`LEARNING_FACTOR_MAX`; then their scenarios in simulation."""
+    factor within :data:`LEARNING_FACTOR_MAX`; then their scenarios in simulation, at most
+    ``budget`` runs each and, with ``scaled`` (no budget given by the caller), at most
+    :data:`PID_SIMULATED_SUBSTEPS` and :data:`LEARNING_SIMULATED_SUBSTEPS` sub-steps at the
+    work per period stage 2 measured (:func:`work_evaluations`)."""
     stack, margins = ev.stack, ev.margins
     out: Dict[str, Value] = {}
     smc_text, smc_design = set_values(text, values), set_values(design_text, values)
@@ -1908,9 +1990,11 @@ def _tune_baselines(
         if simulation and names:
             only = set_values(_only_scenarios(original, data, names), values)
             sim = _shortened(only, tomllib.loads(only), SEARCH_WINDOW_S)
-            pid, first, last, n = design_pid_by_simulation(
-                pev, starts, sim, names, min(PID_EVALUATIONS, budget), progress
-            )
+            evaluations = min(PID_EVALUATIONS, budget)
+            if scaled:
+                periods = _periods(tomllib.loads(sim), names, None)
+                evaluations = work_evaluations(evaluations, PID_SIMULATED_SUBSTEPS, periods, report.substeps_per_period)
+            pid, first, last, n = design_pid_by_simulation(pev, starts, sim, names, evaluations, progress)
             report.pid_stage1_errors, report.pid_stage2_errors = first, last
             report.simulations += n
         report.analyses += pev.analyses
@@ -1922,8 +2006,14 @@ def _tune_baselines(
         texts = (set_values(smc_design, pid_values), set_values(smc_text, pid_values))
         names = learning_scenarios(data)
         sim = set_values(_only_scenarios(original, data, names), values) if simulation and names else None
+        evaluations = min(LEARNING_EVALUATIONS, budget)
+        if scaled and sim is not None:
+            periods = LEARNING_SEEDS * _periods(tomllib.loads(sim), names, None)
+            evaluations = work_evaluations(
+                evaluations, LEARNING_SIMULATED_SUBSTEPS, periods, report.substeps_per_period
+            )
         learning, factor, errors, n = design_learning(
-            texts, ev, values, _learning_loops(data), sim, names, min(LEARNING_EVALUATIONS, budget), progress
+            texts, ev, values, _learning_loops(data), sim, names, evaluations, progress
         )
         report.learning_factor, report.learning_errors = factor, errors
         report.simulations += n

@@ -127,8 +127,15 @@ impl Poly {
         self.c.iter().rposition(|v| v.abs() > tol).unwrap_or(0)
     }
 
+    /// Horner's rule from the highest coefficient that is not exactly zero: the
+    /// zeros above it (most of the fixed capacity) would leave the accumulator at
+    /// zero, so skipping them gives the same value at a fraction of the cost
+    /// (the loop analysis evaluates its return ratios on a grid of 4001 points).
     fn eval(&self, z: Complex<f64>) -> Complex<f64> {
-        self.c.iter().rev().fold(Complex::new(0.0, 0.0), |acc, a| acc * z + *a)
+        match self.c.iter().rposition(|v| *v != 0.0) {
+            Some(top) => self.c[..top].iter().rev().fold(Complex::new(self.c[top], 0.0), |acc, a| acc * z + *a),
+            None => Complex::new(0.0, 0.0),
+        }
     }
 
     /// The roots, by the eigenvalues of the companion matrix; `None` when a
@@ -488,30 +495,32 @@ pub fn learning_convergence(
     let (taps, m) = crate::learning::q_taps(l.q_cutoff_hz, ts);
     let k_ff =
         if feedforward { kernel.nominal.stiffness_n_per_m / kernel.nominal.transformer_ratio_n_per_v } else { 0.0 };
-    let one = |b: &Blocks| -> Option<LearningReport> {
-        let mut worst = LearningReport { convergence_factor: 0.0, worst_frequency_hz: 0.0 };
-        let steps = 8192;
-        for i in 1..=steps {
-            let w = core::f64::consts::PI * i as f64 / steps as f64;
-            let z = Complex::new(libm::cos(w), libm::sin(w));
+    // The rig and its small-signal plant on one frequency grid: Q and the lead
+    // (most of the cost, a cosine per tap) do not depend on the plant.
+    let blocks = [Blocks::new(kernel, plant), Blocks::new(kernel, &small_signal_plant(plant))];
+    let mut worst = [LearningReport { convergence_factor: 0.0, worst_frequency_hz: 0.0 }; 2];
+    let steps = 8192;
+    for i in 1..=steps {
+        let w = core::f64::consts::PI * i as f64 / steps as f64;
+        let z = Complex::new(libm::cos(w), libm::sin(w));
+        let q = taps
+            .iter()
+            .enumerate()
+            .take(m + 1)
+            .fold(0.0, |acc, (k, t)| acc + if k == 0 { *t } else { 2.0 * t * libm::cos(k as f64 * w) });
+        let lead = Complex::new(libm::cos(w * f64::from(l.lead_periods)), libm::sin(w * f64::from(l.lead_periods)));
+        for (b, worst) in blocks.iter().zip(worst.iter_mut()) {
             let g = b.reference_to_position(mode, compensation, k_ff, z)?;
-            let q = taps
-                .iter()
-                .enumerate()
-                .take(m + 1)
-                .fold(0.0, |acc, (k, t)| acc + if k == 0 { *t } else { 2.0 * t * libm::cos(k as f64 * w) });
-            let lead = Complex::new(libm::cos(w * f64::from(l.lead_periods)), libm::sin(w * f64::from(l.lead_periods)));
             let factor = libm::fabs(q) * modulus(Complex::new(1.0, 0.0) - lead * g * l.gain);
             if !(factor <= worst.convergence_factor) {
-                worst = LearningReport {
+                *worst = LearningReport {
                     convergence_factor: factor,
                     worst_frequency_hz: w / (2.0 * core::f64::consts::PI * ts),
                 };
             }
         }
-        Some(worst)
-    };
-    Some([one(&Blocks::new(kernel, plant))?, one(&Blocks::new(kernel, &small_signal_plant(plant)))?])
+    }
+    Some(worst)
 }
 
 /// The kernel's parameters as the learned feed-forward runs them: the position
@@ -646,15 +655,16 @@ const EMPTY_REPORT: LoopReport = LoopReport {
     sample_time_s: 0.0,
 };
 
-fn report(char_poly: &Poly, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
+fn report(char_poly: &Poly, open_loop: Option<&Tf>, grid: &Grid) -> LoopReport {
     let mut poles = [Complex::new(0.0, 0.0); N];
     let n = char_poly.roots(&mut poles);
-    report_with_poles(poles, n, open_loop, ts)
+    report_with_poles(poles, n, open_loop, grid)
 }
 
 /// The report of a loop whose closed-loop poles are the first `n` of `poles`
 /// (`None`: not computable).
-fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Option<&Tf>, ts: f64) -> LoopReport {
+fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Option<&Tf>, grid: &Grid) -> LoopReport {
+    let ts = grid.sample_time_s;
     // Everything NaN until computed: NaN is neither stable nor unstable.
     let mut r = LoopReport {
         poles,
@@ -676,50 +686,77 @@ fn report_with_poles(poles: [Complex<f64>; N], n: Option<usize>, open_loop: Opti
     r.pole_count = n;
     r.spectral_radius = r.poles[..n].iter().fold(0.0f64, |m, p| m.max(modulus(*p)));
     if let Some(l) = open_loop {
-        margins(&mut r, &|z| l.eval(z), ts);
+        margins(&mut r, &|z| l.eval(z), grid);
     }
     r
 }
 
+/// Intervals of the margins' frequency grid.
+const GRID_STEPS: usize = 4000;
+
+/// The frequency grid the margins are evaluated on, for one sample time:
+/// `GRID_STEPS + 1` frequencies log-spaced from 0.01 Hz to Nyquist and
+/// `z = e^(j w Ts)` at each. One analysis builds it once and shares it among
+/// its loops (its `pow`, `cos` and `sin` were a third of an analysis' cost).
+struct Grid {
+    sample_time_s: f64,
+    frequency_hz: [f64; GRID_STEPS + 1],
+    z: [Complex<f64>; GRID_STEPS + 1],
+}
+
+impl Grid {
+    fn new(ts: f64) -> Self {
+        let mut g = Grid {
+            sample_time_s: ts,
+            frequency_hz: [0.0; GRID_STEPS + 1],
+            z: [Complex::new(0.0, 0.0); GRID_STEPS + 1],
+        };
+        let nyq = core::f64::consts::PI / ts;
+        let f_lo = 0.01;
+        let f_hi = nyq / (2.0 * core::f64::consts::PI);
+        for i in 0..=GRID_STEPS {
+            // Log-spaced from 0.01 Hz to Nyquist.
+            let f = f_lo * libm::pow(f_hi / f_lo, i as f64 / GRID_STEPS as f64);
+            let w = 2.0 * core::f64::consts::PI * f;
+            g.frequency_hz[i] = f;
+            g.z[i] = Complex::new(libm::cos(w * ts), libm::sin(w * ts));
+        }
+        g
+    }
+}
+
 /// The margins of `r`'s loop from its return ratio `l` at `z`, on the grid of
 /// [`Analysis`].
-fn margins(r: &mut LoopReport, l: &dyn Fn(Complex<f64>) -> Complex<f64>, ts: f64) {
+fn margins(r: &mut LoopReport, l: &dyn Fn(Complex<f64>) -> Complex<f64>, grid: &Grid) {
     {
         r.modulus_margin = f64::INFINITY;
         r.gain_margin = f64::INFINITY;
         r.phase_margin_deg = f64::INFINITY;
-        let nyq = core::f64::consts::PI / ts;
-        let steps = 4000;
-        let f_lo = 0.01;
-        let f_hi = nyq / (2.0 * core::f64::consts::PI);
-        let mut prev: Option<(f64, Complex<f64>)> = None;
+        // The previous grid point: its frequency, L, |L| and |T| = |L| / |1 + L|.
+        let mut prev: Option<(f64, Complex<f64>, f64, f64)> = None;
         let mut t_started_above = false;
-        for i in 0..=steps {
-            // Log-spaced from 0.01 Hz to Nyquist.
-            let f = f_lo * libm::pow(f_hi / f_lo, i as f64 / steps as f64);
-            let w = 2.0 * core::f64::consts::PI * f;
-            let z = Complex::new(libm::cos(w * ts), libm::sin(w * ts));
+        for (i, (&f, &z)) in grid.frequency_hz.iter().zip(grid.z.iter()).enumerate() {
             let lz = l(z);
             let d = modulus(lz + 1.0);
             if d < r.modulus_margin {
                 r.modulus_margin = d;
                 r.sensitivity_peak_hz = f;
             }
-            let t = modulus(lz) / d;
+            let ml = modulus(lz);
+            let t = ml / d;
             if i == 0 {
                 t_started_above = t >= core::f64::consts::FRAC_1_SQRT_2;
             }
-            if let Some((fp, p)) = prev {
+            if let Some((fp, p, mp, tp)) = prev {
                 // Phase crossover: imaginary part changes sign on the negative real axis.
                 if p.im * lz.im <= 0.0 && lz.re < 0.0 {
-                    let gm = 1.0 / modulus(lz);
+                    let gm = 1.0 / ml;
                     if gm < r.gain_margin {
                         r.gain_margin = gm;
                     }
                 }
                 // Gain crossover: |L| passes 1; the phase margin is the distance
                 // of arg L from -180 deg.
-                let (mp, ml) = (modulus(p), modulus(lz));
                 if (mp - 1.0) * (ml - 1.0) <= 0.0 && mp != ml {
                     let pm = 180.0 - libm::fabs(libm::atan2(lz.im, lz.re).to_degrees());
                     if pm < r.phase_margin_deg {
@@ -729,13 +766,12 @@ fn margins(r: &mut LoopReport, l: &dyn Fn(Complex<f64>) -> Complex<f64>, ts: f64
                         r.crossover_hz = log_interpolate(fp, f, libm::log(mp), libm::log(ml), 0.0);
                     }
                 }
-                let tp = modulus(p) / modulus(p + 1.0);
                 let edge = core::f64::consts::FRAC_1_SQRT_2;
                 if t_started_above && r.bandwidth_hz.is_nan() && tp >= edge && t < edge {
                     r.bandwidth_hz = log_interpolate(fp, f, libm::log(tp), libm::log(t), libm::log(edge));
                 }
             }
-            prev = Some((f, lz));
+            prev = Some((f, lz, ml, t));
         }
         r.sensitivity_peak = 1.0 / r.modulus_margin;
     }
@@ -1055,20 +1091,21 @@ impl Analysis {
     /// Analyses `kernel` (gains, nominal model, filter) on a rig whose true
     /// mechanics are `plant` behind an amplifier of lag `amplifier_tau_s`.
     pub fn new(kernel: &KernelParams, plant: &PlantParams) -> Self {
-        let [observer, position, compensated_open_loop, compensated_position, pid] = Self::loops(kernel, plant);
+        let grid = Grid::new(kernel.sample_time_s);
+        let [observer, position, compensated_open_loop, compensated_position, pid] = Self::loops(kernel, plant, &grid);
         let [_, small_signal_position, small_signal_compensated_open_loop, small_signal_compensated_position, ss_pid] =
-            Self::loops(kernel, &small_signal_plant(plant));
+            Self::loops(kernel, &small_signal_plant(plant), &grid);
         let configured = kernel.pid.is_some();
         let stiffened_observer = kernel.observer_model.map(|m| {
             let ts = kernel.sample_time_s;
             let fg = LowPass::gain_for(kernel.filter.velocity_cutoff_hz, ts);
             let (h, g) = (law(&m.gains(), ts, fg), nominal_tf(&m.stiffened(&kernel.nominal), ts));
-            report(&h.den.mul(&g.den).add(&h.num.mul(&g.num)), Some(&h.series(&g)), ts)
+            report(&h.den.mul(&g.den).add(&h.num.mul(&g.num)), Some(&h.series(&g)), &grid)
         });
         let learning = kernel.learning.and_then(|l| l.controller).map(|_| {
             let k = learning_kernel(kernel);
-            let [_, pos, _, comp, _] = Self::loops(&k, plant);
-            let [_, ss_pos, _, ss_comp, _] = Self::loops(&k, &small_signal_plant(plant));
+            let [_, pos, _, comp, _] = Self::loops(&k, plant, &grid);
+            let [_, ss_pos, _, ss_comp, _] = Self::loops(&k, &small_signal_plant(plant), &grid);
             (pos, ss_pos, comp, ss_comp)
         });
         Self {
@@ -1089,8 +1126,7 @@ impl Analysis {
         }
     }
 
-    fn loops(kernel: &KernelParams, plant: &PlantParams) -> [LoopReport; 5] {
-        let ts = kernel.sample_time_s;
+    fn loops(kernel: &KernelParams, plant: &PlantParams, grid: &Grid) -> [LoopReport; 5] {
         let b = Blocks::new(kernel, plant);
         let (h, hc, gn, f, p) = (&b.h, &b.hc, &b.gn, &b.f, &b.p);
         let obs_char = h.den.mul(&gn.den).add(&h.num.mul(&gn.num));
@@ -1115,15 +1151,15 @@ impl Analysis {
                 (stiffened_return_ratio(None, &b, &b.q_open, s), stiffened_return_ratio(Some(hc), &b, &b.q_pos, s))
             }
         };
-        let open = report_with_poles(open_poles, n_open, l_open.as_ref(), ts);
-        let comp = report_with_poles(comp_poles, n_comp, l_comp.as_ref(), ts);
+        let open = report_with_poles(open_poles, n_open, l_open.as_ref(), grid);
+        let comp = report_with_poles(comp_poles, n_comp, l_comp.as_ref(), grid);
         let pid = b.pid.map(|c| {
             let char = c.den.mul(&f.den).add(&c.num.mul(&f.num));
-            report(&char, Some(&c.series(f)), ts)
+            report(&char, Some(&c.series(f)), grid)
         });
         [
-            report(&obs_char, Some(&l_obs), ts),
-            report(&pos_char, Some(&l_pos), ts),
+            report(&obs_char, Some(&l_obs), grid),
+            report(&pos_char, Some(&l_pos), grid),
             open,
             comp,
             pid.unwrap_or(EMPTY_REPORT),
@@ -1213,7 +1249,7 @@ mod tests {
         // closed loop T = k / (z - 1 + k).
         let (k, ts) = (0.3, 1e-4);
         let l = Tf { num: Poly::from_asc(&[k]), den: Poly::from_asc(&[-1.0, 1.0]) };
-        let r = report(&Poly::from_asc(&[k - 1.0, 1.0]), Some(&l), ts);
+        let r = report(&Poly::from_asc(&[k - 1.0, 1.0]), Some(&l), &Grid::new(ts));
         let wc = 2.0 * libm::asin(k / 2.0) / ts;
         let fc = wc / (2.0 * core::f64::consts::PI);
         assert!((r.crossover_hz - fc).abs() < 1e-3 * fc, "{} vs {fc}", r.crossover_hz);

@@ -184,6 +184,11 @@ pub struct Summary {
     pub periods: usize,
     /// The first fault the kernel latched, and when.
     pub first_fault: Option<(f64, Fault)>,
+    /// Sub-steps the simulator's error control took over the run, accepted and
+    /// redone ([`crate::plant::StepCount`]): the run's simulated work, which
+    /// depends on the stack and the gains but not on the machine (the tuner
+    /// budgets its searches in it, `docs/tuning.md`).
+    pub substeps: u64,
 }
 
 /// The kernel and the simulated rig in closed loop.
@@ -336,7 +341,7 @@ impl Simulation {
         for _ in 0..periods {
             let sp = reference.sample(self.time_s());
             let rec = self.step(&sp)?;
-            summary.note(self.kernel.state(), &rec);
+            summary.note(self.kernel.state(), &rec, self.rig.step_count());
             sink(&rec);
         }
         Ok(summary)
@@ -344,14 +349,15 @@ impl Simulation {
 }
 
 impl Summary {
-    /// Counts one period and keeps the first fault.
-    fn note(&mut self, state: State, rec: &Record) {
+    /// Counts one period and its sub-steps and keeps the first fault.
+    fn note(&mut self, state: State, rec: &Record, work: crate::plant::StepCount) {
         if self.first_fault.is_none() {
             if let State::Faulted(f) = state {
                 self.first_fault = Some((rec.time_s, f));
             }
         }
         self.periods += 1;
+        self.substeps += u64::from(work.accepted) + u64::from(work.rejected);
     }
 }
 
@@ -425,7 +431,7 @@ pub fn run_samples_until<F: FnMut(&Record), S: FnMut(usize) -> bool>(
             Some(f) => sim.step_with_force(&sp, f.at(k).value, f.at(k + 1).value)?,
             None => sim.step(&sp)?,
         };
-        summary.note(sim.kernel.state(), &rec);
+        summary.note(sim.kernel.state(), &rec, sim.rig.step_count());
         sink(&rec);
         if stop(k + 1) {
             break;

@@ -624,8 +624,10 @@ impl PyConfig {
 
 /// Runs a scenario of `config` in Rust, with the GIL released, and returns
 /// {field: numpy array} for every record field plus `first_fault` (str or
-/// None), `first_fault_time_s` (float or None) and the run's settings
-/// (`scenario`, `mode`, `compensation`, `feedforward`, `seed`, `sample_time_s`).
+/// None), `first_fault_time_s` (float or None), `substeps` (int: the simulator's
+/// sub-steps over the run, accepted and redone, its deterministic work) and the
+/// run's settings (`scenario`, `mode`, `compensation`, `feedforward`, `seed`,
+/// `sample_time_s`).
 ///
 /// `reference` and `external_force` (N) are sample arrays, one per control
 /// period (`t = k Ts`), replacing the scenario's; the run has as many periods
@@ -704,6 +706,7 @@ fn simulate<'py>(
     let d = PyDict::new(py);
     cols.into_dict(py, &d)?;
     set_first_fault(py, &d, &summary)?;
+    d.set_item("substeps", summary.substeps)?;
     d.set_item("scenario", scenario)?;
     d.set_item("mode", sc.mode.name())?;
     d.set_item("compensation", sc.compensation)?;
