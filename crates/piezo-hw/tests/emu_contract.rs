@@ -72,40 +72,15 @@ fn command(seq: u16, v: f32) -> Msg {
     })
 }
 
-/// Run an emulator with `phase` on one end of a socket pair; open the session.
-fn session(phase: f64) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
-    session_with(HZ, phase, Duration::ZERO, Duration::ZERO)
-}
-
 /// Not the watchdog's tests: this test thread is not real-time, and a loaded
 /// machine holds it off the CPU for more than the default 5 periods.
 const WIDE_WATCHDOG: u32 = 2000;
 
-/// As [`session`], with an answer latency and jitter.
-fn session_with(
-    hz: u32,
-    phase: f64,
-    latency: Duration,
-    jitter: Duration,
-) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
-    session_full(hz, phase, latency, jitter, WIDE_WATCHDOG)
-}
-
-/// As [`session_with`], with a command watchdog of `watchdog_periods`.
-fn session_full(
-    hz: u32,
-    phase: f64,
-    latency: Duration,
-    jitter: Duration,
-    watchdog_periods: u32,
-) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
-    let caps = Capabilities::VOLTAGE_SETPOINT | Capabilities::FORCE_SENSOR | Capabilities::VOLTAGE_MONITOR;
-    session_caps(hz, phase, latency, jitter, watchdog_periods, caps, None)
-}
-
-/// As [`session_full`], asking for the capabilities `caps` (the answer's
-/// granted ones are returned), with the plant's timeline written to `trace`.
-fn session_caps(
+/// What a test varies of a session: the rate asked for and the emulator's
+/// options. [`Session::default`] is the 1 kHz rig at [`SAMPLE_PHASE`], answering
+/// at once, with the wide watchdog, a voltage setpoint, force sensor and
+/// voltage monitor asked for, and no trace.
+struct Session {
     hz: u32,
     phase: f64,
     latency: Duration,
@@ -113,23 +88,33 @@ fn session_caps(
     watchdog_periods: u32,
     caps: u16,
     trace: Option<std::path::PathBuf>,
-) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
-    let (s, rx, emu, config, infos, _granted) =
-        session_granted(hz, phase, latency, jitter, watchdog_periods, caps, trace);
+}
+
+impl Default for Session {
+    fn default() -> Self {
+        Self {
+            hz: HZ,
+            phase: SAMPLE_PHASE,
+            latency: Duration::ZERO,
+            jitter: Duration::ZERO,
+            watchdog_periods: WIDE_WATCHDOG,
+            caps: Capabilities::VOLTAGE_SETPOINT | Capabilities::FORCE_SENSOR | Capabilities::VOLTAGE_MONITOR,
+            trace: None,
+        }
+    }
+}
+
+/// Run an emulator with `phase` on one end of a socket pair; open the session.
+fn session(phase: f64) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3]) {
+    let (s, rx, emu, config, infos, _granted) = open(Session { phase, ..Session::default() });
     (s, rx, emu, config, infos)
 }
 
-/// As [`session_caps`], also returning the granted capabilities.
+/// Run an emulator as `o` says on one end of a socket pair and open the
+/// session; also returns the capabilities the rig granted.
 #[allow(clippy::type_complexity)]
-fn session_granted(
-    hz: u32,
-    phase: f64,
-    latency: Duration,
-    jitter: Duration,
-    watchdog_periods: u32,
-    caps: u16,
-    trace: Option<std::path::PathBuf>,
-) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3], Capabilities) {
+fn open(o: Session) -> (UnixStream, serial::StreamDecoder, EmuThread, Config, [SensorInfo; 3], Capabilities) {
+    let Session { hz, phase, latency, jitter, watchdog_periods, caps, trace } = o;
     let config = Config::default_config().unwrap();
     let (mut ours, theirs) = UnixStream::pair().unwrap();
     let mut opts = EmuOptions::new(config.clone());
@@ -162,7 +147,7 @@ fn session_granted(
 fn seqs_and_trace(hz: u32, caps: u16, n: u16, gaps: &[f64]) -> (Vec<u16>, Vec<String>, Capabilities) {
     let trace = std::env::temp_dir().join(format!("piezo-emu-seq-{}-{caps}.csv", std::process::id()));
     let (mut s, mut rx, emu, _cfg, _infos, granted) =
-        session_granted(hz, SAMPLE_PHASE, Duration::ZERO, Duration::ZERO, WIDE_WATCHDOG, caps, Some(trace.clone()));
+        open(Session { hz, caps, trace: Some(trace.clone()), ..Session::default() });
     let t = 1.0 / f64::from(hz);
     let mut seqs = Vec::new();
     for seq in 1..=n {
@@ -256,7 +241,7 @@ fn the_plant_acts_on_a_command_one_minus_the_sample_phase_after_the_sample() {
     let hz = 100;
     let phase = 0.02;
     for attempt in 1..=ATTEMPTS {
-        let (mut s, mut rx, emu, cfg, infos) = session_with(hz, phase, Duration::ZERO, Duration::ZERO);
+        let (mut s, mut rx, emu, cfg, infos, _) = open(Session { hz, phase, ..Session::default() });
         let mut rp = cfg.rig_params();
         let h0 = rp.sample_time_s / f64::from(rp.simulator.substeps.max(1));
         rp.sample_time_s = 1.0 / f64::from(hz);
@@ -308,7 +293,8 @@ fn latency_and_jitter_delay_each_answer_past_its_sampling_instant() {
     // 0.3 ms after its command (the lower bound is the code's; the upper one is
     // this machine's scheduling and not asserted), still echoing its seq.
     let latency = Duration::from_micros(300);
-    let (mut s, mut rx, emu, _cfg, _infos) = session_with(HZ, SAMPLE_PHASE, latency, Duration::from_micros(200));
+    let (mut s, mut rx, emu, _cfg, _infos, _) =
+        open(Session { latency, jitter: Duration::from_micros(200), ..Session::default() });
     let t = 1.0 / f64::from(HZ);
     for seq in 1..=10u16 {
         let sent = Instant::now();
@@ -348,8 +334,8 @@ fn the_default_watchdog_fires_after_its_periods_on_the_rig_clock_never_before() 
         m => panic!("unexpected {m:?}"),
     };
     for attempt in 1..=ATTEMPTS {
-        let (mut s, mut rx, emu, _cfg, _infos) =
-            session_full(hz, SAMPLE_PHASE, Duration::ZERO, Duration::ZERO, COMMAND_WATCHDOG_PERIODS);
+        let (mut s, mut rx, emu, _cfg, _infos, _) =
+            open(Session { hz, watchdog_periods: COMMAND_WATCHDOG_PERIODS, ..Session::default() });
         send(&mut s, &command(1, 10.0));
         let first = Instant::now();
         assert!(!status(&mut s, &mut rx, 1).contains(Status::WATCHDOG));
