@@ -920,13 +920,29 @@ fn a_gauge_failed_low_faults_within_a_period_of_leaving_the_rail() {
     let k = safe_in_the_fault_period(&r, &c);
     assert!(c.events.iter().any(|e| e.contains("sensor_failed_low")), "{:?}", c.events);
     // 1 um of expected rise is ~3.8 V of drive on this stack (with the factor 2
-    // for hysteresis): detected in the period the measured voltage passed it.
-    // (The ramp is 1 V per period: a period a loaded machine lost before the
-    // detecting one adds its volt.)
+    // for hysteresis) above the drive at the gauge's first reading at its rail:
+    // detected in the period the measured voltage passed it. (The ramp is 1 V
+    // per period: a period a loaded machine lost before the detecting one adds
+    // its volt.) The rail reading starts at 5 ms of the rig's clock, which is
+    // before the ramp (10 ms of the loop's) unless a loaded machine held the
+    // loop off before its first command: the rig's clock starts at that
+    // command, the loop's periods skipped before it are not the rig's, and the
+    // ramp may then have begun when the gauge fails.
+    let fresh: Vec<_> = c.samples.iter().filter(|x| x.flags & FLAG_FRESH != 0).collect();
+    let rail = fresh.iter().map(|x| x.position_m).fold(f64::INFINITY, f64::min);
+    let first_rail = fresh.iter().find(|x| x.position_m == rail).unwrap();
+    let v0 = first_rail.voltage_v;
+    assert!(first_rail.period <= k, "detected at {k} before the first rail reading at {}", first_rail.period);
     let at = c.samples.iter().find(|x| x.period == k).unwrap();
-    let prev_fresh = c.samples.iter().rev().find(|x| x.period < k && x.flags & FLAG_FRESH != 0).unwrap().period;
-    assert!(at.voltage_v < 5.0 + f64::from(k - prev_fresh), "detected at {} V", at.voltage_v);
-    let crossed = c.samples.iter().find(|x| x.voltage_v > 3.8).unwrap().period;
+    let prev_fresh = fresh.iter().rev().find(|x| x.period < k).unwrap().period;
+    assert!(
+        at.voltage_v < v0 + 5.0 + f64::from(k - prev_fresh),
+        "detected at {} V, {} V at the first rail reading (period {}), last fresh before at {prev_fresh}",
+        at.voltage_v,
+        v0,
+        first_rail.period
+    );
+    let crossed = c.samples.iter().find(|x| x.voltage_v > v0 + 3.8).unwrap().period;
     // Within a period of the crossing, or at the next fresh measurement after it.
     let next_fresh =
         c.samples.iter().find(|x| x.period > crossed && x.flags & FLAG_FRESH != 0).map_or(u32::MAX, |x| x.period);
