@@ -1578,18 +1578,10 @@ def work_evaluations(
     return int(min(evaluations, max(least, substeps // (periods * per_period))))
 
 
-def _periods(data: Mapping[str, Any], names: Sequence[str], window_s: Optional[float]) -> float:
-    """Control periods of the scenarios ``names`` of a parsed configuration, each cut to
-    ``window_s`` after its metric start where that is given."""
+def _periods(data: Mapping[str, Any], names: Sequence[str]) -> float:
+    """Control periods of the scenarios ``names`` of a parsed configuration."""
     ts = float(data["loop"]["sample_time_s"])
-    total = 0.0
-    for name in names:
-        sc = data["scenario"][name]
-        d = float(sc["duration_s"])
-        if window_s is not None:
-            d = min(d, float(sc.get("metric_from_s", 0.0)) + window_s)
-        total += d / ts
-    return total
+    return sum(float(data["scenario"][name]["duration_s"]) / ts for name in names)
 
 
 def default_evaluations(text: str) -> int:
@@ -1992,7 +1984,7 @@ def _tune_baselines(
             sim = _shortened(only, tomllib.loads(only), SEARCH_WINDOW_S)
             evaluations = min(PID_EVALUATIONS, budget)
             if scaled:
-                periods = _periods(tomllib.loads(sim), names, None)
+                periods = _periods(tomllib.loads(sim), names)
                 evaluations = work_evaluations(evaluations, PID_SIMULATED_SUBSTEPS, periods, report.substeps_per_period)
             pid, first, last, n = design_pid_by_simulation(pev, starts, sim, names, evaluations, progress)
             report.pid_stage1_errors, report.pid_stage2_errors = first, last
@@ -2008,7 +2000,7 @@ def _tune_baselines(
         sim = set_values(_only_scenarios(original, data, names), values) if simulation and names else None
         evaluations = min(LEARNING_EVALUATIONS, budget)
         if scaled and sim is not None:
-            periods = LEARNING_SEEDS * _periods(tomllib.loads(sim), names, None)
+            periods = LEARNING_SEEDS * _periods(tomllib.loads(sim), names)
             evaluations = work_evaluations(
                 evaluations, LEARNING_SIMULATED_SUBSTEPS, periods, report.substeps_per_period
             )
