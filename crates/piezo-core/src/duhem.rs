@@ -335,8 +335,8 @@ impl HysteresisEstimator {
         if dr_c == 0.0 {
             return Ok(0.0);
         }
-        let sign = if dr_c > 0.0 { 1.0 } else { -1.0 };
-        let alpha_s = p.alpha_per_v * sign;
+        // alpha times the motion's sign (+1 or -1), exactly: a negation, not a product.
+        let alpha_s = if dr_c > 0.0 { p.alpha_per_v } else { -p.alpha_per_v };
         let den = self.bc + alpha_s * (p.a_f * v_h - q);
         if den <= self.limit_f {
             return Err(DuhemError::IllPosed { denominator_f: den, limit_f: self.limit_f, v_h_v: v_h, q_c: q });
@@ -369,6 +369,30 @@ impl HysteresisEstimator {
             self.last_x = x;
             return Ok(self.v_h);
         }
+        self.advance(v, x)
+    }
+
+    /// [`HysteresisEstimator::update`] of an estimator that has started
+    /// ([`HysteresisEstimator::started`]; the kernel's step once every filter
+    /// has started): the same checks and arithmetic without the start.
+    ///
+    /// # Errors
+    /// As [`HysteresisEstimator::update`].
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, v: f64, x: f64) -> Result<f64, DuhemError> {
+        if !(v.is_finite() && x.is_finite()) {
+            return Err(DuhemError::NonFinite);
+        }
+        self.advance(v, x)
+    }
+
+    /// Whether the estimator has had its first sample.
+    pub(crate) fn started(&self) -> bool {
+        self.started
+    }
+
+    #[inline(always)]
+    fn advance(&mut self, v: f64, x: f64) -> Result<f64, DuhemError> {
         let m = &self.model;
         let q = m.charge_c(self.last_v, self.v_h, self.last_x);
         let dr = m.capacitance_f * (v - self.last_v) + m.transformer_ratio_n_per_v * (x - self.last_x);

@@ -11,15 +11,18 @@ pub const TINY: f64 = 1.0e-200;
 /// `x` clamped to `[lo, hi]` (for `lo <= hi`), NaN kept NaN, as `f64::clamp`
 /// but without its assertion on the bounds (a panic path, and a call the
 /// compiler did not inline into the kernel's step); for `lo > hi` it gives
-/// `hi` or `lo`, never a panic.
+/// `hi`, never a panic.
+///
+/// Written as two selects, each of which is one `maxsd` / `minsd` on x86-64
+/// (the nested `if x < lo .. else if x > hi` compiled to five instructions
+/// with masks); for `lo <= hi` the same value, NaN and signed zeros included.
 #[inline(always)]
 pub fn clamp(x: f64, lo: f64, hi: f64) -> f64 {
-    if x < lo {
-        lo
-    } else if x > hi {
+    let above = if x < lo { lo } else { x };
+    if above > hi {
         hi
     } else {
-        x
+        above
     }
 }
 
@@ -52,17 +55,31 @@ impl LowPass {
     #[inline]
     pub fn update(&mut self, u: f64) -> f64 {
         if self.started {
-            self.y += self.gain * (u - self.y);
-            // A state decaying to zero (the velocity of a still stage) would reach
-            // subnormal numbers, on which arithmetic is many times slower: flush.
-            if self.y.abs() < TINY {
-                self.y = 0.0;
-            }
+            self.update_started(u)
         } else {
             self.y = u;
             self.started = true;
+            self.y
+        }
+    }
+
+    /// [`LowPass::update`] of a filter that has had its first sample (the
+    /// kernel's step once every filter has started; see `Kernel::step`): the
+    /// same arithmetic without the test.
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, u: f64) -> f64 {
+        self.y += self.gain * (u - self.y);
+        // A state decaying to zero (the velocity of a still stage) would reach
+        // subnormal numbers, on which arithmetic is many times slower: flush.
+        if self.y.abs() < TINY {
+            self.y = 0.0;
         }
         self.y
+    }
+
+    /// Whether the filter has had its first sample.
+    pub(crate) fn started(&self) -> bool {
+        self.started
     }
 
     /// The last output.
@@ -114,6 +131,21 @@ impl VelocityEstimator {
             self.lowpass.y = 0.0;
             self.lowpass.update(raw)
         }
+    }
+
+    /// [`VelocityEstimator::update`] of an estimator that has had its first
+    /// sample (as [`LowPass::update_started`]): the same arithmetic without the
+    /// tests.
+    #[inline(always)]
+    pub(crate) fn update_started(&mut self, u: f64) -> f64 {
+        let raw = (u - self.last) * self.inv_sample_time_s;
+        self.last = u;
+        self.lowpass.update_started(raw)
+    }
+
+    /// Whether the estimator has had its first sample.
+    pub(crate) fn started(&self) -> bool {
+        self.started && self.lowpass.started
     }
 
     /// The last estimate.
