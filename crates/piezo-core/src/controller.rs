@@ -116,20 +116,24 @@ impl PositionController {
     /// One period: reference `r` (m) and measured position `x_m`.
     #[inline(always)]
     pub fn update(&mut self, r: &Setpoint, x_m: f64) -> ControllerOutput {
-        let e = r.value - x_m;
-        let sigma = self.velocity.update(e) + self.c * e;
-        let u = self.law.update(sigma, 1.0);
-        let ff = if self.feedforward { self.feedforward_v(r) } else { 0.0 };
-        ControllerOutput { v_ctr_v: ff + u, sigma, error: e }
+        self.period::<false>(r, x_m)
     }
 
     /// [`PositionController::update`] once its estimator and law have started
     /// ([`PositionController::started`]): the same arithmetic without the tests.
     #[inline(always)]
     pub(crate) fn update_started(&mut self, r: &Setpoint, x_m: f64) -> ControllerOutput {
+        self.period::<true>(r, x_m)
+    }
+
+    /// The period of [`PositionController::update`]; `STARTED`: the estimator
+    /// and the law run without their start-up tests.
+    #[inline(always)]
+    fn period<const STARTED: bool>(&mut self, r: &Setpoint, x_m: f64) -> ControllerOutput {
         let e = r.value - x_m;
-        let sigma = self.velocity.update_started(e) + self.c * e;
-        let u = self.law.update_started(sigma, 1.0);
+        let velocity = if STARTED { self.velocity.update_started(e) } else { self.velocity.update(e) };
+        let sigma = velocity + self.c * e;
+        let u = if STARTED { self.law.update_started(sigma, 1.0) } else { self.law.update(sigma, 1.0) };
         let ff = if self.feedforward { self.feedforward_v(r) } else { 0.0 };
         ControllerOutput { v_ctr_v: ff + u, sigma, error: e }
     }

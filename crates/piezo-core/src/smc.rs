@@ -65,8 +65,7 @@ impl IncrementalSmc {
     #[inline]
     pub fn update(&mut self, sigma: f64, sign: f64) -> f64 {
         let du = self.increment(sigma);
-        self.u = crate::filter::clamp(self.u + sign * du, self.u_min, self.u_max);
-        self.u
+        self.apply(sign * du)
     }
 
     /// [`IncrementalSmc::update`] of a law that has a previous `sigma` (the
@@ -76,7 +75,13 @@ impl IncrementalSmc {
     pub(crate) fn update_started(&mut self, sigma: f64, sign: f64) -> f64 {
         let du = self.k_d * sigma + self.k_per_ts * (sigma - self.sigma_prev);
         self.sigma_prev = sigma;
-        self.u = crate::filter::clamp(self.u + sign * du, self.u_min, self.u_max);
+        self.apply(sign * du)
+    }
+
+    /// Adds `du` to the output, clamped to the bounds, and returns it.
+    #[inline(always)]
+    fn apply(&mut self, du: f64) -> f64 {
+        self.u = crate::filter::clamp(self.u + du, self.u_min, self.u_max);
         self.u
     }
 
