@@ -815,8 +815,9 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
     let mut rig_fault_reported = false;
     let mut stuck = (u16::MAX, 0u32, f64::INFINITY, f64::NEG_INFINITY);
     let mut sensor_why: Option<SensorWhy> = None;
-    // Lowest drive T v - F seen while the gauge sat at code 0.
-    let mut rail_drive_min: Option<f64> = None;
+    // The measurement `(voltage_v, force_n)` of least drive T v - F seen while
+    // the gauge sat at code 0.
+    let mut rail_least: Option<(f64, f64)> = None;
     let mut last_fresh: Option<(u64, u64)> = None;
     let mut exit: Option<(ExitCode, String)> = None;
     let mut k: u64 = 0;
@@ -899,17 +900,20 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 // A gauge at its lower rail while the drive rose enough to lift
                 // the stack off it has failed low.
                 if m.position == 0 {
-                    let drive = t_n * last_m.voltage_v - last_m.force_n;
-                    let lo = rail_drive_min.map_or(drive, |d| d.min(drive));
-                    rail_drive_min = Some(lo);
-                    let rise = 0.5 * (drive - lo) / k_n;
+                    let now = (last_m.voltage_v, last_m.force_n);
+                    let lo = match rail_least {
+                        Some(l) if t_n * l.0 - l.1 <= t_n * now.0 - now.1 => l,
+                        _ => now,
+                    };
+                    rail_least = Some(lo);
+                    let rise = failed_low_rise_m(t_n, k_n, lo, now);
                     if sensor_why.is_none() && fault.is_none() && rise > FAILED_LOW_RISE_M {
                         sensor_why = Some(SensorWhy::FailedLow { rise_m: rise });
                         push_event(&mut logger, k, EventKind::SensorFailedLow { expected_rise_m: rise });
                         kernel.inject_fault(Fault::External { code: STUCK_SENSOR_CODE });
                     }
                 } else {
-                    rail_drive_min = None;
+                    rail_least = None;
                 }
                 if link.rig_fault.is_none() {
                     if m.status.contains(Status::AMP_FAULT) {

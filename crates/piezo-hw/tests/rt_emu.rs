@@ -911,42 +911,80 @@ fn a_silent_rig_goes_stale_after_the_documented_periods_in_wall_time() {
 #[test]
 fn a_gauge_failed_low_faults_within_a_period_of_leaving_the_rail() {
     // Open loop (no following error to catch it): the gauge reads code 0 from
-    // 5 ms on, the command ramps up from 10 ms at 1 V per period.
-    let (r, _es, c) =
-        case(&["--position-zero-after", "0.005"], &["--duration", "1", "--scenario", "hold_100v"], &config_hold());
+    // 5 ms of the rig's clock on; the command follows the trapezoid of
+    // `hold_100v`, 100 V in 40 ms from 10 ms of the loop's clock (2.5 V per
+    // period at 1 kHz, inside the 10 V per period slew limit).
+    let cfg = config_hold();
+    let (r, _es, c) = case(&["--position-zero-after", "0.005"], &["--duration", "1", "--scenario", "hold_100v"], &cfg);
     assert_eq!(r.code, 4, "{}\n{}", r.stdout, r.stderr);
     assert!(r.stderr.contains("failed low"), "{}", r.stderr);
     accounted(&r.summary);
     let k = safe_in_the_fault_period(&r, &c);
     assert!(c.events.iter().any(|e| e.contains("sensor_failed_low")), "{:?}", c.events);
-    // 1 um of expected rise is ~3.8 V of drive on this stack (with the factor 2
-    // for hysteresis) above the drive at the gauge's first reading at its rail:
-    // detected in the period the measured voltage passed it. (The ramp is 1 V
-    // per period: a period a loaded machine lost before the detecting one adds
-    // its volt.) The rail reading starts at 5 ms of the rig's clock, which is
-    // before the ramp (10 ms of the loop's) unless a loaded machine held the
-    // loop off before its first command: the rig's clock starts at that
-    // command, the loop's periods skipped before it are not the rig's, and the
-    // ramp may then have begun when the gauge fails.
+    let nominal = piezo_core::config::Config::from_toml_str(&std::fs::read_to_string(&cfg).unwrap()).unwrap().nominal;
+    let (t_n, k_n) = (nominal.transformer_ratio_n_per_v, nominal.stiffness_n_per_m);
     let fresh: Vec<_> = c.samples.iter().filter(|x| x.flags & FLAG_FRESH != 0).collect();
+    let around = |p: u32| -> String {
+        fresh
+            .iter()
+            .filter(|x| x.period + 8 >= p && x.period <= p + 2)
+            .map(|x| {
+                format!(
+                    "\n  period {} position {:e} m voltage {:.4} V force {:.4} N",
+                    x.period, x.position_m, x.voltage_v, x.force_n
+                )
+            })
+            .collect()
+    };
+    // The rule, from what the loop measured: the fault comes with the first
+    // fresh measurement at the rail whose drive (T_N v - F) has risen enough
+    // over the least drive of the rail readings before it to lift the stack
+    // FAILED_LOW_RISE_M off the rail (`failed_low_rise_m`), and never before.
+    let mut least: Option<(f64, f64)> = None;
+    let mut due = None;
+    // The rail: code 0, the least reading of the gauge's range.
     let rail = fresh.iter().map(|x| x.position_m).fold(f64::INFINITY, f64::min);
+    for x in &fresh {
+        if x.position_m != rail {
+            least = None;
+            continue;
+        }
+        let m = (x.voltage_v, x.force_n);
+        let lo = match least {
+            Some(l) if t_n * l.0 - l.1 <= t_n * m.0 - m.1 => l,
+            _ => m,
+        };
+        least = Some(lo);
+        if piezo_hw::rt::failed_low_rise_m(t_n, k_n, lo, m) > piezo_hw::rt::FAILED_LOW_RISE_M {
+            due = Some(x.period);
+            break;
+        }
+    }
+    let due = due.unwrap_or_else(|| panic!("the drive never rose 1 um above the rail:{}", around(k)));
+    assert_eq!(k, due, "fault at {k}, due at the fresh measurement of period {due}:{}", around(due.max(k)));
+    // And the physics: the rail reading starts before the ramp (unless a loaded
+    // machine held the loop off before its first command: the rig's clock starts
+    // at that command), so the stack left the rail by 1 um at about 3.8 V of
+    // measured drive above the first rail reading (2 x 1 um x k_N / T_N, the 2
+    // for the hysteresis). The measurement that shows it comes a period of ramp
+    // (2.5 V) later at most, plus a period of ramp for each period without a
+    // fresh measurement before it, plus a period of ramp if the rig's measured
+    // voltage lagged its command by a period (a loaded emulator that took the
+    // measurement before the command of the period). A CI run detected at
+    // 7.55 V, the command of period 14, with a fresh measurement at period 13
+    // that had not tripped (5.05 V there on an unloaded run).
     let first_rail = fresh.iter().find(|x| x.position_m == rail).unwrap();
     let v0 = first_rail.voltage_v;
-    assert!(first_rail.period <= k, "detected at {k} before the first rail reading at {}", first_rail.period);
-    let at = c.samples.iter().find(|x| x.period == k).unwrap();
+    let rise_v = 2.0 * piezo_hw::rt::FAILED_LOW_RISE_M * k_n / t_n;
     let prev_fresh = fresh.iter().rev().find(|x| x.period < k).unwrap().period;
+    let at = fresh.iter().find(|x| x.period == k).unwrap();
     assert!(
-        at.voltage_v < v0 + 5.0 + f64::from(k - prev_fresh),
-        "detected at {} V, {} V at the first rail reading (period {}), last fresh before at {prev_fresh}",
+        at.voltage_v < v0 + rise_v + 2.5 * f64::from(1 + k - prev_fresh) + 0.5,
+        "detected at {} V, {v0} V at the first rail reading (period {}), last fresh before at {prev_fresh}:{}",
         at.voltage_v,
-        v0,
-        first_rail.period
+        first_rail.period,
+        around(k)
     );
-    let crossed = c.samples.iter().find(|x| x.voltage_v > v0 + 3.8).unwrap().period;
-    // Within a period of the crossing, or at the next fresh measurement after it.
-    let next_fresh =
-        c.samples.iter().find(|x| x.period > crossed && x.flags & FLAG_FRESH != 0).map_or(u32::MAX, |x| x.period);
-    assert!(k <= (crossed + 1).max(next_fresh), "detected at {k}, drive crossed at {crossed}");
 }
 
 #[test]
