@@ -494,7 +494,11 @@ fn late_measurements_are_discarded_and_counted() {
     assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
     let s = &r.summary;
     accounted(s);
-    assert!(u(&es, "late") >= 20);
+    // Every 40th command the rig received was answered late (25 in a second
+    // at 1 kHz; fewer when a loaded machine skipped periods of the target,
+    // which sends no command in them): the target discards each.
+    let late = u(&es, "late");
+    assert!(late >= 5 && late + 1 >= u(&es, "commands") / 40, "{es}");
     assert!(u(s, "late_discarded") >= u(&es, "late") - 1, "{s} vs {es}");
     assert!(u(s, "measurements_missing") >= u(&es, "late"));
 }
@@ -624,9 +628,22 @@ fn sigterm_ramps_to_safe_and_exits_0() {
     assert!(c.events.iter().any(|e| e.contains("\"signal\":true")));
     let last = c.samples.last().unwrap();
     assert_eq!((last.command_v, last.state), (0.0, 2));
-    // The ramp respects the slew limit (1e4 V/s = 10 V per period at 1 kHz).
+    // The ramp respects the slew limit (1e4 V/s = 10 V per period at 1 kHz):
+    // between two logged samples, 10 V per period between them (the kernel
+    // steps once per period it runs; a loaded machine's skipped periods and
+    // samples the logger dropped, counted in `log_dropped`, leave gaps).
     for w in c.samples.windows(2) {
-        assert!((w[1].command_v - w[0].command_v).abs() <= 10.0 + 1e-9);
+        let periods = f64::from(w[1].period - w[0].period);
+        let step = (w[1].command_v - w[0].command_v).abs();
+        assert!(
+            step <= 10.0 * periods + 1e-9,
+            "{step} V from period {} to {} ({} V to {} V), log_dropped {}",
+            w[0].period,
+            w[1].period,
+            w[0].command_v,
+            w[1].command_v,
+            r.summary["log_dropped"]
+        );
     }
 }
 
