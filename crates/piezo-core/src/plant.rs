@@ -25,7 +25,9 @@
 //!   the discontinuity of (7).
 //!
 //! Each sub-step carries error estimates and is redone shorter (or with the
-//! exact branch in the stages) where they exceed [`STEP_TOLERANCE_M`]
+//! exact branch in the stages) where they exceed their bounds
+//! ([`EMBEDDED_TOLERANCE_M`] for the method's embedded estimate,
+//! [`STEP_TOLERANCE_M`] for the hysteresis branch's)
 //! (docs/simulator.md, test `accuracy.rs` against an independent fine solution).
 //! The test `default_substeps_agree_with_16x_finer` checks the default against
 //! 16x finer sub-steps on every scenario of the reference file (within 1 nm;
@@ -201,9 +203,24 @@ struct Span {
 }
 
 /// Local error bound of one sub-step, in m of position (velocity errors count
-/// as position by `sqrt(m / k)`): a sub-step whose error estimate exceeds it is
-/// redone shorter (docs/simulator.md).
+/// as position by `sqrt(m / k)`): a sub-step whose hysteresis-branch estimate
+/// exceeds it is redone (docs/simulator.md); the method's embedded estimate,
+/// which overestimates the step's error, has its own bound
+/// [`EMBEDDED_TOLERANCE_M`].
 pub const STEP_TOLERANCE_M: f64 = 1e-11;
+
+/// Bound on the embedded estimate `h (k6 - k5)` of one sub-step, in m of
+/// position as [`STEP_TOLERANCE_M`]: that estimate is the error of a
+/// fourth-order combination of the stages while the step taken is of sixth
+/// order, so it overestimates the step's own error: measured at least 70x
+/// (median 435x) on the reference rig and 22x (median 192x) on a light, stiff
+/// stack wherever it exceeds a tenth of [`STEP_TOLERANCE_M`], on hard inputs
+/// (test
+/// `embedded_estimate_against_the_true_step_error`, which also asserts that every
+/// sub-step it accepts has a true error within [`STEP_TOLERANCE_M`]). The
+/// hysteresis branch's estimate, which is not pessimistic, is held to
+/// [`STEP_TOLERANCE_M`] itself (docs/simulator.md, "Error control").
+pub const EMBEDDED_TOLERANCE_M: f64 = 1e-10;
 
 /// Most sub-steps in one control period: the error control never spends more
 /// (a bounded cost); beyond it the period fails with [`SimError::StepLimit`].
@@ -678,13 +695,15 @@ impl SimulatedRig {
                     (step.unwrap_or(Step { state: s, rk_err_m: 0.0, branch_err_m: 0.0 }), true)
                 }
             };
-            let err = step.rk_err_m.max(step.branch_err_m);
-            if err > STEP_TOLERANCE_M && h_try > h_min {
-                if step.branch_err_m > STEP_TOLERANCE_M && step.rk_err_m <= STEP_TOLERANCE_M && !exact {
+            let rk_ratio = step.rk_err_m * (1.0 / EMBEDDED_TOLERANCE_M);
+            let branch_ratio = step.branch_err_m * (1.0 / STEP_TOLERANCE_M);
+            let err = rk_ratio.max(branch_ratio);
+            if err > 1.0 && h_try > h_min {
+                if branch_ratio > 1.0 && rk_ratio <= 1.0 && !exact {
                     // The quadratic branch is what falls short: the exact one.
                     exact = true;
                 } else {
-                    h = h_try * (0.9 * inv_fifth_root(err / STEP_TOLERANCE_M)).clamp(0.1, 0.9);
+                    h = h_try * (0.9 * inv_fifth_root(err)).clamp(0.1, 0.9);
                 }
                 work.rejected += 1;
                 continue;
@@ -711,7 +730,7 @@ impl SimulatedRig {
                 zero_reversals = 0;
                 if h_try < h_max {
                     // Longer again as far as the estimate allows.
-                    let grow = if err > 0.0 { 0.9 * inv_fifth_root(err / STEP_TOLERANCE_M) } else { 4.0 };
+                    let grow = if err > 0.0 { 0.9 * inv_fifth_root(err) } else { 4.0 };
                     h = (h_try * grow.clamp(1.0, 4.0)).max(h).min(h_max);
                 }
             }
@@ -988,6 +1007,124 @@ mod tests {
             let want = libm::pow(x, -0.2);
             assert!((inv_fifth_root(x) - want).abs() <= 1e-5 * want, "{x}");
             x *= 1.37;
+        }
+    }
+}
+
+#[cfg(test)]
+mod estimate_tests {
+    use super::*;
+
+    /// The embedded estimate of one sub-step against the sub-step's true error
+    /// (16 sub-steps of a sixteenth on the same branch, the same ODE), at every
+    /// period start of hard inputs, on the reference rig and a flexure stage.
+    fn ratios(rig: RigParams, commands: &[f64]) -> Vec<(f64, f64)> {
+        let mut sim = SimulatedRig::new(rig, ExternalForce::None, 0).expect("valid");
+        let p = rig.plant;
+        let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
+        let h_max = sim.substep_s;
+        let mut out = Vec::new();
+        for &c in commands {
+            let s = sim.state;
+            let u = sim.dac(c);
+            let w = cap * s.voltage_v + tr * s.x_m;
+            let r0 = sim.drive(s.voltage_v, s.v_m_per_s, u);
+            let dir = if r0 >= 0.0 { 1.0 } else { -1.0 };
+            if let Ok(branch) = sim.duhem.branch(s.v_h_v, w, dir) {
+                for k in [1.0, 0.5, 0.25, 0.125] {
+                    let h = h_max * k;
+                    let span =
+                        |t: f64, h: f64| Span { t, h, r6: decay(h * sim.inv_tau / 6.0), force_until: f64::INFINITY };
+                    let Ok(coarse) = sim.substep::<false, false>(&s, &branch, span(sim.time_s, h), u, None) else {
+                        continue;
+                    };
+                    let mut f = s;
+                    for i in 0..16 {
+                        let hi = h / 16.0;
+                        let t = sim.time_s + f64::from(i) * hi;
+                        f = sim.substep::<false, false>(&f, &branch, span(t, hi), u, None).expect("no watch").state;
+                    }
+                    let e = coarse.state;
+                    let true_err = (e.x_m - f.x_m).abs().max((e.v_m_per_s - f.v_m_per_s).abs() * sim.inv_omega);
+                    out.push((coarse.rk_err_m, true_err));
+                }
+            }
+            if sim.advance(c).is_err() {
+                break;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn embedded_estimate_against_the_true_step_error() {
+        let cfg = crate::config::Config::default_config().expect("default");
+        let reference = cfg.rig_params();
+        let mut flexure = reference;
+        flexure.plant.mass_kg = 0.1;
+        flexure.plant.stiffness_n_per_m = 2e6;
+        flexure.plant.damping_n_s_per_m = 45.0;
+        flexure.plant.transformer_ratio_n_per_v = 1.33;
+        flexure.plant.capacitance_f = 1e-5;
+        flexure.plant.hysteresis.a_f = 1.5e-5;
+        flexure.plant.hysteresis.b_f = 6e-6;
+        flexure.plant.hysteresis.alpha_per_v = 0.01;
+        flexure.amplifier.time_constant_s = 3e-5;
+        flexure.sample_time_s = 50e-6;
+        let mut cmds = vec![0.0; 5];
+        cmds.extend([40.0; 30]);
+        cmds.extend([10.0; 30]);
+        cmds.extend([25.0; 30]);
+        let mut seed = 7u64;
+        for i in 0..300 {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let r = (seed >> 11) as f64 / (1u64 << 53) as f64;
+            cmds.push(if i < 100 { 0.4 * f64::from(i) } else { 40.0 + 20.0 * (r - 0.5) });
+        }
+        let mut fcmds = vec![0.0; 5];
+        fcmds.extend([150.0; 40]);
+        fcmds.extend([-30.0; 40]);
+        fcmds.extend([60.0; 20]);
+        for _ in 0..100 {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let r = (seed >> 11) as f64 / (1u64 << 53) as f64;
+            fcmds.push(-30.0 + 180.0 * r);
+        }
+        let mut light = reference;
+        light.plant.mass_kg = 2e-3;
+        light.plant.stiffness_n_per_m = 1e8;
+        light.plant.damping_n_s_per_m = 45.0;
+        light.plant.transformer_ratio_n_per_v = 12.0;
+        light.plant.capacitance_f = 2e-6;
+        light.plant.hysteresis.a_f = 3e-6;
+        light.plant.hysteresis.b_f = 1e-6;
+        light.plant.hysteresis.alpha_per_v = 0.02;
+        light.amplifier.time_constant_s = 1e-5;
+        light.sample_time_s = 40e-6;
+        let scale = EMBEDDED_TOLERANCE_M / STEP_TOLERANCE_M;
+        for (name, rig, c) in [("reference", reference, &cmds), ("flexure", flexure, &fcmds), ("light", light, &fcmds)]
+        {
+            let v = ratios(rig, c);
+            assert!(v.len() > 400, "{name}: {} probes", v.len());
+            // Where the estimate matters, it overestimates the step's error by
+            // more than the factor between the two tolerances.
+            let mut r: Vec<f64> =
+                v.iter().filter(|(e, _)| *e > 0.1 * STEP_TOLERANCE_M).map(|(e, t)| e / t.max(1e-300)).collect();
+            r.sort_by(f64::total_cmp);
+            if let Some(&least) = r.first() {
+                assert!(least >= scale, "{name}: estimate only {least:.3e} x the true error");
+            }
+            // What is accepted has a true error within the step tolerance.
+            let accepted_true = v.iter().filter(|(e, _)| *e <= EMBEDDED_TOLERANCE_M).map(|p| p.1).fold(0.0, f64::max);
+            assert!(accepted_true <= STEP_TOLERANCE_M, "{name}: {accepted_true:.3e} m");
+            println!(
+                "{name}: {} probes, {} with estimate > 0.1 STEP_TOLERANCE_M; estimate / true error there: min {:.3e}, \
+                 median {:.3e}; largest true error where the estimate <= EMBEDDED_TOLERANCE_M: {accepted_true:.3e} m",
+                v.len(),
+                r.len(),
+                r.first().copied().unwrap_or(f64::NAN),
+                r.get(r.len() / 2).copied().unwrap_or(f64::NAN),
+            );
         }
     }
 }
