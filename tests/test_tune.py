@@ -257,8 +257,8 @@ def test_tuned_reference_rig_is_within_10_percent_of_the_defaults_on_every_exper
 
 def test_tuned_reference_rig_balances_the_position_law(reference_rig):
     # The position law is balanced between the compensated (e3) and the uncompensated (e4)
-    # closed loop: the chosen law's worse group is within the candidates' best (its summary says
-    # how far each is from the best among them), and the compensated loops keep the margins.
+    # closed loop (its summary says what it chose, against the search's law), and the compensated
+    # loops keep the margins (checked in _check_tuned).
     _, tuned, report = reference_rig
     assert tuning.position_scenarios(tuning.tomllib.loads(tuned)) == (
         ["e3_closed_loop_compensated"],

@@ -1548,7 +1548,7 @@ SIMULATED_PERIODS = 6_000_000
 EVALUATIONS_MIN, EVALUATIONS_MAX = 10, 200
 #: The simulator's work per control period the budgets in periods are stated for, in
 #: sub-steps (``simulate``'s ``substeps`` over the periods run; the reference rig takes
-#: 19.4, so a change of the simulator by a fifth leaves its budget as it is). Where the
+#: 14.6, 19.4 before the simulator's embedded error estimate got its own bound). Where the
 #: stage-1 design's scenario set takes more per period (a mode far above the Nyquist
 #: frequency: 83.5 for a 40 kHz mode at 10 kHz), every budget of the simulations (stage 2,
 #: the PID's and the learning's searches) shrinks in proportion, so that the simulated work,
@@ -1810,7 +1810,7 @@ def _stage_2(
             "stops short of the trade it balances)"
         )
     elif compensated and uncompensated:
-        values, balanced, k, summary = balance_position_law(ev, values, sim_text, compensated, uncompensated)
+        values, balanced, k, summary = balance_position_law(ev, values, sim_text, compensated, uncompensated, text)
         report.stage2_errors.update(balanced)
         report.simulations += k
         report.position_balance = summary
@@ -1844,17 +1844,29 @@ def position_scenarios(data: Mapping[str, Any]) -> Tuple[List[str], List[str]]:
     return out
 
 
-#: The balance of the position law after stage 2 (:func:`balance_position_law`): its integral
-#: gain ``K_u C D`` times ``BALANCE_GAIN_STEP ** j`` for ``|j| <= BALANCE_GAIN_STEPS`` ...
+#: The balance of the position law after stage 2 (:func:`balance_position_law`). Its shapes: the
+#: stage-2 law's ``C`` times each of ``BALANCE_SHAPE_FACTORS`` and its ``D`` times each of them
+#: (``K_u`` over both: the same integral gain ``K_u C D``, another proportional gain ``K_u (C + D)``
+#: and second-difference gain ``K_u``) ...
+BALANCE_SHAPE_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
+#: ... at each, the largest integral gain within the margins (``K_u`` scaled by the scan and
+#: bisection of stage 1 between these factors) and ``BALANCE_GAIN_STEPS`` steps of
+#: ``BALANCE_GAIN_STEP`` below it ...
+BALANCE_GAIN_RANGE = (0.2, 3.0)
 BALANCE_GAIN_STEP = 1.05
-BALANCE_GAIN_STEPS = 3
-#: ... at each, ``C`` traded against ``D`` at that integral gain (``C`` times these, ``D`` over them) ...
-BALANCE_TRADES = (1.0, 0.5, 2.0)
+BALANCE_GAIN_STEPS = 4
 #: ... each with the position-mode Q-filter's cut-off times ``BALANCE_Q_STEP ** i`` for
 #: ``i`` in ``BALANCE_Q_RANGE`` (a higher position gain couples more with the compensation,
-#: which a lower cut-off separates).
+#: which a lower cut-off separates), the one that gives the compensated scenarios the lowest error.
 BALANCE_Q_STEP = 1.25
 BALANCE_Q_RANGE = range(1, -4, -1)
+#: Candidates whose product of the two groups' errors (shortened runs) is within this fraction
+#: of the lowest are the finalists, run again at full length: the shortened runs' errors differ
+#: from the full-length ones by up to about 5 % (the compensated loop's most).
+BALANCE_FINALISTS = 0.05
+#: Finalists whose full-length product is within this fraction of the lowest are equally good
+#: (a change of the simulator within its accuracy moved e3 by 1.5 %): among them the most even split.
+BALANCE_TIE = 0.01
 #: The balance runs where stage 2's budget is at least this many scenario sets (the default is
 #: 200 at 10 kHz; a shorter search, e.g. ``--max-evaluations 4``, stops short of the trade).
 BALANCE_MIN_EVALUATIONS = 50
@@ -1870,32 +1882,40 @@ def balance_position_law(
     sim_text: str,
     compensated: List[str],
     uncompensated: List[str],
+    full_text: str,
 ) -> Tuple[Dict[str, Value], Dict[str, float], int, str]:
     """The position law balanced between the compensated and the uncompensated closed loop,
-    after stage 2 (whose sum of log errors is nearly flat along this trade, so where its
-    search stops along it is arbitrary).
+    after stage 2.
 
     The position law's integral gain ``K_u C D`` is what the two trade: a higher one rejects
     more of the hysteresis by feedback alone (the uncompensated scenarios, e4-type) but couples
-    more with the compensation (the compensated ones, e3-type). The candidates: ``K_u`` times
-    ``BALANCE_GAIN_STEP ** j``, ``|j| <= BALANCE_GAIN_STEPS``, at each ``C`` times and ``D``
-    over each factor of ``BALANCE_TRADES`` (the same integral gain, another proportional
-    gain), each with the position-mode Q-filter cut-off (``filter.position_compensation_cutoff_hz``,
-    which only the compensated loop has) times ``BALANCE_Q_STEP ** i``, ``i`` in
-    ``BALANCE_Q_RANGE``, that gives the compensated scenarios the lowest error; every candidate
-    within the margins (:meth:`_Evaluator.feasible`) and fault-free on the search's
-    (shortened) runs. Each group's error is the geometric mean of its scenarios' errors.
-    Chosen: the candidate whose worse group is closest to the best that group reaches among
-    the candidates, ``min max_g (error_g / min_candidates error_g)`` (ties: the smaller
-    change). The stage-2 result is a candidate. Returns the values, the chosen candidate's
-    errors, the simulated sets and a summary line."""
+    more with the compensation (the compensated ones, e3-type), which a lower position-mode
+    Q-filter cut-off separates again. Stage 2's single moves change one of the two at a time, and
+    its sum of log errors is nearly flat along the law's shapes at one integral gain, so where it
+    stops depends on the simulator's last digits. The candidates here do not: for each shape
+    (``C`` and ``D`` times each of :data:`BALANCE_SHAPE_FACTORS`, ``K_u`` over both) the largest
+    integral gain within the margins (:meth:`_Evaluator.feasible`; the scan and bisection of
+    stage 1 on ``K_u`` between the factors :data:`BALANCE_GAIN_RANGE`) and
+    :data:`BALANCE_GAIN_STEPS` steps of :data:`BALANCE_GAIN_STEP` below it, each with the
+    position-mode Q-filter cut-off (``filter.position_compensation_cutoff_hz``, which only the
+    compensated loop has) times ``BALANCE_Q_STEP ** i``, ``i`` in ``BALANCE_Q_RANGE``, that
+    gives the compensated scenarios the lowest error; every candidate fault-free on the search's
+    (shortened) runs. The stage-2 result is a candidate. Each group's error is the geometric
+    mean of its scenarios' errors, and a candidate's score the product of the two groups' (the
+    search's equal weights in log; it does not depend on how far the candidates reach along the
+    trade). The finalists, whose product is within :data:`BALANCE_FINALISTS` of the lowest, run
+    again at full length (``full_text``: the scenarios as configured). Chosen: among the
+    finalists whose full-length product is within :data:`BALANCE_TIE` of the lowest (equally
+    good), the one whose worse group is closest to the best that group reaches among them,
+    ``min max_g (error_g / min error_g)`` (ties: the smaller change). Returns the values, the
+    chosen candidate's errors (shortened runs), the simulated runs and a summary line."""
     k0, c0, d0 = (float(values[f"controller.{k}"]) for k in ("k_u", "c", "d"))  # type: ignore[arg-type]
     q0 = float(values["filter.position_compensation_cutoff_hz"])  # type: ignore[arg-type]
     runs = 0
 
-    def errors(trial: Mapping[str, Value], names: List[str]) -> Optional[Dict[str, float]]:
+    def errors(trial: Mapping[str, Value], names: List[str], text: str = sim_text) -> Optional[Dict[str, float]]:
         nonlocal runs
-        cfg = ev.config(sim_text, trial)
+        cfg = ev.config(text, trial)
         if cfg is None:
             return None
         runs += 1
@@ -1904,41 +1924,82 @@ def balance_position_law(
             return None
         return {n: r.error for n, r in res.items()}
 
-    candidates: List[Tuple[Tuple[int, float], Dict[str, Value], Dict[str, float], float, float]] = []
-    for j in range(-BALANCE_GAIN_STEPS, BALANCE_GAIN_STEPS + 1):
-        for t in BALANCE_TRADES:
-            law = {"controller.k_u": k0 * BALANCE_GAIN_STEP**j, "controller.c": c0 * t, "controller.d": d0 / t}
-            best: Optional[Tuple[float, Dict[str, Value], Dict[str, float]]] = None
-            for i in BALANCE_Q_RANGE:
-                trial = {**values, **law}
-                if i:
-                    q = _clip_below_nyquist(ev.stack, q0 * BALANCE_Q_STEP**i)
-                    trial["filter.position_compensation_cutoff_hz"] = q
-                if not ev.feasible(trial):
-                    continue
-                e = errors(trial, compensated)
-                if e is not None and (best is None or _geometric_mean(list(e.values())) < best[0]):
-                    best = (_geometric_mean(list(e.values())), trial, e)
-            if best is None:
+    # (change key, values, errors, compensated mean, uncompensated mean)
+    candidates: List[Tuple[Tuple[float, float], Dict[str, Value], Dict[str, float], float, float]] = []
+
+    def add(law: Mapping[str, Value], change: float) -> None:
+        best: Optional[Tuple[float, Dict[str, Value], Dict[str, float]]] = None
+        for i in BALANCE_Q_RANGE:
+            trial = {**values, **law}
+            if i:
+                q = _clip_below_nyquist(ev.stack, q0 * BALANCE_Q_STEP**i)
+                trial["filter.position_compensation_cutoff_hz"] = q
+            if not ev.feasible(trial):
                 continue
-            e_u = errors(best[1], uncompensated)  # the uncompensated loop has no position Q-filter
-            if e_u is not None:
-                mean_u = _geometric_mean(list(e_u.values()))
-                candidates.append(((j, t), best[1], {**best[2], **e_u}, best[0], mean_u))
+            e = errors(trial, compensated)
+            if e is not None and (best is None or _geometric_mean(list(e.values())) < best[0]):
+                best = (_geometric_mean(list(e.values())), trial, e)
+        if best is None:
+            return
+        e_u = errors(best[1], uncompensated)  # the uncompensated loop has no position Q-filter
+        if e_u is not None:
+            mean_u = _geometric_mean(list(e_u.values()))
+            k, c, d = (float(best[1][f"controller.{x}"]) for x in ("k_u", "c", "d"))  # type: ignore[arg-type]
+            moved = (change, abs(math.log(k * c * d / (k0 * c0 * d0))))
+            candidates.append((moved, best[1], {**best[2], **e_u}, best[0], mean_u))
+
+    add({}, 0.0)  # the stage-2 result
+    lo, hi = BALANCE_GAIN_RANGE
+    for fc in BALANCE_SHAPE_FACTORS:
+        for fd in BALANCE_SHAPE_FACTORS:
+            c, d, k = c0 * fc, d0 * fd, k0 / (fc * fd)
+
+            def law(g: float, c: float = c, d: float = d, k: float = k) -> Dict[str, Value]:
+                return {"controller.k_u": k * g, "controller.c": c, "controller.d": d}
+
+            largest = _largest_gain(
+                lambda g: any(ev.feasible({**values, **law(g), **q}) for q in _balance_q(ev.stack, q0)), lo, hi, 4
+            )
+            if largest <= 0.0:
+                continue
+            for j in range(BALANCE_GAIN_STEPS + 1):
+                add(law(largest * BALANCE_GAIN_STEP**-j), abs(math.log(fc)) + abs(math.log(fd)))
     if not candidates:  # cannot happen: the stage-2 result is feasible and fault-free
         return values, {}, runs, "kept the search's law (no candidate)"
-    best_c = min(c[3] for c in candidates)
-    best_u = min(c[4] for c in candidates)
-    (j, t), chosen, errs, e_c, e_u = min(
-        candidates, key=lambda c: (max(c[3] / best_c, c[4] / best_u), abs(c[0][0]), abs(math.log(c[0][1])))
-    )
+    lowest = min(c[3] * c[4] for c in candidates)
+    finalists = []  # (candidate, full-length compensated mean, uncompensated mean)
+    for cand in candidates:
+        if cand[3] * cand[4] > lowest * (1.0 + BALANCE_FINALISTS):
+            continue
+        full_c, full_u = errors(cand[1], compensated, full_text), errors(cand[1], uncompensated, full_text)
+        if full_c is not None and full_u is not None:
+            finalists.append((cand, _geometric_mean(list(full_c.values())), _geometric_mean(list(full_u.values()))))
+    if not finalists:  # every finalist faults at full length: the search's law, as it was
+        return values, {}, runs, "kept the search's law (no finalist runs at full length without a fault)"
+    lowest_full = min(f[1] * f[2] for f in finalists)
+    tied = [f for f in finalists if f[1] * f[2] <= lowest_full * (1.0 + BALANCE_TIE)]
+    best_c = min(f[1] for f in tied)
+    best_u = min(f[2] for f in tied)
+    cand, f_c, f_u = min(tied, key=lambda f: (max(f[1] / best_c, f[2] / best_u), f[0][0]))
+    _, chosen, errs, e_c, e_u = cand
+    k, c, d = (float(chosen[k]) for k in ("controller.k_u", "controller.c", "controller.d"))  # type: ignore[arg-type]
     q = float(chosen["filter.position_compensation_cutoff_hz"])  # type: ignore[arg-type]
+    e_c0, e_u0 = candidates[0][3], candidates[0][4]
     summary = (
-        f"K_u C D x {BALANCE_GAIN_STEP**j:.3g}, C x {t:g}, D / {t:g}, position Q-filter {q:.4g} Hz (was "
-        f"{q0:.4g}): compensated x {e_c / best_c:.3f}, uncompensated x {e_u / best_u:.3f} of the best of "
-        f"{len(candidates)} laws"
+        f"K_u C D x {k * c * d / (k0 * c0 * d0):.3g}, C x {c / c0:g}, D x {d / d0:g}, position Q-filter "
+        f"{q:.4g} Hz (was {q0:.4g}): compensated x {e_c / e_c0:.3f}, uncompensated x {e_u / e_u0:.3f} of "
+        f"the search's law (shortened runs); {len(finalists)} finalists of {len(candidates)} candidates, "
+        f"{len(tied)} within {BALANCE_TIE:.0%} of the lowest product at full length ({f_c:.4g} and {f_u:.4g})"
     )
     return chosen, errs, runs, summary
+
+
+def _balance_q(stack: Stack, q0: float) -> List[Dict[str, Value]]:
+    """The position-mode Q-filter cut-offs the balance tries (:data:`BALANCE_Q_RANGE`)."""
+    return [
+        {"filter.position_compensation_cutoff_hz": _clip_below_nyquist(stack, q0 * BALANCE_Q_STEP**i) if i else q0}
+        for i in BALANCE_Q_RANGE
+    ]
 
 
 def _only_scenarios(text: str, data: Mapping[str, Any], keep: List[str]) -> str:
