@@ -22,12 +22,41 @@ def test_simulate_arrays(default_config):
         assert np.all(np.isfinite(a)), name
     settings = {"scenario", "mode", "compensation", "feedforward", "seed", "sample_time_s"}
     assert set(run) == set(piezo_smc.RECORD_FIELDS) | {"first_fault", "first_fault_time_s", "substeps"} | settings
-    # The simulator's work: at least the configured sub-steps in every period, deterministic.
-    assert isinstance(run["substeps"], int) and run["substeps"] >= n * default_config.to_dict()["simulator"]["substeps"]
+    # The simulator's work with the default scheme ("runge_kutta"): at least the configured
+    # sub-steps in every period, deterministic.
+    substeps = default_config.to_dict()["simulator"]["substeps"]
+    assert default_config.to_dict()["simulator"]["scheme"] == "runge_kutta"
+    assert isinstance(run["substeps"], int) and run["substeps"] >= n * substeps
     assert piezo_smc.simulate(default_config, E3)["substeps"] == run["substeps"]
     assert run["scenario"] == E3 and run["sample_time_s"] == default_config.sample_time_s
     assert run["first_fault"] is None and run["first_fault_time_s"] is None
     assert np.allclose(np.diff(run["time_s"]), default_config.sample_time_s)
+
+
+def test_simulate_taylor_scheme(default_config):
+    """`simulator.scheme = "taylor"`: Taylor steps are longer than `Ts / simulator.substeps`
+    (docs/simulator.md), so at least one step a period and at most the configured sub-steps
+    and the reversals' splits (about two a period on e3), fewer than the default scheme's;
+    deterministic. Closing the loop turns the schemes' sub-nanometre difference into tens of
+    nanometres (docs/simulator.md, "Why not two closed-loop runs"), so the closed loop's
+    rms error is compared, within 10 % of the default scheme's."""
+    taylor = default_config.replace({"simulator.scheme": "taylor"})
+    assert taylor.to_dict()["simulator"]["scheme"] == "taylor"
+    assert taylor != default_config
+    n = taylor.scenario_info(E3)["periods"]
+    substeps = taylor.to_dict()["simulator"]["substeps"]
+    run = simulate(taylor, E3)
+    default = simulate(default_config, E3)
+    assert isinstance(run["substeps"], int) and n <= run["substeps"] <= n * (substeps + 3)
+    assert run["substeps"] < default["substeps"]
+    assert simulate(taylor, E3)["substeps"] == run["substeps"]
+    assert np.all(np.isfinite(run["x_m"])) and run["first_fault"] is None
+    after = run["time_s"] >= taylor.scenario_info(E3)["metric_from_s"]
+    rms = float(np.sqrt(np.mean((run["reference"] - run["x_m"])[after] ** 2)))
+    rms_default = float(np.sqrt(np.mean((default["reference"] - default["x_m"])[after] ** 2)))
+    assert abs(rms - rms_default) <= 0.1 * rms_default, (rms, rms_default)
+    with pytest.raises(ConfigError, match=r"simulator\.scheme.*runge_kutta.*taylor"):
+        default_config.replace({"simulator.scheme": "euler"})
 
 
 def test_simulate_releases_gil(default_config):

@@ -89,6 +89,8 @@ INTEGER_KEYS = {
     "limits.stale_after_periods": (1, 2**32 - 1),
     "learning.lead_periods": (0, 2048),
 }
+# Enumerated string keys and their documented values (docs/config.md).
+ENUM_KEYS = {"simulator.scheme": ("runge_kutta", "taylor")}
 # Tables that may be left out, and keys with a documented default (docs/config.md).
 OPTIONAL_TABLES = {"force_controller", "filter", "limits", "simulator", "sensors.voltage"}
 # Tables that may be left out but whose keys are required when they are there.
@@ -241,6 +243,9 @@ def judge(doc: Dict[str, Any]) -> Verdict:
                 vals = [out.number(full, x, RANGES.get(full)) for x in v]
                 if None not in vals and not vals[0] < vals[1]:
                     out.bad(full, "min not below max")
+            elif full in ENUM_KEYS:
+                if not isinstance(v, str) or v not in ENUM_KEYS[full]:
+                    out.bad(full, f"not one of {ENUM_KEYS[full]}: {v!r}")
             elif isinstance(ref, bool) or isinstance(ref, str):
                 if type(v) is not type(ref):
                     out.bad(full, "wrong type")

@@ -13,7 +13,9 @@ located as an event, on inputs the shipped scenarios never give: steps within on
 noise to the Nyquist frequency, a closed-loop run's commands, a force ramp. Nothing of the
 simulator's own code (its branch inversion, its Runge-Kutta stages, its error control) is
 used: only ``piezo_smc.replay``'s output, the true state at every period start, is compared.
-The requirement of docs/simulator.md: within 1 nm of position at every period.
+The requirement of docs/simulator.md: within 1 nm of position at every period, with both
+schemes of the simulator (``simulator.scheme``, "runge_kutta" and "taylor"); the independent
+solution of an input is computed once for both.
 """
 
 from __future__ import annotations
@@ -153,11 +155,19 @@ def replayed(cfg, commands, force=None, **rig):
         return ps.replay(cfg, commands[:k], None if force is None else force[:k], **rig)["x_m"], k
 
 
+# The independent solutions by input (the schemes share the model's parameters).
+_INDEPENDENT: dict = {}
+
+
 def compare(cfg, commands, force=None, plant=None, sample_time_s=None):
     """Largest position difference over the periods both ran, and both ill-posed periods."""
     commands = np.asarray(commands, dtype=float)
     ours, ours_ill = replayed(cfg, commands, force, plant=plant, sample_time_s=sample_time_s)
-    theirs, theirs_ill = independent(Model(cfg, plant, sample_time_s), commands, force)
+    key = (commands.tobytes(), None if force is None else np.asarray(force, float).tobytes())
+    key += (repr(sorted((plant or {}).items())), sample_time_s)
+    if key not in _INDEPENDENT:
+        _INDEPENDENT[key] = independent(Model(cfg, plant, sample_time_s), commands, force)
+    theirs, theirs_ill = _INDEPENDENT[key]
     n = min(len(ours), len(theirs))
     return float(np.max(np.abs(ours[:n] - theirs[:n]))), ours_ill, theirs_ill
 
@@ -179,9 +189,9 @@ OTHER_STACKS = {
 }
 
 
-@pytest.fixture(scope="module")
-def cfg():
-    return ps.Config.default()
+@pytest.fixture(scope="module", params=["runge_kutta", "taylor"])
+def cfg(request):
+    return ps.Config.default().replace({"simulator.scheme": request.param})
 
 
 def test_steps_within_one_period(cfg):

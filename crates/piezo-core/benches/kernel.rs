@@ -4,7 +4,9 @@
 //! plant alone a plain classical RK4 of the same plant (`baseline/plain_rk4.rs`)
 //! at the steps per period it needs for 1 nm on e3's commands
 //! (`cargo run --release -p piezo-core --example plain_rk4`), beside the
-//! simulator replaying the same commands.
+//! simulator replaying the same commands, with its default scheme
+//! (`simulator_period_e3_open_loop`) and with `simulator.scheme = "taylor"`
+//! (`simulator_period_e3_open_loop_taylor`).
 //! `cargo bench -p piezo-core`
 
 #![allow(missing_docs)]
@@ -14,6 +16,7 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion};
 use piezo_core::config::Config;
 use piezo_core::discrete::Mechanics;
+use piezo_core::params::Scheme;
 use piezo_core::plant::SimulatedRig;
 use piezo_core::reference::Signal;
 use piezo_core::{Kernel, Measurement, Mode, Setpoint, Simulation};
@@ -97,6 +100,20 @@ fn plant(c: &mut Criterion) {
         b.iter(|| {
             if i == commands.len() {
                 (i, sim) = (0, SimulatedRig::new(rig, sc.external_force, 0).expect("valid"));
+            }
+            sim.advance(black_box(commands[i])).expect("runs");
+            i += 1;
+            black_box(sim.state().x_m)
+        })
+    });
+    let mut taylor = rig;
+    taylor.simulator.scheme = Scheme::Taylor;
+    let mut i = 0usize;
+    let mut sim = SimulatedRig::new(taylor, sc.external_force, 0).expect("valid");
+    c.bench_function("simulator_period_e3_open_loop_taylor", |b| {
+        b.iter(|| {
+            if i == commands.len() {
+                (i, sim) = (0, SimulatedRig::new(taylor, sc.external_force, 0).expect("valid"));
             }
             sim.advance(black_box(commands[i])).expect("runs");
             i += 1;

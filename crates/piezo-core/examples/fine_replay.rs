@@ -4,7 +4,8 @@
 //! commands of each closed-loop run are replayed open-loop through both, and
 //! the largest position difference at the period starts is printed, with the
 //! simulator's wall time per period (docs/simulator.md, "Accuracy").
-//! `cargo run --release -p piezo-core --example fine_replay -- [n] [substeps]`
+//! `cargo run --release -p piezo-core --example fine_replay -- [n] [substeps] [scheme]`
+//! (`scheme`: `runge_kutta`, the default, or `taylor`; `simulator.scheme`)
 use std::time::Instant;
 
 use piezo_core::config::Config;
@@ -16,6 +17,10 @@ mod fine;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut cfg = Config::default_config()?;
+    if let Some(name) = std::env::args().nth(3) {
+        cfg.simulator.scheme =
+            piezo_core::params::Scheme::from_name(&name).ok_or("scheme: expected `runge_kutta` or `taylor`")?;
+    }
     if let Some(k) = std::env::args().nth(2) {
         cfg.simulator.substeps = k.parse()?;
     }

@@ -3,9 +3,12 @@
 //! at 36 steps per period, for instruction counts with
 //! `valgrind --tool=callgrind --toggle-collect='*advance_count*'` (simulator) or
 //! `--toggle-collect='*plain_count*'` (baseline): per simulated period, the
-//! count divided by the periods printed.
-//! `cargo run --release -p piezo-core --example sim_period_count -- [scenario] [repeats]`
+//! count divided by the periods printed. The simulator runs with the scheme
+//! given (`runge_kutta`, the default, or `taylor`; `simulator.scheme`) on the
+//! commands of the default configuration's closed loop.
+//! `cargo run --release -p piezo-core --example sim_period_count -- [scenario] [repeats] [scheme]`
 use piezo_core::config::Config;
+use piezo_core::params::Scheme;
 use piezo_core::plant::SimulatedRig;
 
 #[allow(dead_code, missing_docs)]
@@ -19,17 +22,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = Config::default_config()?;
     let name = std::env::args().nth(1).unwrap_or_else(|| "e3_closed_loop_compensated".into());
     let repeats: usize = std::env::args().nth(2).map(|s| s.parse()).transpose()?.unwrap_or(1);
+    let scheme = std::env::args().nth(3).unwrap_or_else(|| "runge_kutta".into());
+    let scheme = Scheme::from_name(&scheme).ok_or("scheme: expected `runge_kutta` or `taylor`")?;
     let sc = cfg.scenario(&name)?.scenario();
+    let mut rig = cfg.rig_params();
+    rig.simulator.scheme = scheme;
     let mut commands = Vec::new();
     piezo_core::scenario::run(cfg.rig_params(), cfg.kernel_params(), &sc, |r| commands.push(r.voltage_command_v))?;
     let (mut x, mut y) = (0.0, 0.0);
     for _ in 0..repeats {
-        let mut sim = SimulatedRig::new(cfg.rig_params(), sc.external_force, 0)?;
+        let mut sim = SimulatedRig::new(rig, sc.external_force, 0)?;
         x += advance_count(&mut sim, &commands)?;
         let mut p = plain_rk4::PlainRk4::new(cfg.rig_params());
         y += plain_count(&mut p, &commands);
     }
-    println!("{} periods, {x} {y}", commands.len() * repeats);
+    println!("{} periods, {x} {y} ({})", commands.len() * repeats, scheme.name());
     Ok(())
 }
 

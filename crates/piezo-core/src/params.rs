@@ -543,13 +543,48 @@ impl Default for LimitsParams {
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
 pub struct SimulatorParams {
-    /// Runge-Kutta sub-steps per control period.
+    /// The simulator's time unit `Ts / substeps`: the longest Runge-Kutta
+    /// sub-step, and the spacing of a Taylor step's checks for a reversal
+    /// (`docs/simulator.md`).
     pub substeps: u32,
+    /// How the mechanics are integrated between reversals of the hysteresis
+    /// (`simulator.scheme`, `docs/simulator.md`).
+    pub scheme: Scheme,
 }
 
 impl Default for SimulatorParams {
     fn default() -> Self {
-        Self { substeps: DEFAULT_SUBSTEPS }
+        Self { substeps: DEFAULT_SUBSTEPS, scheme: Scheme::RungeKutta }
+    }
+}
+
+/// The simulator's integration scheme for the mechanics (`simulator.scheme`,
+/// `docs/simulator.md`, "Schemes").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(Deserialize), serde(rename_all = "snake_case"))]
+pub enum Scheme {
+    /// `"runge_kutta"` (the default): Butcher's sixth-order Runge-Kutta
+    /// sub-steps of at most `Ts / substeps` everywhere.
+    #[default]
+    RungeKutta,
+    /// `"taylor"`: between reversals, without a contact or a prescribed force of
+    /// the environment, Taylor steps of the position as long as their estimate
+    /// allows; the Runge-Kutta sub-steps elsewhere.
+    Taylor,
+}
+
+impl Scheme {
+    /// Lower-case name, as in configuration files.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Scheme::RungeKutta => "runge_kutta",
+            Scheme::Taylor => "taylor",
+        }
+    }
+
+    /// The scheme of a lower-case name ([`Scheme::name`]), None for another.
+    pub fn from_name(name: &str) -> Option<Self> {
+        [Scheme::RungeKutta, Scheme::Taylor].into_iter().find(|s| s.name() == name)
     }
 }
 

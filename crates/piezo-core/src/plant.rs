@@ -7,31 +7,44 @@
 //!
 //! The state `[x, x', v, v_h]` (position, velocity, amplifier output, hysteresis
 //! voltage; the charge follows from `q = C (v - v_h) + T x`) is advanced over
-//! `simulator.substeps` equal sub-steps of each control period, the command held
-//! over the period (zero-order hold). With a loop delay (`loop.delay_s`) the
+//! each control period in steps, the command held over the period (zero-order
+//! hold); `simulator.substeps` sets the time unit `H = Ts / substeps` of the
+//! steps (the longest Runge-Kutta sub-step, the spacing of a Taylor step's
+//! checks for a reversal). With a loop delay (`loop.delay_s`) the
 //! period is two spans with held commands, `[0, delay_s)` with the previous
-//! command and `[delay_s, Ts)` with the new one, each in sub-steps no longer
-//! than `Ts / substeps`:
+//! command and `[delay_s, Ts)` with the new one:
 //!
 //! * the amplifier `v' = (u - v) / tau` is solved exactly;
 //! * the hysteresis is not integrated in time: (7) is rate-independent, so along
 //!   a motion of one direction `v_h` is a function of the charge drive
 //!   `w = C v + T x` alone, which [`crate::duhem::Branch`] evaluates to rounding;
 //! * the mechanics take one step of Butcher's seven-stage sixth-order
-//!   Runge-Kutta method per sub-step, with `v_h(w)` inside;
-//! * a reversal (the drive `r = w'` changes sign) is located inside the sub-step
-//!   (the root of the cubic through `r` and `r'` at both ends), and the rest of
+//!   Runge-Kutta method per sub-step, with `v_h(w)` inside (`simulator.scheme =
+//!   "runge_kutta"`, the default); with `simulator.scheme = "taylor"`
+//!   ([`crate::params::Scheme`]) they take Taylor steps between reversals where
+//!   there is no contact and no prescribed force of the environment: the
+//!   position's Taylor polynomial from the recurrence of the mechanics on the
+//!   branch to second order, as long as its last terms allow within
+//!   [`TAYLOR_TOLERANCE_M`], and the Runge-Kutta sub-steps elsewhere (and where
+//!   the branch to second order falls short);
+//! * a reversal (the drive `r = w'` changes sign) is located inside the step
+//!   (the zero of the Taylor polynomial's drive, or of the cubic through `r` and
+//!   `r'` at both ends of a Runge-Kutta sub-step), and the rest of
 //!   the sub-step restarts on a new branch the other way, so no step straddles
 //!   the discontinuity of (7).
 //!
-//! Each sub-step carries error estimates and is redone shorter (or with the
+//! Each Runge-Kutta sub-step carries error estimates and is redone shorter (or with the
 //! exact branch in the stages) where they exceed their bounds
 //! ([`EMBEDDED_TOLERANCE_M`] for the method's embedded estimate,
-//! [`STEP_TOLERANCE_M`] for the hysteresis branch's)
+//! [`STEP_TOLERANCE_M`] for the hysteresis branch's); a Taylor step (scheme
+//! `"taylor"`) is as long
+//! as its estimate allows, and hands the span to Runge-Kutta sub-steps with the
+//! exact branch where the branch's estimate exceeds [`STEP_TOLERANCE_M`]
 //! (docs/simulator.md, test `accuracy.rs` against an independent fine solution).
 //! The test `default_substeps_agree_with_16x_finer` checks the default against
 //! 16x finer sub-steps on every scenario of the reference file (within 1 nm;
-//! measured 0.25-0.46 nm at the default 13). See `docs/simulator.md`.
+//! measured 0.25-0.46 nm at the default 13 with the default scheme).
+//! See `docs/simulator.md`.
 
 use rand_core::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -39,7 +52,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 
 use crate::duhem::{Branch, Duhem, DuhemError};
 use crate::kernel::Measurement;
-use crate::params::{ParamError, RigParams};
+use crate::params::{ParamError, RigParams, Scheme};
 use crate::reference::{Reference, Signal};
 
 #[cfg(feature = "serde")]
@@ -297,6 +310,70 @@ impl ForceRamp {
     }
 }
 
+/// Degree of the Taylor polynomial of the position in a Taylor step
+/// (docs/simulator.md, "Scheme").
+const TAYLOR_DEGREE: usize = 14;
+
+/// The length of the Taylor step's arrays (room for the unrolled recurrence).
+const TAYLOR_ARRAY: usize = 17;
+
+/// Bound on a Taylor step's truncation estimate (its last two terms), in m of
+/// position as [`STEP_TOLERANCE_M`]: a tenth of it. The step length goes with
+/// the 16th root of the bound, so the margin costs little (a tenth: 14 %).
+pub const TAYLOR_TOLERANCE_M: f64 = 0.1 * STEP_TOLERANCE_M;
+
+/// Per-rig constants of the Taylor step: the time unit `H = Ts / substeps`,
+/// `(-H / tau)^n / n!` (the amplifier's exponential) and `1 / ((n + 1) (n + 2))`.
+#[derive(Debug, Clone, Copy)]
+struct TaylorConsts {
+    unit_s: f64,
+    amp: [f64; TAYLOR_DEGREE + 1],
+    inv_nn: [f64; TAYLOR_DEGREE + 1],
+}
+
+impl TaylorConsts {
+    fn new(unit_s: f64, tau_s: f64) -> Self {
+        let mut amp = [1.0; TAYLOR_DEGREE + 1];
+        let mut inv_nn = [0.0; TAYLOR_DEGREE + 1];
+        let l = -unit_s / tau_s;
+        for n in 1..=TAYLOR_DEGREE {
+            amp[n] = amp[n - 1] * l / n as f64;
+        }
+        for (n, v) in inv_nn.iter_mut().enumerate() {
+            *v = 1.0 / ((n as f64 + 1.0) * (n as f64 + 2.0));
+        }
+        Self { unit_s, amp, inv_nn }
+    }
+}
+
+/// Horner's rule for `sum c[n] th^n` over `c[lo..=hi]`, as `sum c[lo + k] th^k`.
+#[inline(always)]
+fn horner(c: &[f64; TAYLOR_ARRAY], lo: usize, th: f64) -> f64 {
+    let mut acc = c[TAYLOR_DEGREE];
+    let mut n = TAYLOR_DEGREE;
+    while n > lo {
+        n -= 1;
+        acc = acc * th + c[n];
+    }
+    acc
+}
+
+/// `y^(1/n)` for `y > 0` to about 1 % (the exponent bits as `log2 y`, then
+/// one Newton step on `z^n = y`), `inf` for `y = inf`: a first guess of a Taylor
+/// step's length, which the step's estimate then checks.
+#[inline(always)]
+fn root_guess(y: f64, n: f64) -> f64 {
+    if !(y < 1.0e300) {
+        return f64::INFINITY;
+    }
+    let y = y.max(1.0e-300);
+    const ONE: f64 = (1023i64 << 52) as f64;
+    let l = y.to_bits() as i64 as f64 - ONE;
+    let z = f64::from_bits((ONE + l / n) as i64 as u64);
+    let zn1 = z.powi(n as i32 - 1);
+    z * (1.0 - 1.0 / n) + y / (n * zn1)
+}
+
 /// The simulated rig.
 #[derive(Debug, Clone)]
 pub struct SimulatedRig {
@@ -315,6 +392,7 @@ pub struct SimulatedRig {
     drive_floor: f64,
     substep_s: f64,
     r6: f64,
+    taylor: TaylorConsts,
     branch: Option<Branch>,
     work: StepCount,
 }
@@ -322,11 +400,12 @@ pub struct SimulatedRig {
 /// The work of the error control in the last control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StepCount {
-    /// Sub-steps taken (accepted).
+    /// Steps taken (accepted): Taylor steps and Runge-Kutta sub-steps.
     pub accepted: u32,
-    /// Sub-steps redone shorter or with the exact branch.
+    /// Steps redone: Runge-Kutta sub-steps shorter or with the exact branch, a
+    /// Taylor step with the exact branch in Runge-Kutta sub-steps.
     pub rejected: u32,
-    /// Sub-steps that ended at a reversal of the hysteresis.
+    /// Steps that ended at a reversal of the hysteresis.
     pub reversals: u32,
     /// The length the error control proposes for the next sub-step, in s.
     pub next_step_s: f64,
@@ -365,6 +444,7 @@ impl SimulatedRig {
                 / params.sample_time_s,
             substep_s,
             r6: libm::exp(-substep_s / (6.0 * params.amplifier.time_constant_s)),
+            taylor: TaylorConsts::new(substep_s, params.amplifier.time_constant_s),
             branch: None,
             work: StepCount { next_step_s: substep_s, ..StepCount::default() },
         };
@@ -585,6 +665,191 @@ impl SimulatedRig {
         })
     }
 
+    /// One Taylor step from `s` under command `u` on `branch` with the branch to
+    /// second order (as [`SimulatedRig::substep`]'s stages) and the external
+    /// force `force = (F, F')` linear over the step: the position's Taylor
+    /// polynomial of degree [`TAYLOR_DEGREE`] from the recurrence of the
+    /// mechanics (the amplifier's exponential and the square of the branch's
+    /// increment by their series), as long as its last two terms allow within
+    /// [`TAYLOR_TOLERANCE_M`] and at most `remaining`. With `watch` (as
+    /// [`SimulatedRig::substep`]) the drive `r = C v' + T x'` of the polynomial is
+    /// checked at least every `2 Ts / (3 substeps)`, and a step that sees it turn
+    /// against `dir` ends where it crosses zero (`reversal`). None where the
+    /// polynomial does not serve (non-finite, or too short a step): the caller
+    /// takes Runge-Kutta sub-steps.
+    #[inline(always)]
+    fn taylor_step(
+        &self,
+        s: &PlantState,
+        branch: &Branch,
+        u: f64,
+        remaining: f64,
+        force: (f64, f64),
+        watch: Option<(f64, f64, f64)>,
+    ) -> Option<(Step, f64, bool)> {
+        const N: usize = TAYLOR_DEGREE;
+        let tc = &self.taylor;
+        let hh = tc.unit_s;
+        let p = &self.params.plant;
+        let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
+        let inv_m = self.inv_mass;
+        let t_m = tr * inv_m;
+        let h2 = hh * hh;
+        // In the time unit H: X_n = x_n H^n, the recurrence
+        // (n + 1)(n + 2) X_{n+2} = H^2 (t_m (V_n - U_n - c2 S_n) - k_m X_n - F_n / m) - H c_m (n + 1) X_{n+1}
+        // with U the branch's increment (w - w0) / D0 and S = U^2.
+        let (pp, qq, rr, gg) =
+            (h2 * t_m, h2 * p.stiffness_n_per_m * inv_m, hh * p.damping_n_s_per_m * inv_m, h2 * inv_m);
+        let (w0, v_h0, inv_d0, c2) = branch.quadratic();
+        let dv = s.voltage_v - u;
+        let mut x = [0.0; TAYLOR_ARRAY];
+        let mut w = [0.0; TAYLOR_ARRAY];
+        let mut uu = [0.0; TAYLOR_ARRAY];
+        x[0] = s.x_m;
+        x[1] = s.v_m_per_s * hh;
+        // n = 0 and 1.
+        w[0] = cap * s.voltage_v + tr * x[0];
+        uu[0] = (w[0] - w0) * inv_d0;
+        x[2] = (pp * (s.voltage_v - v_h0 - uu[0] - c2 * (uu[0] * uu[0])) - qq * x[0] - rr * x[1] - gg * force.0)
+            * tc.inv_nn[0];
+        let v1 = dv * tc.amp[1];
+        w[1] = cap * v1 + tr * x[1];
+        uu[1] = w[1] * inv_d0;
+        x[3] = (pp * (v1 - uu[1] - c2 * (2.0 * uu[0] * uu[1])) - qq * x[1] - rr * 2.0 * x[2] - gg * hh * force.1)
+            * tc.inv_nn[1];
+        // Unrolled (constant bounds of the convolution S_n = sum U_i U_{n-i}).
+        macro_rules! term {
+            ($($n:literal)*) => {$(
+                if $n <= N - 2 {
+                    const K: usize = $n;
+                    let vn = dv * tc.amp[K];
+                    let wn = cap * vn + tr * x[K];
+                    w[K] = wn;
+                    let un = wn * inv_d0;
+                    uu[K] = un;
+                    let mut sn = 0.0;
+                    for i in 0..K.div_ceil(2) {
+                        sn += uu[i] * uu[K - i];
+                    }
+                    sn *= 2.0;
+                    if K % 2 == 0 {
+                        sn += uu[K / 2] * uu[K / 2];
+                    }
+                    x[K + 2] = (pp * (vn - un - c2 * sn) - qq * x[K] - rr * (K as f64 + 1.0) * x[K + 1]) * tc.inv_nn[K];
+                }
+            )*};
+        }
+        term!(2 3 4 5 6 7 8 9 10 11 12 13 14);
+        for n in N - 1..=N {
+            w[n] = cap * dv * tc.amp[n] + tr * x[n];
+        }
+        // The step: the last two terms of the position and of the velocity (as
+        // position by sqrt(m / k)) within the bound.
+        let kappa = self.inv_omega / hh;
+        let nf = N as f64;
+        let (cn, cn1) = (x[N].abs(), x[N - 1].abs());
+        if !(cn.is_finite() && cn1.is_finite()) {
+            return None;
+        }
+        let est = |th: f64| {
+            let p2 = th.powi(N as i32 - 2);
+            let (p1, p0) = (p2 * th, p2 * th * th);
+            (cn * p0 + cn1 * p1).max(kappa * (nf * cn * p1 + (nf - 1.0) * cn1 * p2))
+        };
+        let tol = TAYLOR_TOLERANCE_M;
+        let th_a = root_guess(tol / (2.0 * cn * (nf * kappa).max(1.0)), nf);
+        let th_b = root_guess(tol / (2.0 * cn1 * ((nf - 1.0) * kappa).max(1.0)), nf - 1.0);
+        let rest = remaining / hh;
+        let mut th = th_a.min(th_b);
+        if rest - th < 1.0e-3 * (self.substep_s / hh) {
+            th = rest;
+        }
+        let mut tries = 0;
+        while est(th) > tol {
+            th *= 0.8;
+            tries += 1;
+            if tries > 8 {
+                return None;
+            }
+        }
+        if !(th > 1.0e-3) {
+            return None;
+        }
+        // The drive in units of 1 / H: sum d_k th^k, d_k = (k + 1) W_{k+1}.
+        let mut reversal = false;
+        if let Some((_, dir, floor)) = watch {
+            let mut d = [0.0; TAYLOR_ARRAY];
+            for k in 0..N {
+                d[k] = (k as f64 + 1.0) * w[k + 1] * dir;
+            }
+            let g = |th: f64| horner(&d, 0, th);
+            let fl = -floor * hh;
+            let checks = libm::ceil(th * 1.5).clamp(1.0, 64.0);
+            let mut lo = 0.0;
+            let mut i = 1.0;
+            while i <= checks {
+                let tj = th * i / checks;
+                let gj = g(tj);
+                if gj < fl {
+                    // The first zero in (lo, tj]: regula falsi (Illinois).
+                    let (mut a, mut b) = (lo, tj);
+                    let (mut ga, mut gb) = (g(a), gj);
+                    if ga <= 0.0 {
+                        th = a;
+                    } else {
+                        let mut side = 0;
+                        for _ in 0..60 {
+                            let c = (a * gb - b * ga) / (gb - ga);
+                            let gc = g(c);
+                            if gc > 0.0 {
+                                (a, ga) = (c, gc);
+                                if side == -1 {
+                                    gb *= 0.5;
+                                }
+                                side = -1;
+                            } else {
+                                (b, gb) = (c, gc);
+                                if side == 1 {
+                                    ga *= 0.5;
+                                }
+                                side = 1;
+                            }
+                            if b - a <= 1.0e-13 * tj || gc == 0.0 {
+                                break;
+                            }
+                        }
+                        th = b;
+                    }
+                    reversal = true;
+                    break;
+                }
+                lo = tj;
+                i += 1.0;
+            }
+        }
+        let h = th * hh;
+        let x_end = horner(&x, 0, th);
+        let mut acc = nf * x[N];
+        for n in (1..N).rev() {
+            acc = acc * th + n as f64 * x[n];
+        }
+        let xd_end = acc / hh;
+        let v_end = u + dv * decay(h * self.inv_tau);
+        let w_end = cap * v_end + tr * x_end;
+        let v_h_end = branch.v_h(w_end);
+        let ue = (w_end - w0) * inv_d0;
+        let branch_err_m = (v_h0 + ue + c2 * ue * ue - v_h_end).abs() * t_m * 0.5 * h * h;
+        Some((
+            Step {
+                state: PlantState { x_m: x_end, v_m_per_s: xd_end, voltage_v: v_end, v_h_v: v_h_end },
+                rk_err_m: est(th),
+                branch_err_m,
+            },
+            h,
+            reversal,
+        ))
+    }
+
     /// [`SimulatedRig::substep`] with or without a contact force depending on
     /// the state, and with the quadratic or the exact branch.
     #[inline(always)]
@@ -629,6 +894,9 @@ impl SimulatedRig {
         let end = t0 + length;
         let (mut t, mut h) = (t0, work.next_step_s.min(h_max));
         let mut exact = false;
+        let mut taylor = self.params.simulator.scheme == Scheme::Taylor
+            && !contact
+            && (self.force_override.is_some() || !matches!(self.environment, ExternalForce::Prescribed { .. }));
         let mut just_reversed = false;
         let mut zero_reversals = 0u32;
         let mut steps = 0u32;
@@ -668,6 +936,43 @@ impl SimulatedRig {
                 *current = Some(self.duhem.branch(s.v_h_v, w, dir)?);
             }
             let Some(branch) = current.as_ref() else { return Err(SimError::NonFiniteState { time_s: t }) };
+            // A Taylor step where it serves: no contact, no prescribed force of
+            // the environment (a held or linear one is), the quadratic branch.
+            if taylor {
+                let force = self.force_override.map_or((0.0, 0.0), |f| (f.at(t), f.slope_n_per_s));
+                let watch = (zero_reversals < 2).then_some((r0, dir, self.drive_floor));
+                if let Some((step, h_t, reversal)) = self.taylor_step(&s, branch, u, remaining, force, watch) {
+                    if step.branch_err_m > STEP_TOLERANCE_M {
+                        // The quadratic branch falls short: Runge-Kutta
+                        // sub-steps with the exact one.
+                        (taylor, exact) = (false, true);
+                        work.rejected += 1;
+                        continue;
+                    }
+                    let next = step.state;
+                    if !(next.x_m.is_finite()
+                        && next.v_m_per_s.is_finite()
+                        && next.voltage_v.is_finite()
+                        && next.v_h_v.is_finite())
+                    {
+                        return Err(SimError::NonFiniteState { time_s: t + h_t });
+                    }
+                    *state = next;
+                    t += h_t;
+                    work.accepted += 1;
+                    if reversal {
+                        work.reversals += 1;
+                        let w = cap * next.voltage_v + tr * next.x_m;
+                        *current = Some(self.duhem.branch(next.v_h_v, w, -dir)?);
+                        just_reversed = true;
+                        zero_reversals = if h_t < h_min { zero_reversals + 1 } else { 0 };
+                    } else {
+                        just_reversed = false;
+                        zero_reversals = 0;
+                    }
+                    continue;
+                }
+            }
             let r6 = |h: f64| {
                 if (h - h_max).abs() <= 1.0e-12 * h_max {
                     self.r6

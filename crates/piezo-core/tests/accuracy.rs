@@ -6,7 +6,8 @@
 //! for its direction) at 1280 steps per period, every reversal of the drive
 //! located by bisection, every jump of the force stepped to. Required: within
 //! 1 nm of position at every period, and "ill-posed" only where the fine
-//! solution is ill-posed too (docs/simulator.md).
+//! solution is ill-posed too (docs/simulator.md). Both schemes of the
+//! simulator (`simulator.scheme`, "runge_kutta" and "taylor") are checked.
 
 #![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
 
@@ -14,7 +15,7 @@ mod fine;
 
 use fine::{Fine, IllPosed};
 use piezo_core::config::{Config, DEFAULT_CONFIG_TOML};
-use piezo_core::params::RigParams;
+use piezo_core::params::{RigParams, Scheme};
 use piezo_core::plant::{ExternalForce, SimError, SimulatedRig};
 use piezo_core::reference::{Reference, Signal};
 
@@ -52,13 +53,23 @@ fn fine(rig: RigParams, env: ExternalForce, commands: &[f64], n: usize) -> Outco
     Outcome { x, ill_posed_at: None }
 }
 
-/// Largest position difference over the periods both ran, and both outcomes.
-fn compare(name: &str, rig: RigParams, env: ExternalForce, commands: &[f64]) -> (f64, Outcome, Outcome) {
+/// Both schemes of the simulator.
+const SCHEMES: [Scheme; 2] = [Scheme::RungeKutta, Scheme::Taylor];
+
+/// `rig` with the simulator's scheme `scheme`.
+fn with_scheme(mut rig: RigParams, scheme: Scheme) -> RigParams {
+    rig.simulator.scheme = scheme;
+    rig
+}
+
+/// Largest position difference over the periods both ran, and both outcomes
+/// (the simulator's with the scheme of `rig`, the fine solution `b`).
+fn compare(name: &str, rig: RigParams, env: ExternalForce, commands: &[f64], b: Outcome) -> (f64, Outcome, Outcome) {
     let a = simulate(rig, env, commands);
-    let b = fine(rig, env, commands, 1280);
     let worst = a.x.iter().zip(&b.x).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
     println!(
-        "{name:40} max |x - x_fine| = {:8.4} nm over {} periods; ill-posed: simulator {:?}, fine {:?}",
+        "{name:40} {:11} max |x - x_fine| = {:8.4} nm over {} periods; ill-posed: simulator {:?}, fine {:?}",
+        rig.simulator.scheme.name(),
         worst * 1e9,
         a.x.len().min(b.x.len()),
         a.ill_posed_at,
@@ -121,18 +132,23 @@ fn hard_inputs_agree_with_a_fine_solution() {
     cases.push(("force step 0 -> 200 N inside a period at 50 V", bip, force_step, ramp));
     let mut report = String::new();
     for (name, rig, env, commands) in &cases {
-        let (worst, a, b) = compare(name, *rig, *env, commands);
-        report.push_str(&format!(
-            "{name}: {:.3} nm, ill-posed {:?} / {:?}\n",
-            worst * 1e9,
-            a.ill_posed_at,
-            b.ill_posed_at
-        ));
-        assert!(worst <= 1.0e-9, "{name}: {:.3} nm from the fine solution", worst * 1e9);
-        assert_eq!(
-            a.ill_posed_at, b.ill_posed_at,
-            "{name}: ill-posed where the fine solution is not, or not where it is"
-        );
+        let b = fine(*rig, *env, commands, 1280);
+        for scheme in SCHEMES {
+            let fine_b = Outcome { x: b.x.clone(), ill_posed_at: b.ill_posed_at };
+            let (worst, a, b) = compare(name, with_scheme(*rig, scheme), *env, commands, fine_b);
+            let scheme = scheme.name();
+            report.push_str(&format!(
+                "{name} ({scheme}): {:.3} nm, ill-posed {:?} / {:?}\n",
+                worst * 1e9,
+                a.ill_posed_at,
+                b.ill_posed_at
+            ));
+            assert!(worst <= 1.0e-9, "{name} ({scheme}): {:.3} nm from the fine solution", worst * 1e9);
+            assert_eq!(
+                a.ill_posed_at, b.ill_posed_at,
+                "{name} ({scheme}): ill-posed where the fine solution is not, or not where it is"
+            );
+        }
     }
     println!("{report}");
     let _ = Signal::sample(&Reference::Constant { value: 0.0 }, 0.0);
@@ -174,16 +190,25 @@ fn plausible_rigs_that_stop_are_ill_posed_in_the_model_too() {
     light.plant.mass_kg *= 0.88;
     let mut fast = base.clone();
     fast.limits.slew_rate_v_per_s = 1e6;
-    for (cfg, name) in [
-        (&light, "e5_force_estimation"),
-        (&fast, "e3_closed_loop_compensated"),
-        (&fast, "e4_closed_loop_uncompensated"),
-    ] {
-        let (commands, stop) = closed_loop_commands(cfg, name);
-        let stop = stop.unwrap_or_else(|| panic!("{name}: the simulator runs through"));
-        let s = cfg.scenario(name).expect("exists").scenario();
-        let b = fine(cfg.rig_params(), s.external_force, &commands, 1280);
-        println!("{name}: simulator stops in period {stop}, fine solution {:?}", b.ill_posed_at);
-        assert_eq!(b.ill_posed_at, Some(stop), "{name}: the fine solution is not ill-posed where the simulator stops");
+    for scheme in SCHEMES {
+        for (cfg, name) in [
+            (&light, "e5_force_estimation"),
+            (&fast, "e3_closed_loop_compensated"),
+            (&fast, "e4_closed_loop_uncompensated"),
+        ] {
+            let mut cfg = cfg.clone();
+            cfg.simulator.scheme = scheme;
+            let scheme = scheme.name();
+            let (commands, stop) = closed_loop_commands(&cfg, name);
+            let stop = stop.unwrap_or_else(|| panic!("{name} ({scheme}): the simulator runs through"));
+            let s = cfg.scenario(name).expect("exists").scenario();
+            let b = fine(cfg.rig_params(), s.external_force, &commands, 1280);
+            println!("{name} ({scheme}): simulator stops in period {stop}, fine solution {:?}", b.ill_posed_at);
+            assert_eq!(
+                b.ill_posed_at,
+                Some(stop),
+                "{name} ({scheme}): the fine solution is not ill-posed where the simulator stops"
+            );
+        }
     }
 }

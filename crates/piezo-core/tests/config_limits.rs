@@ -191,6 +191,8 @@ fn parse_errors_name_the_key_in_the_words_of_the_format() {
         ("dac_bits", "dac_bits = 300", "amplifier.dac_bits", "an integer from 0 to 255"),
         ("dac_bits", "dac_bits = 1.5", "amplifier.dac_bits", "an integer from 0 to 255"),
         ("substeps", "substeps = -1", "simulator.substeps", "an integer from 0 to"),
+        ("scheme", "scheme = \"euler\"", "simulator.scheme", "expected `runge_kutta` or `taylor`"),
+        ("scheme", "scheme = 1", "simulator.scheme", "wanted string"),
         ("mass_kg", "mass_kg = \"heavy\"", "plant.mass_kg", "expected a number"),
         ("mass_kg", "", "plant.mass_kg", "required key is missing"),
         ("sample_time_s", "", "loop.sample_time_s", "required key is missing"),
@@ -283,7 +285,12 @@ fn every_documented_default_is_applied() {
             checked += 1;
             continue;
         }
+        // `"name"`: a string default (an enumerated key).
+        let quoted = default.trim_matches('`');
         let value: toml::Value = match default.parse::<f64>() {
+            _ if quoted.len() >= 2 && quoted.starts_with('"') && quoted.ends_with('"') => {
+                toml::Value::String(quoted[1..quoted.len() - 1].to_string())
+            }
             Ok(v) if default.contains(['.', 'e']) => toml::Value::Float(v),
             Ok(v) => toml::Value::Integer(v as i64),
             Err(_) => match default.as_str() {

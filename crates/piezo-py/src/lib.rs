@@ -625,7 +625,8 @@ impl PyConfig {
 /// Runs a scenario of `config` in Rust, with the GIL released, and returns
 /// {field: numpy array} for every record field plus `first_fault` (str or
 /// None), `first_fault_time_s` (float or None), `substeps` (int: the simulator's
-/// sub-steps over the run, accepted and redone, its deterministic work) and the
+/// steps over the run, Taylor steps and Runge-Kutta sub-steps, accepted and
+/// redone, its deterministic work) and the
 /// run's settings (`scenario`, `mode`, `compensation`, `feedforward`, `seed`,
 /// `sample_time_s`).
 ///
