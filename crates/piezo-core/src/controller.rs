@@ -106,7 +106,7 @@ impl PositionController {
         // `0.5 * l * l * r.accel` is `((0.5 * l) * l) * r.accel`: the first two
         // products are formed once, at construction. (Regrouping the whole sum by
         // the reference's terms would change its rounding, and the compensated
-        // loops' metrics are sensitive to the last bit: see README, Benchmarks.)
+        // loops' metrics are sensitive to the last bit: see docs/benchmarks.md.)
         let x = r.value + l * r.rate + self.half_lead_sq_s2 * r.accel;
         let v = r.rate + l * r.accel;
         let n = &self.nominal;
