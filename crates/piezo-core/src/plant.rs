@@ -170,6 +170,14 @@ pub struct PlantState {
     pub v_h_v: f64,
 }
 
+impl PlantState {
+    /// Whether every component is finite.
+    #[inline]
+    pub fn is_finite(&self) -> bool {
+        self.x_m.is_finite() && self.v_m_per_s.is_finite() && self.voltage_v.is_finite() && self.v_h_v.is_finite()
+    }
+}
+
 /// Quantises `value` to `bits` over `[min, max]`, saturating at the ends.
 #[inline]
 pub fn quantise(value: f64, min: f64, max: f64, bits: u8) -> f64 {
@@ -950,11 +958,7 @@ impl SimulatedRig {
                         continue;
                     }
                     let next = step.state;
-                    if !(next.x_m.is_finite()
-                        && next.v_m_per_s.is_finite()
-                        && next.voltage_v.is_finite()
-                        && next.v_h_v.is_finite())
-                    {
+                    if !next.is_finite() {
                         return Err(SimError::NonFiniteState { time_s: t + h_t });
                     }
                     *state = next;
@@ -1014,11 +1018,7 @@ impl SimulatedRig {
                 continue;
             }
             let next = step.state;
-            if !(next.x_m.is_finite()
-                && next.v_m_per_s.is_finite()
-                && next.voltage_v.is_finite()
-                && next.v_h_v.is_finite())
-            {
+            if !next.is_finite() {
                 return Err(SimError::NonFiniteState { time_s: t_end });
             }
             *state = next;
