@@ -136,7 +136,7 @@ def test_load_full_run(tmp_path):
 
 def test_log_times_follow_the_documented_formula(tmp_path):
     # docs/mcap-log.md: log_time = start_unix_ns + t_s * 1e9 (truncated to ns).
-    log, _ = _run(tmp_path)
+    log, summary = _run(tmp_path)
     with open(log, "rb") as f:
         reader = make_reader(f)
         start = None
@@ -153,7 +153,9 @@ def test_log_times_follow_the_documented_formula(tmp_path):
             elif channel.topic == "/piezo/batch":
                 first = int.from_bytes(msg.data[0:8], "little")
                 assert abs(msg.log_time - (start + int(first * 1e-3 * 1e9))) <= 1
-    assert checked >= 900
+    # Every period the target ran has its sample at 1 kHz (a loaded machine's skipped
+    # periods have none: 855 of 1000 in one CI run beside another).
+    assert checked >= 100 and checked + summary["skipped_periods"] == summary["periods"], (checked, summary)
 
 
 def test_load_killed_run(tmp_path):
