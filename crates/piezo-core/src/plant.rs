@@ -405,6 +405,18 @@ pub struct SimulatedRig {
     work: StepCount,
 }
 
+/// The mutable state of [`SimulatedRig::integrate`]'s loop: the plant state,
+/// the hysteresis branch and the work count it updates, the time, and the
+/// reversals just before (one right before, how many of zero length in a row).
+struct Walk<'a> {
+    state: &'a mut PlantState,
+    current: &'a mut Option<Branch>,
+    work: &'a mut StepCount,
+    t: f64,
+    just_reversed: bool,
+    zero_reversals: u32,
+}
+
 /// The work of the error control in the last control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StepCount {
@@ -880,6 +892,43 @@ impl SimulatedRig {
         }
     }
 
+    /// Accepts a step (a Taylor step or a Runge-Kutta sub-step) of length `len`
+    /// that ends at `t_end` in `next`: stores it and counts it; at a reversal
+    /// (`reversal`, the branch ran the way `dir`) opens the new branch the other
+    /// way and counts the reversals of zero length (shorter than `h_min`) in a
+    /// row.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn accept(
+        &self,
+        walk: &mut Walk<'_>,
+        next: PlantState,
+        t_end: f64,
+        len: f64,
+        reversal: bool,
+        dir: f64,
+        h_min: f64,
+    ) -> Result<(), SimError> {
+        if !next.is_finite() {
+            return Err(SimError::NonFiniteState { time_s: t_end });
+        }
+        *walk.state = next;
+        walk.t = t_end;
+        walk.work.accepted += 1;
+        if reversal {
+            walk.work.reversals += 1;
+            let p = &self.params.plant;
+            let w = p.capacitance_f * next.voltage_v + p.transformer_ratio_n_per_v * next.x_m;
+            *walk.current = Some(self.duhem.branch(next.v_h_v, w, -dir)?);
+            walk.just_reversed = true;
+            walk.zero_reversals = if len < h_min { walk.zero_reversals + 1 } else { 0 };
+        } else {
+            walk.just_reversed = false;
+            walk.zero_reversals = 0;
+        }
+        Ok(())
+    }
+
     /// Integrates over `[t0, t0 + length)` from `state` with the command `u`
     /// (after the DAC) held, in sub-steps of at most `Ts / simulator.substeps`,
     /// shortened where the error estimates ask for it, each ending at a
@@ -900,16 +949,16 @@ impl SimulatedRig {
         let h_max = self.substep_s;
         let h_min = h_max * 1.0e-6;
         let end = t0 + length;
-        let (mut t, mut h) = (t0, work.next_step_s.min(h_max));
+        let mut h = work.next_step_s.min(h_max);
+        let mut walk = Walk { state, current, work, t: t0, just_reversed: false, zero_reversals: 0 };
         let mut exact = false;
         let mut taylor = self.params.simulator.scheme == Scheme::Taylor
             && !contact
             && (self.force_override.is_some() || !matches!(self.environment, ExternalForce::Prescribed { .. }));
-        let mut just_reversed = false;
-        let mut zero_reversals = 0u32;
         let mut steps = 0u32;
         loop {
-            work.next_step_s = h;
+            let t = walk.t;
+            walk.work.next_step_s = h;
             let remaining = end - t;
             if remaining <= 1.0e-9 * h_max {
                 return Ok(());
@@ -923,13 +972,13 @@ impl SimulatedRig {
             if let Some(tj) = self.environment_jump(t, t + h_try) {
                 (h_try, t_end, force_until) = (tj - t, tj, just_below(tj));
             }
-            let s = *state;
+            let s = *walk.state;
             // The direction of the hysteresis branch: the sign of the drive, or
             // the current one right after a reversal or while the drive is
             // exactly zero (at rest).
             let r0 = self.drive(s.voltage_v, s.v_m_per_s, u);
-            let dir_now = current.map_or(1.0, |b| b.sign());
-            let dir = if just_reversed || r0 == 0.0 {
+            let dir_now = walk.current.map_or(1.0, |b| b.sign());
+            let dir = if walk.just_reversed || r0 == 0.0 {
                 dir_now
             } else if r0 > 0.0 {
                 1.0
@@ -940,40 +989,24 @@ impl SimulatedRig {
             // the drive is near its start, else a new one from `s` (made in
             // place: a rejected sub-step would make the same one again).
             let w = cap * s.voltage_v + tr * s.x_m;
-            if !matches!(current, Some(b) if b.sign() == dir && b.near(w)) {
-                *current = Some(self.duhem.branch(s.v_h_v, w, dir)?);
+            if !matches!(walk.current, Some(b) if b.sign() == dir && b.near(w)) {
+                *walk.current = Some(self.duhem.branch(s.v_h_v, w, dir)?);
             }
-            let Some(branch) = current.as_ref() else { return Err(SimError::NonFiniteState { time_s: t }) };
+            let Some(branch) = walk.current.as_ref() else { return Err(SimError::NonFiniteState { time_s: t }) };
             // A Taylor step where it serves: no contact, no prescribed force of
             // the environment (a held or linear one is), the quadratic branch.
             if taylor {
                 let force = self.force_override.map_or((0.0, 0.0), |f| (f.at(t), f.slope_n_per_s));
-                let watch = (zero_reversals < 2).then_some((r0, dir, self.drive_floor));
+                let watch = (walk.zero_reversals < 2).then_some((r0, dir, self.drive_floor));
                 if let Some((step, h_t, reversal)) = self.taylor_step(&s, branch, u, remaining, force, watch) {
                     if step.branch_err_m > STEP_TOLERANCE_M {
                         // The quadratic branch falls short: Runge-Kutta
                         // sub-steps with the exact one.
                         (taylor, exact) = (false, true);
-                        work.rejected += 1;
+                        walk.work.rejected += 1;
                         continue;
                     }
-                    let next = step.state;
-                    if !next.is_finite() {
-                        return Err(SimError::NonFiniteState { time_s: t + h_t });
-                    }
-                    *state = next;
-                    t += h_t;
-                    work.accepted += 1;
-                    if reversal {
-                        work.reversals += 1;
-                        let w = cap * next.voltage_v + tr * next.x_m;
-                        *current = Some(self.duhem.branch(next.v_h_v, w, -dir)?);
-                        just_reversed = true;
-                        zero_reversals = if h_t < h_min { zero_reversals + 1 } else { 0 };
-                    } else {
-                        just_reversed = false;
-                        zero_reversals = 0;
-                    }
+                    self.accept(&mut walk, step.state, t + h_t, h_t, reversal, dir, h_min)?;
                     continue;
                 }
             }
@@ -989,7 +1022,7 @@ impl SimulatedRig {
             // by more than a negligible floor (at rest its sign is rounding),
             // except after two reversals of zero length in a row (a tangency:
             // the drive touches zero and goes on).
-            let watch = (zero_reversals < 2).then_some((r0, dir, self.drive_floor));
+            let watch = (walk.zero_reversals < 2).then_some((r0, dir, self.drive_floor));
             let (step, reversal) = match self.substep_any(contact, exact, &s, branch, span, u, watch) {
                 Ok(step) => (step, false),
                 Err(theta) => {
@@ -1014,30 +1047,14 @@ impl SimulatedRig {
                 } else {
                     h = h_try * (0.9 * inv_fifth_root(err)).clamp(0.1, 0.9);
                 }
-                work.rejected += 1;
+                walk.work.rejected += 1;
                 continue;
             }
-            let next = step.state;
-            if !next.is_finite() {
-                return Err(SimError::NonFiniteState { time_s: t_end });
-            }
-            *state = next;
-            t = t_end;
-            work.accepted += 1;
-            if reversal {
-                work.reversals += 1;
-                let w = cap * next.voltage_v + tr * next.x_m;
-                *current = Some(self.duhem.branch(next.v_h_v, w, -dir)?);
-                just_reversed = true;
-                zero_reversals = if h_try < h_min { zero_reversals + 1 } else { 0 };
-            } else {
-                just_reversed = false;
-                zero_reversals = 0;
-                if h_try < h_max {
-                    // Longer again as far as the estimate allows.
-                    let grow = if err > 0.0 { 0.9 * inv_fifth_root(err) } else { 4.0 };
-                    h = (h_try * grow.clamp(1.0, 4.0)).max(h).min(h_max);
-                }
+            self.accept(&mut walk, step.state, t_end, h_try, reversal, dir, h_min)?;
+            if !reversal && h_try < h_max {
+                // Longer again as far as the estimate allows.
+                let grow = if err > 0.0 { 0.9 * inv_fifth_root(err) } else { 4.0 };
+                h = (h_try * grow.clamp(1.0, 4.0)).max(h).min(h_max);
             }
         }
     }
