@@ -551,9 +551,22 @@ def test_round_trip_over_the_hardware_path(tmp_path):
     assert report["unexplained"] == 0
     assert data.fit_from_s == 0.02 and abs(data.sample_time_s - 1e-3) < 1e-9
     # A loop more than a period behind skips periods of the schedule and counts them
-    # (this machine's load, not the path); load_data fills them in with the held command,
-    # and the periods the rig ran on its own clock after a late command too.
-    assert data.skipped_periods >= summary["skipped_periods"]
+    # (this machine's load, not the path): the log has a row for every other period.
+    # load_data fills in the periods the rig ran on its own clock, which need not be as
+    # many (CI-A, under load: the target skipped 151, the plant ran 148 free periods, 135
+    # of them up to the last fresh sample): a skip after a command that went out late can
+    # leave the rig a gap under its free-run threshold, and a late command without a skip
+    # gives it one. Up to the last fresh sample the timeline has exactly the plant's
+    # (above); after it, those that the send times give (within the tail's slack).
+    if summary["log_dropped"] == 0:
+        assert n_log + summary["skipped_periods"] == summary["periods"], (n_log, summary)
+    free_logged = int(np.count_nonzero(plant["kind"][: commanded[n_log - 1] + 1] == "free"))
+    assert free_in_plant <= data.skipped_periods <= free_logged + tail_slack, (
+        data.skipped_periods,
+        free_in_plant,
+        free_logged,
+        tail_slack,
+    )
     assert len(data.t_s) == summary["periods"] + data.skipped_periods - summary["skipped_periods"]
     prior = {
         "nominal.stiffness_n_per_m": 14.6e6,
