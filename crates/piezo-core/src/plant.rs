@@ -284,6 +284,26 @@ fn decay(x: f64) -> f64 {
     }
 }
 
+/// `exp(-x)` for `x >= 0` over a Taylor step (several sub-steps long):
+/// [`decay`] where `x < 0.1`; for `x < 3.2` [`decay`] of `x / 32` squared five
+/// times (each squaring at most doubles the relative error: within 1e-14,
+/// test `long_decay_is_exp`; 1e-12 V on a 100 V step), with no call and one
+/// division; else `libm::exp`.
+#[inline(always)]
+fn decay_long(x: f64) -> f64 {
+    if x < 0.1 {
+        decay(x)
+    } else if x < 3.2 {
+        let mut y = decay(x * (1.0 / 32.0));
+        for _ in 0..5 {
+            y *= y;
+        }
+        y
+    } else {
+        libm::exp(-x)
+    }
+}
+
 /// The largest float below `x` (for `x > 0`).
 #[inline]
 fn just_below(x: f64) -> f64 {
@@ -331,56 +351,123 @@ const TAYLOR_ARRAY: usize = 17;
 pub const TAYLOR_TOLERANCE_M: f64 = 0.1 * STEP_TOLERANCE_M;
 
 /// Per-rig constants of the Taylor step: the time unit `H = Ts / substeps`,
-/// `(-H / tau)^n / n!` (the amplifier's exponential) and `1 / ((n + 1) (n + 2))`.
+/// `(-H / tau)^n / n!` (the amplifier's exponential), and the recurrence's
+/// coefficients with `1 / ((n + 1) (n + 2))` folded in: `H^2 T / m`,
+/// `H^2 k / m`, `H c (n + 1) / m` and `H^2 / m` (so that a coefficient of the
+/// recurrence takes one product fewer on its chain of dependent operations).
 #[derive(Debug, Clone, Copy)]
 struct TaylorConsts {
     unit_s: f64,
+    inv_unit: f64,
     amp: [f64; TAYLOR_DEGREE + 1],
-    inv_nn: [f64; TAYLOR_DEGREE + 1],
+    amp_slope: [f64; TAYLOR_DEGREE + 1],
+    tr_slope: [f64; TAYLOR_DEGREE + 1],
+    drive: [f64; TAYLOR_DEGREE + 1],
+    stiffness: [f64; TAYLOR_DEGREE + 1],
+    damping: [f64; TAYLOR_DEGREE + 1],
+    force: [f64; TAYLOR_DEGREE + 1],
 }
 
 impl TaylorConsts {
-    fn new(unit_s: f64, tau_s: f64) -> Self {
-        let mut amp = [1.0; TAYLOR_DEGREE + 1];
-        let mut inv_nn = [0.0; TAYLOR_DEGREE + 1];
+    fn new(unit_s: f64, tau_s: f64, plant: &crate::params::PlantParams) -> Self {
+        let n1 = TAYLOR_DEGREE + 1;
+        let (mut amp, mut drive, mut stiffness, mut damping, mut force) = (
+            [1.0; TAYLOR_DEGREE + 1],
+            [0.0; TAYLOR_DEGREE + 1],
+            [0.0; TAYLOR_DEGREE + 1],
+            [0.0; TAYLOR_DEGREE + 1],
+            [0.0; TAYLOR_DEGREE + 1],
+        );
         let l = -unit_s / tau_s;
-        for n in 1..=TAYLOR_DEGREE {
+        for n in 1..n1 {
             amp[n] = amp[n - 1] * l / n as f64;
         }
-        for (n, v) in inv_nn.iter_mut().enumerate() {
-            *v = 1.0 / ((n as f64 + 1.0) * (n as f64 + 2.0));
+        let (mut amp_slope, mut tr_slope) = ([0.0; TAYLOR_DEGREE + 1], [0.0; TAYLOR_DEGREE + 1]);
+        for n in 0..TAYLOR_DEGREE {
+            amp_slope[n] = (n as f64 + 1.0) * amp[n + 1];
+            tr_slope[n] = (n as f64 + 1.0) * plant.transformer_ratio_n_per_v;
         }
-        Self { unit_s, amp, inv_nn }
+        let inv_m = 1.0 / plant.mass_kg;
+        let h2 = unit_s * unit_s;
+        for n in 0..n1 {
+            let inv_nn = 1.0 / ((n as f64 + 1.0) * (n as f64 + 2.0));
+            drive[n] = h2 * plant.transformer_ratio_n_per_v * inv_m * inv_nn;
+            stiffness[n] = h2 * plant.stiffness_n_per_m * inv_m * inv_nn;
+            damping[n] = unit_s * plant.damping_n_s_per_m * inv_m * (n as f64 + 1.0) * inv_nn;
+            force[n] = h2 * inv_m * inv_nn;
+        }
+        Self { unit_s, inv_unit: 1.0 / unit_s, amp, amp_slope, tr_slope, drive, stiffness, damping, force }
     }
 }
 
-/// Horner's rule for `sum c[n] th^n` over `c[lo..=hi]`, as `sum c[lo + k] th^k`.
+/// `sum c[n] th^n` over `c[0..=TAYLOR_DEGREE]` by Estrin's scheme: pairs, then
+/// pairs of pairs with `th^2`, `th^4`, `th^8`, so the chain of dependent
+/// operations is four multiply-adds long instead of Horner's fourteen (the
+/// same operation count; the Taylor step is bound by that chain's latency).
 #[inline(always)]
-fn horner(c: &[f64; TAYLOR_ARRAY], lo: usize, th: f64) -> f64 {
-    let mut acc = c[TAYLOR_DEGREE];
-    let mut n = TAYLOR_DEGREE;
-    while n > lo {
-        n -= 1;
-        acc = acc * th + c[n];
-    }
-    acc
+fn poly(c: &[f64; TAYLOR_ARRAY], th: f64) -> f64 {
+    const _: () = assert!(TAYLOR_DEGREE == 14);
+    let t2 = th * th;
+    let t4 = t2 * t2;
+    let t8 = t4 * t4;
+    let p = |i: usize| c[i] + c[i + 1] * th;
+    let q0 = p(0) + p(2) * t2;
+    let q1 = p(4) + p(6) * t2;
+    let q2 = p(8) + p(10) * t2;
+    let q3 = p(12) + c[14] * t2;
+    (q0 + q1 * t4) + (q2 + q3 * t4) * t8
 }
 
-/// `y^(1/n)` for `y > 0` to about 1 % (the exponent bits as `log2 y`, then
-/// one Newton step on `z^n = y`), `inf` for `y = inf`: a first guess of a Taylor
-/// step's length, which the step's estimate then checks.
+/// [`poly`] at two points, written lane by lane so that the two evaluations
+/// share the coefficients' loads (and can take packed operations).
 #[inline(always)]
-fn root_guess(y: f64, n: f64) -> f64 {
-    if !(y < 1.0e300) {
+fn poly2(c: &[f64; TAYLOR_ARRAY], th: [f64; 2]) -> [f64; 2] {
+    let t2 = [th[0] * th[0], th[1] * th[1]];
+    let t4 = [t2[0] * t2[0], t2[1] * t2[1]];
+    let t8 = [t4[0] * t4[0], t4[1] * t4[1]];
+    let p = |i: usize| [c[i] + c[i + 1] * th[0], c[i] + c[i + 1] * th[1]];
+    let (p0, p2, p4, p6, p8, p10, p12) = (p(0), p(2), p(4), p(6), p(8), p(10), p(12));
+    let lane = |j: usize| {
+        let q0 = p0[j] + p2[j] * t2[j];
+        let q1 = p4[j] + p6[j] * t2[j];
+        let q2 = p8[j] + p10[j] * t2[j];
+        let q3 = p12[j] + c[14] * t2[j];
+        (q0 + q1 * t4[j]) + (q2 + q3 * t4[j]) * t8[j]
+    };
+    [lane(0), lane(1)]
+}
+
+/// `poly` and its derivative by `th`, from the derivative's coefficients `dc`
+/// (`dc[n] = (n + 1) c[n + 1]`).
+#[inline(always)]
+fn poly_and_slope(c: &[f64; TAYLOR_ARRAY], dc: &[f64; TAYLOR_ARRAY], th: f64) -> (f64, f64) {
+    (poly(c, th), poly(dc, th))
+}
+
+/// `(2^log2_y / x)^(1 / n)` for `x > 0`, from 0.5 % below to the value (`inf`
+/// for `x` below 1e-300): a first guess of a Taylor step's length, which the
+/// step's estimate then checks. No division, so a short chain: `log2 x` from
+/// the exponent and mantissa bits (from 0 to 0.0861 below `log2 x`), the
+/// quotient lowered by that bound over `n` and by the error of the cubic for
+/// `2^f` (7.7e-5) below, and `2^L` as the exponent bits of `floor L` times the
+/// cubic on `L - floor L`.
+#[inline(always)]
+fn root_below(log2_y: f64, x: f64, n: f64) -> f64 {
+    if !(x > 1.0e-300) {
         return f64::INFINITY;
     }
-    let y = y.max(1.0e-300);
     const ONE: f64 = (1023i64 << 52) as f64;
-    let l = y.to_bits() as i64 as f64 - ONE;
-    let z = f64::from_bits((ONE + l / n) as i64 as u64);
-    let zn1 = z.powi(n as i32 - 1);
-    z * (1.0 - 1.0 / n) + y / (n * zn1)
+    const INV_SCALE: f64 = 1.0 / (1i64 << 52) as f64;
+    let log2_x = (x.to_bits() as i64 as f64 - ONE) * INV_SCALE;
+    let l = ((log2_y - log2_x) * (1.0 / n) - (0.0861 / n + 2.0e-4)).clamp(-600.0, 600.0);
+    let e = l as i64 - i64::from(l < (l as i64) as f64);
+    let f = l - e as f64;
+    let frac = 0.999_928_42 + f * (0.695_773_58 + f * (0.226_236_56 + f * 0.077_907_76));
+    f64::from_bits(((e + 1023) as u64) << 52) * frac
 }
+
+/// `log2` of [`TAYLOR_TOLERANCE_M`] (test `log2_of_the_taylor_tolerance`).
+const LOG2_TAYLOR_TOLERANCE: f64 = -39.863_137_138_648_35;
 
 /// The simulated rig.
 #[derive(Debug, Clone)]
@@ -464,7 +551,7 @@ impl SimulatedRig {
                 / params.sample_time_s,
             substep_s,
             r6: libm::exp(-substep_s / (6.0 * params.amplifier.time_constant_s)),
-            taylor: TaylorConsts::new(substep_s, params.amplifier.time_constant_s),
+            taylor: TaylorConsts::new(substep_s, params.amplifier.time_constant_s, &p),
             branch: None,
             work: StepCount { next_step_s: substep_s, ..StepCount::default() },
         };
@@ -694,7 +781,8 @@ impl SimulatedRig {
     /// [`TAYLOR_TOLERANCE_M`] and at most `remaining`. With `watch` (as
     /// [`SimulatedRig::substep`]) the drive `r = C v' + T x'` of the polynomial is
     /// checked at least every `2 Ts / (3 substeps)`, and a step that sees it turn
-    /// against `dir` ends where it crosses zero (`reversal`). None where the
+    /// against `dir` ends where it crosses zero (`reversal`; Newton's method on
+    /// the drive's polynomial, kept inside the bracket). None where the
     /// polynomial does not serve (non-finite, or too short a step): the caller
     /// takes Runge-Kutta sub-steps.
     #[inline(always)]
@@ -712,57 +800,58 @@ impl SimulatedRig {
         let hh = tc.unit_s;
         let p = &self.params.plant;
         let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
-        let inv_m = self.inv_mass;
-        let t_m = tr * inv_m;
-        let h2 = hh * hh;
+        let t_m = tr * self.inv_mass;
         // In the time unit H: X_n = x_n H^n, the recurrence
         // (n + 1)(n + 2) X_{n+2} = H^2 (t_m (V_n - U_n - c2 S_n) - k_m X_n - F_n / m) - H c_m (n + 1) X_{n+1}
-        // with U the branch's increment (w - w0) / D0 and S = U^2.
-        let (pp, qq, rr, gg) =
-            (h2 * t_m, h2 * p.stiffness_n_per_m * inv_m, hh * p.damping_n_s_per_m * inv_m, h2 * inv_m);
+        // with U the branch's increment (w - w0) / D0 and S = U^2 (`tc` holds
+        // the coefficients over (n + 1)(n + 2)).
         let (w0, v_h0, inv_d0, c2) = branch.quadratic();
+        let (cap_d, tr_d) = (cap * inv_d0, tr * inv_d0);
         let dv = s.voltage_v - u;
         let mut x = [0.0; TAYLOR_ARRAY];
-        let mut w = [0.0; TAYLOR_ARRAY];
         let mut uu = [0.0; TAYLOR_ARRAY];
         x[0] = s.x_m;
         x[1] = s.v_m_per_s * hh;
         // n = 0 and 1.
-        w[0] = cap * s.voltage_v + tr * x[0];
-        uu[0] = (w[0] - w0) * inv_d0;
-        x[2] = (pp * (s.voltage_v - v_h0 - uu[0] - c2 * (uu[0] * uu[0])) - qq * x[0] - rr * x[1] - gg * force.0)
-            * tc.inv_nn[0];
+        uu[0] = (cap * s.voltage_v + tr * x[0] - w0) * inv_d0;
+        x[2] = tc.drive[0] * (s.voltage_v - v_h0 - uu[0] - c2 * (uu[0] * uu[0]))
+            - tc.stiffness[0] * x[0]
+            - tc.force[0] * force.0
+            - tc.damping[0] * x[1];
         let v1 = dv * tc.amp[1];
-        w[1] = cap * v1 + tr * x[1];
-        uu[1] = w[1] * inv_d0;
-        x[3] = (pp * (v1 - uu[1] - c2 * (2.0 * uu[0] * uu[1])) - qq * x[1] - rr * 2.0 * x[2] - gg * hh * force.1)
-            * tc.inv_nn[1];
-        // Unrolled (constant bounds of the convolution S_n = sum U_i U_{n-i}).
+        uu[1] = cap_d * v1 + tr_d * x[1];
+        x[3] = tc.drive[1] * (v1 - uu[1] - c2 * (2.0 * uu[0] * uu[1]))
+            - tc.stiffness[1] * x[1]
+            - tc.force[1] * hh * force.1
+            - tc.damping[1] * x[2];
+        // From n = 2 on, with S_n = 2 U_0 U_n + (the older products) and
+        // U_n = (C V_n + T X_n) / D0, the terms in X_n are collected into one
+        // coefficient per n (formed off the chain), so the chain from one
+        // coefficient to the next is a product and a difference.
+        let coef = 1.0 + 2.0 * c2 * uu[0];
+        let (coef_t, free_v) = (coef * tr_d, dv * (1.0 - coef * cap_d));
+        // Unrolled (constant bounds of the convolution of the older products).
         macro_rules! term {
             ($($n:literal)*) => {$(
                 if $n <= N - 2 {
                     const K: usize = $n;
-                    let vn = dv * tc.amp[K];
-                    let wn = cap * vn + tr * x[K];
-                    w[K] = wn;
-                    let un = wn * inv_d0;
-                    uu[K] = un;
-                    let mut sn = 0.0;
-                    for i in 0..K.div_ceil(2) {
-                        sn += uu[i] * uu[K - i];
+                    if K >= 3 {
+                        uu[K - 1] = cap_d * (dv * tc.amp[K - 1]) + tr_d * x[K - 1];
                     }
-                    sn *= 2.0;
+                    let mut older = 0.0;
+                    for i in 1..K.div_ceil(2) {
+                        older += uu[i] * uu[K - i];
+                    }
+                    older *= 2.0;
                     if K % 2 == 0 {
-                        sn += uu[K / 2] * uu[K / 2];
+                        older += uu[K / 2] * uu[K / 2];
                     }
-                    x[K + 2] = (pp * (vn - un - c2 * sn) - qq * x[K] - rr * (K as f64 + 1.0) * x[K + 1]) * tc.inv_nn[K];
+                    x[K + 2] = tc.drive[K] * (tc.amp[K] * free_v - c2 * older) - (tc.drive[K] * coef_t + tc.stiffness[K]) * x[K]
+                        - tc.damping[K] * x[K + 1];
                 }
             )*};
         }
-        term!(2 3 4 5 6 7 8 9 10 11 12 13 14);
-        for n in N - 1..=N {
-            w[n] = cap * dv * tc.amp[n] + tr * x[n];
-        }
+        term!(2 3 4 5 6 7 8 9 10 11 12);
         // The step: the last two terms of the position and of the velocity (as
         // position by sqrt(m / k)) within the bound.
         let kappa = self.inv_omega / hh;
@@ -777,8 +866,8 @@ impl SimulatedRig {
             (cn * p0 + cn1 * p1).max(kappa * (nf * cn * p1 + (nf - 1.0) * cn1 * p2))
         };
         let tol = TAYLOR_TOLERANCE_M;
-        let th_a = root_guess(tol / (2.0 * cn * (nf * kappa).max(1.0)), nf);
-        let th_b = root_guess(tol / (2.0 * cn1 * ((nf - 1.0) * kappa).max(1.0)), nf - 1.0);
+        let th_a = root_below(LOG2_TAYLOR_TOLERANCE, 2.0 * cn * (nf * kappa).max(1.0), nf);
+        let th_b = root_below(LOG2_TAYLOR_TOLERANCE, 2.0 * cn1 * ((nf - 1.0) * kappa).max(1.0), nf - 1.0);
         let rest = remaining / hh;
         let mut th = th_a.min(th_b);
         if rest - th < 1.0e-3 * (self.substep_s / hh) {
@@ -795,66 +884,86 @@ impl SimulatedRig {
         if !(th > 1.0e-3) {
             return None;
         }
-        // The drive in units of 1 / H: sum d_k th^k, d_k = (k + 1) W_{k+1}.
+        // The drive in units of 1 / H: sum d_k th^k, d_k = (k + 1) W_{k+1}
+        // with W_n = C V_n + T X_n (times the branch's direction).
         let mut reversal = false;
         if let Some((_, dir, floor)) = watch {
             let mut d = [0.0; TAYLOR_ARRAY];
+            let cdv = cap * dv;
             for k in 0..N {
-                d[k] = (k as f64 + 1.0) * w[k + 1] * dir;
+                d[k] = tc.amp_slope[k] * cdv + tc.tr_slope[k] * x[k + 1];
             }
-            let g = |th: f64| horner(&d, 0, th);
             let fl = -floor * hh;
-            let checks = libm::ceil(th * 1.5).clamp(1.0, 64.0);
-            let mut lo = 0.0;
+            // ceil(1.5 th) in [1, 64] checks, two at a time.
+            let c = (th * 1.5).clamp(1.0, 64.0);
+            let checks = (c as u32 + u32::from(((c as u32) as f64) < c)) as f64;
+            let (mut lo, mut g_lo) = (0.0, d[0] * dir);
             let mut i = 1.0;
+            let mut hit = None;
             while i <= checks {
-                let tj = th * i / checks;
-                let gj = g(tj);
-                if gj < fl {
-                    // The first zero in (lo, tj]: regula falsi (Illinois).
-                    let (mut a, mut b) = (lo, tj);
-                    let (mut ga, mut gb) = (g(a), gj);
-                    if ga <= 0.0 {
-                        th = a;
-                    } else {
-                        let mut side = 0;
-                        for _ in 0..60 {
-                            let c = (a * gb - b * ga) / (gb - ga);
-                            let gc = g(c);
-                            if gc > 0.0 {
-                                (a, ga) = (c, gc);
-                                if side == -1 {
-                                    gb *= 0.5;
-                                }
-                                side = -1;
-                            } else {
-                                (b, gb) = (c, gc);
-                                if side == 1 {
-                                    ga *= 0.5;
-                                }
-                                side = 1;
-                            }
-                            if b - a <= 1.0e-13 * tj || gc == 0.0 {
-                                break;
-                            }
-                        }
-                        th = b;
-                    }
-                    reversal = true;
+                let t = [th * i / checks, th * (i + 1.0).min(checks) / checks];
+                let g = poly2(&d, t);
+                let g = [g[0] * dir, g[1] * dir];
+                if g[0] < fl {
+                    hit = Some((lo, g_lo, t[0], g[0]));
                     break;
                 }
-                lo = tj;
-                i += 1.0;
+                if g[1] < fl {
+                    hit = Some((t[0], g[0], t[1], g[1]));
+                    break;
+                }
+                (lo, g_lo) = (t[1], g[1]);
+                i += 2.0;
+            }
+            if let Some((mut a, ga, mut b, gb)) = hit {
+                // The first zero in (a, b]: Newton's method on the polynomial
+                // from the secant's point, kept inside the bracket (bisection
+                // where a step would leave it).
+                if ga <= 0.0 {
+                    th = a;
+                } else {
+                    let mut dd = [0.0; TAYLOR_ARRAY];
+                    for k in 0..N - 1 {
+                        dd[k] = (k as f64 + 1.0) * d[k + 1];
+                    }
+                    let tol_th = 1.0e-10 * b;
+                    let mut c = (a * gb - b * ga) / (gb - ga);
+                    for _ in 0..60 {
+                        let (gc, sc) = poly_and_slope(&d, &dd, c);
+                        let gc = gc * dir;
+                        if gc > 0.0 {
+                            a = c;
+                        } else {
+                            b = c;
+                        }
+                        if gc == 0.0 {
+                            break;
+                        }
+                        let mut next = c - gc / (sc * dir);
+                        if !(next > a && next < b) {
+                            next = 0.5 * (a + b);
+                        }
+                        // Quadratic convergence: after a step of 1e-10 the
+                        // iterate is at rounding.
+                        let done = (next - c).abs() <= tol_th;
+                        c = next;
+                        if done || b - a <= 1.0e-3 * tol_th {
+                            break;
+                        }
+                    }
+                    th = c;
+                }
+                reversal = true;
             }
         }
         let h = th * hh;
-        let x_end = horner(&x, 0, th);
-        let mut acc = nf * x[N];
-        for n in (1..N).rev() {
-            acc = acc * th + n as f64 * x[n];
+        let x_end = poly(&x, th);
+        let mut xv = [0.0; TAYLOR_ARRAY];
+        for n in 1..=N {
+            xv[n - 1] = n as f64 * x[n];
         }
-        let xd_end = acc / hh;
-        let v_end = u + dv * decay(h * self.inv_tau);
+        let xd_end = poly(&xv, th) * tc.inv_unit;
+        let v_end = u + dv * decay_long(h * self.inv_tau);
         let w_end = cap * v_end + tr * x_end;
         let v_h_end = branch.v_h(w_end);
         let ue = (w_end - w0) * inv_d0;
@@ -1272,7 +1381,10 @@ pub fn hysteresis_domain(rig: &RigParams) -> Result<HysteresisDomain, ParamError
 
 #[cfg(test)]
 mod tests {
-    use super::{decay, hysteresis_domain, inv_fifth_root};
+    use super::{
+        decay, decay_long, hysteresis_domain, inv_fifth_root, poly, root_below, LOG2_TAYLOR_TOLERANCE, TAYLOR_ARRAY,
+        TAYLOR_DEGREE, TAYLOR_TOLERANCE_M,
+    };
     use crate::duhem::{Duhem, DuhemError, HysteresisEstimator};
 
     #[test]
@@ -1319,6 +1431,49 @@ mod tests {
             let x = 0.2 * f64::from(i) / 2000.0;
             let want = libm::exp(-x);
             assert!((decay(x) - want).abs() <= 4.0 * f64::EPSILON * want, "{x}: {} vs {want}", decay(x));
+        }
+    }
+
+    #[test]
+    fn long_decay_is_exp() {
+        for i in 0..=8000 {
+            let x = 4.0 * f64::from(i) / 8000.0;
+            let want = libm::exp(-x);
+            let got = decay_long(x);
+            assert!((got - want).abs() <= 1.0e-14 * want, "{x}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn log2_of_the_taylor_tolerance() {
+        assert!((LOG2_TAYLOR_TOLERANCE - libm::log2(TAYLOR_TOLERANCE_M)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn root_below_is_at_most_half_a_percent_below() {
+        for n in [13.0, 14.0] {
+            let mut x = 1.0e-299;
+            while x < 1.0e299 {
+                let want = libm::pow(TAYLOR_TOLERANCE_M / x, 1.0 / n);
+                let got = root_below(LOG2_TAYLOR_TOLERANCE, x, n);
+                assert!(got <= want && got >= 0.995 * want, "{x} {n}: {got} vs {want}");
+                x *= 1.37;
+            }
+        }
+        assert_eq!(root_below(LOG2_TAYLOR_TOLERANCE, 0.0, 14.0), f64::INFINITY);
+    }
+
+    #[test]
+    fn estrin_matches_horner() {
+        let mut c = [0.0; TAYLOR_ARRAY];
+        for (n, v) in c.iter_mut().enumerate().take(TAYLOR_DEGREE + 1) {
+            *v = libm::sin(1.0 + n as f64) / (1.0 + n as f64);
+        }
+        for i in 0..=100 {
+            let th = 6.0 * f64::from(i) / 100.0 - 1.0;
+            let want = (0..=TAYLOR_DEGREE).rev().fold(0.0, |acc, n| acc * th + c[n]);
+            let scale: f64 = (0..=TAYLOR_DEGREE).map(|n| (c[n] * libm::pow(th.abs(), n as f64)).abs()).sum();
+            assert!((poly(&c, th) - want).abs() <= 1e-14 * scale, "{th}");
         }
     }
 

@@ -1,0 +1,59 @@
+//! Wall time per simulated e3 period of the simulator (both schemes) and the plain RK4 baseline,
+//! interleaved in one process (medians of rounds), for same-run ratios.
+//! `cargo run --release -p piezo-core --example sim_period_time -- [rounds]`
+use std::time::Instant;
+
+use piezo_core::config::Config;
+use piezo_core::params::Scheme;
+use piezo_core::plant::SimulatedRig;
+
+#[allow(dead_code, missing_docs)]
+#[path = "../benches/baseline/plain_rk4.rs"]
+mod plain_rk4;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let cfg = Config::default_config()?;
+    let rounds: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(15);
+    let sc = cfg.scenario("e3_closed_loop_compensated")?.scenario();
+    let mut commands = Vec::new();
+    piezo_core::scenario::run(cfg.rig_params(), cfg.kernel_params(), &sc, |r| commands.push(r.voltage_command_v))?;
+    let n = commands.len() as f64;
+    let (mut rk, mut ty, mut pl) = (Vec::new(), Vec::new(), Vec::new());
+    let mut sink = 0.0;
+    for _ in 0..rounds {
+        for scheme in [Scheme::RungeKutta, Scheme::Taylor] {
+            let mut rig = cfg.rig_params();
+            rig.simulator.scheme = scheme;
+            let mut sim = SimulatedRig::new(rig, sc.external_force, 0)?;
+            let t0 = Instant::now();
+            for &c in &commands {
+                sim.advance(c)?;
+            }
+            let dt = t0.elapsed().as_secs_f64() / n * 1e9;
+            sink += sim.state().x_m;
+            if scheme == Scheme::Taylor {
+                ty.push(dt)
+            } else {
+                rk.push(dt)
+            }
+        }
+        let mut p = plain_rk4::PlainRk4::new(cfg.rig_params());
+        let t0 = Instant::now();
+        for &c in &commands {
+            p.advance(c, 36);
+        }
+        pl.push(t0.elapsed().as_secs_f64() / n * 1e9);
+        sink += p.y[0];
+    }
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (a, b, c) = (med(&mut rk), med(&mut ty), med(&mut pl));
+    println!(
+        "ns/period: runge_kutta {a:.0} taylor {b:.0} plain_rk4 {c:.0}; ratios rk {:.3} taylor {:.3} ({sink:.3e})",
+        a / c,
+        b / c
+    );
+    Ok(())
+}
