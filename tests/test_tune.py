@@ -192,6 +192,26 @@ def test_tuned_stacks_keep_the_margins_and_run_without_a_fault(name):
     assert report.substeps_per_period >= cfg.to_dict()["simulator"]["substeps"]
 
 
+def test_stage_2_does_not_depend_on_the_configured_scheme():
+    # Stage 2 runs every candidate with both of the simulator's schemes and searches on the
+    # geometric mean of their errors (docs/tuning.md, "The simulation's noise floor"): the
+    # sliding-mode design and its errors are the same whichever scheme the configuration selects,
+    # to the last digit (a search on one scheme's errors takes another path with the other).
+    text = short(_spread_stack("soft-5kHz"), 0.3)
+    designs = []
+    for scheme in tuning.SEARCH_SCHEMES:
+        tuned, report = tuning.tune_toml(
+            tuning.set_values(text, {"simulator.scheme": f'"{scheme}"'}), max_evaluations=6
+        )
+        data = tuning.tomllib.loads(tuned)
+        assert data["simulator"]["scheme"] == scheme
+        keys = tuning.SEARCH_KEYS + tuning.STIFFENED_KEYS
+        values = {k: data[t].get(n) for k in keys for t, _, n in [k.rpartition(".")] if t in data}
+        designs.append((values, report.stage1_errors, report.stage2_errors))
+    assert designs[0][1] and designs[0][2]
+    assert designs[0] == designs[1]
+
+
 def test_budgets_shrink_with_the_simulated_work():
     # The searches' budgets are simulated work (docs/tuning.md, stage 2): a stack whose simulation
     # takes more sub-steps a period than SUBSTEPS_PER_PERIOD_BUDGETED gets proportionally fewer runs.

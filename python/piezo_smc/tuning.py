@@ -15,7 +15,8 @@ to check the result and to run the scenarios. It works in two stages:
    coupled (compensated) loops keep the pole radius.
 2. **Simulation** of the configuration's scenarios (``simulate``, in Rust),
    shortened to their metric window: a deterministic coordinate search, in log
-   steps, on the scenarios' errors, every step re-checked with the analysis. Half
+   steps, on the scenarios' errors (each the geometric mean over both of the
+   simulator's schemes, :data:`SEARCH_SCHEMES`), every step re-checked with the analysis. Half
    way, the stiffened observer ``[observer_model]`` (docs/gains.md, round 4) is
    designed on top (:func:`design_stiffened`: its model's ``den`` from the nominal
    Duhem parameters, its law within the margins) and kept, and searched on, only
@@ -320,6 +321,13 @@ class _Evaluator:
         self._configs: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional[Config]] = {}
         #: Each simulated (text, point)'s scenario results (the searches of stage 2 meet points again).
         self.results: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional[Dict[str, ScenarioResult]]] = {}
+        self._scheme_texts: Dict[str, List[str]] = {}
+
+    def scheme_texts(self, text: str) -> List[str]:
+        """``text`` with each of :data:`SEARCH_SCHEMES` (remembered)."""
+        if text not in self._scheme_texts:
+            self._scheme_texts[text] = _scheme_texts(text)
+        return self._scheme_texts[text]
 
     def config(self, text: str, values: Mapping[str, Value]) -> Optional[Config]:
         """``Config.from_toml`` of ``text`` with ``values`` (None where it is refused), the last
@@ -662,6 +670,14 @@ class ScenarioResult:
     fault: Optional[str]
     #: The simulator's sub-steps over the run (its deterministic work; 0 where it failed).
     substeps: int = 0
+    #: The sub-steps of every run behind ``error`` (stage 2 runs each of :data:`SEARCH_SCHEMES`;
+    #: 0: ``substeps``, a single run).
+    work_substeps: int = 0
+
+    @property
+    def work(self) -> int:
+        """The simulator's sub-steps of every run behind this result."""
+        return self.work_substeps or self.substeps
 
 
 def _shortened(text: str, data: Mapping[str, Any], window_s: float) -> str:
@@ -785,14 +801,64 @@ def weighted_cost(res: Optional[Mapping[str, ScenarioResult]], base: Mapping[str
     return float(sum(logs) + WORSENING_WEIGHT * sum(max(0.0, x) for x in logs))
 
 
+#: The simulator's schemes (``[simulator] scheme``, docs/simulator.md) stage 2 runs every
+#: candidate with: a scenario's error in the searches is the geometric mean of its errors under
+#: each (:func:`run_with_schemes`). The sliding-mode loops amplify any change of the simulation's
+#: rounding (a scheme, a sub-step count) into a trajectory apart by nanometres within about 20 ms,
+#: and the errors by a few per cent (docs/tuning.md, "The simulation's noise floor"): more than
+#: the search's smallest accepted gain. The mean of the two halves that spread's variance, and the
+#: costs do not depend on which scheme the configuration selects.
+SEARCH_SCHEMES = ("runge_kutta", "taylor")
+
+
+def _scheme_texts(text: str) -> List[str]:
+    """``text`` with each of :data:`SEARCH_SCHEMES` selected (the configured one as it is)."""
+    configured = tomllib.loads(text).get("simulator", {}).get("scheme", "runge_kutta")
+    return [text if s == configured else set_values(text, {"simulator.scheme": f'"{s}"'}) for s in SEARCH_SCHEMES]
+
+
+def _combined(sets: Sequence[Mapping[str, ScenarioResult]], primary: int) -> Dict[str, ScenarioResult]:
+    """One result per scenario from its runs under each scheme: the geometric mean of the errors
+    (infinite where one is), the first fault, the ``primary`` run's sub-steps and all runs' work."""
+    out: Dict[str, ScenarioResult] = {}
+    for name in sets[0]:
+        runs = [s[name] for s in sets]
+        errors = [r.error for r in runs]
+        error = (
+            float(math.exp(sum(math.log(max(e, 1e-300)) for e in errors) / len(errors)))
+            if all(math.isfinite(e) for e in errors)
+            else math.inf
+        )
+        fault = next((r.fault for r in runs if r.fault is not None), None)
+        out[name] = ScenarioResult(error, fault, runs[primary].substeps, sum(r.work for r in runs))
+    return out
+
+
+def run_with_schemes(
+    ev: "_Evaluator", text: str, values: Mapping[str, Value], names: Optional[List[str]] = None
+) -> Optional[Dict[str, ScenarioResult]]:
+    """The scenarios ``names`` (default: all) of ``text`` with ``values``, run with each of
+    :data:`SEARCH_SCHEMES`, combined (:func:`_combined`; the sub-steps reported are the configured
+    scheme's); None where the configuration refuses the values."""
+    texts = ev.scheme_texts(text)
+    sets = []
+    for t in texts:
+        cfg = ev.config(t, values)
+        if cfg is None:
+            return None
+        sets.append(run_scenarios(cfg, names))
+    return _combined(sets, texts.index(text) if text in texts else 0)
+
+
 def _simulate_set(ev: "_Evaluator", sim_text: str, values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
-    """Stage 2's scenario set (the searched scenarios of ``sim_text``) with ``values``, each
-    (text, point) simulated once; None where the configuration refuses the values."""
+    """Stage 2's scenario set (the searched scenarios of ``sim_text``) with ``values``, run with
+    each of :data:`SEARCH_SCHEMES` (:func:`run_with_schemes`), each (text, point) simulated once;
+    None where the configuration refuses the values."""
     point = (sim_text, _point(values))
     if point not in ev.results:
         cfg = ev.config(sim_text, values)
         names = [n for n in cfg.scenario_names() if n not in NOT_SEARCHED] if cfg is not None else []
-        ev.results[point] = run_scenarios(cfg, names) if cfg is not None else None
+        ev.results[point] = run_with_schemes(ev, sim_text, values, names) if cfg is not None else None
     return ev.results[point]
 
 
@@ -806,8 +872,8 @@ def design_by_simulation(
     """Stage 2: a coordinate search on the scenarios' errors (sum of log ratios to
     the stage-1 design), each candidate within the margins and fault-free.
 
-    ``starts``: the stage-1 designs (the nominal structure first, then the one with the
-    stiffened observer where it is designed). Each is simulated; the search starts from
+    ``starts``: the stage-1 designs (the nominal structure first, then its variants: the
+    compensation lead switched, the stiffened observer where it is designed). Each is simulated; the search starts from
     the one of lowest cost relative to the first (a start that faults or is refused
     costs infinity). Returns the best point, the chosen start's and the best point's
     results, the simulated sets and each start's cost."""
@@ -1560,11 +1626,12 @@ SIMULATED_SUBSTEPS = SIMULATED_PERIODS * SUBSTEPS_PER_PERIOD_BUDGETED
 WORK_EVALUATIONS_MIN = 4
 
 
-def substeps_per_period(cfg: Config, results: Mapping[str, ScenarioResult]) -> float:
+def substeps_per_period(cfg: Config, results: Mapping[str, ScenarioResult], work: bool = False) -> float:
     """The simulator's sub-steps per control period over a scenario set's runs (deterministic:
-    the simulation is)."""
+    the simulation is): the configured scheme's, or with ``work`` those of every run behind the
+    results (stage 2 runs each of :data:`SEARCH_SCHEMES`)."""
     periods = sum(int(cfg.scenario_info(n)["periods"]) for n in results)
-    return sum(r.substeps for r in results.values()) / max(periods, 1)
+    return sum(r.work if work else r.substeps for r in results.values()) / max(periods, 1)
 
 
 def work_evaluations(
@@ -1764,18 +1831,23 @@ def _stage_2(
         report.substeps_per_period = substeps_per_period(cfg, first_set)
         if max_evaluations is None:
             periods = sum(int(cfg.scenario_info(n)["periods"]) for n in first_set)
-            budget = work_evaluations(
-                budget, SIMULATED_SUBSTEPS, periods, report.substeps_per_period, least=EVALUATIONS_MIN
-            )
+            per_set = substeps_per_period(cfg, first_set, work=True)  # every scheme's runs
+            budget = work_evaluations(budget, SIMULATED_SUBSTEPS, periods, per_set, least=EVALUATIONS_MIN)
     if progress:
         searched = [n for n in data["scenario"] if n not in NOT_SEARCHED]
         per = f", {report.substeps_per_period:.1f} simulator sub-steps a period" if report.substeps_per_period else ""
         progress(f"stage 2: simulation of {len(searched)} scenarios (up to {budget} runs{per})")
     first_part = max(1, int(round(NOMINAL_SHARE * budget)))
     stage1 = values
-    nominal, first, half, n, _ = design_by_simulation(ev, [stage1], sim_text, first_part, progress)
+    # The search starts from the stage-1 design and from it with the compensation lead switched
+    # (one sample time): a discrete choice the single moves reach only from where the search is.
+    starts1 = _with_lead_variants(ev, [stage1])
+    nominal, first, half, n, _ = design_by_simulation(ev, starts1, sim_text, first_part, progress)
+    own = _simulate_set(ev, sim_text, stage1)  # remembered: the stage-1 design's errors are the base
+    if own is not None and all(r.fault is None and math.isfinite(r.error) for r in own.values()):
+        first = own
     report.stage1_errors = {k: r.error for k, r in first.items()}
-    stiffened = design_stiffened(ev, nominal, progress)
+    stiffened = _with_lead_variants(ev, design_stiffened(ev, nominal, progress))
     rest = max(len(stiffened) + 1, budget - n)
     values, last, costs, m = nominal, half, [0.0], 0
     if stiffened:
@@ -1786,7 +1858,7 @@ def _stage_2(
     # this, on stage 2's cost relative to the stage-1 design; otherwise the nominal one is kept.
     if progress:
         progress("  the nominal structure searched on to the whole budget")
-    alone, _, alone_last, _, _ = design_by_simulation(ev, [stage1], sim_text, n + rest, progress)
+    alone, _, alone_last, _, _ = design_by_simulation(ev, starts1, sim_text, n + rest, progress)
     report.simulations = len(ev.results)  # the distinct scenario sets simulated
     dropped = ""
     if "observer_model.k_u" in values:
@@ -1831,6 +1903,19 @@ def _stage_2(
         )
     ev.check_texts = checked
     return values
+
+
+def _with_lead_variants(ev: _Evaluator, designs: Sequence[Dict[str, Value]]) -> List[Dict[str, Value]]:
+    """Each design followed by the same with the compensation lead switched (0 to one sample
+    time, or to 0), where that keeps the margins."""
+    out: List[Dict[str, Value]] = []
+    for d in designs:
+        out.append(d)
+        lead = float(d.get("filter.compensation_lead_s", 0.0))  # type: ignore[arg-type]
+        v = {**d, "filter.compensation_lead_s": ev.stack.sample_time_s if lead <= 0.0 else 0.0}
+        if ev.feasible(v):
+            out.append(v)
+    return out
 
 
 def position_scenarios(data: Mapping[str, Any]) -> Tuple[List[str], List[str]]:
@@ -1915,12 +2000,11 @@ def balance_position_law(
 
     def errors(trial: Mapping[str, Value], names: List[str], text: str = sim_text) -> Optional[Dict[str, float]]:
         nonlocal runs
-        cfg = ev.config(text, trial)
-        if cfg is None:
+        if ev.config(text, trial) is None:
             return None
         runs += 1
-        res = run_scenarios(cfg, names)
-        if any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
+        res = run_with_schemes(ev, text, trial, names)
+        if res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
             return None
         return {n: r.error for n, r in res.items()}
 
