@@ -188,8 +188,12 @@ def test_tuned_stacks_keep_the_margins_and_run_without_a_fault(name):
     text = short(_spread_stack(name), 0.3)
     tuned, report = tuning.tune_toml(text, max_evaluations=2)
     cfg = _check_tuned(tuned, report)
-    # The simulated work stage 2 measured: at least the configured sub-steps in every period.
-    assert report.substeps_per_period >= cfg.to_dict()["simulator"]["substeps"]
+    # The simulated work stage 2 measured (the configured scheme's): with the Runge-Kutta scheme
+    # at least the configured sub-steps in every period (its longest sub-step is Ts / substeps);
+    # the Taylor scheme steps from reversal to reversal (docs/simulator.md), at least once a period.
+    sim = cfg.to_dict()["simulator"]
+    least = sim["substeps"] if sim.get("scheme", "runge_kutta") == "runge_kutta" else 1
+    assert report.substeps_per_period >= least
 
 
 def test_stage_2_does_not_depend_on_the_configured_scheme():
