@@ -34,6 +34,7 @@ to a stack's stroke and force range, so that they compare across stacks.
 from __future__ import annotations
 
 import math
+import os
 import re
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -841,12 +842,21 @@ def run_with_schemes(
     :data:`SEARCH_SCHEMES`, combined (:func:`_combined`; the sub-steps reported are the configured
     scheme's); None where the configuration refuses the values."""
     texts = ev.scheme_texts(text)
-    sets = []
+    cfgs = []
     for t in texts:
         cfg = ev.config(t, values)
         if cfg is None:
             return None
-        sets.append(run_scenarios(cfg, names))
+        cfgs.append(cfg)
+    # Each run (a scenario under a scheme) is independent and deterministic: they run on a
+    # thread per core (simulate releases the GIL), and the results are the same as one after
+    # the other, in the same order.
+    runs = [(i, name) for i, cfg in enumerate(cfgs) for name in (names if names is not None else cfg.scenario_names())]
+    with ThreadPoolExecutor(max_workers=max(1, min(len(runs), os.cpu_count() or 1))) as pool:
+        results = list(pool.map(lambda run: run_scenarios(cfgs[run[0]], [run[1]]), runs))
+    sets: List[Dict[str, ScenarioResult]] = [{} for _ in cfgs]
+    for (i, _), result in zip(runs, results):
+        sets[i].update(result)
     return _combined(sets, texts.index(text) if text in texts else 0)
 
 
