@@ -418,23 +418,11 @@ fn poly(c: &[f64; TAYLOR_ARRAY], th: f64) -> f64 {
     (q0 + q1 * t4) + (q2 + q3 * t4) * t8
 }
 
-/// [`poly`] at two points, written lane by lane so that the two evaluations
-/// share the coefficients' loads (and can take packed operations).
+/// [`poly`] at two points: two independent chains, which the inlined step
+/// interleaves (and which share the coefficients' loads).
 #[inline(always)]
 fn poly2(c: &[f64; TAYLOR_ARRAY], th: [f64; 2]) -> [f64; 2] {
-    let t2 = [th[0] * th[0], th[1] * th[1]];
-    let t4 = [t2[0] * t2[0], t2[1] * t2[1]];
-    let t8 = [t4[0] * t4[0], t4[1] * t4[1]];
-    let p = |i: usize| [c[i] + c[i + 1] * th[0], c[i] + c[i + 1] * th[1]];
-    let (p0, p2, p4, p6, p8, p10, p12) = (p(0), p(2), p(4), p(6), p(8), p(10), p(12));
-    let lane = |j: usize| {
-        let q0 = p0[j] + p2[j] * t2[j];
-        let q1 = p4[j] + p6[j] * t2[j];
-        let q2 = p8[j] + p10[j] * t2[j];
-        let q3 = p12[j] + c[14] * t2[j];
-        (q0 + q1 * t4[j]) + (q2 + q3 * t4[j]) * t8[j]
-    };
-    [lane(0), lane(1)]
+    [poly(c, th[0]), poly(c, th[1])]
 }
 
 /// `poly` and its derivative by `th`, from the derivative's coefficients `dc`
