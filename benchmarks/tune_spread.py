@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -108,7 +109,8 @@ def main() -> int:
         st = tuning.Stack.of(tuning.tomllib.loads(tuned))
         print(
             f"{name}: mode {st.first_mode_hz:.0f} Hz at {1 / ts:.0f} Hz, stroke {st.stroke_m * 1e6:.0f} um; "
-            f"tuned in {dt:.0f} s ({cpu:.0f} s of CPU); modulus margin {mm:.3f} (>= {rep.margins.modulus_margin}), "
+            f"tuned in {dt:.0f} s ({cpu:.0f} s of CPU, load average {os.getloadavg()[0]:.1f}); "
+            f"modulus margin {mm:.3f} (>= {rep.margins.modulus_margin}), "
             f"radius {radius:.4f} "
             f"(<= {rep.pole_radius:.4f}); learning factor {rep.learning_factor or float('nan'):.3f}; "
             f"faults: {'; '.join(faults) or 'none'}; " + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()),

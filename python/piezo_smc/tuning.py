@@ -319,9 +319,12 @@ class _Evaluator:
         self.check_texts = check_texts
         self.analyses = 0
         self._cache: Dict[Tuple[Tuple[str, float], ...], Optional[Dict[str, Dict[str, Any]]]] = {}
-        self._configs: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional[Config]] = {}
+        self._configs: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Tuple[Optional[Config], str]] = {}
+        self._same: Dict[str, bool] = {}
         #: Each simulated (text, point)'s scenario results (the searches of stage 2 meet points again).
         self.results: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional[Dict[str, ScenarioResult]]] = {}
+        #: Sets started ahead of being asked for (:func:`_submit_set`), by (text, point).
+        self.pending: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional["_Pending"]] = {}
         self._scheme_texts: Dict[str, List[str]] = {}
 
     def scheme_texts(self, text: str) -> List[str]:
@@ -333,21 +336,50 @@ class _Evaluator:
     def config(self, text: str, values: Mapping[str, Value]) -> Optional[Config]:
         """``Config.from_toml`` of ``text`` with ``values`` (None where it is refused), the last
         few remembered: the check of a candidate and its simulation use the same configuration."""
+        return self._config_error(text, values)[0]
+
+    def _config_error(self, text: str, values: Mapping[str, Value]) -> Tuple[Optional[Config], str]:
+        """:meth:`config` and the refusal's message ("" where it is accepted)."""
         key = (text, _point(values))
         if key not in self._configs:
-            if len(self._configs) >= 8:
+            if len(self._configs) >= 64:
                 self._configs.pop(next(iter(self._configs)))
             try:
-                self._configs[key] = Config.from_toml(set_values(text, values))
-            except ConfigError:
-                self._configs[key] = None
+                self._configs[key] = (Config.from_toml(set_values(text, values)), "")
+            except ConfigError as e:
+                self._configs[key] = (None, str(e))
         return self._configs[key]
 
+    def _checked_plant(self) -> Optional[str]:
+        """The first checked text whose configuration is the analysed one's but for the scenarios
+        (the same [plant], e.g. a stack whose rig is its nominal model), or None."""
+        if not self.check_texts:
+            return None
+        key = self.check_texts[0]
+        if key not in self._same:
+            strip = lambda d: {k: v for k, v in d.items() if k != "scenario"}  # noqa: E731
+            self._same[key] = strip(tomllib.loads(self.text)) == strip(tomllib.loads(key))
+        return key if self._same[key] else None
+
     def analysis(self, values: Mapping[str, Value]) -> Optional[Dict[str, Dict[str, Any]]]:
-        """The loop analysis on the nominal plant, or None if a loop is unstable."""
+        """The loop analysis on the nominal plant, or None if a loop is unstable.
+
+        Where the checked configuration differs from the analysed one only in its scenarios, its
+        configuration with ``values`` (:meth:`config`, made for the check and the runs anyway) has
+        the same analysis (``Config.from_toml`` analyses [plant] and the gains, not the scenarios):
+        taken from it, one ``Config.from_toml`` less per candidate (the same results)."""
         key = tuple(sorted((k, float(v)) for k, v in values.items()))  # type: ignore[arg-type]
         if key not in self._cache:
             self.analyses += 1
+            checked = self._checked_plant()
+            if checked is not None:
+                cfg, error = self._config_error(checked, values)
+                if cfg is not None:
+                    self._cache[key] = cfg.analysis()
+                    return self._cache[key]
+                if "is unstable with these gains" in error:  # the same analysis refused
+                    self._cache[key] = None
+                    return None
             try:
                 self._cache[key] = Config.from_toml(set_values(self.text, values)).analysis()
             except ConfigError:
@@ -691,19 +723,43 @@ def _shortened(text: str, data: Mapping[str, Any], window_s: float) -> str:
     return set_values(text, values) if values else text
 
 
+def _run_one(cfg: Config, name: str) -> ScenarioResult:
+    try:
+        run = simulate(cfg, name)
+    except SimulationError as e:
+        return ScenarioResult(math.inf, f"simulation failed: {e}")
+    err = scenario_error(cfg, name, run)
+    return ScenarioResult(err if math.isfinite(err) else math.inf, run["first_fault"], int(run["substeps"]))
+
+
+_POOL: Optional[ThreadPoolExecutor] = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The tuner's simulation threads, one per core (``simulate`` releases the GIL), made once:
+    the runs of a candidate (and, while they run, the next candidate's) are queued on it while
+    the calling thread prepares the next configurations (``Config.from_toml`` holds the GIL)."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="piezo-tune")
+    return _POOL
+
+
+def _drop_pool() -> None:
+    """Cancels the tuner's queued runs not begun and lets its threads end (a new pool is made
+    when one is needed again)."""
+    global _POOL
+    if _POOL is not None:
+        _POOL.shutdown(wait=False, cancel_futures=True)
+        _POOL = None
+
+
 def run_scenarios(cfg: Config, names: Optional[List[str]] = None) -> Dict[str, ScenarioResult]:
-    """Runs scenarios of ``cfg`` (default: all) and returns each one's error and first fault."""
-    out: Dict[str, ScenarioResult] = {}
-    for name in names if names is not None else cfg.scenario_names():
-        try:
-            run = simulate(cfg, name)
-        except SimulationError as e:
-            out[name] = ScenarioResult(math.inf, f"simulation failed: {e}")
-            continue
-        err = scenario_error(cfg, name, run)
-        fault = run["first_fault"]
-        out[name] = ScenarioResult(err if math.isfinite(err) else math.inf, fault, int(run["substeps"]))
-    return out
+    """Runs scenarios of ``cfg`` (default: all) and returns each one's error and first fault
+    (the runs on the tuner's threads, :func:`_pool`; the results in the order of ``names``)."""
+    names = list(names if names is not None else cfg.scenario_names())
+    futures = [_pool().submit(_run_one, cfg, name) for name in names]
+    return {name: f.result() for name, f in zip(names, futures)}
 
 
 def _search_moves(best: Mapping[str, Value], step: float, stack: Stack) -> List[Dict[str, float]]:
@@ -747,6 +803,7 @@ def coordinate_search(
     budget: Tuple[int, int],
     progress: Optional[Progress] = None,
     label: Tuple[str, int] = ("cost", 1),
+    ahead: Optional["_Ahead"] = None,
 ) -> Tuple[Dict[str, Value], Any, float, int]:
     """The deterministic first-improvement coordinate search of every simulation stage
     (the sliding-mode design, the PID, the learned feed-forward).
@@ -762,34 +819,113 @@ def coordinate_search(
     (``evaluate`` is deterministic, its result is remembered). ``label = (what, terms)``:
     progress lines show the change and ``exp(cost / terms)``, the geometric mean of
     ``terms`` ratios, after ``what``. Returns the best point, its result, its cost and the
-    evaluations spent."""
+    evaluations spent.
+
+    ``ahead`` (:class:`_Ahead`): while a candidate's simulations run, the next candidate the
+    search would simulate if this one does not improve is checked (``feasible``) and started
+    too, so that the checks (``Config.from_toml`` holds the GIL) overlap the runs; where the
+    candidate improves, the next one's runs not begun are cancelled. The search's course and
+    result are the same as without it (every evaluation is deterministic)."""
     max_evaluations, evaluations = budget
     what, terms = label
     best, (best_cost, best_res) = dict(start), start_scored
     known = {_point(best): start_scored}
+    checked: Dict[Tuple[Tuple[str, str], ...], bool] = {}
+
+    def is_feasible(trial: Mapping[str, Value]) -> bool:
+        point = _point(trial)
+        if point not in checked:
+            checked[point] = feasible(trial)
+        return checked[point]
+
+    def start_next(changes: List[Dict[str, Value]], spent: int) -> None:
+        """Starts the first candidate after ``changes[0]`` that the search would simulate next."""
+        for change in changes[1:]:
+            if spent >= max_evaluations:
+                return
+            trial = {**best, **change}
+            if not is_feasible(trial):
+                continue
+            spent += 1
+            if _point(trial) not in known:
+                ahead.start(trial)  # type: ignore[union-attr]
+                return
+
     for step in steps:
         improved = True
         while improved and evaluations < max_evaluations:
             improved = False
-            for change in moves(best, step):
+            changes = moves(best, step)
+            for i, change in enumerate(changes):
                 if evaluations >= max_evaluations:
                     break
                 trial = dict(best)
                 trial.update(change)
-                if not feasible(trial):
+                if not is_feasible(trial):
                     continue
                 point = _point(trial)
                 if point not in known:
+                    if ahead is not None:
+                        ahead.start(trial)
+                        start_next(changes[i:], evaluations + 1)
                     known[point] = evaluate(trial)
                 c, res = known[point]
                 evaluations += 1
                 if c < best_cost - 1e-3:
                     best, best_res, best_cost, improved = trial, res, c, True
+                    if ahead is not None:
+                        ahead.cancel()
                     if progress:
                         shown = ", ".join(f"{k} = {v:.4g}" for k, v in change.items())
                         progress(f"  {shown}: {what} (geometric mean of {terms}) x {math.exp(c / max(terms, 1)):.3f}")
                     break
+    if ahead is not None:
+        ahead.cancel()
     return best, best_res, best_cost, evaluations
+
+
+class _Ahead:
+    """Candidates of :func:`coordinate_search` started before they are evaluated:
+    ``start(point)`` queues a candidate's simulations (its handle kept by point), ``take(point)``
+    its handle (started now where it was not), ``cancel()`` drops the started candidates whose
+    runs have not all begun (``cancel_handle(handle)``: whether any run was cancelled)."""
+
+    def __init__(self, start: Callable[[Mapping[str, Value]], Any], cancel_handle: Callable[[Any], bool]) -> None:
+        self._start, self._cancel = start, cancel_handle
+        self.handles: Dict[Tuple[Tuple[str, str], ...], Any] = {}
+
+    def start(self, values: Mapping[str, Value]) -> None:
+        point = _point(values)
+        if point not in self.handles:
+            self.handles[point] = self._start(values)
+
+    def take(self, values: Mapping[str, Value]) -> Any:
+        point = _point(values)
+        return self.handles.pop(point) if point in self.handles else self._start(values)
+
+    def cancel(self) -> None:
+        for point, handle in list(self.handles.items()):
+            if self._cancel(handle):
+                del self.handles[point]
+
+
+class _SetsAhead(_Ahead):
+    """:class:`_Ahead` for stage 2's scenario sets, kept by the evaluator (:func:`_submit_set`)."""
+
+    def __init__(self, ev: "_Evaluator", sim_text: str) -> None:
+        super().__init__(lambda v: None, lambda h: False)
+        self.ev, self.sim_text = ev, sim_text
+
+    def start(self, values: Mapping[str, Value]) -> None:
+        _submit_set(self.ev, self.sim_text, values)
+
+    def cancel(self) -> None:
+        _cancel_pending(self.ev)
+
+
+def _cancel_futures(futures: Any) -> bool:
+    """Cancels the futures not started (``futures`` None: nothing started); whether any was."""
+    return futures is not None and any([f.cancel() for f in futures])
 
 
 def weighted_cost(res: Optional[Mapping[str, ScenarioResult]], base: Mapping[str, float]) -> float:
@@ -835,12 +971,35 @@ def _combined(sets: Sequence[Mapping[str, ScenarioResult]], primary: int) -> Dic
     return out
 
 
-def run_with_schemes(
+class _Pending:
+    """The runs of one scenario set under each of :data:`SEARCH_SCHEMES`, queued on the tuner's
+    threads (:func:`_pool`); :meth:`result` waits for them and combines them (:func:`_combined`)."""
+
+    def __init__(self, cfgs: List[Config], names: Optional[List[str]], primary: int) -> None:
+        self.primary = primary
+        self.runs = [
+            (i, name, _pool().submit(_run_one, cfg, name))
+            for i, cfg in enumerate(cfgs)
+            for name in (names if names is not None else cfg.scenario_names())
+        ]
+        self.nsets = len(cfgs)
+
+    def cancel(self) -> bool:
+        """Cancels the runs not started yet; whether any was (the set is then incomplete)."""
+        return any([f.cancel() for _, _, f in self.runs])
+
+    def result(self) -> Dict[str, ScenarioResult]:
+        sets: List[Dict[str, ScenarioResult]] = [{} for _ in range(self.nsets)]
+        for i, name, f in self.runs:
+            sets[i][name] = f.result()
+        return _combined(sets, self.primary)
+
+
+def submit_with_schemes(
     ev: "_Evaluator", text: str, values: Mapping[str, Value], names: Optional[List[str]] = None
-) -> Optional[Dict[str, ScenarioResult]]:
-    """The scenarios ``names`` (default: all) of ``text`` with ``values``, run with each of
-    :data:`SEARCH_SCHEMES`, combined (:func:`_combined`; the sub-steps reported are the configured
-    scheme's); None where the configuration refuses the values."""
+) -> Optional[_Pending]:
+    """:func:`run_with_schemes` started: the runs queued on the tuner's threads (None where the
+    configuration refuses the values)."""
     texts = ev.scheme_texts(text)
     cfgs = []
     for t in texts:
@@ -848,16 +1007,40 @@ def run_with_schemes(
         if cfg is None:
             return None
         cfgs.append(cfg)
+    return _Pending(cfgs, names, texts.index(text) if text in texts else 0)
+
+
+def run_with_schemes(
+    ev: "_Evaluator", text: str, values: Mapping[str, Value], names: Optional[List[str]] = None
+) -> Optional[Dict[str, ScenarioResult]]:
+    """The scenarios ``names`` (default: all) of ``text`` with ``values``, run with each of
+    :data:`SEARCH_SCHEMES`, combined (:func:`_combined`; the sub-steps reported are the configured
+    scheme's); None where the configuration refuses the values."""
     # Each run (a scenario under a scheme) is independent and deterministic: they run on a
     # thread per core (simulate releases the GIL), and the results are the same as one after
     # the other, in the same order.
-    runs = [(i, name) for i, cfg in enumerate(cfgs) for name in (names if names is not None else cfg.scenario_names())]
-    with ThreadPoolExecutor(max_workers=max(1, min(len(runs), os.cpu_count() or 1))) as pool:
-        results = list(pool.map(lambda run: run_scenarios(cfgs[run[0]], [run[1]]), runs))
-    sets: List[Dict[str, ScenarioResult]] = [{} for _ in cfgs]
-    for (i, _), result in zip(runs, results):
-        sets[i].update(result)
-    return _combined(sets, texts.index(text) if text in texts else 0)
+    pending = submit_with_schemes(ev, text, values, names)
+    return pending.result() if pending is not None else None
+
+
+def _submit_set(ev: "_Evaluator", sim_text: str, values: Mapping[str, Value]) -> None:
+    """Starts :func:`_simulate_set` of ``values`` (its runs queued, the result kept pending until
+    it is asked for); nothing where it is known or pending already."""
+    point = (sim_text, _point(values))
+    if point in ev.results or point in ev.pending:
+        return
+    cfg = ev.config(sim_text, values)
+    names = [n for n in cfg.scenario_names() if n not in NOT_SEARCHED] if cfg is not None else []
+    ev.pending[point] = submit_with_schemes(ev, sim_text, values, names) if cfg is not None else None
+
+
+def _cancel_pending(ev: "_Evaluator") -> None:
+    """Drops the started sets whose runs have not all begun (a search moved on from them): their
+    runs not begun are cancelled. Those running on keep their place (asked for later, they are
+    ready)."""
+    for point, pending in list(ev.pending.items()):
+        if pending is None or pending.cancel():
+            del ev.pending[point]
 
 
 def _simulate_set(ev: "_Evaluator", sim_text: str, values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
@@ -866,9 +1049,9 @@ def _simulate_set(ev: "_Evaluator", sim_text: str, values: Mapping[str, Value]) 
     None where the configuration refuses the values."""
     point = (sim_text, _point(values))
     if point not in ev.results:
-        cfg = ev.config(sim_text, values)
-        names = [n for n in cfg.scenario_names() if n not in NOT_SEARCHED] if cfg is not None else []
-        ev.results[point] = run_with_schemes(ev, sim_text, values, names) if cfg is not None else None
+        _submit_set(ev, sim_text, values)
+        pending = ev.pending.pop(point)
+        ev.results[point] = pending.result() if pending is not None else None
     return ev.results[point]
 
 
@@ -891,6 +1074,8 @@ def design_by_simulation(
     def evaluate(values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
         return _simulate_set(ev, sim_text, values)
 
+    for s in starts:  # all queued at once
+        _submit_set(ev, sim_text, s)
     firsts = [evaluate(s) for s in starts]
     first = firsts[0]
     if first is None:
@@ -922,8 +1107,9 @@ def design_by_simulation(
 
     moves = lambda best, step: _search_moves(best, step, ev.stack)  # noqa: E731
     budget, label = (max_evaluations, len(starts)), ("weighted errors", len(base))
+    ahead = _SetsAhead(ev, sim_text)
     best, best_res, _, evaluations = coordinate_search(
-        start, (costs[chosen], first), (2.0, 1.4, 1.15), moves, ev.feasible, scored, budget, progress, label
+        start, (costs[chosen], first), (2.0, 1.4, 1.15), moves, ev.feasible, scored, budget, progress, label, ahead
     )
     return best, first, best_res, evaluations, costs
 
@@ -1162,13 +1348,21 @@ def design_pid_by_simulation(
     a coordinate search (steps x/÷ 1.4, 1.15) on the PID scenarios' errors (sum of log
     ratios to that start), each candidate within the margins and fault-free."""
 
-    def evaluate(values: Mapping[str, float]) -> Optional[Dict[str, ScenarioResult]]:
+    def submit(values: Mapping[str, Value]) -> Optional[List[Any]]:
         try:
             cfg = Config.from_toml(set_values(sim_text, values))
         except ConfigError:
             return None
-        return run_scenarios(cfg, scenarios)
+        return [_pool().submit(_run_one, cfg, name) for name in scenarios]
 
+    ahead = _Ahead(submit, _cancel_futures)
+
+    def evaluate(values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
+        futures = ahead.take(values)
+        return {name: f.result() for name, f in zip(scenarios, futures)} if futures is not None else None
+
+    for design in starts:  # all queued at once
+        ahead.start(design)
     first, start_errors = None, math.inf
     for design in starts:
         res = evaluate(design)
@@ -1202,6 +1396,7 @@ def design_pid_by_simulation(
         budget,
         progress,
         label,  # type: ignore[arg-type]
+        ahead,
     )
     return (
         best,
@@ -1485,23 +1680,29 @@ def design_learning(
     seed0 = {n: int(tomllib.loads(sim_text)["scenario"][n].get("seed", 1)) for n in scenarios}
     runs = [(n, seed0[n] + j) for n in scenarios for j in range(LEARNING_SEEDS)]
 
-    def simulate_point(point: Mapping[str, Value]) -> Optional[Dict[Tuple[str, int], float]]:
+    def one(cfg: Config, run: Tuple[str, int]) -> float:
+        name, seed = run
+        try:
+            r = simulate(cfg, name, seed=seed)
+        except SimulationError:
+            return math.inf
+        err = scenario_error(cfg, name, r)
+        return err if r["first_fault"] is None and math.isfinite(err) else math.inf
+
+    def submit(point: Mapping[str, Value]) -> Optional[List[Any]]:
         try:  # one configuration for every run of the point: the seed is the run's, not the text's
-            cfg = Config.from_toml(set_values(sim_text, point))
+            cfg = Config.from_toml(set_values(sim_text, point))  # type: ignore[arg-type]
         except ConfigError:
             return None
+        return [_pool().submit(one, cfg, run) for run in runs]  # simulate releases the GIL
 
-        def one(run: Tuple[str, int]) -> float:
-            name, seed = run
-            try:
-                r = simulate(cfg, name, seed=seed)
-            except SimulationError:
-                return math.inf
-            err = scenario_error(cfg, name, r)
-            return err if r["first_fault"] is None and math.isfinite(err) else math.inf
+    ahead = _Ahead(submit, _cancel_futures)
 
-        with ThreadPoolExecutor(max_workers=len(runs)) as pool:  # simulate releases the GIL
-            errors = dict(zip(runs, pool.map(one, runs)))
+    def simulate_point(point: Mapping[str, Value]) -> Optional[Dict[Tuple[str, int], float]]:
+        futures = ahead.take(point)
+        if futures is None:
+            return None
+        errors = dict(zip(runs, (f.result() for f in futures)))
         return errors if all(math.isfinite(e) for e in errors.values()) else None
 
     base: Dict[Tuple[str, int], float] = {}
@@ -1512,6 +1713,8 @@ def design_learning(
             return math.inf, None
         return float(sum(math.log(max(e, 1e-300) / base[r]) for r, e in errors.items())), errors
 
+    for p, _ in starts:  # all queued at once
+        ahead.start(p)
     first = [(p, f, simulate_point(p)) for p, f in starts]
     ok = [(p, e) for p, _, e in first if e is not None]
     if not ok:
@@ -1522,7 +1725,16 @@ def design_learning(
     within = lambda point: factor_of(point) <= LEARNING_FACTOR_MAX  # noqa: E731
     budget, label = (max_evaluations, len(starts)), ("learning errors, runs", len(runs))
     best, errors, _, n = coordinate_search(
-        start, (start_cost, start_errors), (2.0, 1.4, 1.15), _learning_moves, within, scored, budget, progress, label
+        start,
+        (start_cost, start_errors),
+        (2.0, 1.4, 1.15),
+        _learning_moves,
+        within,
+        scored,
+        budget,
+        progress,
+        label,
+        ahead,
     )
     own = {name: errors[(name, seed0[name])] for name in scenarios}
     return best, factor_of(best), own, n
@@ -1716,6 +1928,20 @@ def tune_toml(
     Raises :class:`TuneError` when no design within the margins exists, or
     ``ConfigError`` when the configuration is invalid for a reason other than its
     gains and filters."""
+    try:
+        return _tune_toml(text, margins, simulation, max_evaluations, progress)
+    except BaseException:
+        _drop_pool()  # an error or Ctrl-C: the runs queued and not begun are not run
+        raise
+
+
+def _tune_toml(
+    text: str,
+    margins: Optional[Margins],
+    simulation: bool,
+    max_evaluations: Optional[int],
+    progress: Optional[Progress],
+) -> Tuple[str, TuneReport]:
     margins = margins if margins is not None else Margins()
     try:
         data = tomllib.loads(text)
@@ -2008,21 +2234,27 @@ def balance_position_law(
     q0 = float(values["filter.position_compensation_cutoff_hz"])  # type: ignore[arg-type]
     runs = 0
 
-    def errors(trial: Mapping[str, Value], names: List[str], text: str = sim_text) -> Optional[Dict[str, float]]:
+    # Every run is started as soon as its configuration is made (the runs on the tuner's threads,
+    # the checks and configurations in this one meanwhile) and its result taken in the order the
+    # candidates are compared: the same candidates and choice as one run after the other.
+    def submit(trial: Mapping[str, Value], names: List[str], text: str = sim_text) -> Optional[_Pending]:
         nonlocal runs
         if ev.config(text, trial) is None:
             return None
         runs += 1
-        res = run_with_schemes(ev, text, trial, names)
+        return submit_with_schemes(ev, text, trial, names)
+
+    def errors(pending: Optional[_Pending]) -> Optional[Dict[str, float]]:
+        res = pending.result() if pending is not None else None
         if res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values()):
             return None
         return {n: r.error for n, r in res.items()}
 
-    # (change key, values, errors, compensated mean, uncompensated mean)
-    candidates: List[Tuple[Tuple[float, float], Dict[str, Value], Dict[str, float], float, float]] = []
+    # The laws in turn (change, each feasible position Q-filter's trial and its compensated runs).
+    laws: List[Tuple[float, List[Tuple[Dict[str, Value], Optional[_Pending]]]]] = []
 
     def add(law: Mapping[str, Value], change: float) -> None:
-        best: Optional[Tuple[float, Dict[str, Value], Dict[str, float]]] = None
+        trials = []
         for i in BALANCE_Q_RANGE:
             trial = {**values, **law}
             if i:
@@ -2030,17 +2262,8 @@ def balance_position_law(
                 trial["filter.position_compensation_cutoff_hz"] = q
             if not ev.feasible(trial):
                 continue
-            e = errors(trial, compensated)
-            if e is not None and (best is None or _geometric_mean(list(e.values())) < best[0]):
-                best = (_geometric_mean(list(e.values())), trial, e)
-        if best is None:
-            return
-        e_u = errors(best[1], uncompensated)  # the uncompensated loop has no position Q-filter
-        if e_u is not None:
-            mean_u = _geometric_mean(list(e_u.values()))
-            k, c, d = (float(best[1][f"controller.{x}"]) for x in ("k_u", "c", "d"))  # type: ignore[arg-type]
-            moved = (change, abs(math.log(k * c * d / (k0 * c0 * d0))))
-            candidates.append((moved, best[1], {**best[2], **e_u}, best[0], mean_u))
+            trials.append((trial, submit(trial, compensated)))
+        laws.append((change, trials))
 
     add({}, 0.0)  # the stage-2 result
     lo, hi = BALANCE_GAIN_RANGE
@@ -2058,14 +2281,37 @@ def balance_position_law(
                 continue
             for j in range(BALANCE_GAIN_STEPS + 1):
                 add(law(largest * BALANCE_GAIN_STEP**-j), abs(math.log(fc)) + abs(math.log(fd)))
+    # Each law's best position Q-filter (the compensated scenarios' lowest error), and its
+    # uncompensated runs (the uncompensated loop has no position Q-filter).
+    bests: List[Tuple[float, Tuple[float, Dict[str, Value], Dict[str, float]], Optional[_Pending]]] = []
+    for change, trials in laws:
+        best: Optional[Tuple[float, Dict[str, Value], Dict[str, float]]] = None
+        for trial, pending in trials:
+            e = errors(pending)
+            if e is not None and (best is None or _geometric_mean(list(e.values())) < best[0]):
+                best = (_geometric_mean(list(e.values())), trial, e)
+        if best is not None:
+            bests.append((change, best, submit(best[1], uncompensated)))
+    # (change key, values, errors, compensated mean, uncompensated mean)
+    candidates: List[Tuple[Tuple[float, float], Dict[str, Value], Dict[str, float], float, float]] = []
+    for change, best, pending in bests:
+        e_u = errors(pending)
+        if e_u is not None:
+            mean_u = _geometric_mean(list(e_u.values()))
+            k, c, d = (float(best[1][f"controller.{x}"]) for x in ("k_u", "c", "d"))  # type: ignore[arg-type]
+            moved = (change, abs(math.log(k * c * d / (k0 * c0 * d0))))
+            candidates.append((moved, best[1], {**best[2], **e_u}, best[0], mean_u))
     if not candidates:  # cannot happen: the stage-2 result is feasible and fault-free
         return values, {}, runs, "kept the search's law (no candidate)"
     lowest = min(c[3] * c[4] for c in candidates)
+    started = [
+        (cand, submit(cand[1], compensated, full_text), submit(cand[1], uncompensated, full_text))
+        for cand in candidates
+        if cand[3] * cand[4] <= lowest * (1.0 + BALANCE_FINALISTS)
+    ]
     finalists = []  # (candidate, full-length compensated mean, uncompensated mean)
-    for cand in candidates:
-        if cand[3] * cand[4] > lowest * (1.0 + BALANCE_FINALISTS):
-            continue
-        full_c, full_u = errors(cand[1], compensated, full_text), errors(cand[1], uncompensated, full_text)
+    for cand, pending_c, pending_u in started:
+        full_c, full_u = errors(pending_c), errors(pending_u)
         if full_c is not None and full_u is not None:
             finalists.append((cand, _geometric_mean(list(full_c.values())), _geometric_mean(list(full_u.values()))))
     if not finalists:  # every finalist faults at full length: the search's law, as it was
