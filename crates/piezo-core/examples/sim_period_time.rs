@@ -11,6 +11,9 @@ use piezo_core::plant::SimulatedRig;
 #[path = "../benches/baseline/plain_rk4.rs"]
 mod plain_rk4;
 
+/// As in `benches/kernel.rs`: the steps per period the plain RK4 needs for 1 nm on e3.
+const PLAIN_RK4_STEPS_1NM: u32 = 36;
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = Config::default_config()?;
     let rounds: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(15);
@@ -40,7 +43,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut p = plain_rk4::PlainRk4::new(cfg.rig_params());
         let t0 = Instant::now();
         for &c in &commands {
-            p.advance(c, 36);
+            p.advance(c, PLAIN_RK4_STEPS_1NM);
         }
         pl.push(t0.elapsed().as_secs_f64() / n * 1e9);
         sink += p.y[0];
