@@ -155,24 +155,28 @@ fn loop_dict<'py>(py: Python<'py>, r: &LoopReport) -> PyResult<Bound<'py, PyDict
 impl PyConfig {
     /// Parses and validates a TOML document. Raises ConfigError.
     #[staticmethod]
-    fn from_toml(text: &str) -> PyResult<Self> {
-        let (inner, analysed) = Config::from_toml_str_analysed(text).map_err(config_err)?;
+    ///
+    /// The parsing, the validation and the loop analysis run without the GIL, so that
+    /// other Python threads (e.g. `tune`'s simulation threads) go on meanwhile.
+    fn from_toml(py: Python<'_>, text: &str) -> PyResult<Self> {
+        let (inner, analysed) = py.detach(|| Config::from_toml_str_analysed(text)).map_err(config_err)?;
         Ok(Self { inner, text: text.to_owned(), analysed })
     }
 
     /// Reads, parses and validates a TOML file. Raises OSError or ConfigError.
     #[staticmethod]
-    fn load(path: std::path::PathBuf) -> PyResult<Self> {
+    fn load(py: Python<'_>, path: std::path::PathBuf) -> PyResult<Self> {
         let text = std::fs::read_to_string(&path).map_err(|e| os_err(&e, &path))?;
-        let (inner, analysed) = Config::from_toml_str_analysed(&text)
+        let (inner, analysed) = py
+            .detach(|| Config::from_toml_str_analysed(&text))
             .map_err(|e| ConfigError::new_err(format!("{}: {e}", path.display())))?;
         Ok(Self { inner, text, analysed })
     }
 
     /// The default configuration (configs/pst150.toml, built in).
     #[staticmethod]
-    fn default() -> PyResult<Self> {
-        Self::from_toml(DEFAULT_CONFIG_TOML)
+    fn default(py: Python<'_>) -> PyResult<Self> {
+        Self::from_toml(py, DEFAULT_CONFIG_TOML)
     }
 
     /// The TOML text this configuration was parsed from.
@@ -412,7 +416,7 @@ impl PyConfig {
     /// (naming the key) if the result is not a valid configuration.
     fn replace(&self, changes: &Bound<'_, PyDict>) -> PyResult<Self> {
         let text = toml_py::replace(&self.text, changes)?;
-        let (inner, analysed) = Config::from_toml_str_analysed(&text).map_err(config_err)?;
+        let (inner, analysed) = changes.py().detach(|| Config::from_toml_str_analysed(&text)).map_err(config_err)?;
         Ok(Self { inner, text, analysed })
     }
 
@@ -425,7 +429,7 @@ impl PyConfig {
     /// Parses and validates nested dicts of the TOML layout (as `to_dict` returns). Raises ConfigError.
     #[staticmethod]
     fn from_dict(tables: &Bound<'_, PyDict>) -> PyResult<Self> {
-        Self::from_toml(&toml_py::document_from_py(tables)?)
+        Self::from_toml(tables.py(), &toml_py::document_from_py(tables)?)
     }
 
     fn __richcmp__(&self, other: &Bound<'_, PyAny>, op: CompareOp) -> PyResult<Py<PyAny>> {
