@@ -735,13 +735,23 @@ def _run_one(cfg: Config, name: str) -> ScenarioResult:
 _POOL: Optional[ThreadPoolExecutor] = None
 
 
+def _usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, e.g. under ``taskset`` or a
+    container's cpuset), not the machine's count; at least 1. The tuned result does not
+    depend on it (the runs' results are collected in order)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity on this platform (macOS, Windows)
+        return max(1, os.cpu_count() or 1)
+
+
 def _pool() -> ThreadPoolExecutor:
     """The tuner's simulation threads, one per core (``simulate`` releases the GIL), made once:
     the runs of a candidate (and, while they run, the next candidate's) are queued on it while
     the calling thread prepares the next configurations (``Config.from_toml`` holds the GIL)."""
     global _POOL
     if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="piezo-tune")
+        _POOL = ThreadPoolExecutor(max_workers=_usable_cores(), thread_name_prefix="piezo-tune")
     return _POOL
 
 
