@@ -37,6 +37,7 @@ import math
 import os
 import re
 import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
@@ -318,6 +319,8 @@ class _Evaluator:
         self.radius = margins.pole_radius(stack.sample_time_s, stack.pole_radius)
         self.check_texts = check_texts
         self.analyses = 0
+        #: Guards the counter and the configurations' eviction (checks run side by side, :func:`_in_order`).
+        self._lock = threading.Lock()
         self._cache: Dict[Tuple[Tuple[str, float], ...], Optional[Dict[str, Dict[str, Any]]]] = {}
         self._configs: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Tuple[Optional[Config], str]] = {}
         self._same: Dict[str, bool] = {}
@@ -341,14 +344,17 @@ class _Evaluator:
     def _config_error(self, text: str, values: Mapping[str, Value]) -> Tuple[Optional[Config], str]:
         """:meth:`config` and the refusal's message ("" where it is accepted)."""
         key = (text, _point(values))
-        if key not in self._configs:
-            if len(self._configs) >= 64:
-                self._configs.pop(next(iter(self._configs)))
+        found = self._configs.get(key)
+        if found is None:
             try:
-                self._configs[key] = (Config.from_toml(set_values(text, values)), "")
+                found = (Config.from_toml(set_values(text, values)), "")
             except ConfigError as e:
-                self._configs[key] = (None, str(e))
-        return self._configs[key]
+                found = (None, str(e))
+            with self._lock:
+                while len(self._configs) >= 64:
+                    self._configs.pop(next(iter(self._configs)))
+                self._configs[key] = found
+        return found
 
     def _checked_plant(self) -> Optional[str]:
         """The first checked text whose configuration is the analysed one's but for the scenarios
@@ -370,7 +376,8 @@ class _Evaluator:
         taken from it, one ``Config.from_toml`` less per candidate (the same results)."""
         key = tuple(sorted((k, float(v)) for k, v in values.items()))  # type: ignore[arg-type]
         if key not in self._cache:
-            self.analyses += 1
+            with self._lock:
+                self.analyses += 1
             checked = self._checked_plant()
             if checked is not None:
                 cfg, error = self._config_error(checked, values)
@@ -470,7 +477,9 @@ def _design_law(
             found[key] = _largest_gain(ok) * c_n * d_n
         return found[key]
 
-    best = max(((gain(c, d), c, d) for c in _SHAPE_GRID for d in _SHAPE_GRID), key=lambda x: x[0])
+    grid = [(c, d) for c in _SHAPE_GRID for d in _SHAPE_GRID]
+    _in_order(lambda cd: gain(*cd), grid)  # the grid's shapes side by side (each its own analyses)
+    best = max(((gain(c, d), c, d) for c, d in grid), key=lambda x: x[0])
     for factor in _SHAPE_STEPS:
         moved = True
         while moved and best[0] > 0.0:
@@ -622,15 +631,24 @@ def design_stiffened(
         {min(max(stack.centre_line_den_f * f, lo), hi) for f in _DEN_FACTORS},
         key=lambda d: abs(math.log(d / stack.centre_line_den_f)),
     )
-    for den in dens:
+
+    def model(den: float) -> Dict[str, Value]:
         v = dict(base)
         v["observer_model.small_signal_den_f"] = den
         v["observer_model.blend_cutoff_hz"] = _BLEND_FRACTION * nyq
+        return v
 
-        def ok(kappa: float, v: Dict[str, Value] = v) -> bool:
+    def largest(den: float) -> float:
+        v = model(den)
+
+        def ok(kappa: float) -> bool:
             return ev.meets(ev.analysis({**v, **_law("observer_model", stack, kappa, c_n, d_n)}), loops, loops[:1])
 
-        kappa = _largest_gain(ok)
+        return _largest_gain(ok)
+
+    kappas = _in_order(largest, dens)  # each den's gain on its own (side by side)
+    for den, kappa in zip(dens, kappas):
+        v = model(den)
         if kappa <= 0.0:
             continue
         v.update(_law("observer_model", stack, kappa, c_n, d_n))
@@ -755,13 +773,45 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
+_CHECKS: Optional[ThreadPoolExecutor] = None
+
+
+def _checks() -> ThreadPoolExecutor:
+    """The tuner's check threads, one per core, made once: the analyses of a list of candidates
+    known before their results (a grid's shapes, the stiffened model's ``den``), each a chain of
+    ``Config.from_toml`` (which analyses without the GIL) run side by side (:func:`_in_order`).
+    Apart from :func:`_pool`: a check never waits on a simulation, nor a simulation on a check."""
+    global _CHECKS
+    if _CHECKS is None:
+        _CHECKS = ThreadPoolExecutor(max_workers=_usable_cores(), thread_name_prefix="piezo-check")
+    return _CHECKS
+
+
+def _in_order(fn: Callable[[Any], Any], items: Sequence[Any]) -> List[Any]:
+    """``[fn(x) for x in items]`` with the calls on the check threads (:func:`_checks`), the
+    results in the order of ``items`` (the search's course the same as one after the other).
+    ``fn`` must not itself call :func:`_in_order` (a check thread waiting on the others)."""
+    if len(items) < 2 or _usable_cores() < 2:
+        return [fn(x) for x in items]
+    futures = [_checks().submit(fn, x) for x in items]
+    try:
+        return [f.result() for f in futures]
+    except BaseException:
+        for f in futures:
+            f.cancel()
+        raise
+
+
 def _drop_pool() -> None:
     """Cancels the tuner's queued runs not begun and lets its threads end (a new pool is made
     when one is needed again)."""
-    global _POOL
+    global _POOL, _CHECKS
     if _POOL is not None:
         _POOL.shutdown(wait=False, cancel_futures=True)
         _POOL = None
+    if _CHECKS is not None:
+        _CHECKS.shutdown(wait=False, cancel_futures=True)
+        _CHECKS = None
 
 
 def run_scenarios(cfg: Config, names: Optional[List[str]] = None) -> Dict[str, ScenarioResult]:
@@ -1289,14 +1339,15 @@ def design_pid_by_analysis(ev: _PidEvaluator, progress: Optional[Progress] = Non
         return found[key]
 
     shapes: List[Tuple[float, ...]] = [(rp, rd, _PID_CUTOFF_FRACTION) for rp in _PID_P_RATIOS for rd in _PID_D_RATIOS]
+    _in_order(gain, shapes)  # the grid's shapes side by side (each its own analyses)
     plain = max(((gain(s), s) for s in shapes), key=lambda x: x[0])
     notched = (0.0, plain[1])
-    for f in notch_frequencies(stack):
-        for damping, depth in _NOTCH_SHAPES:
-            s = plain[1][:3] + (f / nyq, damping, depth)
-            g = gain(s)
-            if g > notched[0] * (1.0 + 1e-6):
-                notched = (g, s)
+    notches = [plain[1][:3] + (f / nyq, dp, dt) for f in notch_frequencies(stack) for dp, dt in _NOTCH_SHAPES]
+    _in_order(gain, notches)
+    for s in notches:
+        g = gain(s)
+        if g > notched[0] * (1.0 + 1e-6):
+            notched = (g, s)
     designs = []
     for best in (plain, notched):
         for factor in (2.0,):
