@@ -298,6 +298,43 @@ def _clip_below_nyquist(stack: Stack, f_hz: float) -> float:
     return float(min(f_hz, 0.45 / stack.sample_time_s))
 
 
+#: The keys the compensation's analysed lag (:func:`compensation_lag_s`) depends on: a search
+#: move of one of them carries the lead with the lag (:func:`_search_moves`).
+LAG_KEYS = (
+    "observer.k_u",
+    "observer.c",
+    "observer.d",
+    "filter.velocity_cutoff_hz",
+    "filter.compensation_cutoff_hz",
+)
+
+
+def dc_group_delay_s(num: Sequence[float], den: Sequence[float], ts: float) -> float:
+    """The group delay at DC of ``num(z) / den(z)`` (descending powers of z), in s:
+    ``Ts (den'(1) / den(1) - num'(1) / num(1))``."""
+    n, d = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
+    slope = lambda p: np.polyval(np.polyder(p), 1.0) / np.polyval(p, 1.0)  # noqa: E731
+    return float(ts * (slope(d) - slope(n)))
+
+
+def compensation_lag_s(cfg: Config, compensation_cutoff_hz: float, amplifier_lag_s: float) -> float:
+    """The open-loop compensation's lag behind the disturbance at low frequency, in s: the group
+    delay at DC of the observer's estimate ``u_c = T d``, ``T = H G_N / (1 + H G_N)`` (the
+    ``observer`` loop of ``cfg``), plus the Q-filter's ``(1 - g) Ts / g`` at
+    ``compensation_cutoff_hz`` and ``amplifier_lag_s`` (the amplifier's time constant and the
+    loop delay, which the compensated command passes through and the disturbance does not). The
+    lead ``1 + lead V_l`` advances by ``lead`` at DC: a lead equal to this lag cancels the
+    first-order term of the residual ``(lag - lead) d'`` (docs/tuning.md, "The compensation
+    lead")."""
+    ts = cfg.sample_time_s
+    tf = cfg.loop_transfer_functions()["observer"]
+    num = np.asarray(tf["num"], dtype=float)
+    den = np.asarray(tf["den"], dtype=float)
+    m = np.polyadd(den, num)  # T = num / (den + num)
+    g = 1.0 - math.exp(-2.0 * math.pi * compensation_cutoff_hz * ts)
+    return dc_group_delay_s(num, m, ts) + (1.0 - g) * ts / g + amplifier_lag_s
+
+
 def _force_gains(stack: Stack) -> Dict[str, float]:
     """The force law on ``F_ext_hat``: mostly integral action, ``K_u C D`` a fixed
     fraction (0.07 per period) of the stiffest possible contact's force gain ``T_N``."""
@@ -329,6 +366,14 @@ class _Evaluator:
         #: Sets started ahead of being asked for (:func:`_submit_set`), by (text, point).
         self.pending: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional["_Pending"]] = {}
         self._scheme_texts: Dict[str, List[str]] = {}
+        #: :meth:`lag` by point, and the configuration's (Q cut-off, amplifier time constant + loop delay).
+        self._lags: Dict[Tuple[Tuple[str, str], ...], Optional[float]] = {}
+        data = tomllib.loads(text)
+        amplifier_lag = float(data.get("amplifier", {}).get("time_constant_s", 0.0))
+        self._lag_data = (
+            float(data.get("filter", {}).get("compensation_cutoff_hz", math.nan)),
+            amplifier_lag + float(data.get("loop", {}).get("delay_s", 0.0)),
+        )
 
     def scheme_texts(self, text: str) -> List[str]:
         """``text`` with each of :data:`SEARCH_SCHEMES` (remembered)."""
@@ -392,6 +437,28 @@ class _Evaluator:
             except ConfigError:
                 self._cache[key] = None
         return self._cache[key]
+
+    def lag(self, values: Mapping[str, Value]) -> Optional[float]:
+        """:func:`compensation_lag_s` of the design ``values`` on the analysed configuration (None
+        where it is refused, with the stiffened observer, whose estimate is blended, or where the
+        lag is not a positive number); remembered by the point without the lead's keys."""
+        if any(k.startswith("observer_model.") for k in values):
+            return None
+        point = _point({k: v for k, v in values.items() if not k.startswith("filter.compensation_lead")})
+        if point not in self._lags:
+            lag: Optional[float] = None
+            cfg = self.config(self._checked_plant() or self.text, values)
+            if cfg is not None:
+                try:
+                    q_hz = float(values.get("filter.compensation_cutoff_hz", self._lag_data[0]))  # type: ignore[arg-type]
+                    lag = compensation_lag_s(cfg, q_hz, self._lag_data[1])
+                except (KeyError, ValueError, ZeroDivisionError, FloatingPointError):
+                    lag = None
+                if lag is not None and not (math.isfinite(lag) and lag > 0.0):
+                    lag = None
+            with self._lock:
+                self._lags[point] = lag
+        return self._lags[point]
 
     def meets(self, a: Optional[Dict[str, Dict[str, Any]]], loops: Tuple[str, ...], modulus: Tuple[str, ...]) -> bool:
         if a is None:
@@ -822,18 +889,32 @@ def run_scenarios(cfg: Config, names: Optional[List[str]] = None) -> Dict[str, S
     return {name: f.result() for name, f in zip(names, futures)}
 
 
-def _search_moves(best: Mapping[str, Value], step: float, stack: Stack) -> List[Dict[str, float]]:
+def _search_moves(
+    best: Mapping[str, Value],
+    step: float,
+    stack: Stack,
+    lag: Optional[Callable[[Mapping[str, Value]], Optional[float]]] = None,
+) -> List[Dict[str, float]]:
     """The candidate moves from ``best`` at one step size: each key of ``SEARCH_KEYS``
     (and of ``STIFFENED_KEYS`` where ``best`` has them) up and down (the lead also to and
     from 0, the stiffened model's ``den`` within :attr:`Stack.small_signal_den_range_f`),
     and for each law the moves that trade ``K_u`` against ``C`` or ``D`` at a constant
-    integral gain ``K_u C D``."""
+    integral gain ``K_u C D``.
+
+    With ``lag`` (the design's analysed compensation lag, :func:`compensation_lag_s`, None where
+    there is none): the lead's first move is to that lag, and a move of a key of
+    :data:`LAG_KEYS` with the lead on carries the lead with the lag (``lead + lag(trial) -
+    lag(best)``: the residual lag ``lag - lead``, which sets the open-loop compensation's error,
+    is kept), so that a faster or slower observer is judged with its lead re-aligned."""
     moves: List[Dict[str, float]] = []
     den_lo, den_hi = stack.small_signal_den_range_f
+    best_lag = lag(best) if lag is not None else None
     for key in SEARCH_KEYS + tuple(k for k in STIFFENED_KEYS if k in best):
         value = float(best[key])  # type: ignore[arg-type]
         if key == "filter.compensation_lead_s":
             values = [stack.sample_time_s] if value <= 0.0 else [value * step, value / step, 0.0]
+            if best_lag is not None and abs(best_lag - value) > 0.005 * best_lag:
+                values.insert(0, float(f"{best_lag:.4g}"))
         else:
             values = [value * step, value / step]
             if key.endswith("_hz"):
@@ -846,6 +927,13 @@ def _search_moves(best: Mapping[str, Value], step: float, stack: Stack) -> List[
             for other in ("c", "d"):
                 o = float(best[f"{law}.{other}"])  # type: ignore[arg-type]
                 moves.extend({key: value * f, f"{law}.{other}": o / f} for f in (step, 1.0 / step))
+    lead = float(best.get("filter.compensation_lead_s", 0.0))  # type: ignore[arg-type]
+    if lag is not None and best_lag is not None and lead > 0.0:
+        for m in moves:
+            if "filter.compensation_lead_s" not in m and any(k in LAG_KEYS for k in m):
+                trial_lag = lag({**best, **m})
+                if trial_lag is not None:
+                    m["filter.compensation_lead_s"] = float(f"{max(lead + trial_lag - best_lag, 0.0):.4g}")
     return moves
 
 
@@ -1165,7 +1253,7 @@ def design_by_simulation(
         res = evaluate(values)
         return (cost(res) if res is not None else math.inf), res
 
-    moves = lambda best, step: _search_moves(best, step, ev.stack)  # noqa: E731
+    moves = lambda best, step: _search_moves(best, step, ev.stack, ev.lag)  # noqa: E731
     budget, label = (max_evaluations, len(starts)), ("weighted errors", len(base))
     ahead = _SetsAhead(ev, sim_text)
     best, best_res, _, evaluations = coordinate_search(
