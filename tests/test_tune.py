@@ -109,6 +109,48 @@ def test_learning_convergence_binding_matches_the_config_check():
         cfg.learning_convergence(1.0, 3, 350.0, "open_loop")
 
 
+def test_dc_group_delay_and_the_compensation_lag():
+    ts = 1e-4
+    assert math.isclose(tuning.dc_group_delay_s([1.0], [1.0, 0.0], ts), ts)  # 1/z
+    g = 0.3
+    assert math.isclose(tuning.dc_group_delay_s([g, 0.0], [1.0, g - 1.0], ts), (1.0 - g) * ts / g)  # the Q-filter
+    # The lag is the observer estimate's T = L/(1 + L) delay at DC, the Q-filter's and the amplifier's.
+    cfg = ps.Config.default()
+    tf = cfg.loop_transfer_functions()["observer"]
+    w, ts = 2.0 * math.pi * 0.1, cfg.sample_time_s
+    z = complex(math.cos(w * ts), math.sin(w * ts))
+    ev = lambda c: sum(a * z ** (len(c) - 1 - i) for i, a in enumerate(c))  # noqa: E731
+    loop = ev(tf["num"]) / ev(tf["den"])
+    t_delay = -math.atan2((loop / (1.0 + loop)).imag, (loop / (1.0 + loop)).real) / w
+    q = 1.0 - math.exp(-2.0 * math.pi * 1000.0 * ts)
+    lag = tuning.compensation_lag_s(cfg, 1000.0, 2e-5)
+    assert math.isclose(lag, t_delay + (1.0 - q) * ts / q + 2e-5, rel_tol=1e-4), (lag, t_delay)
+    assert lag > 0.0
+
+
+def test_search_moves_jump_the_lead_to_the_analysed_lag():
+    stack = tuning.Stack.of(tuning.tomllib.loads((ROOT / "configs" / "pst150.toml").read_text()))
+    best = {k: 1.0 for k in tuning.SEARCH_KEYS}
+    best["filter.compensation_lead_s"] = 2e-4
+    lag = lambda v: 1e-4 * float(v["observer.k_u"]) + 1e-4  # noqa: E731  (2e-4 at best)
+    lead = lambda moves: [m for m in moves if "filter.compensation_lead_s" in m]  # noqa: E731
+    # First the lead to the analysed lag, then the factors; the other keys' moves leave the lead.
+    moves = tuning._search_moves({**best, "observer.k_u": 4.0}, 2.0, stack, lag)
+    assert lead(moves) == [{"filter.compensation_lead_s": v} for v in (5e-4, 4e-4, 1e-4, 0.0)]
+    # A lag one of the factors' moves reaches (within 0.5 %) is not tried twice.
+    assert lead(tuning._search_moves({**best, "observer.k_u": 3.0}, 2.0, stack, lag)) == [
+        {"filter.compensation_lead_s": v} for v in (4e-4, 1e-4, 0.0)
+    ]
+    # At the lag already (and without it): the factors alone.
+    factors = [{"filter.compensation_lead_s": v} for v in (4e-4, 1e-4, 0.0)]
+    assert lead(tuning._search_moves(best, 2.0, stack, lag)) == factors
+    assert lead(tuning._search_moves(best, 2.0, stack)) == factors
+    assert lead(tuning._search_moves({**best, "filter.compensation_lead_s": 0.0}, 2.0, stack, lag)) == [
+        {"filter.compensation_lead_s": 2e-4},
+        {"filter.compensation_lead_s": stack.sample_time_s},
+    ]
+
+
 def test_tune_a_fast_stiff_stack_at_50_khz():
     # 1 g on 60 N/um: first mode 39 kHz, sampled at 50 kHz; 40 um stroke over 0..150 V.
     text = stack_text(1e-3, 60e6, 16.0, 3e-6, hysteresis="scaled", sample_time_s=20e-6)

@@ -298,17 +298,6 @@ def _clip_below_nyquist(stack: Stack, f_hz: float) -> float:
     return float(min(f_hz, 0.45 / stack.sample_time_s))
 
 
-#: The keys the compensation's analysed lag (:func:`compensation_lag_s`) depends on: a search
-#: move of one of them carries the lead with the lag (:func:`_search_moves`).
-LAG_KEYS = (
-    "observer.k_u",
-    "observer.c",
-    "observer.d",
-    "filter.velocity_cutoff_hz",
-    "filter.compensation_cutoff_hz",
-)
-
-
 def dc_group_delay_s(num: Sequence[float], den: Sequence[float], ts: float) -> float:
     """The group delay at DC of ``num(z) / den(z)`` (descending powers of z), in s:
     ``Ts (den'(1) / den(1) - num'(1) / num(1))``."""
@@ -902,10 +891,9 @@ def _search_moves(
     integral gain ``K_u C D``.
 
     With ``lag`` (the design's analysed compensation lag, :func:`compensation_lag_s`, None where
-    there is none): the lead's first move is to that lag, and a move of a key of
-    :data:`LAG_KEYS` with the lead on carries the lead with the lag (``lead + lag(trial) -
-    lag(best)``: the residual lag ``lag - lead``, which sets the open-loop compensation's error,
-    is kept), so that a faster or slower observer is judged with its lead re-aligned."""
+    there is none): the lead's first move is to that lag (where neither the lead nor another of its
+    moves is within 0.5 % of it), the lead that cancels the open-loop compensation's first-order residual ``(lag - lead)
+    d'``; its optimum is as narrow as that residual's slope, narrower than the factors' steps."""
     moves: List[Dict[str, float]] = []
     den_lo, den_hi = stack.small_signal_den_range_f
     best_lag = lag(best) if lag is not None else None
@@ -913,7 +901,7 @@ def _search_moves(
         value = float(best[key])  # type: ignore[arg-type]
         if key == "filter.compensation_lead_s":
             values = [stack.sample_time_s] if value <= 0.0 else [value * step, value / step, 0.0]
-            if best_lag is not None and abs(best_lag - value) > 0.005 * best_lag:
+            if best_lag is not None and all(abs(best_lag - v) > 0.005 * best_lag for v in [value] + values):
                 values.insert(0, float(f"{best_lag:.4g}"))
         else:
             values = [value * step, value / step]
@@ -927,13 +915,6 @@ def _search_moves(
             for other in ("c", "d"):
                 o = float(best[f"{law}.{other}"])  # type: ignore[arg-type]
                 moves.extend({key: value * f, f"{law}.{other}": o / f} for f in (step, 1.0 / step))
-    lead = float(best.get("filter.compensation_lead_s", 0.0))  # type: ignore[arg-type]
-    if lag is not None and best_lag is not None and lead > 0.0:
-        for m in moves:
-            if "filter.compensation_lead_s" not in m and any(k in LAG_KEYS for k in m):
-                trial_lag = lag({**best, **m})
-                if trial_lag is not None:
-                    m["filter.compensation_lead_s"] = float(f"{max(lead + trial_lag - best_lag, 0.0):.4g}")
     return moves
 
 
