@@ -878,6 +878,12 @@ def run_scenarios(cfg: Config, names: Optional[List[str]] = None) -> Dict[str, S
     return {name: f.result() for name, f in zip(names, futures)}
 
 
+#: Stage 2's step sizes (factors; :func:`coordinate_search`), and the largest at which the lead
+#: also moves to the analysed compensation lag (:func:`_search_moves`): the last.
+SEARCH_STEPS = (2.0, 1.4, 1.15)
+LAG_MOVE_STEP = SEARCH_STEPS[-1]
+
+
 def _search_moves(
     best: Mapping[str, Value],
     step: float,
@@ -1234,11 +1240,16 @@ def design_by_simulation(
         res = evaluate(values)
         return (cost(res) if res is not None else math.inf), res
 
-    moves = lambda best, step: _search_moves(best, step, ev.stack, ev.lag)  # noqa: E731
+    # The lead's move to the analysed lag at the last step size only (LAG_MOVE_STEP): tried at every
+    # step, the search on the flexure stage went on to another observer with a 4.6 ms lead and e5
+    # x 6.9 (docs/tuning.md, "The compensation lead").
+    moves = lambda best, step: _search_moves(  # noqa: E731
+        best, step, ev.stack, ev.lag if step <= LAG_MOVE_STEP else None
+    )
     budget, label = (max_evaluations, len(starts)), ("weighted errors", len(base))
     ahead = _SetsAhead(ev, sim_text)
     best, best_res, _, evaluations = coordinate_search(
-        start, (costs[chosen], first), (2.0, 1.4, 1.15), moves, ev.feasible, scored, budget, progress, label, ahead
+        start, (costs[chosen], first), SEARCH_STEPS, moves, ev.feasible, scored, budget, progress, label, ahead
     )
     return best, first, best_res, evaluations, costs
 
