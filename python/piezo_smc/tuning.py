@@ -1914,6 +1914,8 @@ class TuneReport:
     observer_model: str = ""
     #: How the position law was balanced between the compensated and uncompensated closed loops.
     position_balance: str = ""
+    #: The compensation lead after the search: kept, or moved to the analysed lag (:func:`_lead_at_lag`).
+    compensation_lead: str = ""
     #: The simulator's sub-steps per control period on the stage-1 design's scenario set (the
     #: simulated work the budgets are scaled by; None without simulation).
     substeps_per_period: Optional[float] = None
@@ -2251,6 +2253,10 @@ def _stage_2(
             values, last = alone, alone_last
     else:
         values, last = alone, alone_last
+    values, last, report.compensation_lead = _lead_at_lag(ev, values, last, first, sim_text)
+    report.simulations = len(ev.results)
+    if progress:
+        progress(f"  compensation lead: {report.compensation_lead}")
     report.stage2_errors = {k: r.error for k, r in last.items()}
     compensated, uncompensated = position_scenarios(data)
     if compensated and uncompensated and budget < BALANCE_MIN_EVALUATIONS:
@@ -2280,6 +2286,39 @@ def _stage_2(
         )
     ev.check_texts = checked
     return values
+
+
+def _lead_at_lag(
+    ev: _Evaluator,
+    values: Dict[str, Value],
+    last: Dict[str, ScenarioResult],
+    first: Mapping[str, ScenarioResult],
+    sim_text: str,
+) -> Tuple[Dict[str, Value], Dict[str, ScenarioResult], str]:
+    """Stage 2's result ``values`` (its set's results ``last``) with the compensation lead at the
+    design's analysed lag (:func:`compensation_lag_s`, :meth:`_Evaluator.lag`), kept where that
+    keeps the margins and lowers the weighted cost relative to the stage-1 design's results
+    ``first`` by more than 1e-3 (one more simulated set; none where the lead is within 0.5 % of
+    the lag or the design has the stiffened observer). The search's budget may end before its
+    last step size, where the lead's moves include the lag (:data:`LAG_MOVE_STEP`): this tries it
+    once on the result. Returns the values, their results and what was done."""
+    lag = ev.lag(values)
+    lead = float(values.get("filter.compensation_lead_s", 0.0))  # type: ignore[arg-type]
+    if lag is None:
+        return values, last, "as searched (no analysed lag: the stiffened observer, or none)"
+    if abs(lag - lead) <= 0.005 * lag:
+        return values, last, f"{lead:.4g} s, at the analysed lag {lag:.4g} s"
+    trial = {**values, "filter.compensation_lead_s": float(f"{lag:.4g}")}
+    if not ev.feasible(trial):
+        return values, last, f"{lead:.4g} s as searched (the analysed lag {lag:.4g} s breaks a margin)"
+    res = _simulate_set(ev, sim_text, trial)
+    base = {k: max(r.error, 1e-300) for k, r in first.items()}
+    was, now = weighted_cost(last, base), weighted_cost(res, base)
+    terms = max(len(base), 1)
+    ratio = f"weighted errors x {math.exp(now / terms):.3f} against x {math.exp(was / terms):.3f}"
+    if res is not None and now < was - 1e-3:
+        return trial, res, f"{lag:.4g} s, the analysed lag (the search's {lead:.4g} s): {ratio}"
+    return values, last, f"{lead:.4g} s as searched (at the analysed lag {lag:.4g} s: {ratio})"
 
 
 def _with_lead_variants(ev: _Evaluator, designs: Sequence[Dict[str, Value]]) -> List[Dict[str, Value]]:
