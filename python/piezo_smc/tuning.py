@@ -898,8 +898,9 @@ def _search_moves(
 
     With ``lag`` (the design's analysed compensation lag, :func:`compensation_lag_s`, None where
     there is none): the lead's first move is to that lag (where neither the lead nor another of its
-    moves is within 0.5 % of it), the lead that cancels the open-loop compensation's first-order residual ``(lag - lead)
-    d'``; its optimum is as narrow as that residual's slope, narrower than the factors' steps."""
+    moves is within 0.5 % of it), the lead that cancels the open-loop compensation's first-order
+    residual ``(lag - lead) d'``; its optimum is as narrow as that residual's slope, narrower
+    than the factors' steps."""
     moves: List[Dict[str, float]] = []
     den_lo, den_hi = stack.small_signal_den_range_f
     best_lag = lag(best) if lag is not None else None
