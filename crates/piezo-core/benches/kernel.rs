@@ -50,13 +50,16 @@ fn benches(c: &mut Criterion) {
     });
 
     // The same with a moving measurement: the cost must not depend on the input
-    // (a still one once made filter states subnormal, at 2.6x the cost).
+    // (a still one once made filter states subnormal, at 2.6x the cost). The
+    // positions (one period of a 1 um sine) are computed before the timing, so
+    // that only the step is timed.
     let mut k = Kernel::new(cfg.kernel_params(), Mode::Position, true).expect("valid");
+    let positions: Vec<f64> = (0..10_000u32).map(|i| 24e-6 + 1e-6 * libm::sin(f64::from(i) * 6.283e-4)).collect();
     let mut i = 0u32;
     c.bench_function("kernel_step_position_compensated_moving", |b| {
         b.iter(|| {
             i = i.wrapping_add(1);
-            let x = 24e-6 + 1e-6 * libm::sin(f64::from(i % 10_000) * 6.283e-4);
+            let x = positions[(i % 10_000) as usize];
             let m = Measurement { sequence: i, position_m: black_box(x), force_n: 0.0, voltage_v: 50.0 };
             black_box(k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 }))
         })
