@@ -1,6 +1,6 @@
 """`piezo tune` on a spread of generated stacks (docs/tuning.md, "Other stacks").
 
-    python benchmarks/tune_spread.py [--quick] [--out DIR] [--stacks NAME ...]
+    python benchmarks/tune_spread.py [--quick] [--out DIR] [--stacks NAME ...] [--random N [--seed S]]
 
 For each stack: a configuration built from the reference rig with the stack's
 mechanics as both [plant] and [nominal], e1..e5 scaled to it (`--scale-experiments`),
@@ -8,7 +8,9 @@ tuned with the default margins, validated (what check-config runs), every scenar
 simulated at full length; prints the margins reached, the first fault (must be none)
 and the scaled e1..e5, e3_pid_baseline and e3_learned (the PID's loops keep the margins too,
 the learning its convergence factor). `--quick`: analysis only and short scenarios (no
-search); `--stacks`: only these (names of `STACKS`, e.g. to run the spread in two processes).
+search); `--stacks`: only these (names of `STACKS`, e.g. to run the spread in two processes);
+`--random N`: instead, N stacks drawn (log-uniformly, seeded by `--seed`) from the ranges
+`piezo tune` is specified for (`random_stacks`), stacks nobody chose.
 Exit status 1 if a stack cannot be tuned, violates a margin or faults.
 """
 
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import random
 import sys
 import time
 from pathlib import Path
@@ -36,6 +39,42 @@ STACKS = (
     ("fast-39kHz-50kHz", 1e-3, 60e6, 40e-6, 3e-6, 2e-5, 0.05),
     ("fast-40kHz-10kHz", 1.6e-3, 100e6, 30e-6, 5e-6, 1e-4, 0.02),
 )
+
+
+#: The ranges `piezo tune` is specified for (issue 9, docs/tuning.md "Other stacks"): first mode Hz,
+#: mass kg, stiffness N/m, stroke m, sample rate Hz; with capacitance F and damping ratio.
+RANGES = {
+    "first_mode_hz": (500.0, 40e3),
+    "mass_kg": (1e-3, 0.2),
+    "stiffness_n_per_m": (1e6, 100e6),
+    "stroke_m": (15e-6, 120e-6),
+    "sample_rate_hz": (10e3, 50e3),
+    "capacitance_f": (1e-6, 20e-6),
+    "damping_ratio": (0.02, 0.1),
+}
+
+
+def random_stacks(n: int, seed: int) -> list:
+    """``n`` stacks drawn log-uniformly from :data:`RANGES` (mass and stiffness redrawn until
+    the first mode is in its range; the sample time rounded to 1 us), as rows of ``STACKS``."""
+    rng = random.Random(seed)
+
+    def draw(key: str) -> float:
+        lo, hi = RANGES[key]
+        return math.exp(rng.uniform(math.log(lo), math.log(hi)))
+
+    out = []
+    while len(out) < n:
+        m, k = draw("mass_kg"), draw("stiffness_n_per_m")
+        f_mode = math.sqrt(k / m) / (2 * math.pi)
+        lo, hi = RANGES["first_mode_hz"]
+        if not lo <= f_mode <= hi:
+            continue
+        stroke, cap, zeta = draw("stroke_m"), draw("capacitance_f"), draw("damping_ratio")
+        ts = round(1e6 / draw("sample_rate_hz")) / 1e6
+        name = f"random{seed}-{len(out)}-{f_mode / 1e3:.2g}kHz-{1e-3 / ts:.3g}kHz"
+        out.append((name, m, k, stroke, cap, ts, zeta))
+    return out
 
 
 def stack_config(base: str, mass_kg, stiffness, stroke_m, capacitance_f, sample_time_s, zeta) -> str:
@@ -75,10 +114,13 @@ def main() -> int:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", metavar="DIR")
     p.add_argument("--stacks", nargs="+", metavar="NAME", choices=[s[0] for s in STACKS])
+    p.add_argument("--random", type=int, metavar="N", help="N stacks drawn from RANGES instead of STACKS")
+    p.add_argument("--seed", type=int, default=1, help="the seed of --random (default 1)")
     args = p.parse_args()
+    stacks = random_stacks(args.random, args.seed) if args.random else STACKS
     base = (Path(__file__).resolve().parent.parent / "configs" / "pst150.toml").read_text()
     failed = []
-    for name, m, k, stroke, cap, ts, zeta in STACKS:
+    for name, m, k, stroke, cap, ts, zeta in stacks:
         if args.stacks and name not in args.stacks:
             continue
         text = tuning.scale_experiments(stack_config(base, m, k, stroke, cap, ts, zeta))
@@ -108,7 +150,8 @@ def main() -> int:
                 metrics[label] = next(iter(ex.metrics(sc, run, cfg.scenario_info(sc)["metric_from_s"]).values()))
         st = tuning.Stack.of(tuning.tomllib.loads(tuned))
         print(
-            f"{name}: mode {st.first_mode_hz:.0f} Hz at {1 / ts:.0f} Hz, stroke {st.stroke_m * 1e6:.0f} um; "
+            f"{name}: {m * 1e3:.3g} g, {k * 1e-6:.3g} N/um, C {cap * 1e6:.3g} uF, zeta {zeta:.3g}; "
+            f"mode {st.first_mode_hz:.0f} Hz at {1 / ts:.0f} Hz, stroke {st.stroke_m * 1e6:.0f} um; "
             f"tuned in {dt:.0f} s ({cpu:.0f} s of CPU, load average {os.getloadavg()[0]:.1f}); "
             f"modulus margin {mm:.3f} (>= {rep.margins.modulus_margin}), "
             f"radius {radius:.4f} "
