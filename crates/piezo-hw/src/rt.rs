@@ -38,7 +38,7 @@ use crate::link::{self, LinkAddr, Protocol};
 use crate::mcaplog::{self, Event, EventKind, LogProducer, Logger, LoggerConfig, LoggerStats, Sample};
 use crate::protocol::{
     check_ack, Capabilities, Channel, Command, FaultCode, Heartbeat, Hello, Msg, Origin, SensorInfo,
-    Setpoint as WireSetpoint, State as WireState, Status, VersionError, HEARTBEAT_PERIOD,
+    Setpoint as WireSetpoint, State as WireState, Status, VersionError, HEARTBEAT_PERIOD, HEARTBEAT_TIMEOUT,
 };
 use crate::sys::monotonic_ns;
 use crate::transport::{Transport, TransportError};
@@ -448,9 +448,13 @@ struct Link {
     rig_fault: Option<RigReport>,
     t0: Instant,
     next_heartbeat_ns: u64,
+    /// When the rig's last heartbeat was received (monotonic ns; the session's
+    /// end before the first): none for [`HEARTBEAT_TIMEOUT`] is a lost link.
+    last_rig_heartbeat_ns: u64,
 }
 
 const HEARTBEAT_PERIOD_NS: u64 = HEARTBEAT_PERIOD.as_nanos() as u64;
+const HEARTBEAT_TIMEOUT_NS: u64 = HEARTBEAT_TIMEOUT.as_nanos() as u64;
 
 impl Link {
     fn send_command(&mut self, v: f64, safe: bool) -> Result<u16, TransportError> {
@@ -487,6 +491,7 @@ impl Link {
     }
 
     fn on_rig_heartbeat(&mut self, h: &Heartbeat) {
+        self.last_rig_heartbeat_ns = monotonic_ns();
         if self.rig_fault.is_some() {
             return;
         }
@@ -720,6 +725,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         rig_fault: None,
         t0: Instant::now(),
         next_heartbeat_ns: 0,
+        last_rig_heartbeat_ns: 0,
     };
     // Only a full (16-bit) measurement carries the rig's own seq: ask for
     // it as the rig's period counter there.
@@ -731,6 +737,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             return r;
         }
     };
+    link.last_rig_heartbeat_ns = monotonic_ns();
     let rig_caps = granted.capabilities;
     let granted = granted.rate_hz;
     // The rig samples at the rate it granted: run at that rate, or refuse.
@@ -962,6 +969,20 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
                 kernel.inject_fault(Fault::External { code: u16::from(FaultCode::LINK_LOST.0) });
             }
             exit = Some((ExitCode::DeadLink, format!("dead link: no measurement for {consecutive_missing} periods")));
+        }
+        // The rig's heartbeat lost (none for HEARTBEAT_TIMEOUT, 350 ms) is a lost
+        // link too, also while its measurements still come (docs/protocol.md,
+        // "Heartbeat and watchdog"): the safe voltage in this period, exit 5.
+        let heartbeat_age_ns = monotonic_ns().saturating_sub(link.last_rig_heartbeat_ns);
+        if exit.is_none() && heartbeat_age_ns > HEARTBEAT_TIMEOUT_NS {
+            push_event(&mut logger, k, EventKind::LinkDead { periods: consecutive_missing });
+            if fault.is_none() {
+                kernel.inject_fault(Fault::External { code: u16::from(FaultCode::LINK_LOST.0) });
+            }
+            exit = Some((
+                ExitCode::DeadLink,
+                format!("dead link: no heartbeat from the rig for {} ms", heartbeat_age_ns / 1_000_000),
+            ));
         }
 
         let sp = sc.reference.sample(t_s);
