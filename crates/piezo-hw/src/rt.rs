@@ -840,6 +840,9 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         crate::sys::sleep_until_ns(sched);
         let start = monotonic_ns();
         let jit = start.saturating_sub(sched) as f64 * 1e-3;
+        if start.saturating_sub(sched) > HEARTBEAT_PERIOD_NS {
+            link.last_rig_heartbeat_ns = link.last_rig_heartbeat_ns.max(start);
+        }
         jitter.record(jit);
         let t_s = k as f64 * ts;
         let mut flags = 0u8;
@@ -973,7 +976,12 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         // The rig's heartbeat lost (none for HEARTBEAT_TIMEOUT, 350 ms) is a lost
         // link too, also while its measurements still come (docs/protocol.md,
         // "Heartbeat and watchdog"): the safe voltage in this period, exit 5.
-        let heartbeat_age_ns = monotonic_ns().saturating_sub(link.last_rig_heartbeat_ns);
+        // Judged at the period's start, after this period's reads: a target that
+        // was itself held off the CPU (a period that started more than a heartbeat
+        // period late, e.g. SIGSTOP) has not listened meanwhile, and what the rig
+        // sent then is still in its receive buffer: it gives the rig a fresh timeout
+        // from that start (below) rather than calling it lost.
+        let heartbeat_age_ns = start.saturating_sub(link.last_rig_heartbeat_ns);
         if exit.is_none() && heartbeat_age_ns > HEARTBEAT_TIMEOUT_NS {
             push_event(&mut logger, k, EventKind::LinkDead { periods: consecutive_missing });
             if fault.is_none() {
