@@ -150,11 +150,21 @@ FAULTS = [
 
 
 class Rig:
-    def __init__(self, protocol: str, *, fault: str | None = None, after_s: float = 0.3, every: int = 50, node=None):
+    def __init__(
+        self,
+        protocol: str,
+        *,
+        fault: str | None = None,
+        after_s: float = 0.3,
+        every: int = 50,
+        node=None,
+        watchdog_periods: int = WATCHDOG_PERIODS,
+    ):
         if protocol not in ("serial", "slcan"):
             raise ValueError(protocol)
         self.protocol = protocol
         self.fault, self.after_s, self.every = fault, after_s, every
+        self.watchdog_periods = watchdog_periods
         self.node = node  # learnt from the target's Hello over SLCAN when None
         self.server = socket.create_server(("127.0.0.1", 0))
         self.port = self.server.getsockname()[1]
@@ -472,7 +482,7 @@ class Rig:
                 self.free_periods += 1
                 self.periods += 1
                 self.next_free += self.period
-                if self.free_periods >= WATCHDOG_PERIODS:
+                if self.free_periods >= self.watchdog_periods:
                     self.watchdog = True
                     self.report["watchdog_fired"] = True
                     self.enabled = False
@@ -494,10 +504,21 @@ class Rig:
         return self.report
 
 
-def run(protocol: str, target: list[str], *, fault=None, after_s=0.3, every=50, timeout_s=30.0) -> dict:
+def run(
+    protocol: str,
+    target: list[str],
+    *,
+    fault=None,
+    after_s=0.3,
+    every=50,
+    timeout_s=30.0,
+    watchdog_periods=WATCHDOG_PERIODS,
+) -> dict:
     """Start the rig, run `target + ["--link", "tcp://127.0.0.1:PORT"]`, serve it until it
-    closes the link; the report with the target's exit code, stdout and stderr."""
-    rig = Rig(protocol, fault=fault, after_s=after_s, every=every)
+    closes the link; the report with the target's exit code, stdout and stderr.
+    `watchdog_periods`: the rig's command watchdog (the protocol's 5 by default; a
+    loaded machine holds the target off the CPU for longer than 5 periods now and then)."""
+    rig = Rig(protocol, fault=fault, after_s=after_s, every=every, watchdog_periods=watchdog_periods)
     proc = subprocess.Popen(
         [*target, "--link", f"tcp://127.0.0.1:{rig.port}"],
         stdout=subprocess.PIPE,

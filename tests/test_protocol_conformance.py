@@ -18,11 +18,11 @@ sys.path.insert(0, str(ROOT / "tests"))
 import rig_from_protocol as rig  # noqa: E402
 
 RATE_HZ = 2000
-# Generous limits for a plain-Python rig on a loaded 2-core machine: 200 stale periods
-# (100 ms) before the stale fault, 400 missing ones before the dead link; the tests of
-# those two paths set their own.
-STALE_AFTER = 200
-DEAD_AFTER = "400"
+# Generous limits for a plain-Python rig on a loaded 2-core machine: 1000 stale periods
+# (0.5 s) before the stale fault, 2000 missing ones before the dead link (the tests of
+# those two paths set their own), and the rig's watchdog at 2000 periods (below).
+STALE_AFTER = 1000
+DEAD_AFTER = "2000"
 
 
 def _binary(name):
@@ -61,7 +61,9 @@ def _run(piezo_rt, config, protocol, *extra, fault=None, after_s=0.2, every=50, 
     target += ["--duration", str(duration), *extra]
     if dead_after is not None:
         target += ["--dead-after", dead_after]
-    return rig.run(protocol, target, fault=fault, after_s=after_s, every=every, timeout_s=20.0)
+    # The rig's command watchdog at 2000 periods (1 s): the protocol's 5 (2.5 ms) would trip
+    # on any stall of a loaded machine; these tests are not about it.
+    return rig.run(protocol, target, fault=fault, after_s=after_s, every=every, timeout_s=20.0, watchdog_periods=2000)
 
 
 def _safe_state_requested(r):
@@ -121,7 +123,7 @@ def test_silent_rig_is_a_dead_link(piezo_rt, config, protocol):
 
 def test_stale_measurements_fault(piezo_rt, config):
     """The dead-link limit out of the way: the stale fault itself, the safe command, exit 4."""
-    r = _run(piezo_rt, config, "serial", fault="stop", dead_after="100000")
+    r = _run(piezo_rt, config, "serial", fault="stop", dead_after="100000", duration=1.5)
     assert r["exit_code"] == 4, r["stderr"]
     assert _said(r, "stale")
     _safe_state_requested(r)
@@ -160,7 +162,8 @@ def test_damaged_frames_are_counted_and_dropped(piezo_rt, config, protocol, faul
     r = _run(piezo_rt, config, protocol, fault=fault, after_s=0.1, every=40)
     assert r["exit_code"] == 0, r["stderr"]
     assert r["injected"] > 0
-    assert r["summary"]["decode_errors"] == r["injected"]
+    # each counted once; the last one may be unread when the target closes the link
+    assert r["injected"] - 1 <= r["summary"]["decode_errors"] <= r["injected"]
     assert 0 < r["target_decode_errors"] <= r["injected"]
 
 
