@@ -8,15 +8,19 @@ and answers with one `Measurement`, sends a heartbeat every 100 ms, and runs the
 documented command watchdog. The plant is a first-order amplifier into a static stack,
 x = k_x * v (the reference stack's first mode, ~10 kHz, is far above the loop).
 
-Fault injection (each after `after_s` seconds of the session): ``stop`` (no more
+Fault injection (from `after_s` seconds into the session): ``stop`` (no more
 measurements, heartbeats go on), ``sensor_fault`` (`SENSOR_FAULT` status bit and a
-saturated position code), ``full_scale`` (position code 2^bits - 1), ``corrupt``
-(every `every`-th measurement damaged: a flipped bit under the serial CRC, a non-hex
-digit in SLCAN), ``garbage`` (a malformed frame or line between two measurements),
-``heartbeat_fault`` (the rig's heartbeat reports fault 2, amplifier fault).
+saturated position code), ``full_scale`` (position code 2^bits - 1), ``over_bits`` (a
+12-bit position ADC announced, then a count of 2^12), ``corrupt`` (every `every`-th
+measurement damaged: a flipped bit under the serial CRC, a non-hex digit in SLCAN),
+``garbage`` (a malformed frame or line after every `every`-th measurement),
+``heartbeat_fault`` (the rig's heartbeat reports fault 2, amplifier fault),
+``safe_heartbeat`` (heartbeat state 3 with fault 0), ``no_heartbeat`` (no more rig
+heartbeats, measurements go on); from the start: ``major`` (a `HelloAck` of major 2),
+``grant_half`` (half the rate asked for granted).
 
     python tests/rig_from_protocol.py --protocol serial -- \\
-        target/release/piezo-rt --config configs/pst150-1khz.toml --rate-hz 2000 \\
+        target/release/piezo-rt --config configs/pst150-1khz.toml \\
         --protocol serial --duration 1 --log run.mcap
 
 (the rig appends `--link tcp://127.0.0.1:PORT`) prints one JSON report and exits with
