@@ -283,6 +283,9 @@ pub struct EmuArgs {
     /// only the heartbeat reports state 3 with fault 0 after S s
     #[arg(long, value_name = "S", allow_hyphen_values = true)]
     heartbeat_safe_after: Option<f64>,
+    /// stop sending the heartbeat (measurements go on) after S s
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    heartbeat_lost_after: Option<f64>,
     /// SLCAN: answer one BEL (adapter error) after S s
     #[arg(long, value_name = "S", allow_hyphen_values = true)]
     adapter_error_after: Option<f64>,
@@ -345,6 +348,7 @@ impl EmuArgs {
             position_zero_after_s: self.position_zero_after,
             safe_state_after_s: self.safe_state_after,
             heartbeat_safe_after_s: self.heartbeat_safe_after,
+            heartbeat_lost_after_s: self.heartbeat_lost_after,
             adapter_error_after_s: self.adapter_error_after,
             close_after_s: self.close_after,
             max_rate_hz: self.max_rate_hz,

@@ -82,6 +82,9 @@ pub struct FaultPlan {
     /// Only the heartbeat says state 3 with fault 0 after this plant time, s
     /// (the measurements stay as they are: an inconsistent rig).
     pub heartbeat_safe_after_s: Option<f64>,
+    /// The rig stops sending its heartbeat after this plant time, s (its
+    /// measurements go on: a rig whose heartbeat task died).
+    pub heartbeat_lost_after_s: Option<f64>,
     /// The SLCAN adapter answers one BEL (error) after this plant time, s.
     pub adapter_error_after_s: Option<f64>,
     /// The rig closes the connection after this plant time, s.
@@ -869,7 +872,8 @@ impl<S: TimeoutStream> Emulator<S> {
         }
         if now >= self.next_heartbeat {
             self.next_heartbeat = now + HEARTBEAT_PERIOD;
-            if !self.bus_off && !self.after(self.opts.faults.bus_off_after_s) {
+            let lost = self.after(self.opts.faults.heartbeat_lost_after_s);
+            if !self.bus_off && !self.after(self.opts.faults.bus_off_after_s) && !lost {
                 let hb = self.heartbeat();
                 self.send(&Msg::Heartbeat(hb))?;
             }

@@ -555,6 +555,15 @@ fn bus_off_is_a_dead_link() {
 }
 
 #[test]
+fn a_lost_rig_heartbeat_is_a_dead_link() {
+    // The measurements go on; only the heartbeat stops (docs/protocol.md,
+    // "Heartbeat and watchdog": none for 350 ms is a lost peer).
+    let (r, c) = fault_case(&["--heartbeat-lost-after", "0.3"], 5, "dead link");
+    assert!(r.stderr.contains("no heartbeat from the rig"), "{}", r.stderr);
+    assert!(c.events.iter().any(|e| e.contains("link_dead")));
+}
+
+#[test]
 fn refuses_a_loop_the_link_cannot_carry() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // The default config is a 10 kHz loop: too much for classic CAN at 1 Mbit/s.
