@@ -569,8 +569,8 @@ struct Granted {
 
 /// Open the session: the sensors and what the rig granted. `period_seq`: ask
 /// for [`Capabilities::RIG_PERIOD_SEQ`] (links whose measurement carries the
-/// rig's seq).
-fn session(link: &mut Link, rate_hz: f64, period_seq: bool) -> Result<([SensorInfo; 3], Granted), RunReport> {
+/// rig's seq). A failure is the run's exit code and why.
+fn session(link: &mut Link, rate_hz: f64, period_seq: bool) -> Result<([SensorInfo; 3], Granted), (ExitCode, String)> {
     let caps = Capabilities(
         Capabilities::VOLTAGE_SETPOINT
             | Capabilities::FORCE_SENSOR
@@ -578,7 +578,7 @@ fn session(link: &mut Link, rate_hz: f64, period_seq: bool) -> Result<([SensorIn
             | Capabilities::WATCHDOG
             | if period_seq { Capabilities::RIG_PERIOD_SEQ } else { 0 },
     );
-    let dead = |m: String| RunReport::early(ExitCode::DeadLink, m);
+    let dead = |m: String| (ExitCode::DeadLink, m);
     link.t
         .send(&Msg::Hello(Hello::new(caps, rate_hz.round() as u32)))
         .map_err(|e| dead(format!("cannot send Hello: {e}")))?;
@@ -589,9 +589,8 @@ fn session(link: &mut Link, rate_hz: f64, period_seq: bool) -> Result<([SensorIn
         let left = deadline.saturating_duration_since(Instant::now());
         match link.t.recv(left.max(Duration::from_millis(1))) {
             Ok(Msg::HelloAck(a)) => {
-                check_ack(&a).map_err(|e: VersionError| {
-                    RunReport::early(ExitCode::Version, format!("rig refused the session: {e}"))
-                })?;
+                check_ack(&a)
+                    .map_err(|e: VersionError| (ExitCode::Version, format!("rig refused the session: {e}")))?;
                 if a.sample_rate_hz == 0 {
                     return Err(dead(format!("rig refused the loop rate {rate_hz} Hz")));
                 }
@@ -732,10 +731,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
     let period_seq = link.seq_mask == 0xFFFF;
     let (infos, granted) = match session(&mut link, p.rate_hz, period_seq) {
         Ok((i, g)) => (i, g),
-        Err(mut r) => {
-            r.stats = stats;
-            return r;
-        }
+        Err((exit, message)) => return RunReport { exit, message, stats },
     };
     link.last_rig_heartbeat_ns = monotonic_ns();
     let rig_caps = granted.capabilities;
@@ -833,6 +829,20 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         if let Some((prod, _)) = lg.as_mut() {
             prod.push_event(Event { period: k as u32, t_s: k as f64 * ts, kind });
         }
+    };
+    // A link declared dead in a running loop: the event, the safe voltage from
+    // this period on (unless a fault already holds it), and the exit (5) with why.
+    let link_lost = |lg: &mut Option<(LogProducer, Logger)>,
+                     kernel: &mut Kernel,
+                     faulted: bool,
+                     k: u64,
+                     periods: u32,
+                     why: String| {
+        push_event(lg, k, EventKind::LinkDead { periods });
+        if !faulted {
+            kernel.inject_fault(Fault::External { code: u16::from(FaultCode::LINK_LOST.0) });
+        }
+        Some((ExitCode::DeadLink, why))
     };
 
     while exit.is_none() {
@@ -967,11 +977,8 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             kernel.inject_fault(Fault::External { code: STUCK_SENSOR_CODE });
         }
         if consecutive_missing > opts.dead_after_periods {
-            push_event(&mut logger, k, EventKind::LinkDead { periods: consecutive_missing });
-            if fault.is_none() {
-                kernel.inject_fault(Fault::External { code: u16::from(FaultCode::LINK_LOST.0) });
-            }
-            exit = Some((ExitCode::DeadLink, format!("dead link: no measurement for {consecutive_missing} periods")));
+            let why = format!("dead link: no measurement for {consecutive_missing} periods");
+            exit = link_lost(&mut logger, &mut kernel, fault.is_some(), k, consecutive_missing, why);
         }
         // The rig's heartbeat lost (none for HEARTBEAT_TIMEOUT, 350 ms) is a lost
         // link too, also while its measurements still come (docs/protocol.md,
@@ -983,14 +990,8 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
         // from that start (below) rather than calling it lost.
         let heartbeat_age_ns = start.saturating_sub(link.last_rig_heartbeat_ns);
         if exit.is_none() && heartbeat_age_ns > HEARTBEAT_TIMEOUT_NS {
-            push_event(&mut logger, k, EventKind::LinkDead { periods: consecutive_missing });
-            if fault.is_none() {
-                kernel.inject_fault(Fault::External { code: u16::from(FaultCode::LINK_LOST.0) });
-            }
-            exit = Some((
-                ExitCode::DeadLink,
-                format!("dead link: no heartbeat from the rig for {} ms", heartbeat_age_ns / 1_000_000),
-            ));
+            let why = format!("dead link: no heartbeat from the rig for {} ms", heartbeat_age_ns / 1_000_000);
+            exit = link_lost(&mut logger, &mut kernel, fault.is_some(), k, consecutive_missing, why);
         }
 
         let sp = sc.reference.sample(t_s);
