@@ -11,7 +11,7 @@ use piezo_core::config::Config;
 use piezo_core::reference::Signal;
 use piezo_core::Simulation;
 
-#[allow(dead_code, missing_docs)]
+#[allow(missing_docs)]
 #[path = "../tests/fine/mod.rs"]
 mod fine;
 

@@ -11,7 +11,7 @@ use std::time::Instant;
 use piezo_core::config::Config;
 use piezo_core::scenario::{replay, run};
 
-#[allow(dead_code, missing_docs)]
+#[allow(missing_docs)]
 #[path = "../tests/fine/mod.rs"]
 mod fine;
 

@@ -255,7 +255,7 @@ fn objective(base: &Config, x: &[f64; P], seeds: &[u64], short: bool) -> (f64, S
 
 fn main() {
     let mut base: Config = toml::from_str(piezo_core::config::DEFAULT_CONFIG_TOML).unwrap();
-    if let Some(path) = std::env::var("START").ok() {
+    if let Ok(path) = std::env::var("START") {
         base = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     }
     let evals: usize = std::env::args().nth(1).map(|s| s.parse().unwrap()).unwrap_or(200);
@@ -292,8 +292,8 @@ fn main() {
         let nn = simplex.len() - 1;
         let mut c = [0.0; P];
         for s in &simplex[..nn] {
-            for i in 0..n {
-                c[i] += s.0[i] / nn as f64;
+            for (ci, si) in c.iter_mut().zip(&s.0).take(n) {
+                *ci += si / nn as f64;
             }
         }
         let worst = simplex[nn].clone();
@@ -324,8 +324,8 @@ fn main() {
                 // Shrink towards the best.
                 let best = simplex[0].0;
                 for s in simplex.iter_mut().skip(1) {
-                    for i in 0..n {
-                        s.0[i] = best[i] + 0.5 * (s.0[i] - best[i]);
+                    for (si, bi) in s.0.iter_mut().zip(&best).take(n) {
+                        *si = bi + 0.5 * (*si - bi);
                     }
                     let (f, st) = objective(&base, &s.0, &seeds, true);
                     s.1 = f;

@@ -11,7 +11,7 @@ use piezo_core::config::Config;
 use piezo_core::params::Scheme;
 use piezo_core::plant::SimulatedRig;
 
-#[allow(dead_code, missing_docs)]
+#[allow(missing_docs)]
 #[path = "../benches/baseline/plain_rk4.rs"]
 mod plain_rk4;
 

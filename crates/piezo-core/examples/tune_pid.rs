@@ -89,7 +89,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let Some(m) = margins(&cfg.analysis()) else { return };
         feasible += 1;
         let rms = e3_rms(&cfg);
-        if best.as_ref().is_none_or(|b| rms < b.0) {
+        if best.as_ref().map_or(true, |b| rms < b.0) {
             println!("rms {:.3} nm  radius {:.3} modulus {:.3} phase {:.1}  {:?}", rms * 1e9, m.0, m.1, m.2, p);
             *best = Some((rms, p));
         }

@@ -1380,9 +1380,9 @@ mod tests {
             for i in 0..6 {
                 let b = &bl[i];
                 let mut next = [0.0; N];
-                for r in 0..b.n {
-                    next[r] = (0..b.n).map(|c| b.a[(r, c)] * xs[i][c]).sum::<f64>() + b.b[r] * inputs[i];
-                    norm2 += next[r] * next[r];
+                for (r, nr) in next.iter_mut().enumerate().take(b.n) {
+                    *nr = (0..b.n).map(|c| b.a[(r, c)] * xs[i][c]).sum::<f64>() + b.b[r] * inputs[i];
+                    norm2 += *nr * *nr;
                 }
                 xs[i] = next;
             }
