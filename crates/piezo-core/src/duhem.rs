@@ -272,6 +272,15 @@ impl Duhem {
     }
 }
 
+/// No increment of `v_h` without a charge drive. Out of line and cold: with
+/// a sensor's noise the drive is rarely exactly zero, and the hint keeps the
+/// estimator's step on the other branch.
+#[cold]
+#[inline(never)]
+fn still_drive() -> Result<f64, DuhemError> {
+    Ok(0.0)
+}
+
 /// The estimator of `v_h` driven by measured voltage and position, for
 /// `F_hys = T_N v_h` in the external-force estimate (16).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -283,6 +292,9 @@ pub struct HysteresisEstimator {
     bc: f64,
     /// The smallest accepted coefficient, as [`Duhem::rate`] forms it.
     limit_f: f64,
+    /// `[-alpha, alpha]`: alpha times the sign of a falling (index 0) and a
+    /// rising (index 1) drive, exactly (a negation, not a product).
+    alpha_by_direction: [f64; 2],
     v_h: f64,
     last_v: f64,
     last_x: f64,
@@ -295,7 +307,18 @@ impl HysteresisEstimator {
         let inv_beta = 1.0 / (model.params.a_f + model.capacitance_f);
         let bc = model.params.b_f + model.capacitance_f;
         let limit_f = MIN_DENOMINATOR_FRACTION * (model.params.b_f + model.capacitance_f);
-        Self { model, inv_beta, bc, limit_f, v_h: 0.0, last_v: 0.0, last_x: 0.0, started: false }
+        let alpha = model.params.alpha_per_v;
+        Self {
+            model,
+            inv_beta,
+            bc,
+            limit_f,
+            alpha_by_direction: [-alpha, alpha],
+            v_h: 0.0,
+            last_v: 0.0,
+            last_x: 0.0,
+            started: false,
+        }
     }
 
     /// Restarts from `v_h = 0`.
@@ -320,7 +343,9 @@ impl HysteresisEstimator {
         self.v_h
     }
 
-    /// [`Duhem::increment`] from the estimate's `v_h` and charge `q`, the same
+    /// [`Duhem::increment`] from the estimate's `v_h` and its charge `q` (at
+    /// the finite operating point `(last_v, last_x)`, so `q` is finite only
+    /// where `v_h` is), the same
     /// operations in the same order (bit for bit the same result, test
     /// `estimator_increment_is_the_models`), with the constant sums formed once
     /// and the direction found once for both stages (the kernel's step).
@@ -329,14 +354,17 @@ impl HysteresisEstimator {
         let m = &self.model;
         let p = &m.params;
         let v_h = self.v_h;
-        if !(dr_c.is_finite() && v_h.is_finite() && q.is_finite()) {
+        // `v_h` is finite where `q = C (v - v_h) + T x` is (the operating
+        // point `(v, x)` is finite: only finite ones are kept), so testing `q`
+        // tests both.
+        if !(dr_c.is_finite() && q.is_finite()) {
             return Err(DuhemError::NonFinite);
         }
         if dr_c == 0.0 {
-            return Ok(0.0);
+            return still_drive();
         }
-        // alpha times the motion's sign (+1 or -1), exactly: a negation, not a product.
-        let alpha_s = if dr_c > 0.0 { p.alpha_per_v } else { -p.alpha_per_v };
+        // alpha times the motion's sign (+1 or -1).
+        let alpha_s = self.alpha_by_direction[usize::from(dr_c > 0.0)];
         let den = self.bc + alpha_s * (p.a_f * v_h - q);
         if den <= self.limit_f {
             return Err(DuhemError::IllPosed { denominator_f: den, limit_f: self.limit_f, v_h_v: v_h, q_c: q });
@@ -374,15 +402,15 @@ impl HysteresisEstimator {
 
     /// [`HysteresisEstimator::update`] of an estimator that has started
     /// ([`HysteresisEstimator::started`]; the kernel's step once every filter
-    /// has started): the same checks and arithmetic without the start.
+    /// has started): the same errors and arithmetic without the start.
     ///
     /// # Errors
     /// As [`HysteresisEstimator::update`].
     #[inline(always)]
     pub(crate) fn update_started(&mut self, v: f64, x: f64) -> Result<f64, DuhemError> {
-        if !(v.is_finite() && x.is_finite()) {
-            return Err(DuhemError::NonFinite);
-        }
+        // No test of `v` and `x` here: the charge drive `C dv + T dx` is not
+        // finite where either is not, and `increment` tests it (the same
+        // error, and the state is left unchanged as well).
         self.advance(v, x)
     }
 
@@ -556,6 +584,24 @@ mod tests {
             }
         }
         assert!(errors > 3, "the cases include ill-posed states: {errors}");
+    }
+
+    #[test]
+    fn a_non_finite_input_or_estimate_is_refused_and_changes_nothing() {
+        // The started update tests `v` and `x` through the charge drive and
+        // `v_h` through the charge: the same error as testing each.
+        let mut est = HysteresisEstimator::new(rig());
+        est.update(10.0, 1e-6).expect("starts");
+        est.update_started(12.0, 2e-6).expect("moves");
+        let before = est;
+        for (v, x) in [(f64::NAN, 2e-6), (f64::INFINITY, 2e-6), (12.0, f64::NEG_INFINITY), (12.0, f64::NAN)] {
+            assert_eq!(est.update_started(v, x), Err(DuhemError::NonFinite), "{v} {x}");
+            assert_eq!(est, before, "{v} {x}");
+        }
+        for v_h in [f64::INFINITY, f64::NEG_INFINITY, f64::NAN] {
+            est.v_h = v_h;
+            assert_eq!(est.update_started(13.0, 2e-6), Err(DuhemError::NonFinite), "{v_h}");
+        }
     }
 
     #[test]

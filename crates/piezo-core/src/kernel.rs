@@ -127,6 +127,15 @@ pub struct Output {
     pub telemetry: Telemetry,
 }
 
+/// Whether `a`, `b` and `c` are all finite, in one comparison: `x - x` is 0
+/// for a finite `x` and NaN for an infinite or NaN one, and a sum with a NaN
+/// is NaN.
+#[allow(clippy::eq_op)] // `x - x` is the test
+#[inline(always)]
+fn all_finite(a: f64, b: f64, c: f64) -> bool {
+    (a - a) + (b - b) + (c - c) == 0.0
+}
+
 /// The real-time control kernel.
 #[derive(Debug, Clone)]
 pub struct Kernel {
@@ -511,7 +520,7 @@ impl Kernel {
         if let Err(f) = self.check(measurement) {
             return self.safe(f, Telemetry::default());
         }
-        if !(setpoint.value.is_finite() && setpoint.rate.is_finite() && setpoint.accel.is_finite()) {
+        if !all_finite(setpoint.value, setpoint.rate, setpoint.accel) {
             return self.safe(Fault::NonFiniteSetpoint, Telemetry::default());
         }
         if self.primed {
@@ -797,9 +806,18 @@ mod tests {
         let mut k = kernel(Mode::Position, false);
         let out = k.step(&m(0, 0.0, 0.0), &Setpoint::constant(60e-6));
         assert!(matches!(out.state.fault(), Some(Fault::FollowingError { .. })), "{:?}", out.state);
-        let mut k = kernel(Mode::Position, false);
-        let out = k.step(&m(0, 0.0, 0.0), &Setpoint::constant(f64::NAN));
-        assert_eq!(out.state.fault(), Some(Fault::NonFiniteSetpoint));
+        for sp in [
+            Setpoint::constant(f64::NAN),
+            Setpoint { value: 1e-6, rate: f64::INFINITY, accel: 0.0 },
+            Setpoint { value: 1e-6, rate: 0.0, accel: f64::NEG_INFINITY },
+            Setpoint { value: 1e-6, rate: 0.0, accel: f64::NAN },
+        ] {
+            let mut k = kernel(Mode::Position, false);
+            let out = k.step(&m(0, 0.0, 0.0), &sp);
+            assert_eq!(out.state.fault(), Some(Fault::NonFiniteSetpoint), "{sp:?}");
+        }
+        // The largest finite values are finite.
+        assert!(all_finite(f64::MAX, -f64::MAX, f64::MIN_POSITIVE));
     }
 
     #[test]
