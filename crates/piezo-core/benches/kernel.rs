@@ -123,6 +123,20 @@ fn plant(c: &mut Criterion) {
             black_box(sim.state().x_m)
         })
     });
+    let mut exponential = rig;
+    exponential.simulator.scheme = Scheme::Exponential;
+    let mut i = 0usize;
+    let mut sim = SimulatedRig::new(exponential, sc.external_force, 0).expect("valid");
+    c.bench_function("simulator_period_e3_open_loop_exponential", |b| {
+        b.iter(|| {
+            if i == commands.len() {
+                (i, sim) = (0, SimulatedRig::new(exponential, sc.external_force, 0).expect("valid"));
+            }
+            sim.advance(black_box(commands[i])).expect("runs");
+            i += 1;
+            black_box(sim.state().x_m)
+        })
+    });
 }
 
 criterion_group!(kernel, benches, plant);

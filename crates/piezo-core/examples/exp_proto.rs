@@ -770,6 +770,9 @@ fn hard(n: usize) -> Result<(), Box<dyn std::error::Error>> {
     for (name, rig, commands) in cases {
         let mut f = fine::Fine::new(rig, ExternalForce::None);
         let mut p = Proto::new(rig, true, 1.0e9);
+        if let Some(c) = std::env::var("CPU").ok().and_then(|s| s.parse().ok()) {
+            p.checks_per_unit = c;
+        }
         let (mut worst, mut fine_ill, mut proto_ill) = (0.0f64, None, None);
         for (i, &u) in commands.iter().enumerate() {
             worst = worst.max((f.y[0] - p.state.x_m).abs());

@@ -5,7 +5,7 @@
 //! the largest position difference at the period starts is printed, with the
 //! simulator's wall time per period (docs/simulator.md, "Accuracy").
 //! `cargo run --release -p piezo-core --example fine_replay -- [n] [substeps] [scheme]`
-//! (`scheme`: `runge_kutta`, the default, or `taylor`; `simulator.scheme`)
+//! (`scheme`: `runge_kutta`, the default, `taylor` or `exponential`; `simulator.scheme`)
 use std::time::Instant;
 
 use piezo_core::config::Config;
@@ -18,8 +18,8 @@ mod fine;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut cfg = Config::default_config()?;
     if let Some(name) = std::env::args().nth(3) {
-        cfg.simulator.scheme =
-            piezo_core::params::Scheme::from_name(&name).ok_or("scheme: expected `runge_kutta` or `taylor`")?;
+        cfg.simulator.scheme = piezo_core::params::Scheme::from_name(&name)
+            .ok_or("scheme: expected `runge_kutta`, `taylor` or `exponential`")?;
     }
     if let Some(k) = std::env::args().nth(2) {
         cfg.simulator.substeps = k.parse()?;

@@ -1,4 +1,4 @@
-//! Wall time per simulated e3 period of the simulator (both schemes) and the plain RK4 baseline,
+//! Wall time per simulated e3 period of the simulator (its three schemes) and the plain RK4 baseline,
 //! interleaved in one process (medians of rounds), for same-run ratios.
 //! `cargo run --release -p piezo-core --example sim_period_time -- [rounds]`
 use std::time::Instant;
@@ -21,10 +21,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut commands = Vec::new();
     piezo_core::scenario::run(cfg.rig_params(), cfg.kernel_params(), &sc, |r| commands.push(r.voltage_command_v))?;
     let n = commands.len() as f64;
-    let (mut rk, mut ty, mut pl) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut rk, mut ty, mut ex, mut pl) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut sink = 0.0;
     for _ in 0..rounds {
-        for scheme in [Scheme::RungeKutta, Scheme::Taylor] {
+        for scheme in [Scheme::RungeKutta, Scheme::Taylor, Scheme::Exponential] {
             let mut rig = cfg.rig_params();
             rig.simulator.scheme = scheme;
             let mut sim = SimulatedRig::new(rig, sc.external_force, 0)?;
@@ -34,10 +34,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             let dt = t0.elapsed().as_secs_f64() / n * 1e9;
             sink += sim.state().x_m;
-            if scheme == Scheme::Taylor {
-                ty.push(dt)
-            } else {
-                rk.push(dt)
+            match scheme {
+                Scheme::Taylor => ty.push(dt),
+                Scheme::Exponential => ex.push(dt),
+                Scheme::RungeKutta => rk.push(dt),
             }
         }
         let mut p = plain_rk4::PlainRk4::new(cfg.rig_params());
@@ -52,11 +52,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let (a, b, c) = (med(&mut rk), med(&mut ty), med(&mut pl));
+    let (a, b, e, c) = (med(&mut rk), med(&mut ty), med(&mut ex), med(&mut pl));
     println!(
-        "ns/period: runge_kutta {a:.0} taylor {b:.0} plain_rk4 {c:.0}; ratios rk {:.3} taylor {:.3} ({sink:.3e})",
+        "ns/period: runge_kutta {a:.0} taylor {b:.0} exponential {e:.0} plain_rk4 {c:.0}; ratios rk {:.3} taylor {:.3} exponential {:.3} ({sink:.3e})",
         a / c,
-        b / c
+        b / c,
+        e / c
     );
     Ok(())
 }

@@ -1,7 +1,7 @@
 //! Work of the simulator's error control per period on a scenario of the default
 //! configuration (closed loop): sub-steps taken, redone, reversals.
 //! `cargo run --release -p piezo-core --example steps -- [scenario] [substeps] [scheme]`
-//! (`scheme`: `runge_kutta`, the default, or `taylor`; `simulator.scheme`)
+//! (`scheme`: `runge_kutta`, the default, `taylor` or `exponential`; `simulator.scheme`)
 use piezo_core::config::Config;
 use piezo_core::reference::Signal;
 use piezo_core::Simulation;
@@ -9,8 +9,8 @@ use piezo_core::Simulation;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut cfg = Config::default_config()?;
     if let Some(name) = std::env::args().nth(3) {
-        cfg.simulator.scheme =
-            piezo_core::params::Scheme::from_name(&name).ok_or("scheme: expected `runge_kutta` or `taylor`")?;
+        cfg.simulator.scheme = piezo_core::params::Scheme::from_name(&name)
+            .ok_or("scheme: expected `runge_kutta`, `taylor` or `exponential`")?;
     }
     let name = std::env::args().nth(1).unwrap_or_else(|| "e3_closed_loop_compensated".into());
     if let Some(n) = std::env::args().nth(2) {

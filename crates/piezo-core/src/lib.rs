@@ -26,6 +26,7 @@
 extern crate alloc;
 
 pub mod analysis;
+mod closed_form;
 #[cfg(feature = "std")]
 pub mod config;
 pub mod controller;

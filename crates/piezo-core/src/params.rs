@@ -571,6 +571,12 @@ pub enum Scheme {
     /// the environment, Taylor steps of the position as long as their estimate
     /// allows; the Runge-Kutta sub-steps elsewhere.
     Taylor,
+    /// `"exponential"`: between reversals, without a contact, a prescribed
+    /// force of the environment or a force ramp, one closed-form step of the
+    /// mechanics on the branch to second order per segment between reversals
+    /// (as long as the branch's estimate allows); the Runge-Kutta sub-steps
+    /// elsewhere.
+    Exponential,
 }
 
 impl Scheme {
@@ -579,12 +585,13 @@ impl Scheme {
         match self {
             Scheme::RungeKutta => "runge_kutta",
             Scheme::Taylor => "taylor",
+            Scheme::Exponential => "exponential",
         }
     }
 
     /// The scheme of a lower-case name ([`Scheme::name`]), None for another.
     pub fn from_name(name: &str) -> Option<Self> {
-        [Scheme::RungeKutta, Scheme::Taylor].into_iter().find(|s| s.name() == name)
+        [Scheme::RungeKutta, Scheme::Taylor, Scheme::Exponential].into_iter().find(|s| s.name() == name)
     }
 }
 

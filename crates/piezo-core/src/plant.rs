@@ -967,6 +967,166 @@ impl SimulatedRig {
         ))
     }
 
+    /// One closed-form step (`scheme = "exponential"`, docs/simulator.md,
+    /// "Scheme") from `s` under command `u` on `branch` (made at `s`) with the
+    /// external force `force_n` held: to the end of the span (`remaining`) or
+    /// to the next reversal, the drive of the closed form checked at least
+    /// every `2 Ts / (3 substeps)`, `1 / (2 |p|)` (`p` the oscillator's root:
+    /// 12.6 checks per period of the ringing) and `tau / 2`, a reversal located from the cubic through the
+    /// drive and its slope at the bracket's ends, then Newton's method on the
+    /// closed form. The step is shortened (the closed form kept, its end
+    /// evaluated again) while the quadratic branch's error at its end, as
+    /// position (`|dv_h| T min(h^2 / 2m, 1 / k_e)`), exceeds
+    /// [`STEP_TOLERANCE_M`]. None where the closed form does not serve (an
+    /// oscillator not clearly underdamped, a non-finite coefficient, a step the
+    /// estimate keeps shortening): the caller takes Runge-Kutta sub-steps.
+    #[inline(never)]
+    #[allow(clippy::too_many_arguments)]
+    fn exponential_step(
+        &self,
+        s: &PlantState,
+        branch: &Branch,
+        u: f64,
+        remaining: f64,
+        force_n: f64,
+        watch: Option<(f64, f64, f64)>,
+        just_reversed: bool,
+    ) -> Option<(Step, f64, bool)> {
+        use crate::closed_form::{cexp, cexp_tiny, cexp_unit, Closed, Cx, Oscillator};
+        let p = &self.params.plant;
+        let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
+        let lam = self.inv_tau;
+        let osc =
+            Oscillator { mass: p.mass_kg, damping: p.damping_n_s_per_m, stiffness: p.stiffness_n_per_m, tr, cap, lam };
+        let quad = branch.quadratic();
+        let cl = Closed::new(&osc, s.x_m, s.v_m_per_s, s.voltage_v, u, force_n, quad)?;
+        let mut h = remaining;
+        let mut reversal = false;
+        let mut end: Option<(Cx, f64)> = None;
+        if let Some((_, dir, floor)) = watch {
+            // Every 2 H / 3 (as the other schemes), and at most 1 / (2 |p|) and
+            // tau / 2 apart (a drive's excursion past zero 0.85 / |p| long was
+            // missed at 1 / |p| on the noise to Nyquist of tests/accuracy.rs).
+            let rate = (2.0 * libm::sqrt(cl.p.abs2()).max(lam)).max(1.5 / self.substep_s);
+            let c = (h * rate).min(4096.0);
+            let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
+            let dt = h / n;
+            let ed = cexp_unit(cl.p.scale(dt));
+            let ead = decay(lam * dt);
+            let (mut e, mut ea) = (Cx::new(1.0, 0.0), 1.0);
+            let mut lo = 0.0;
+            let mut g_lo = cl.drive(0.0, 1.0, e) * dir;
+            let mut i = 1.0;
+            while i <= n {
+                let e1 = e.mul(ed);
+                let ea1 = ea * ead;
+                let t1 = dt * i;
+                // (The drive's linear modes alone miss a short excursion of
+                // the drive past zero on the noise to Nyquist of
+                // tests/accuracy.rs: all of it is checked.)
+                let g1 = cl.drive(t1, ea1, e1) * dir;
+                if g1 < -floor {
+                    let (mut a, mut b) = (lo, t1);
+                    let mut tt = a;
+                    let (mut et, mut eat) = (e, ea);
+                    // Right after a reversal the drive's sign at the start is
+                    // rounding: the zero sought is the next one.
+                    let fresh = lo == 0.0 && just_reversed;
+                    if g_lo > 0.0 || fresh {
+                        tt = if fresh {
+                            0.5 * b
+                        } else {
+                            let (_, s0) = cl.drive_and_slope(lo, ea, e);
+                            let (_, s1) = cl.drive_and_slope(t1, ea1, e1);
+                            lo + dt * crossing(g_lo, s0 * dir, g1, s1 * dir, dt)
+                        };
+                        let mut from: Option<f64> = None;
+                        for _ in 0..40 {
+                            match from {
+                                Some(t_prev) if cl.p.abs2() * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
+                                    let d = tt - t_prev;
+                                    et = et.mul(cexp_tiny(cl.p.scale(d)));
+                                    eat *= decay(lam * d);
+                                }
+                                _ => {
+                                    et = e.mul(cexp_unit(cl.p.scale(tt - lo)));
+                                    eat = ea * decay(lam * (tt - lo));
+                                }
+                            }
+                            from = Some(tt);
+                            let (gc, sc) = cl.drive_and_slope(tt, eat, et);
+                            let (gc, sc) = (gc * dir, sc * dir);
+                            if gc > 0.0 {
+                                a = tt;
+                            } else {
+                                b = tt;
+                            }
+                            if gc == 0.0 {
+                                break;
+                            }
+                            let mut next = tt - gc / sc;
+                            if !(next > a && next < b) {
+                                next = 0.5 * (a + b);
+                            }
+                            let d = next - tt;
+                            if cl.p.abs2() * d * d < 1.0e-12 {
+                                // Quadratic convergence: `next` is at rounding.
+                                et = et.mul(cexp_tiny(cl.p.scale(d)));
+                                eat *= decay(lam * d);
+                                tt = next;
+                                break;
+                            }
+                            if b - a <= 1.0e-13 * h {
+                                break;
+                            }
+                            tt = next;
+                        }
+                    }
+                    h = tt;
+                    end = Some((et, eat));
+                    reversal = true;
+                    break;
+                }
+                lo = t1;
+                g_lo = g1;
+                e = e1;
+                ea = ea1;
+                i += 1.0;
+            }
+            if !reversal {
+                end = Some((e, ea));
+            }
+        }
+        let (w0, v_h0, inv_d0, c2) = quad;
+        let t_m = tr * self.inv_mass;
+        let k_e = p.stiffness_n_per_m + tr * tr * inv_d0;
+        let h_min = 1.0e-3 * self.substep_s;
+        for _ in 0..12 {
+            let (e, ea) = end.take().unwrap_or_else(|| (cexp(cl.p.scale(h)), decay_long(lam * h)));
+            let (x_end, xd_end) = cl.at(h, ea, e);
+            let v_end = u + (s.voltage_v - u) * ea;
+            let w_end = cap * v_end + tr * x_end;
+            let v_h_end = branch.v_h(w_end);
+            let ue = (w_end - w0) * inv_d0;
+            let dvh = (v_h0 + ue + c2 * ue * ue - v_h_end).abs();
+            let branch_err_m = dvh * (t_m * 0.5 * h * h).min(tr / k_e);
+            if !branch_err_m.is_finite() {
+                return None;
+            }
+            if branch_err_m <= STEP_TOLERANCE_M {
+                let state = PlantState { x_m: x_end, v_m_per_s: xd_end, voltage_v: v_end, v_h_v: v_h_end };
+                return Some((Step { state, rk_err_m: 0.0, branch_err_m }, h, reversal));
+            }
+            // Shorter: the error goes with the cube of the branch's increment.
+            h *= (0.9 * libm::cbrt(STEP_TOLERANCE_M / branch_err_m)).clamp(0.1, 0.9);
+            reversal = false;
+            if h < h_min {
+                return None;
+            }
+        }
+        None
+    }
+
     /// [`SimulatedRig::substep`] with or without a contact force depending on
     /// the state, and with the quadratic or the exact branch.
     #[inline(always)]
@@ -1052,6 +1212,13 @@ impl SimulatedRig {
         let mut taylor = self.params.simulator.scheme == Scheme::Taylor
             && !contact
             && (self.force_override.is_some() || !matches!(self.environment, ExternalForce::Prescribed { .. }));
+        // The closed form takes a held force, not a ramp.
+        let mut exponential = self.params.simulator.scheme == Scheme::Exponential
+            && !contact
+            && match self.force_override {
+                Some(f) => f.slope_n_per_s == 0.0,
+                None => !matches!(self.environment, ExternalForce::Prescribed { .. }),
+            };
         let mut steps = 0u32;
         loop {
             let t = walk.t;
@@ -1086,7 +1253,10 @@ impl SimulatedRig {
             // the drive is near its start, else a new one from `s` (made in
             // place: a rejected sub-step would make the same one again).
             let w = cap * s.voltage_v + tr * s.x_m;
-            if !matches!(walk.current, Some(b) if b.sign() == dir && b.near(w)) {
+            // (A closed-form step linearises the branch about its own start;
+            // right after a reversal the current one starts there.)
+            if (exponential && !walk.just_reversed) || !matches!(walk.current, Some(b) if b.sign() == dir && b.near(w))
+            {
                 *walk.current = Some(self.duhem.branch(s.v_h_v, w, dir)?);
             }
             let Some(branch) = walk.current.as_ref() else { return Err(SimError::NonFiniteState { time_s: t }) };
@@ -1106,6 +1276,21 @@ impl SimulatedRig {
                     self.accept(&mut walk, step.state, t + h_t, h_t, reversal, dir, h_min)?;
                     continue;
                 }
+            }
+            if exponential {
+                let force = self.force_override.map_or(0.0, |f| f.force_n);
+                let watch = (walk.zero_reversals < 2).then_some((r0, dir, self.drive_floor));
+                let just = walk.just_reversed;
+                if let Some((step, h_e, reversal)) = self.exponential_step(&s, branch, u, remaining, force, watch, just)
+                {
+                    self.accept(&mut walk, step.state, t + h_e, h_e, reversal, dir, h_min)?;
+                    continue;
+                }
+                // The closed form does not serve: Runge-Kutta sub-steps with
+                // the exact branch for the rest of the span.
+                (exponential, exact) = (false, true);
+                walk.work.rejected += 1;
+                continue;
             }
             let r6 = |h: f64| {
                 if (h - h_max).abs() <= 1.0e-12 * h_max {

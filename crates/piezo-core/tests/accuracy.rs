@@ -53,8 +53,8 @@ fn fine(rig: RigParams, env: ExternalForce, commands: &[f64], n: usize) -> Outco
     Outcome { x, ill_posed_at: None }
 }
 
-/// Both schemes of the simulator.
-const SCHEMES: [Scheme; 2] = [Scheme::RungeKutta, Scheme::Taylor];
+/// The schemes of the simulator.
+const SCHEMES: [Scheme; 3] = [Scheme::RungeKutta, Scheme::Taylor, Scheme::Exponential];
 
 /// `rig` with the simulator's scheme `scheme`.
 fn with_scheme(mut rig: RigParams, scheme: Scheme) -> RigParams {

@@ -191,7 +191,7 @@ fn parse_errors_name_the_key_in_the_words_of_the_format() {
         ("dac_bits", "dac_bits = 300", "amplifier.dac_bits", "an integer from 0 to 255"),
         ("dac_bits", "dac_bits = 1.5", "amplifier.dac_bits", "an integer from 0 to 255"),
         ("substeps", "substeps = -1", "simulator.substeps", "an integer from 0 to"),
-        ("scheme", "scheme = \"euler\"", "simulator.scheme", "expected `runge_kutta` or `taylor`"),
+        ("scheme", "scheme = \"euler\"", "simulator.scheme", "expected one of `runge_kutta`, `taylor`, `exponential`"),
         ("scheme", "scheme = 1", "simulator.scheme", "wanted string"),
         ("mass_kg", "mass_kg = \"heavy\"", "plant.mass_kg", "expected a number"),
         ("mass_kg", "", "plant.mass_kg", "required key is missing"),

@@ -71,8 +71,10 @@ proptest! {
         scale_m in 0.5..2.0f64, scale_k in 0.5..2.0f64, scale_t in 0.5..2.0f64,
         scale_alpha in 0.0..3.0f64, scale_a in 0.5..2.0f64, scale_b in 0.5..2.0f64,
         substeps in 1u32..40,
+        scheme in 0usize..3,
         commands in proptest::collection::vec(any_value(), 1..300),
     ) {
+        use piezo_core::params::Scheme;
         use piezo_core::plant::{ExternalForce, SimError};
         let cfg = Config::default_config().expect("default");
         let mut rig = cfg.rig_params();
@@ -83,6 +85,7 @@ proptest! {
         rig.plant.hysteresis.a_f *= scale_a;
         rig.plant.hysteresis.b_f *= scale_b;
         rig.simulator.substeps = substeps;
+        rig.simulator.scheme = [Scheme::RungeKutta, Scheme::Taylor, Scheme::Exponential][scheme];
         let mut sim = match piezo_core::SimulatedRig::new(rig, ExternalForce::None, 7) {
             Ok(sim) => sim,
             Err(_) => return Ok(()), // a combination the validation refuses, by name

@@ -1,0 +1,368 @@
+//! The closed form of the mechanics over one step of `scheme = "exponential"`
+//! (docs/simulator.md, "Scheme"): on a hysteresis branch linearised about the
+//! step's start, `v_h = v_h0 + U + c2 U^2` with `U = (w - w0) / D0`, the
+//! mechanics `m x'' + c x' + k x = T (v - v_h) - F` with the amplifier's
+//! `v = u + (v0 - u) e^{-lam t}` are the damped oscillator
+//! `m x'' + c x' + k_e x = A0 + A1 e^{-lam t} - T c2 U^2`, `k_e = k + T^2 / D0`.
+//! Its linear part is solved exactly (`x_lin = X0 + X1 e^{-lam t} + Re(Z e^{pt})`,
+//! `p = sigma + i omega` the root of `P(s) = m s^2 + c s + k_e`), and the
+//! response to `-T c2 U_lin^2` is added exactly too: `U_lin^2` is a sum of the
+//! modes `1, e^{-lam t}, e^{-2 lam t}, e^{2 sigma t}, e^{(p - lam) t}, e^{2pt}`
+//! and `e^{pt}` (resonant: its response is `t e^{pt} / P'(p)`), each answered by
+//! `K e^{st} / P(s)`, with a homogeneous part that keeps the start state. What
+//! is left out is of third order in `U` (the branch's cubic term, and the
+//! quadratic term's own effect on `U`), which the caller's estimate bounds.
+
+/// A complex number (the crate has no complex type).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Cx {
+    pub re: f64,
+    pub im: f64,
+}
+
+impl Cx {
+    #[inline(always)]
+    pub const fn new(re: f64, im: f64) -> Self {
+        Self { re, im }
+    }
+    #[inline(always)]
+    pub fn mul(self, o: Cx) -> Cx {
+        Cx::new(self.re * o.re - self.im * o.im, self.re * o.im + self.im * o.re)
+    }
+    #[inline(always)]
+    pub fn scale(self, s: f64) -> Cx {
+        Cx::new(self.re * s, self.im * s)
+    }
+    #[inline(always)]
+    pub fn add(self, o: Cx) -> Cx {
+        Cx::new(self.re + o.re, self.im + o.im)
+    }
+    #[inline(always)]
+    pub fn div(self, o: Cx) -> Cx {
+        let inv = 1.0 / (o.re * o.re + o.im * o.im);
+        Cx::new((self.re * o.re + self.im * o.im) * inv, (self.im * o.re - self.re * o.im) * inv)
+    }
+    #[inline(always)]
+    pub fn abs2(self) -> f64 {
+        self.re * self.re + self.im * self.im
+    }
+    #[inline(always)]
+    pub fn is_finite(self) -> bool {
+        self.re.is_finite() && self.im.is_finite()
+    }
+}
+
+/// `Re(a b)`.
+#[inline(always)]
+fn re_mul(a: Cx, b: Cx) -> f64 {
+    a.re * b.re - a.im * b.im
+}
+
+/// `exp(z)` for `|z| <= 0.25`: Taylor of degree 11 (relative error below 1e-17).
+#[inline(always)]
+fn cexp_small(z: Cx) -> Cx {
+    const INV_FACT: [f64; 11] = [
+        1.0,
+        1.0,
+        0.5,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5040.0,
+        1.0 / 40320.0,
+        1.0 / 362_880.0,
+        1.0 / 3_628_800.0,
+    ];
+    let mut e = Cx::new(1.0 / 39_916_800.0, 0.0);
+    for k in (0..11).rev() {
+        e = e.mul(z);
+        e.re += INV_FACT[k];
+    }
+    e
+}
+
+/// `exp(z)` for `|z| <= 1`: [`cexp_small`] of `z / 4` squared twice.
+#[inline(always)]
+pub(crate) fn cexp_unit(z: Cx) -> Cx {
+    let e = cexp_small(z.scale(0.25));
+    let e = e.mul(e);
+    e.mul(e)
+}
+
+/// `exp(z)` for `|z| <= 1e-3`: Taylor of degree 6 (relative error below 2e-21).
+#[inline(always)]
+pub(crate) fn cexp_tiny(z: Cx) -> Cx {
+    let mut e = Cx::new(1.0 / 720.0, 0.0);
+    for f in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        e = e.mul(z);
+        e.re += f;
+    }
+    e
+}
+
+/// `exp(z)` for any `z` with `Re z <= 0` or moderate: [`cexp_unit`] of
+/// `z / 2^k` squared `k` times, `2^k >= |z|` (each squaring at most doubles
+/// the relative error); `libm` for a large argument.
+#[inline]
+pub(crate) fn cexp(z: Cx) -> Cx {
+    let r = libm::sqrt(z.abs2());
+    if r <= 1.0 {
+        return cexp_unit(z);
+    }
+    if r > 64.0 || !r.is_finite() {
+        let m = libm::exp(z.re);
+        return Cx::new(m * libm::cos(z.im), m * libm::sin(z.im));
+    }
+    let mut k = 0;
+    let mut scale = 1.0;
+    while scale < r {
+        scale *= 2.0;
+        k += 1;
+    }
+    let mut e = cexp_unit(z.scale(1.0 / scale));
+    for _ in 0..k {
+        e = e.mul(e);
+    }
+    e
+}
+
+/// The closed form of one step: position, velocity and the drive
+/// `r = C v' + T x'` as functions of the local time `t`, from `ea = e^{-lam t}`
+/// and `e = e^{pt}`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Closed {
+    lam: f64,
+    /// The oscillator's root `p = sigma + i omega`.
+    pub p: Cx,
+    c0: f64,
+    ca: f64,
+    caa: f64,
+    cs: f64,
+    z: Cx,
+    kpa: Cx,
+    k2p: Cx,
+    kres: Cx,
+    zp: Cx,
+    kpa_d: Cx,
+    k2p_d: Cx,
+    // The drive: r = ra ea + raa ea^2 + rs |e|^2 + Re(rz e) + ea Re(rpa e)
+    // + Re(r2p e^2) + t Re(rt e), and its slope's coefficients.
+    ra: f64,
+    raa: f64,
+    rs: f64,
+    rz: Cx,
+    rpa: Cx,
+    r2p: Cx,
+    rt: Cx,
+    dz: Cx,
+    dpa: Cx,
+    d2p: Cx,
+    dt: Cx,
+}
+
+/// The plant's constants the closed form needs.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Oscillator {
+    pub mass: f64,
+    pub damping: f64,
+    pub stiffness: f64,
+    pub tr: f64,
+    pub cap: f64,
+    pub lam: f64,
+}
+
+impl Closed {
+    /// The closed form from `(x, x', v)` under command `u`, external force
+    /// `force` (held), on the branch to second order `(w0, v_h0, 1 / D0, c2)`.
+    /// None where the oscillator is not clearly underdamped (`omega` below a
+    /// tenth of its undamped value) or a coefficient is not finite.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        o: &Oscillator,
+        x: f64,
+        xd: f64,
+        v: f64,
+        u: f64,
+        force: f64,
+        branch: (f64, f64, f64, f64),
+    ) -> Option<Self> {
+        let Oscillator { mass: m, damping: c, stiffness: k, tr, cap, lam } = *o;
+        let (w0, vh0, inv_d, c2) = branch;
+        let kappa = tr * inv_d;
+        let ke = k + tr * kappa;
+        let sigma = -0.5 * c / m;
+        let om2 = ke / m - sigma * sigma;
+        if om2.is_nan() || om2 <= 0.01 * ke / m {
+            return None;
+        }
+        let om = libm::sqrt(om2);
+        let inv_om = 1.0 / om;
+        let pp = Cx::new(sigma, om);
+        let poly = |z: Cx| z.mul(z).scale(m).add(z.scale(c)).add(Cx::new(ke, 0.0));
+        let polr = |x: f64| m * x * x + c * x + ke;
+        let dv = v - u;
+        let g = tr - kappa * cap;
+        let a0 = g * u - tr * vh0 + kappa * w0 - force;
+        let a1 = g * dv;
+        let inv_ke = 1.0 / ke;
+        let inv_pl = 1.0 / polr(-lam);
+        let x0 = a0 * inv_ke;
+        let x1 = a1 * inv_pl;
+        let al = x - x0 - x1;
+        let be = (xd + lam * x1 - sigma * al) * inv_om;
+        let mut z = Cx::new(al, -be);
+        // The quadratic term's modes.
+        let u0 = (cap * u + tr * x0 - w0) * inv_d;
+        let ua = (cap * dv + tr * x1) * inv_d;
+        let zu = z.scale(tr * inv_d);
+        let q = -tr * c2;
+        let qc = q * u0 * u0 * inv_ke;
+        let qa = q * 2.0 * u0 * ua * inv_pl;
+        let qaa = q * ua * ua / polr(-2.0 * lam);
+        let qs = q * 0.5 * zu.abs2() / polr(2.0 * sigma);
+        let pl = Cx::new(sigma - lam, om);
+        let kpa = zu.scale(q * 2.0 * ua).div(poly(pl));
+        let p2 = pp.scale(2.0);
+        let k2p = zu.mul(zu).scale(q * 0.5).div(poly(p2));
+        // P'(p) = 2 m p + c = i 2 m omega.
+        let kres = zu.scale(q * 2.0 * u0).div(Cx::new(0.0, 2.0 * m * om));
+        let xq0 = qc + qa + qaa + qs + kpa.re + k2p.re;
+        let xqd0 = -lam * qa - 2.0 * lam * qaa + 2.0 * sigma * qs + kpa.mul(pl).re + k2p.mul(p2).re + kres.re;
+        let ah = -xq0;
+        let bh = (-xqd0 - sigma * ah) * inv_om;
+        z = z.add(Cx::new(ah, -bh));
+        let (ca, caa, cs) = (x1 + qa, qaa, qs);
+        let zp = z.mul(pp);
+        let kpa_d = kpa.mul(pl);
+        let k2p_d = k2p.mul(p2);
+        let rz = zp.add(kres).scale(tr);
+        let rpa = kpa_d.scale(tr);
+        let r2p = k2p_d.scale(tr);
+        let rt = kres.mul(pp).scale(tr);
+        let closed = Closed {
+            lam,
+            p: pp,
+            c0: x0 + qc,
+            ca,
+            caa,
+            cs,
+            z,
+            kpa,
+            k2p,
+            kres,
+            zp,
+            kpa_d,
+            k2p_d,
+            ra: -cap * lam * dv - tr * lam * ca,
+            raa: -2.0 * tr * lam * caa,
+            rs: 2.0 * tr * sigma * cs,
+            rz,
+            rpa,
+            r2p,
+            rt,
+            dz: rz.mul(pp).add(rt),
+            dpa: rpa.mul(pl),
+            d2p: r2p.mul(p2),
+            dt: rt.mul(pp),
+        };
+        let finite = (closed.c0 + closed.ca + closed.caa + closed.cs).is_finite()
+            && z.is_finite()
+            && kpa.is_finite()
+            && k2p.is_finite()
+            && kres.is_finite();
+        finite.then_some(closed)
+    }
+
+    /// `(x, x')` at `t`.
+    #[inline(always)]
+    pub fn at(&self, t: f64, ea: f64, e: Cx) -> (f64, f64) {
+        let e2 = e.mul(e);
+        let es = e.abs2();
+        let eea = e.scale(ea);
+        let eaa = ea * ea;
+        let x = (self.c0 + self.ca * ea)
+            + (self.caa * eaa + self.cs * es)
+            + (re_mul(self.z, e) + re_mul(self.kpa, eea))
+            + (re_mul(self.k2p, e2) + t * re_mul(self.kres, e));
+        let xd = (-self.lam * self.ca * ea - 2.0 * self.lam * self.caa * eaa)
+            + (2.0 * self.p.re * self.cs * es + re_mul(self.zp, e))
+            + (re_mul(self.kpa_d, eea) + re_mul(self.k2p_d, e2))
+            + re_mul(self.kres, e.add(self.p.mul(e).scale(t)));
+        (x, xd)
+    }
+
+    /// The drive at `t`.
+    #[inline(always)]
+    pub fn drive(&self, t: f64, ea: f64, e: Cx) -> f64 {
+        let e2 = e.mul(e);
+        (self.ra * ea + self.raa * (ea * ea))
+            + (self.rs * e.abs2() + re_mul(self.rz, e))
+            + (ea * re_mul(self.rpa, e) + re_mul(self.r2p, e2))
+            + t * re_mul(self.rt, e)
+    }
+
+    /// The drive and its slope at `t`.
+    #[inline(always)]
+    pub fn drive_and_slope(&self, t: f64, ea: f64, e: Cx) -> (f64, f64) {
+        let e2 = e.mul(e);
+        let (eaa, es) = (ea * ea, e.abs2());
+        let r = (self.ra * ea + self.raa * eaa)
+            + (self.rs * es + re_mul(self.rz, e))
+            + (ea * re_mul(self.rpa, e) + re_mul(self.r2p, e2))
+            + t * re_mul(self.rt, e);
+        let lam = self.lam;
+        let d = (-lam * self.ra * ea - 2.0 * lam * self.raa * eaa)
+            + (2.0 * self.p.re * self.rs * es + re_mul(self.dz, e))
+            + (ea * re_mul(self.dpa, e) + re_mul(self.d2p, e2))
+            + t * re_mul(self.dt, e);
+        (r, d)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cexp_matches_libm() {
+        for &(re, im) in &[(0.0, 0.0), (-0.1, 0.9), (-1.5, 6.3), (-0.3, -20.0), (0.2, 3.0), (-80.0, 100.0)] {
+            let e = cexp(Cx::new(re, im));
+            let m = libm::exp(re);
+            let (c, s) = (m * libm::cos(im), m * libm::sin(im));
+            let scale = m.max(1e-300);
+            assert!((e.re - c).abs() <= 1e-13 * scale && (e.im - s).abs() <= 1e-13 * scale, "{re} {im}: {e:?}");
+        }
+        let t = cexp_tiny(Cx::new(-3e-4, 7e-4));
+        let m = libm::exp(-3e-4);
+        assert!((t.re - m * libm::cos(7e-4)).abs() < 4e-16 && (t.im - m * libm::sin(7e-4)).abs() < 4e-16);
+    }
+
+    /// Without hysteresis curvature (`c2 = 0`) the closed form solves the
+    /// linear oscillator: its residual `m x'' + c x' + k_e x - A(t)` vanishes
+    /// (by differences), and it starts at the given state.
+    #[test]
+    fn closed_form_starts_at_the_state_and_solves_the_oscillator() {
+        let o = Oscillator { mass: 0.05, damping: 60.0, stiffness: 2.0e7, tr: 6.0, cap: 2.0e-6, lam: 1.0 / 20e-6 };
+        let (w0, vh0, inv_d, c2) = (1.0e-4, 3.0, 1.0 / 4.0e-6, 0.0);
+        let (x, xd, v, u, f) = (1.0e-6, 2.0e-3, 40.0, 55.0, 3.0);
+        let cl = Closed::new(&o, x, xd, v, u, f, (w0, vh0, inv_d, c2)).expect("underdamped");
+        let (x0, xd0) = cl.at(0.0, 1.0, Cx::new(1.0, 0.0));
+        assert!((x0 - x).abs() < 1e-18 && (xd0 - xd).abs() < 1e-12, "{x0} {xd0}");
+        let pos = |t: f64| cl.at(t, libm::exp(-o.lam * t), cexp(cl.p.scale(t)));
+        let kappa = o.tr * inv_d;
+        let ke = o.stiffness + o.tr * kappa;
+        for &t in &[3e-6, 2e-5, 7e-5] {
+            let hd = 1e-8;
+            let (xm, _) = pos(t - hd);
+            let (x1, v1) = pos(t);
+            let (xp, _) = pos(t + hd);
+            let acc = (xp - 2.0 * x1 + xm) / (hd * hd);
+            let vt = u + (v - u) * libm::exp(-o.lam * t);
+            let rhs = (o.tr - kappa * o.cap) * vt - o.tr * vh0 + kappa * w0 - f;
+            let res = o.mass * acc + o.damping * v1 + ke * x1 - rhs;
+            assert!(res.abs() < 1e-4 * rhs.abs().max(ke * x1.abs()), "t {t}: residual {res}");
+        }
+    }
+}
