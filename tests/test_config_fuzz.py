@@ -90,7 +90,7 @@ INTEGER_KEYS = {
     "learning.lead_periods": (0, 2048),
 }
 # Enumerated string keys and their documented values (docs/config.md).
-ENUM_KEYS = {"simulator.scheme": ("runge_kutta", "taylor")}
+ENUM_KEYS = {"simulator.scheme": ("runge_kutta", "taylor", "exponential")}
 # Tables that may be left out, and keys with a documented default (docs/config.md).
 OPTIONAL_TABLES = {"force_controller", "filter", "limits", "simulator", "sensors.voltage"}
 # Tables that may be left out but whose keys are required when they are there.

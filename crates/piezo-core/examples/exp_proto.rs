@@ -33,11 +33,11 @@ use piezo_core::duhem::{Branch, Duhem};
 use piezo_core::params::RigParams;
 use piezo_core::plant::{quantise, ExternalForce, PlantState};
 
-#[allow(dead_code, missing_docs)]
+#[allow(missing_docs)]
 #[path = "../tests/fine/mod.rs"]
 mod fine;
 
-#[allow(dead_code, missing_docs)]
+#[allow(missing_docs)]
 #[path = "../benches/baseline/plain_rk4.rs"]
 mod plain_rk4;
 
