@@ -13,9 +13,9 @@ located as an event, on inputs the shipped scenarios never give: steps within on
 noise to the Nyquist frequency, a closed-loop run's commands, a force ramp. Nothing of the
 simulator's own code (its branch inversion, its Runge-Kutta stages, its error control) is
 used: only ``piezo_smc.replay``'s output, the true state at every period start, is compared.
-The requirement of docs/simulator.md: within 1 nm of position at every period, with both
-schemes of the simulator (``simulator.scheme``, "runge_kutta" and "taylor"); the independent
-solution of an input is computed once for both.
+The requirement of docs/simulator.md: within 1 nm of position at every period, with every
+scheme of the simulator (``simulator.scheme``: "runge_kutta", "taylor", "exponential"); the
+independent solution of an input is computed once for all.
 """
 
 from __future__ import annotations
@@ -189,7 +189,7 @@ OTHER_STACKS = {
 }
 
 
-@pytest.fixture(scope="module", params=["runge_kutta", "taylor"])
+@pytest.fixture(scope="module", params=["runge_kutta", "taylor", "exponential"])
 def cfg(request):
     return ps.Config.default().replace({"simulator.scheme": request.param})
 
