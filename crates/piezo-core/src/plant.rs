@@ -1311,7 +1311,7 @@ impl SimulatedRig {
                     // A reversal inside the sub-step: step to where the drive
                     // crosses zero, then go on from there on a new branch the
                     // other way (docs/simulator.md).
-                    h_try = theta.clamp(0.0, 1.0) * h_try;
+                    h_try *= theta.clamp(0.0, 1.0);
                     t_end = t + h_try;
                     let first = Span { t, h: h_try, r6: r6(h_try), force_until };
                     // (Without a watch the sub-step always ends.)
