@@ -97,46 +97,27 @@ fn plant(c: &mut Criterion) {
             black_box(p.y[0])
         })
     });
-    let mut i = 0usize;
-    let mut sim = SimulatedRig::new(rig, sc.external_force, 0).expect("valid");
-    c.bench_function("simulator_period_e3_open_loop", |b| {
-        b.iter(|| {
-            if i == commands.len() {
-                (i, sim) = (0, SimulatedRig::new(rig, sc.external_force, 0).expect("valid"));
-            }
-            sim.advance(black_box(commands[i])).expect("runs");
-            i += 1;
-            black_box(sim.state().x_m)
-        })
-    });
-    let mut taylor = rig;
-    taylor.simulator.scheme = Scheme::Taylor;
-    let mut i = 0usize;
-    let mut sim = SimulatedRig::new(taylor, sc.external_force, 0).expect("valid");
-    c.bench_function("simulator_period_e3_open_loop_taylor", |b| {
-        b.iter(|| {
-            if i == commands.len() {
-                (i, sim) = (0, SimulatedRig::new(taylor, sc.external_force, 0).expect("valid"));
-            }
-            sim.advance(black_box(commands[i])).expect("runs");
-            i += 1;
-            black_box(sim.state().x_m)
-        })
-    });
-    let mut exponential = rig;
-    exponential.simulator.scheme = Scheme::Exponential;
-    let mut i = 0usize;
-    let mut sim = SimulatedRig::new(exponential, sc.external_force, 0).expect("valid");
-    c.bench_function("simulator_period_e3_open_loop_exponential", |b| {
-        b.iter(|| {
-            if i == commands.len() {
-                (i, sim) = (0, SimulatedRig::new(exponential, sc.external_force, 0).expect("valid"));
-            }
-            sim.advance(black_box(commands[i])).expect("runs");
-            i += 1;
-            black_box(sim.state().x_m)
-        })
-    });
+    // The simulator with each scheme (the default, `runge_kutta`, unsuffixed).
+    for (name, scheme) in [
+        ("simulator_period_e3_open_loop", Scheme::RungeKutta),
+        ("simulator_period_e3_open_loop_taylor", Scheme::Taylor),
+        ("simulator_period_e3_open_loop_exponential", Scheme::Exponential),
+    ] {
+        let mut rig = rig;
+        rig.simulator.scheme = scheme;
+        let mut i = 0usize;
+        let mut sim = SimulatedRig::new(rig, sc.external_force, 0).expect("valid");
+        c.bench_function(name, |b| {
+            b.iter(|| {
+                if i == commands.len() {
+                    (i, sim) = (0, SimulatedRig::new(rig, sc.external_force, 0).expect("valid"));
+                }
+                sim.advance(black_box(commands[i])).expect("runs");
+                i += 1;
+                black_box(sim.state().x_m)
+            })
+        });
+    }
 }
 
 criterion_group!(kernel, benches, plant);
