@@ -33,15 +33,16 @@ def test_simulate_arrays(default_config):
     assert np.allclose(np.diff(run["time_s"]), default_config.sample_time_s)
 
 
-def test_simulate_taylor_scheme(default_config):
-    """`simulator.scheme = "taylor"`: Taylor steps are longer than `Ts / simulator.substeps`
-    (docs/simulator.md), so at least one step a period and at most the configured sub-steps
-    and the reversals' splits (about two a period on e3), fewer than the default scheme's;
-    deterministic. Closing the loop turns the schemes' sub-nanometre difference into tens of
-    nanometres (docs/simulator.md, "Why not two closed-loop runs"), so the closed loop's
-    rms error is compared, within 10 % of the default scheme's."""
-    taylor = default_config.replace({"simulator.scheme": "taylor"})
-    assert taylor.to_dict()["simulator"]["scheme"] == "taylor"
+@pytest.mark.parametrize("scheme", ["taylor", "exponential"])
+def test_simulate_opt_in_schemes(default_config, scheme):
+    """`simulator.scheme = "taylor"` or `"exponential"`: their steps are longer than
+    `Ts / simulator.substeps` (docs/simulator.md), so at least one step a period and at most
+    the configured sub-steps and the reversals' splits (about two a period on e3), fewer than
+    the default scheme's; deterministic. Closing the loop turns the schemes' sub-nanometre
+    difference into tens of nanometres (docs/simulator.md, "Why not two closed-loop runs"),
+    so the closed loop's rms error is compared, within 10 % of the default scheme's."""
+    taylor = default_config.replace({"simulator.scheme": scheme})
+    assert taylor.to_dict()["simulator"]["scheme"] == scheme
     assert taylor != default_config
     n = taylor.scenario_info(E3)["periods"]
     substeps = taylor.to_dict()["simulator"]["substeps"]
@@ -55,7 +56,7 @@ def test_simulate_taylor_scheme(default_config):
     rms = float(np.sqrt(np.mean((run["reference"] - run["x_m"])[after] ** 2)))
     rms_default = float(np.sqrt(np.mean((default["reference"] - default["x_m"])[after] ** 2)))
     assert abs(rms - rms_default) <= 0.1 * rms_default, (rms, rms_default)
-    with pytest.raises(ConfigError, match=r"simulator\.scheme.*runge_kutta.*taylor"):
+    with pytest.raises(ConfigError, match=r"simulator\.scheme.*runge_kutta.*taylor.*exponential"):
         default_config.replace({"simulator.scheme": "euler"})
 
 
