@@ -13,43 +13,24 @@
 //! is left out is of third order in `U` (the branch's cubic term, and the
 //! quadratic term's own effect on `U`), which the caller's estimate bounds.
 
-/// A complex number (the crate has no complex type).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Cx {
-    pub re: f64,
-    pub im: f64,
+use core::ops::{Add, Mul};
+
+/// A complex number: nalgebra's (num-complex's) `Complex<f64>`, as in
+/// `analysis.rs`; its `mul`, `add`, `scale` and `norm_sqr` are the textbook
+/// forms. Division is [`div`], not the type's `/`.
+pub(crate) type Cx = nalgebra::Complex<f64>;
+
+/// `a / b` by the reciprocal of `|b|^2`: one division for both parts.
+#[inline(always)]
+pub(crate) fn div(a: Cx, b: Cx) -> Cx {
+    let inv = 1.0 / (b.re * b.re + b.im * b.im);
+    Cx::new((a.re * b.re + a.im * b.im) * inv, (a.im * b.re - a.re * b.im) * inv)
 }
 
-impl Cx {
-    #[inline(always)]
-    pub const fn new(re: f64, im: f64) -> Self {
-        Self { re, im }
-    }
-    #[inline(always)]
-    pub fn mul(self, o: Cx) -> Cx {
-        Cx::new(self.re * o.re - self.im * o.im, self.re * o.im + self.im * o.re)
-    }
-    #[inline(always)]
-    pub fn scale(self, s: f64) -> Cx {
-        Cx::new(self.re * s, self.im * s)
-    }
-    #[inline(always)]
-    pub fn add(self, o: Cx) -> Cx {
-        Cx::new(self.re + o.re, self.im + o.im)
-    }
-    #[inline(always)]
-    pub fn div(self, o: Cx) -> Cx {
-        let inv = 1.0 / (o.re * o.re + o.im * o.im);
-        Cx::new((self.re * o.re + self.im * o.im) * inv, (self.im * o.re - self.re * o.im) * inv)
-    }
-    #[inline(always)]
-    pub fn abs2(self) -> f64 {
-        self.re * self.re + self.im * self.im
-    }
-    #[inline(always)]
-    pub fn is_finite(self) -> bool {
-        self.re.is_finite() && self.im.is_finite()
-    }
+/// Both parts of `z` finite.
+#[inline(always)]
+fn finite_cx(z: Cx) -> bool {
+    z.re.is_finite() && z.im.is_finite()
 }
 
 /// `Re(a b)`.
@@ -106,7 +87,7 @@ pub(crate) fn cexp_tiny(z: Cx) -> Cx {
 /// the relative error); `libm` for a large argument.
 #[inline]
 pub(crate) fn cexp(z: Cx) -> Cx {
-    let r = libm::sqrt(z.abs2());
+    let r = libm::sqrt(z.norm_sqr());
     if r <= 1.0 {
         return cexp_unit(z);
     }
@@ -221,13 +202,13 @@ impl Closed {
         let qc = q * u0 * u0 * inv_ke;
         let qa = q * 2.0 * u0 * ua * inv_pl;
         let qaa = q * ua * ua / polr(-2.0 * lam);
-        let qs = q * 0.5 * zu.abs2() / polr(2.0 * sigma);
+        let qs = q * 0.5 * zu.norm_sqr() / polr(2.0 * sigma);
         let pl = Cx::new(sigma - lam, om);
-        let kpa = zu.scale(q * 2.0 * ua).div(poly(pl));
+        let kpa = div(zu.scale(q * 2.0 * ua), poly(pl));
         let p2 = pp.scale(2.0);
-        let k2p = zu.mul(zu).scale(q * 0.5).div(poly(p2));
+        let k2p = div(zu.mul(zu).scale(q * 0.5), poly(p2));
         // P'(p) = 2 m p + c = i 2 m omega.
-        let kres = zu.scale(q * 2.0 * u0).div(Cx::new(0.0, 2.0 * m * om));
+        let kres = div(zu.scale(q * 2.0 * u0), Cx::new(0.0, 2.0 * m * om));
         let xq0 = qc + qa + qaa + qs + kpa.re + k2p.re;
         let xqd0 = -lam * qa - 2.0 * lam * qaa + 2.0 * sigma * qs + kpa.mul(pl).re + k2p.mul(p2).re + kres.re;
         let ah = -xq0;
@@ -268,10 +249,10 @@ impl Closed {
             dt: rt.mul(pp),
         };
         let finite = (closed.c0 + closed.ca + closed.caa + closed.cs).is_finite()
-            && z.is_finite()
-            && kpa.is_finite()
-            && k2p.is_finite()
-            && kres.is_finite();
+            && finite_cx(z)
+            && finite_cx(kpa)
+            && finite_cx(k2p)
+            && finite_cx(kres);
         finite.then_some(closed)
     }
 
@@ -279,7 +260,7 @@ impl Closed {
     #[inline(always)]
     pub fn at(&self, t: f64, ea: f64, e: Cx) -> (f64, f64) {
         let e2 = e.mul(e);
-        let es = e.abs2();
+        let es = e.norm_sqr();
         let eea = e.scale(ea);
         let eaa = ea * ea;
         let x = (self.c0 + self.ca * ea)
@@ -298,7 +279,7 @@ impl Closed {
     pub fn drive(&self, t: f64, ea: f64, e: Cx) -> f64 {
         let e2 = e.mul(e);
         (self.ra * ea + self.raa * (ea * ea))
-            + (self.rs * e.abs2() + re_mul(self.rz, e))
+            + (self.rs * e.norm_sqr() + re_mul(self.rz, e))
             + (ea * re_mul(self.rpa, e) + re_mul(self.r2p, e2))
             + t * re_mul(self.rt, e)
     }
@@ -307,7 +288,7 @@ impl Closed {
     #[inline(always)]
     pub fn drive_and_slope(&self, t: f64, ea: f64, e: Cx) -> (f64, f64) {
         let e2 = e.mul(e);
-        let (eaa, es) = (ea * ea, e.abs2());
+        let (eaa, es) = (ea * ea, e.norm_sqr());
         let r = (self.ra * ea + self.raa * eaa)
             + (self.rs * es + re_mul(self.rz, e))
             + (ea * re_mul(self.rpa, e) + re_mul(self.r2p, e2))

@@ -993,6 +993,7 @@ impl SimulatedRig {
         just_reversed: bool,
     ) -> Option<(Step, f64, bool)> {
         use crate::closed_form::{cexp, cexp_tiny, cexp_unit, Closed, Cx, Oscillator};
+        use core::ops::Mul;
         let p = &self.params.plant;
         let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
         let lam = self.inv_tau;
@@ -1007,7 +1008,7 @@ impl SimulatedRig {
             // Every 2 H / 3 (as the other schemes), and at most 1 / (2 |p|) and
             // tau / 2 apart (a drive's excursion past zero 0.85 / |p| long was
             // missed at 1 / |p| on the noise to Nyquist of tests/accuracy.rs).
-            let rate = (2.0 * libm::sqrt(cl.p.abs2()).max(lam)).max(1.5 / self.substep_s);
+            let rate = (2.0 * libm::sqrt(cl.p.norm_sqr()).max(lam)).max(1.5 / self.substep_s);
             let c = (h * rate).min(4096.0);
             let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
             let dt = h / n;
@@ -1043,7 +1044,7 @@ impl SimulatedRig {
                         let mut from: Option<f64> = None;
                         for _ in 0..40 {
                             match from {
-                                Some(t_prev) if cl.p.abs2() * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
+                                Some(t_prev) if cl.p.norm_sqr() * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
                                     let d = tt - t_prev;
                                     et = et.mul(cexp_tiny(cl.p.scale(d)));
                                     eat *= decay(lam * d);
@@ -1069,7 +1070,7 @@ impl SimulatedRig {
                                 next = 0.5 * (a + b);
                             }
                             let d = next - tt;
-                            if cl.p.abs2() * d * d < 1.0e-12 {
+                            if cl.p.norm_sqr() * d * d < 1.0e-12 {
                                 // Quadratic convergence: `next` is at rounding.
                                 et = et.mul(cexp_tiny(cl.p.scale(d)));
                                 eat *= decay(lam * d);
