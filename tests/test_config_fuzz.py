@@ -21,7 +21,9 @@ checked for the first point. ``PIEZO_FUZZ_SEED`` and ``PIEZO_FUZZ_COUNT`` vary t
 
 from __future__ import annotations
 
+import contextlib
 import faulthandler
+import io
 import json
 import math
 import os
@@ -31,7 +33,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
 import pytest
-from piezo_smc import DEFAULT_CONFIG_TOML, Config, ConfigError, Simulation, SimulationError
+from piezo_smc import DEFAULT_CONFIG_TOML, Config, ConfigError, Simulation, SimulationError, cli
 
 tomllib = pytest.importorskip("tomllib")
 
@@ -592,7 +594,7 @@ def test_ranges_come_from_the_docs():
     assert RANGES["observer.k_u"][1] is True  # (0, 1e9]
 
 
-def test_config_fuzz():
+def test_config_fuzz(tmp_path):
     rng = random.Random(SEED)
     stats = {"total": 0, "toml_error": 0, "invalid": 0, "valid_accepted": 0, "valid_unstable": 0, "uncertain": 0}
     stats["ran"] = 0
@@ -638,6 +640,18 @@ def test_config_fuzz():
                 continue
             if cfg is not None:
                 stats["valid_accepted"] += 1
+                # What `piezo check-config` prints of it (the analysis, the hysteresis warnings,
+                # which read optional tables) runs to its end: a config without [limits] crashed it.
+                path = tmp_path / "mutant.toml"
+                path.write_text(text)
+                out, err = io.StringIO(), io.StringIO()
+                try:
+                    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                        rc = cli.main(["check-config", str(path)])
+                    if rc != 0:
+                        problems.append(f"{where}check-config exits {rc}: {err.getvalue()}")
+                except Exception as e:  # noqa: BLE001 - any exception is the finding
+                    problems.append(f"{where}check-config raises {e!r}")
                 for name, report in cfg.analysis().items():
                     # the margins are NaN for the coupled loops (documented), inf without a crossover
                     keys = ("spectral_radius",) if "compensated" in name else ("spectral_radius", "modulus_margin")

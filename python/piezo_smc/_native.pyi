@@ -100,8 +100,10 @@ class Config:
         """Per loop: ``num``, ``den`` (descending powers of z) and ``dt`` of its return ratio."""
     def replace(self, changes: dict[str, Any]) -> Config:
         """A new, validated Config: ``{"plant.mass_kg": 3.0e-3, ...}``; ``None`` removes a key."""
-    def to_dict(self) -> dict[str, Any]:
-        """The TOML tables as nested dicts (keys not in the text take their defaults)."""
+    def to_dict(self, defaults: bool = False) -> dict[str, Any]:
+        """The TOML tables as nested dicts: as the text writes them (a key it leaves out is
+        absent), or with ``defaults=True`` the settings in effect, each key the text leaves out at
+        its default (docs/config.md; the scenario tables as written)."""
     @staticmethod
     def from_dict(tables: dict[str, Any]) -> Config: ...
     def __eq__(self, other: object) -> bool: ...

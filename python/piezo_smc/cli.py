@@ -187,7 +187,7 @@ def hysteresis_warnings(cfg: Config) -> List[str]:
     against that domain, the nominal model's (the kernel's v_h estimator)."""
     out: List[str] = []
     d = cfg.hysteresis_domain()
-    values = cfg.to_dict()
+    values = cfg.to_dict(defaults=True)
     ts = cfg.sample_time_s
     if not d["globally_well_posed"]:
         inside = []

@@ -5,7 +5,7 @@
 use alloc::collections::BTreeMap;
 use alloc::string::{String, ToString};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::analysis::{learning_convergence, Analysis, UnstableLoop};
 use crate::kernel::Mode;
@@ -342,7 +342,7 @@ impl ScenarioConfig {
 }
 
 /// A whole configuration file.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
     /// The rig's true plant.
@@ -382,7 +382,7 @@ pub struct Config {
     #[serde(default)]
     pub observer_model: Option<ObserverModelParams>,
     /// Scenarios by name.
-    #[serde(default)]
+    #[serde(default, skip_serializing)]
     pub scenario: BTreeMap<String, ScenarioConfig>,
 }
 
@@ -410,6 +410,17 @@ impl Config {
         }
         let analysis = cfg.validate_analysed()?;
         Ok((cfg, analysis))
+    }
+
+    /// The settings in effect as a TOML document: every table but `[scenario]`, with
+    /// each key the text leaves out at the default it took (docs/config.md). Parsing
+    /// it with the text's scenarios added gives this configuration again.
+    ///
+    /// # Errors
+    /// [`ConfigError::Parse`] if a value has no TOML form (never for a validated
+    /// configuration, whose numbers are finite; tested).
+    pub fn effective_toml(&self) -> Result<alloc::string::String, ConfigError> {
+        toml::to_string(self).map_err(|e| ConfigError::Parse(alloc::format!("effective settings: {e}")))
     }
 
     /// The default configuration (the reference rig).

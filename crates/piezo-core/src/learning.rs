@@ -32,7 +32,7 @@
 //! * The correction is bounded by the kernel's following-error limit.
 
 #[cfg(feature = "serde")]
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::params::{limit, positive, GainTable, ParamError, SmcGains};
 
@@ -46,7 +46,7 @@ const RING: usize = 2 * MAX_Q_HALF_WIDTH + 1;
 
 /// Settings of the learned feed-forward (`[learning]` in the configuration).
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct LearningParams {
     /// The learning gain `L` (dimensionless: metres of correction per metre of error), in (0, 2).
     pub gain: f64,

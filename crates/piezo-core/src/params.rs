@@ -6,7 +6,7 @@
 //! the reason. The kernel and the simulator only accept validated parameters.
 
 #[cfg(feature = "serde")]
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// A parameter that failed validation: which field, why, and the value seen.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -149,7 +149,7 @@ fn bits(field: &'static str, b: u8) -> Result<(), ParamError> {
 /// Parameters of the Duhem hysteresis model, eq. (7):
 /// `dq/dt = alpha |dv_h/dt| (a v_h - q) + b dv_h/dt`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct HysteresisParams {
     /// `alpha` in 1/V: how fast the loop saturates towards `q = a v_h`.
     pub alpha_per_v: f64,
@@ -213,7 +213,7 @@ impl Prefix {
 /// Duhem law (7) between `v_h` and `q`. `F_ext` is the compressive force the
 /// environment applies (positive opposes extension).
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct PlantParams {
     /// Equivalent moving mass `m` in kg.
     pub mass_kg: f64,
@@ -253,7 +253,7 @@ impl PlantParams {
 
 /// The power amplifier: a first-order lag with output limits and a DAC in front.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct AmplifierParams {
     /// Small-signal time constant of the amplifier into the stack, in s.
     pub time_constant_s: f64,
@@ -284,7 +284,7 @@ impl AmplifierParams {
 
 /// The strain-gauge position sensor.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct PositionSensorParams {
     /// White noise, rms per sample, in m.
     pub noise_rms_m: f64,
@@ -296,7 +296,7 @@ pub struct PositionSensorParams {
 
 /// The load cell against the actuator.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct ForceSensorParams {
     /// White noise, rms per sample, in N.
     pub noise_rms_n: f64,
@@ -308,7 +308,7 @@ pub struct ForceSensorParams {
 
 /// The monitor of the amplifier's output voltage.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields, default))]
 pub struct VoltageSensorParams {
     /// White noise, rms per sample, in V.
     pub noise_rms_v: f64,
@@ -324,7 +324,7 @@ impl Default for VoltageSensorParams {
 
 /// All sensors of the rig.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct SensorParams {
     /// Position sensor.
     pub position: PositionSensorParams,
@@ -357,7 +357,7 @@ impl SensorParams {
 /// `u(k) = u(k-1) + k_u (d sigma(k) + (sigma(k) - sigma(k-1)) / Ts)` on the
 /// manifold `sigma = e' + c e`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct SmcGains {
     /// `C` in 1/s: slope of the sliding manifold.
     pub c: f64,
@@ -403,7 +403,7 @@ pub enum GainTable {
 
 /// Measurement filtering: the paper's "cut-off filter" and the velocity estimate.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields, default))]
 pub struct FilterParams {
     /// Cut-off of the first-order low-pass on the velocity estimate, in Hz
     /// (the velocity is the backward difference of the signal, then low-passed).
@@ -491,7 +491,7 @@ impl FilterParams {
 
 /// Limits and safety checks applied inside every step.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields, default))]
 pub struct LimitsParams {
     /// Largest change of the commanded voltage, in V/s.
     pub slew_rate_v_per_s: f64,
@@ -541,7 +541,7 @@ impl Default for LimitsParams {
 
 /// Settings of the plant simulator.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields, default))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields, default))]
 pub struct SimulatorParams {
     /// The simulator's time unit `Ts / substeps`: the longest Runge-Kutta
     /// sub-step, and the spacing of a Taylor step's checks for a reversal
@@ -561,7 +561,7 @@ impl Default for SimulatorParams {
 /// The simulator's integration scheme for the mechanics (`simulator.scheme`,
 /// `docs/simulator.md`, "Schemes").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(rename_all = "snake_case"))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(rename_all = "snake_case"))]
 pub enum Scheme {
     /// `"runge_kutta"` (the default): Butcher's sixth-order Runge-Kutta
     /// sub-steps of at most `Ts / substeps` everywhere.
@@ -615,7 +615,7 @@ impl SimulatorParams {
 
 /// The control loop's timing.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct LoopParams {
     /// The control period `Ts` in s.
     pub sample_time_s: f64,
@@ -695,7 +695,7 @@ pub struct KernelParams {
 /// The loop analysis models both observers and the blend, and refuses gains that
 /// make any loop unstable (the stiffened observer's own loop included).
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct ObserverModelParams {
     /// The Duhem coefficient `den` (F) at which the model is stiffened; must
     /// exceed the nominal capacitance (so that `T' > 0`).

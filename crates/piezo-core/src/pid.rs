@@ -13,7 +13,7 @@
 //! gain and phase margins on the rig and on its small-signal plant.
 
 #[cfg(feature = "serde")]
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::filter::VelocityEstimator;
 use crate::params::{limit, non_negative, positive, ParamError};
@@ -21,7 +21,7 @@ use crate::params::{limit, non_negative, positive, ParamError};
 /// One notch filter: the bilinear transform (pre-warped at `frequency_hz`) of
 /// `(s^2 + 2 depth damping w s + w^2) / (s^2 + 2 damping w s + w^2)`, `w = 2 pi frequency_hz`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct NotchParams {
     /// Centre frequency in Hz (> 0, below the Nyquist frequency).
     pub frequency_hz: f64,
@@ -34,7 +34,7 @@ pub struct NotchParams {
 
 /// Gains of the PID position controller (`[pid]` in the configuration).
 #[derive(Debug, Clone, Copy, PartialEq)]
-#[cfg_attr(feature = "serde", derive(Deserialize), serde(deny_unknown_fields))]
+#[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(deny_unknown_fields))]
 pub struct PidParams {
     /// Proportional gain in V/m.
     pub kp_v_per_m: f64,

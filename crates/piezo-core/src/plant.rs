@@ -849,7 +849,8 @@ impl SimulatedRig {
             return None;
         }
         let est = |th: f64| {
-            let p2 = th.powi(N as i32 - 2);
+            // th^(N-2) by multiplication (`powi` is std only: the kernel builds without it).
+            let p2 = (2..N).fold(1.0, |p, _| p * th);
             let (p1, p0) = (p2 * th, p2 * th * th);
             (cn * p0 + cn1 * p1).max(kappa * (nf * cn * p1 + (nf - 1.0) * cn1 * p2))
         };

@@ -371,3 +371,46 @@ fn a_table_written_as_an_array_is_refused_by_name() {
     // The arrays of the format still load.
     Config::from_toml_str(DEFAULT_CONFIG_TOML).unwrap();
 }
+
+/// `Config::effective_toml`: every table but the scenarios with the defaults in
+/// effect, which parses back (with the scenarios) to the same configuration, for
+/// the shipped file and for each documented default or optional table left out.
+#[test]
+fn effective_settings_hold_every_default_and_give_the_configuration_again() {
+    let base: toml::Table = DEFAULT_CONFIG_TOML.parse().unwrap();
+    let mut variants = vec![("the shipped file".to_string(), base.clone())];
+    for table in ["filter", "limits", "simulator", "force_controller"] {
+        let mut t = base.clone();
+        t.remove(table);
+        variants.push((format!("[{table}] left out"), t));
+    }
+    let rows = documented_defaults();
+    for (table, key, default) in &rows {
+        if default == "required" || table.starts_with("scenario") {
+            continue;
+        }
+        let mut t = base.clone();
+        table_at(&mut t, table).remove(key);
+        variants.push((format!("{table}.{key} left out"), t));
+    }
+    for (what, table) in &variants {
+        let cfg = Config::from_toml_str(&toml::to_string(table).unwrap()).unwrap_or_else(|e| panic!("{what}: {e}"));
+        let effective: toml::Table = cfg.effective_toml().unwrap().parse().unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert!(!effective.contains_key("scenario"), "{what}: the scenarios are the text's");
+        for (t, key, default) in &rows {
+            if default == "required" || t.starts_with("scenario") || default == "none" {
+                continue;
+            }
+            let mut at = &effective;
+            for part in t.split('.') {
+                at = at.get(part).and_then(toml::Value::as_table).unwrap_or_else(|| panic!("{what}: no [{t}]"));
+            }
+            assert!(at.contains_key(key), "{what}: {t}.{key} missing from the effective settings");
+        }
+        let mut back = effective.clone();
+        back.insert("scenario".into(), base["scenario"].clone());
+        let again = Config::from_toml_str(&toml::to_string(&back).unwrap()).unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert_eq!(again, cfg, "{what}: the effective settings give another configuration");
+    }
+    assert!(variants.len() >= 20, "only {} variants", variants.len());
+}

@@ -420,10 +420,18 @@ impl PyConfig {
         Ok(Self { inner, text, analysed })
     }
 
-    /// The configuration's TOML tables as nested dicts (keys the text leaves out
-    /// take their defaults, docs/config.md).
-    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        toml_py::document_to_py(py, &self.text)
+    /// The configuration's TOML tables as nested dicts: as the text writes them
+    /// (a key it leaves out is absent), or with `defaults=True` the settings in
+    /// effect, each key the text leaves out at the default it took (docs/config.md;
+    /// the scenario tables as written).
+    #[pyo3(signature = (defaults = false))]
+    fn to_dict<'py>(&self, py: Python<'py>, defaults: bool) -> PyResult<Bound<'py, PyDict>> {
+        if defaults {
+            let effective = self.inner.effective_toml().map_err(|e| ConfigError::new_err(e.to_string()))?;
+            toml_py::document_with_defaults_to_py(py, &self.text, &effective)
+        } else {
+            toml_py::document_to_py(py, &self.text)
+        }
     }
 
     /// Parses and validates nested dicts of the TOML layout (as `to_dict` returns). Raises ConfigError.

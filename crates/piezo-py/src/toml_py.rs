@@ -62,6 +62,28 @@ pub fn document_to_py<'py>(py: Python<'py>, text: &str) -> PyResult<Bound<'py, P
     table_to_py(py, doc.as_table())
 }
 
+/// The document as nested dicts, each key it leaves out filled from the
+/// document `defaults` (tables merged key by key, the text's values kept).
+pub fn document_with_defaults_to_py<'py>(py: Python<'py>, text: &str, defaults: &str) -> PyResult<Bound<'py, PyDict>> {
+    let d = document_to_py(py, text)?;
+    fill_missing(&d, &document_to_py(py, defaults)?)?;
+    Ok(d)
+}
+
+fn fill_missing(d: &Bound<'_, PyDict>, from: &Bound<'_, PyDict>) -> PyResult<()> {
+    for (k, v) in from.iter() {
+        match d.get_item(&k)? {
+            None => d.set_item(k, v)?,
+            Some(have) => {
+                if let (Ok(a), Ok(b)) = (have.cast::<PyDict>(), v.cast::<PyDict>()) {
+                    fill_missing(a, b)?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// A Python value as a TOML value; `key` names it in errors.
 fn py_to_value(key: &str, obj: &Bound<'_, PyAny>) -> PyResult<Value> {
     if obj.is_instance_of::<PyBool>() {
