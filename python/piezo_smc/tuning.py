@@ -355,14 +355,8 @@ class _Evaluator:
         #: Sets started ahead of being asked for (:func:`_submit_set`), by (text, point).
         self.pending: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional["_Pending"]] = {}
         self._scheme_texts: Dict[str, List[str]] = {}
-        #: :meth:`lag` by point, and the configuration's (Q cut-off, amplifier time constant + loop delay).
+        #: :meth:`lag` by point.
         self._lags: Dict[Tuple[Tuple[str, str], ...], Optional[float]] = {}
-        data = tomllib.loads(text)
-        amplifier_lag = float(data.get("amplifier", {}).get("time_constant_s", 0.0))
-        self._lag_data = (
-            float(data.get("filter", {}).get("compensation_cutoff_hz", math.nan)),
-            amplifier_lag + float(data.get("loop", {}).get("delay_s", 0.0)),
-        )
 
     def scheme_texts(self, text: str) -> List[str]:
         """``text`` with each of :data:`SEARCH_SCHEMES` (remembered)."""
@@ -439,8 +433,11 @@ class _Evaluator:
             cfg = self.config(self._checked_plant() or self.text, values)
             if cfg is not None:
                 try:
-                    q_hz = float(values.get("filter.compensation_cutoff_hz", self._lag_data[0]))  # type: ignore[arg-type]
-                    lag = compensation_lag_s(cfg, q_hz, self._lag_data[1])
+                    # The settings in effect (a key the text leaves out at its default).
+                    settings = cfg.to_dict(defaults=True)
+                    q_hz = float(settings["filter"]["compensation_cutoff_hz"])
+                    amplifier_lag = float(settings["amplifier"]["time_constant_s"]) + float(settings["loop"]["delay_s"])
+                    lag = compensation_lag_s(cfg, q_hz, amplifier_lag)
                 except (KeyError, ValueError, ZeroDivisionError, FloatingPointError):
                     lag = None
                 if lag is not None and not (math.isfinite(lag) and lag > 0.0):
