@@ -970,17 +970,17 @@ impl SimulatedRig {
 
     /// One closed-form step (`scheme = "exponential"`, docs/simulator.md,
     /// "Scheme") from `s` under command `u` on `branch` (made at `s`) with the
-    /// external force `force_n` held: to the end of the span (`remaining`) or
-    /// to the next reversal, the drive of the closed form checked at least
-    /// every `2 Ts / (3 substeps)`, `1 / (2 |p|)` (`p` the oscillator's root:
-    /// 12.6 checks per period of the ringing) and `tau / 2`, a reversal located from the cubic through the
-    /// drive and its slope at the bracket's ends, then Newton's method on the
-    /// closed form. The step is shortened (the closed form kept, its end
-    /// evaluated again) while the quadratic branch's error at its end, as
-    /// position (`|dv_h| T min(h^2 / 2m, 1 / k_e)`), exceeds
-    /// [`STEP_TOLERANCE_M`]. None where the closed form does not serve (an
-    /// oscillator not clearly underdamped, a non-finite coefficient, a step the
-    /// estimate keeps shortening): the caller takes Runge-Kutta sub-steps.
+    /// external force `force_n` held: the closed form ([`Closed`]); its end,
+    /// the next reversal or the end of the span (`remaining`),
+    /// ([`SimulatedRig::closed_form_end`]); the quadratic branch's error
+    /// there, as position (`|dv_h| T min(h^2 / 2m, 1 / k_e)`), against
+    /// [`STEP_TOLERANCE_M`], the step shortened (the closed form kept, its end
+    /// evaluated again) while it exceeds that. None where the closed form does
+    /// not serve (an oscillator not clearly underdamped, a non-finite
+    /// coefficient, a step the estimate keeps shortening): the caller takes
+    /// Runge-Kutta sub-steps.
+    ///
+    /// [`Closed`]: crate::closed_form::Closed
     #[inline(never)]
     #[allow(clippy::too_many_arguments)]
     fn exponential_step(
@@ -993,8 +993,7 @@ impl SimulatedRig {
         watch: Option<(f64, f64, f64)>,
         just_reversed: bool,
     ) -> Option<(Step, f64, bool)> {
-        use crate::closed_form::{cexp, cexp_tiny, cexp_unit, Closed, Cx, Oscillator};
-        use core::ops::Mul;
+        use crate::closed_form::{cexp, Closed, Oscillator};
         let p = &self.params.plant;
         let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
         let lam = self.inv_tau;
@@ -1002,103 +1001,13 @@ impl SimulatedRig {
             Oscillator { mass: p.mass_kg, damping: p.damping_n_s_per_m, stiffness: p.stiffness_n_per_m, tr, cap, lam };
         let quad = branch.quadratic();
         let cl = Closed::new(&osc, s.x_m, s.v_m_per_s, s.voltage_v, u, force_n, quad)?;
-        let mut h = remaining;
-        let mut reversal = false;
-        let mut end: Option<(Cx, f64)> = None;
-        if let Some((_, dir, floor)) = watch {
-            // Every 2 H / 3 (as the other schemes), and at most 1 / (2 |p|) and
-            // tau / 2 apart (a drive's excursion past zero 0.85 / |p| long was
-            // missed at 1 / |p| on the noise to Nyquist of tests/accuracy.rs).
-            let rate = (2.0 * libm::sqrt(cl.p.norm_sqr()).max(lam)).max(1.5 / self.substep_s);
-            let c = (h * rate).min(4096.0);
-            let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
-            let dt = h / n;
-            let ed = cexp_unit(cl.p.scale(dt));
-            let ead = decay(lam * dt);
-            let (mut e, mut ea) = (Cx::new(1.0, 0.0), 1.0);
-            let mut lo = 0.0;
-            let mut g_lo = cl.drive(0.0, 1.0, e) * dir;
-            let mut i = 1.0;
-            while i <= n {
-                let e1 = e.mul(ed);
-                let ea1 = ea * ead;
-                let t1 = dt * i;
-                // (The drive's linear modes alone miss a short excursion of
-                // the drive past zero on the noise to Nyquist of
-                // tests/accuracy.rs: all of it is checked.)
-                let g1 = cl.drive(t1, ea1, e1) * dir;
-                if g1 < -floor {
-                    let (mut a, mut b) = (lo, t1);
-                    let mut tt = a;
-                    let (mut et, mut eat) = (e, ea);
-                    // Right after a reversal the drive's sign at the start is
-                    // rounding: the zero sought is the next one.
-                    let fresh = lo == 0.0 && just_reversed;
-                    if g_lo > 0.0 || fresh {
-                        tt = if fresh {
-                            0.5 * b
-                        } else {
-                            let (_, s0) = cl.drive_and_slope(lo, ea, e);
-                            let (_, s1) = cl.drive_and_slope(t1, ea1, e1);
-                            lo + dt * crossing(g_lo, s0 * dir, g1, s1 * dir, dt)
-                        };
-                        let mut from: Option<f64> = None;
-                        for _ in 0..40 {
-                            match from {
-                                Some(t_prev) if cl.p.norm_sqr() * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
-                                    let d = tt - t_prev;
-                                    et = et.mul(cexp_tiny(cl.p.scale(d)));
-                                    eat *= decay(lam * d);
-                                }
-                                _ => {
-                                    et = e.mul(cexp_unit(cl.p.scale(tt - lo)));
-                                    eat = ea * decay(lam * (tt - lo));
-                                }
-                            }
-                            from = Some(tt);
-                            let (gc, sc) = cl.drive_and_slope(tt, eat, et);
-                            let (gc, sc) = (gc * dir, sc * dir);
-                            if gc > 0.0 {
-                                a = tt;
-                            } else {
-                                b = tt;
-                            }
-                            if gc == 0.0 {
-                                break;
-                            }
-                            let mut next = tt - gc / sc;
-                            if !(next > a && next < b) {
-                                next = 0.5 * (a + b);
-                            }
-                            let d = next - tt;
-                            if cl.p.norm_sqr() * d * d < 1.0e-12 {
-                                // Quadratic convergence: `next` is at rounding.
-                                et = et.mul(cexp_tiny(cl.p.scale(d)));
-                                eat *= decay(lam * d);
-                                tt = next;
-                                break;
-                            }
-                            if b - a <= 1.0e-13 * h {
-                                break;
-                            }
-                            tt = next;
-                        }
-                    }
-                    h = tt;
-                    end = Some((et, eat));
-                    reversal = true;
-                    break;
-                }
-                lo = t1;
-                g_lo = g1;
-                e = e1;
-                ea = ea1;
-                i += 1.0;
+        let (mut h, mut end, mut reversal) = match watch {
+            Some((_, dir, floor)) => {
+                let (h, e, ea, reversal) = self.closed_form_end(&cl, remaining, dir, floor, just_reversed);
+                (h, Some((e, ea)), reversal)
             }
-            if !reversal {
-                end = Some((e, ea));
-            }
-        }
+            None => (remaining, None, false),
+        };
         let (w0, v_h0, inv_d0, c2) = quad;
         let t_m = tr * self.inv_mass;
         let k_e = p.stiffness_n_per_m + tr * tr * inv_d0;
@@ -1127,6 +1036,123 @@ impl SimulatedRig {
             }
         }
         None
+    }
+
+    /// Where the closed-form step `cl` from the span's start ends, at most
+    /// `h` later: at the first reversal (the drive against `dir` by more than
+    /// `floor`; right after a reversal, `just_reversed`, the next one), or at
+    /// `h`. Returns that length, `e^{pt}` and `e^{-lam t}` there, and whether
+    /// it is a reversal. The drive is checked on a grid at least every
+    /// `2 Ts / (3 substeps)`, `1 / (2 |p|)` and `tau / 2`; a reversal is
+    /// located from the cubic through the drive and its slope at the bracket's
+    /// ends ([`crossing`]), then by Newton's method on the closed form.
+    #[inline(always)]
+    fn closed_form_end(
+        &self,
+        cl: &crate::closed_form::Closed,
+        mut h: f64,
+        dir: f64,
+        floor: f64,
+        just_reversed: bool,
+    ) -> (f64, crate::closed_form::Cx, f64, bool) {
+        use crate::closed_form::{cexp_tiny, cexp_unit, Cx};
+        use core::ops::Mul;
+        let lam = self.inv_tau;
+        let mut reversal = false;
+        let mut end = (Cx::new(1.0, 0.0), 1.0);
+        // Every 2 H / 3 (as the other schemes), and at most 1 / (2 |p|) and
+        // tau / 2 apart (a drive's excursion past zero 0.85 / |p| long was
+        // missed at 1 / |p| on the noise to Nyquist of tests/accuracy.rs).
+        let rate = (2.0 * libm::sqrt(cl.p.norm_sqr()).max(lam)).max(1.5 / self.substep_s);
+        let c = (h * rate).min(4096.0);
+        let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
+        let dt = h / n;
+        let ed = cexp_unit(cl.p.scale(dt));
+        let ead = decay(lam * dt);
+        let (mut e, mut ea) = (Cx::new(1.0, 0.0), 1.0);
+        let mut lo = 0.0;
+        let mut g_lo = cl.drive(0.0, 1.0, e) * dir;
+        let mut i = 1.0;
+        while i <= n {
+            let e1 = e.mul(ed);
+            let ea1 = ea * ead;
+            let t1 = dt * i;
+            // (The drive's linear modes alone miss a short excursion of
+            // the drive past zero on the noise to Nyquist of
+            // tests/accuracy.rs: all of it is checked.)
+            let g1 = cl.drive(t1, ea1, e1) * dir;
+            if g1 < -floor {
+                let (mut a, mut b) = (lo, t1);
+                let mut tt = a;
+                let (mut et, mut eat) = (e, ea);
+                // Right after a reversal the drive's sign at the start is
+                // rounding: the zero sought is the next one.
+                let fresh = lo == 0.0 && just_reversed;
+                if g_lo > 0.0 || fresh {
+                    tt = if fresh {
+                        0.5 * b
+                    } else {
+                        let (_, s0) = cl.drive_and_slope(lo, ea, e);
+                        let (_, s1) = cl.drive_and_slope(t1, ea1, e1);
+                        lo + dt * crossing(g_lo, s0 * dir, g1, s1 * dir, dt)
+                    };
+                    let mut from: Option<f64> = None;
+                    for _ in 0..40 {
+                        match from {
+                            Some(t_prev) if cl.p.norm_sqr() * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
+                                let d = tt - t_prev;
+                                et = et.mul(cexp_tiny(cl.p.scale(d)));
+                                eat *= decay(lam * d);
+                            }
+                            _ => {
+                                et = e.mul(cexp_unit(cl.p.scale(tt - lo)));
+                                eat = ea * decay(lam * (tt - lo));
+                            }
+                        }
+                        from = Some(tt);
+                        let (gc, sc) = cl.drive_and_slope(tt, eat, et);
+                        let (gc, sc) = (gc * dir, sc * dir);
+                        if gc > 0.0 {
+                            a = tt;
+                        } else {
+                            b = tt;
+                        }
+                        if gc == 0.0 {
+                            break;
+                        }
+                        let mut next = tt - gc / sc;
+                        if !(next > a && next < b) {
+                            next = 0.5 * (a + b);
+                        }
+                        let d = next - tt;
+                        if cl.p.norm_sqr() * d * d < 1.0e-12 {
+                            // Quadratic convergence: `next` is at rounding.
+                            et = et.mul(cexp_tiny(cl.p.scale(d)));
+                            eat *= decay(lam * d);
+                            tt = next;
+                            break;
+                        }
+                        if b - a <= 1.0e-13 * h {
+                            break;
+                        }
+                        tt = next;
+                    }
+                }
+                h = tt;
+                end = (et, eat);
+                reversal = true;
+                break;
+            }
+            lo = t1;
+            g_lo = g1;
+            e = e1;
+            ea = ea1;
+            i += 1.0;
+        }
+        if !reversal {
+            end = (e, ea);
+        }
+        (h, end.0, end.1, reversal)
     }
 
     /// [`SimulatedRig::substep`] with or without a contact force depending on
