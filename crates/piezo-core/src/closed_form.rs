@@ -274,14 +274,24 @@ impl Closed {
         (x, xd)
     }
 
-    /// The drive at `t`.
+    /// A bound on the drive's curvature `|r''|` over `[0, h]`: each mode's
+    /// coefficient times the square of its rate (`|e^{pt}| <= 1` and
+    /// `e^{-lam t} <= 1` for `t >= 0`; the mode `t e^{pt}` has the second
+    /// derivative `(2 p + p^2 t) e^{pt}`), infinite where the oscillator is
+    /// not damped (`Re p > 0`).
     #[inline(always)]
-    pub fn drive(&self, t: f64, ea: f64, e: Cx) -> f64 {
-        let e2 = e.mul(e);
-        (self.ra * ea + self.raa * (ea * ea))
-            + (self.rs * e.norm_sqr() + re_mul(self.rz, e))
-            + (ea * re_mul(self.rpa, e) + re_mul(self.r2p, e2))
-            + t * re_mul(self.rt, e)
+    pub fn drive_curvature_bound(&self, h: f64) -> f64 {
+        let (lam, p) = (self.lam, self.p);
+        if !(p.re <= 0.0) {
+            return f64::INFINITY;
+        }
+        let p2 = p.norm_sqr();
+        let pl2 = (p.re - lam) * (p.re - lam) + p.im * p.im;
+        let abs = |z: Cx| libm::sqrt(z.norm_sqr());
+        (self.ra.abs() * (lam * lam) + self.raa.abs() * (4.0 * lam * lam))
+            + (self.rs.abs() * (4.0 * p.re * p.re) + abs(self.rz) * p2)
+            + (abs(self.rpa) * pl2 + abs(self.r2p) * (4.0 * p2))
+            + abs(self.rt) * (2.0 * libm::sqrt(p2) + p2 * h)
     }
 
     /// The drive and its slope at `t`.

@@ -1071,17 +1071,49 @@ impl SimulatedRig {
         let ead = decay(lam * dt);
         let (mut e, mut ea) = (Cx::new(1.0, 0.0), 1.0);
         let mut lo = 0.0;
-        let mut g_lo = cl.drive(0.0, 1.0, e) * dir;
+        // The drive and its slope at the last grid point (against `dir`).
+        let (g0, s0) = cl.drive_and_slope(0.0, 1.0, e);
+        let (mut g_lo, mut s_lo) = (g0 * dir, s0 * dir);
+        // Grid points where a bound on the drive's curvature proves the drive
+        // positive from the last evaluated point (`g + s d - M2 d^2 / 2 > 0`
+        // for `d` up to `skip`) are not evaluated: `e` and `e^{-lam t}` are
+        // carried through them by the same products, and the point before one
+        // that turns the drive is evaluated when it was skipped, so the
+        // bracket and all after it are the same as with every point evaluated.
+        let m2 = cl.drive_curvature_bound(h);
+        let inv_dt = 1.0 / dt;
+        let skip = |g: f64, s: f64| {
+            if g > 0.0 && m2 > 0.0 && m2.is_finite() {
+                (s + libm::sqrt(s * s + 2.0 * m2 * g)) / m2 * inv_dt
+            } else {
+                0.0
+            }
+        };
+        let mut next_eval = skip(g_lo, s_lo);
+        let mut lo_known = true;
         let mut i = 1.0;
         while i <= n {
             let e1 = e.mul(ed);
             let ea1 = ea * ead;
             let t1 = dt * i;
+            if i < next_eval {
+                lo = t1;
+                lo_known = false;
+                e = e1;
+                ea = ea1;
+                i += 1.0;
+                continue;
+            }
             // (The drive's linear modes alone miss a short excursion of
             // the drive past zero on the noise to Nyquist of
             // tests/accuracy.rs: all of it is checked.)
-            let g1 = cl.drive(t1, ea1, e1) * dir;
+            let (g1, s1) = cl.drive_and_slope(t1, ea1, e1);
+            let (g1, s1) = (g1 * dir, s1 * dir);
             if g1 < -floor {
+                if !lo_known {
+                    let (g, s) = cl.drive_and_slope(lo, ea, e);
+                    (g_lo, s_lo) = (g * dir, s * dir);
+                }
                 let (mut a, mut b) = (lo, t1);
                 let mut tt = a;
                 let (mut et, mut eat) = (e, ea);
@@ -1089,13 +1121,7 @@ impl SimulatedRig {
                 // rounding: the zero sought is the next one.
                 let fresh = lo == 0.0 && just_reversed;
                 if g_lo > 0.0 || fresh {
-                    tt = if fresh {
-                        0.5 * b
-                    } else {
-                        let (_, s0) = cl.drive_and_slope(lo, ea, e);
-                        let (_, s1) = cl.drive_and_slope(t1, ea1, e1);
-                        lo + dt * crossing(g_lo, s0 * dir, g1, s1 * dir, dt)
-                    };
+                    tt = if fresh { 0.5 * b } else { lo + dt * crossing(g_lo, s_lo, g1, s1, dt) };
                     let mut from: Option<f64> = None;
                     for _ in 0..40 {
                         match from {
@@ -1143,8 +1169,10 @@ impl SimulatedRig {
                 reversal = true;
                 break;
             }
+            next_eval = i + skip(g1, s1);
             lo = t1;
-            g_lo = g1;
+            lo_known = true;
+            (g_lo, s_lo) = (g1, s1);
             e = e1;
             ea = ea1;
             i += 1.0;
