@@ -230,6 +230,15 @@ struct Span {
 /// [`EMBEDDED_TOLERANCE_M`].
 pub const STEP_TOLERANCE_M: f64 = 1e-11;
 
+/// Bound on the position error that locating a reversal of the hysteresis
+/// in a closed-form step (`scheme = "exponential"`) may cost, in m: a reversal
+/// time error `delta` leaves `v_h` on the wrong branch over
+/// `|w''| delta^2 / 2` of the drive variable, at most `(T / k_e) J |w''| delta^2`
+/// of position (`J` the jump of the branch's slope, the factor 2 for the
+/// oscillator's overshoot); Newton's method stops once that is below this
+/// hundredth of [`STEP_TOLERANCE_M`] (docs/simulator.md, "Reversals").
+pub const REVERSAL_TOLERANCE_M: f64 = 1e-2 * STEP_TOLERANCE_M;
+
 /// Bound on the embedded estimate `h (k6 - k5)` of one sub-step, in m of
 /// position as [`STEP_TOLERANCE_M`]: that estimate is the error of a
 /// fourth-order combination of the stages while the step taken is of sixth
@@ -1001,16 +1010,23 @@ impl SimulatedRig {
             Oscillator { mass: p.mass_kg, damping: p.damping_n_s_per_m, stiffness: p.stiffness_n_per_m, tr, cap, lam };
         let quad = branch.quadratic();
         let cl = Closed::new(&osc, s.x_m, s.v_m_per_s, s.voltage_v, u, force_n, quad)?;
+        let (w0, v_h0, inv_d0, c2) = quad;
+        let k_e = p.stiffness_n_per_m + tr * tr * inv_d0;
         let (mut h, mut end, mut reversal) = match watch {
             Some((_, dir, floor)) => {
-                let (h, e, ea, reversal) = self.closed_form_end(&cl, remaining, dir, floor, just_reversed);
+                // The jump of the branch's slope dv_h/dw at a reversal, bound
+                // by twice `1 / D + 1 / D'` (`D' = 2 (b + C) - D` the
+                // coefficient the other way), for the reversal's tolerance.
+                let d_back = 2.0 * (p.hysteresis.b_f + cap) - 1.0 / inv_d0;
+                let jump = 2.0 * (inv_d0 + 1.0 / d_back);
+                let settle =
+                    if d_back > 0.0 && jump.is_finite() { REVERSAL_TOLERANCE_M * k_e / (tr * jump) } else { 0.0 };
+                let (h, e, ea, reversal) = self.closed_form_end(&cl, remaining, dir, floor, just_reversed, settle);
                 (h, Some((e, ea)), reversal)
             }
             None => (remaining, None, false),
         };
-        let (w0, v_h0, inv_d0, c2) = quad;
         let t_m = tr * self.inv_mass;
-        let k_e = p.stiffness_n_per_m + tr * tr * inv_d0;
         let h_min = 1.0e-3 * self.substep_s;
         for _ in 0..12 {
             let (e, ea) = end.take().unwrap_or_else(|| (cexp(cl.p.scale(h)), decay_long(lam * h)));
@@ -1054,10 +1070,12 @@ impl SimulatedRig {
         dir: f64,
         floor: f64,
         just_reversed: bool,
+        settle: f64,
     ) -> (f64, crate::closed_form::Cx, f64, bool) {
         use crate::closed_form::{cexp_tiny, cexp_unit, Cx};
         use core::ops::Mul;
         let lam = self.inv_tau;
+        let p2 = cl.p.norm_sqr();
         let mut reversal = false;
         let mut end = (Cx::new(1.0, 0.0), 1.0);
         // Every 2 H / 3 (as the other schemes), and at most 1 / (2 |p|) and
@@ -1125,7 +1143,7 @@ impl SimulatedRig {
                     let mut from: Option<f64> = None;
                     for _ in 0..40 {
                         match from {
-                            Some(t_prev) if cl.p.norm_sqr() * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
+                            Some(t_prev) if p2 * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
                                 let d = tt - t_prev;
                                 et = et.mul(cexp_tiny(cl.p.scale(d)));
                                 eat *= decay(lam * d);
@@ -1143,7 +1161,12 @@ impl SimulatedRig {
                         } else {
                             b = tt;
                         }
-                        if gc == 0.0 {
+                        // Close enough: the Newton step `gc / sc` is the
+                        // time error of the reversal, `delta`, which costs at
+                        // most (T / k_e) J |sc| delta^2 of position (`settle`,
+                        // docs/simulator.md, "Reversals"), while `|p delta|`
+                        // stays below 1e-3 (where the step measures the error).
+                        if gc * gc <= settle * sc.abs() && p2 * (gc * gc) <= 1.0e-6 * (sc * sc) {
                             break;
                         }
                         let mut next = tt - gc / sc;
@@ -1151,7 +1174,7 @@ impl SimulatedRig {
                             next = 0.5 * (a + b);
                         }
                         let d = next - tt;
-                        if cl.p.norm_sqr() * d * d < 1.0e-12 {
+                        if p2 * d * d < 1.0e-12 {
                             // Quadratic convergence: `next` is at rounding.
                             et = et.mul(cexp_tiny(cl.p.scale(d)));
                             eat *= decay(lam * d);
