@@ -192,6 +192,13 @@ pub fn quantise(value: f64, min: f64, max: f64, bits: u8) -> f64 {
 /// method from the linear interpolation; the linear one if the cubic fails).
 #[inline]
 fn crossing(r0: f64, d0: f64, r1: f64, d1: f64, len: f64) -> f64 {
+    crossing_to(r0, d0, r1, d1, len, 0.0)
+}
+
+/// [`crossing`], Newton's method stopped once its step is within `settle`
+/// (a fraction of `len`; with 0 all four steps, as [`crossing`]).
+#[inline]
+fn crossing_to(r0: f64, d0: f64, r1: f64, d1: f64, len: f64, settle: f64) -> f64 {
     let linear = (r0 / (r0 - r1)).clamp(0.0, 1.0);
     let (m0, m1) = (d0 * len, d1 * len);
     let mut th = linear;
@@ -203,9 +210,13 @@ fn crossing(r0: f64, d0: f64, r1: f64, d1: f64, len: f64) -> f64 {
         if df == 0.0 || !df.is_finite() {
             return linear;
         }
-        th -= f / df;
+        let step = f / df;
+        th -= step;
         if !(0.0..=1.0).contains(&th) {
             return linear;
+        }
+        if step.abs() < settle {
+            break;
         }
     }
     th
@@ -1139,7 +1150,13 @@ impl SimulatedRig {
                 // rounding: the zero sought is the next one.
                 let fresh = lo == 0.0 && just_reversed;
                 if g_lo > 0.0 || fresh {
-                    tt = if fresh { 0.5 * b } else { lo + dt * crossing(g_lo, s_lo, g1, s1, dt) };
+                    tt = if fresh {
+                        0.5 * b
+                    } else {
+                        // (To 1e-5 of the grid step: Newton's method on the closed
+                        // form follows, and the cubic's own error is larger.)
+                        lo + dt * crossing_to(g_lo, s_lo, g1, s1, dt, 1.0e-5)
+                    };
                     let mut from: Option<f64> = None;
                     for _ in 0..40 {
                         match from {
