@@ -76,3 +76,21 @@ def test_simulate(tmp_path, root):
 def test_analyze():
     p = run_cli("analyze")
     assert p.returncode == 0 and "poles" in p.stdout
+
+
+def test_experiments_seed_sets_every_experiments_noise_seed():
+    # `piezo experiments --seed K` runs every experiment at noise seed K (the same as
+    # `simulate(..., seed=K)`); a seed outside [0, 2**64) is a usage error.
+    import piezo_smc as ps
+    from piezo_smc import experiments as ex
+
+    p = run_cli("experiments", "--json", "--seed", "2")
+    results = json.loads(p.stdout)
+    cfg = ps.Config.default()
+    name = "e3_closed_loop_compensated"
+    info = cfg.scenario_info(name)
+    own = ex.metrics(name, ps.simulate(cfg, name, seed=2), info["metric_from_s"])
+    seed_1 = ex.metrics(name, ps.simulate(cfg, name), info["metric_from_s"])
+    assert results[name] == own
+    assert results[name] != seed_1
+    assert run_cli("experiments", "--seed", "-1").returncode == 2

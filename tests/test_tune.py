@@ -1,6 +1,7 @@
 """piezo tune: gains and filters for a stack from its configuration."""
 
 import math
+import statistics
 
 import piezo_smc as ps
 import pytest
@@ -294,31 +295,44 @@ def reference_rig():
     return text, tuned, report
 
 
+#: The noise seeds the tuned reference rig is compared with the default at: the errors vary by up to
+#: 10 % from seed to seed (e2's max error 38.6-43.2 nm for the default at seeds 1-6), and the
+#: closed loops turn a change of the last bits into another trajectory (docs/tuning.md, "The
+#: simulation's noise floor"), so one seed's ratio says little.
+COMPARED_SEEDS = (1, 2, 3)
+
+
 @pytest.fixture(scope="module")
 def reference_experiments(reference_rig):
     """e1..e5, e3_pid_baseline and e3_learned (full length) on the shipped default and on the
-    tuned reference rig, after the tuned configuration's checks."""
+    tuned reference rig at each of :data:`COMPARED_SEEDS`, after the tuned configuration's checks:
+    ``{experiment: {metric: [value at each seed]}}`` for each."""
     from piezo_smc import experiments as ex
 
     _, tuned, report = reference_rig
     _check_tuned(tuned, report, run_scenarios=False)  # the experiments run every scenario
-    default = ex.run_experiments(ps.Config.default())
-    mine = ex.run_experiments(ps.Config.from_toml(tuned))
-    assert set(mine) == set(default) == set(ex.EXPERIMENTS + ex.EXTRA_EXPERIMENTS)
-    for name in mine:
-        assert "fault" not in mine[name], (name, mine[name])
-    return default, mine
+    out = []
+    for cfg in (ps.Config.default(), ps.Config.from_toml(tuned)):
+        runs = [ex.run_experiments(cfg, seed=seed) for seed in COMPARED_SEEDS]
+        assert all(set(r) == set(ex.EXPERIMENTS + ex.EXTRA_EXPERIMENTS) for r in runs)
+        for r in runs:
+            for name in r:
+                assert "fault" not in r[name], (name, r[name])
+        out.append({name: {k: [r[name][k] for r in runs] for k in runs[0][name]} for name in runs[0]})
+    return tuple(out)
 
 
 def test_tuned_reference_rig_is_within_10_percent_of_the_defaults_on_every_experiment(reference_experiments):
     # The issue's must: `piezo tune configs/pst150.toml` (default margins and budget) does at
     # least as well as the hand-tuned shipped default (docs/gains.md, round 4, with its
     # stiffened observer), within 10 %, on every experiment the configuration has (e1..e5,
-    # e3_pid_baseline, e3_learned; full length), without a fault.
+    # e3_pid_baseline, e3_learned; full length), without a fault: the median over the compared
+    # noise seeds of each experiment's metric.
     default, mine = reference_experiments
     for name, metrics in default.items():
         key = next(iter(metrics))
-        assert mine[name][key] <= 1.1 * metrics[key], (name, key, mine[name][key], metrics[key])
+        ours, theirs = statistics.median(mine[name][key]), statistics.median(metrics[key])
+        assert ours <= 1.1 * theirs, (name, key, mine[name][key], metrics[key])
 
 
 def test_tuned_reference_rig_balances_the_position_law(reference_rig):

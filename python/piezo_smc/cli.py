@@ -48,7 +48,7 @@ def _format_analysis(cfg: Config, poles: bool) -> str:
 def cmd_experiments(args: argparse.Namespace) -> int:
     cfg = _load(args.config)
     out = Path(args.out) if args.out else None
-    results = ex.run_experiments(cfg, out_dir=out, progress=ex.stderr_progress)
+    results = ex.run_experiments(cfg, out_dir=out, progress=ex.stderr_progress, seed=args.seed)
     rows = ex.bounds(results)
     sim_failed = ex.failed(results)
     if out is not None:
@@ -388,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--config", help="configuration file (default: the built-in configs/pst150.toml)")
     e.add_argument("--out", metavar="DIR", help="write one PNG per experiment and the JSON results here")
     e.add_argument("--json", action="store_true", help="print only the results as a JSON object")
+    e.add_argument("--seed", type=_seed, help="noise seed of every experiment (default: each scenario's, else 1)")
     e.set_defaults(func=cmd_experiments)
 
     s = sub.add_parser(

@@ -88,11 +88,13 @@ def run_experiments(
     out_dir: Optional[Path] = None,
     progress: Optional[Progress] = None,
     label: str = "",
+    seed: Optional[int] = None,
 ) -> Dict[str, Dict[str, Any]]:
     """Runs e1..e5 and those of ``EXTRA_EXPERIMENTS`` the configuration has;
     returns ``{experiment: {metric: value}}``; writes one PNG per experiment into
     ``out_dir`` when given (``e1.png`` ... ``e5.png``, ``e3_learned.png``,
-    ``e3_pid_baseline.png``).
+    ``e3_pid_baseline.png``). ``seed``: the noise seed of every experiment (None:
+    each scenario's own ``seed``, default 1).
 
     An experiment whose simulation fails (``SimulationError``) does not stop the
     others: its entry is ``{"error": reason}`` (see :func:`failed`). A run in
@@ -107,7 +109,7 @@ def run_experiments(
             progress(f"[{i}/{len(names)}]{label} {name}")
         info = cfg.scenario_info(name)
         try:
-            run = simulate(cfg, name)
+            run = simulate(cfg, name, seed=seed)
         except SimulationError as e:
             results[name] = {"error": str(e)}
             if progress:

@@ -16,7 +16,7 @@ to check the result and to run the scenarios. It works in two stages:
 2. **Simulation** of the configuration's scenarios (``simulate``, in Rust),
    shortened to their metric window: a deterministic coordinate search, in log
    steps, on the scenarios' errors (each the geometric mean over both of the
-   simulator's schemes, :data:`SEARCH_SCHEMES`), every step re-checked with the analysis. Half
+   simulator's schemes at two noise seeds, :data:`SEARCH_SCHEMES`), every step re-checked with the analysis. Half
    way, the stiffened observer ``[observer_model]`` (docs/gains.md, round 4) is
    designed on top (:func:`design_stiffened`: its model's ``den`` from the nominal
    Duhem parameters, its law within the margins) and kept, and searched on, only
@@ -354,15 +354,15 @@ class _Evaluator:
         self.results: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional[Dict[str, ScenarioResult]]] = {}
         #: Sets started ahead of being asked for (:func:`_submit_set`), by (text, point).
         self.pending: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], Optional["_Pending"]] = {}
-        self._scheme_texts: Dict[str, List[str]] = {}
+        self._search_texts: Dict[str, Tuple[List[str], int]] = {}
         #: :meth:`lag` by point.
         self._lags: Dict[Tuple[Tuple[str, str], ...], Optional[float]] = {}
 
-    def scheme_texts(self, text: str) -> List[str]:
-        """``text`` with each of :data:`SEARCH_SCHEMES` (remembered)."""
-        if text not in self._scheme_texts:
-            self._scheme_texts[text] = _scheme_texts(text)
-        return self._scheme_texts[text]
+    def search_texts(self, text: str) -> Tuple[List[str], int]:
+        """:func:`_search_texts` of ``text`` (remembered)."""
+        if text not in self._search_texts:
+            self._search_texts[text] = _search_texts(text)
+        return self._search_texts[text]
 
     def config(self, text: str, values: Mapping[str, Value]) -> Optional[Config]:
         """``Config.from_toml`` of ``text`` with ``values`` (None where it is refused), the last
@@ -1072,19 +1072,33 @@ def weighted_cost(res: Optional[Mapping[str, ScenarioResult]], base: Mapping[str
 
 
 #: The simulator's schemes (``[simulator] scheme``, docs/simulator.md) stage 2 runs every
-#: candidate with: a scenario's error in the searches is the geometric mean of its errors under
-#: each (:func:`run_with_schemes`). The sliding-mode loops amplify any change of the simulation's
+#: candidate with, the i-th at every scenario's noise seed + i (:func:`_search_texts`): a
+#: scenario's error in the searches is the geometric mean of its errors under each
+#: (:func:`run_with_schemes`). The sliding-mode loops amplify any change of the simulation's
 #: rounding (a scheme, a sub-step count) into a trajectory apart by nanometres within about 20 ms,
 #: and the errors by a few per cent (docs/tuning.md, "The simulation's noise floor"): more than
-#: the search's smallest accepted gain. The mean of the two halves that spread's variance, and the
-#: costs do not depend on which scheme the configuration selects.
+#: the search's smallest accepted gain; and a search on one noise draw learns that draw (e2's
+#: max error on the reference rig: 1.025 x the default at the searched seed, 1.133 x at the
+#: median of seeds 1-6). The mean of two schemes at two seeds halves the variance of both, and
+#: the costs do not depend on which scheme the configuration selects.
 SEARCH_SCHEMES = ("runge_kutta", "taylor")
 
 
-def _scheme_texts(text: str) -> List[str]:
-    """``text`` with each of :data:`SEARCH_SCHEMES` selected (the configured one as it is)."""
-    configured = tomllib.loads(text).get("simulator", {}).get("scheme", "runge_kutta")
-    return [text if s == configured else set_values(text, {"simulator.scheme": f'"{s}"'}) for s in SEARCH_SCHEMES]
+def _search_texts(text: str) -> Tuple[List[str], int]:
+    """``text`` once for each of :data:`SEARCH_SCHEMES`: that scheme selected and, for the i-th,
+    every scenario's noise seed (its ``seed``, default 1) + i; and the index of the configured
+    scheme's text (0 where the configured scheme is not one of them)."""
+    data = tomllib.loads(text)
+    configured = data.get("simulator", {}).get("scheme", "runge_kutta")
+    texts = []
+    for i, scheme in enumerate(SEARCH_SCHEMES):
+        values: Dict[str, Value] = {} if scheme == configured else {"simulator.scheme": f'"{scheme}"'}
+        if i > 0:
+            for name, sc in data.get("scenario", {}).items():
+                values[f"scenario.{name}.seed"] = int(sc.get("seed", 1)) + i
+        texts.append(set_values(text, values) if values else text)
+    primary = SEARCH_SCHEMES.index(configured) if configured in SEARCH_SCHEMES else 0
+    return texts, primary
 
 
 def _combined(sets: Sequence[Mapping[str, ScenarioResult]], primary: int) -> Dict[str, ScenarioResult]:
@@ -1133,14 +1147,14 @@ def submit_with_schemes(
 ) -> Optional[_Pending]:
     """:func:`run_with_schemes` started: the runs queued on the tuner's threads (None where the
     configuration refuses the values)."""
-    texts = ev.scheme_texts(text)
+    texts, primary = ev.search_texts(text)
     cfgs = []
     for t in texts:
         cfg = ev.config(t, values)
         if cfg is None:
             return None
         cfgs.append(cfg)
-    return _Pending(cfgs, names, texts.index(text) if text in texts else 0)
+    return _Pending(cfgs, names, primary)
 
 
 def run_with_schemes(
