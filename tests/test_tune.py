@@ -259,6 +259,26 @@ def test_stage_2_does_not_depend_on_the_configured_scheme():
     assert designs[0] == designs[1]
 
 
+def test_stage_2_runs_the_second_scheme_at_the_next_noise_seed():
+    # Each candidate runs under each of SEARCH_SCHEMES, the i-th at every scenario's seed + i
+    # (docs/tuning.md, "Two noise seeds"); the configured scheme's run is the one whose
+    # sub-steps are reported, whichever it is.
+    base = tuning.set_values(ps.DEFAULT_CONFIG_TOML, {"scenario.e3_closed_loop_compensated.seed": 2**64 - 1})
+    for configured in tuning.SEARCH_SCHEMES:
+        text = tuning.set_values(base, {"simulator.scheme": f'"{configured}"'})
+        texts, primary = tuning._search_texts(text)
+        assert tuning.SEARCH_SCHEMES[primary] == configured
+        assert len(texts) == len(tuning.SEARCH_SCHEMES)
+        for i, (t, scheme) in enumerate(zip(texts, tuning.SEARCH_SCHEMES)):
+            cfg = ps.Config.from_toml(t)  # valid, the seed's wrap included
+            data = tuning.tomllib.loads(t)
+            assert data["simulator"]["scheme"] == scheme
+            for name, sc in data["scenario"].items():
+                own = tuning.tomllib.loads(text)["scenario"][name].get("seed", 1)
+                assert sc.get("seed", 1) == (own + i) % 2**64, (name, i)
+            assert cfg.scenario_names() == ps.Config.from_toml(text).scenario_names()
+
+
 def test_budgets_shrink_with_the_simulated_work():
     # The searches' budgets are simulated work (docs/tuning.md, stage 2): a stack whose simulation
     # takes more sub-steps a period than SUBSTEPS_PER_PERIOD_BUDGETED gets proportionally fewer runs.

@@ -1086,7 +1086,7 @@ SEARCH_SCHEMES = ("runge_kutta", "taylor")
 
 def _search_texts(text: str) -> Tuple[List[str], int]:
     """``text`` once for each of :data:`SEARCH_SCHEMES`: that scheme selected and, for the i-th,
-    every scenario's noise seed (its ``seed``, default 1) + i; and the index of the configured
+    every scenario's noise seed (its ``seed``, default 1) + i (modulo 2**64); and the index of the configured
     scheme's text (0 where the configured scheme is not one of them)."""
     data = tomllib.loads(text)
     configured = data.get("simulator", {}).get("scheme", "runge_kutta")
@@ -1095,7 +1095,7 @@ def _search_texts(text: str) -> Tuple[List[str], int]:
         values: Dict[str, Value] = {} if scheme == configured else {"simulator.scheme": f'"{scheme}"'}
         if i > 0:
             for name, sc in data.get("scenario", {}).items():
-                values[f"scenario.{name}.seed"] = int(sc.get("seed", 1)) + i
+                values[f"scenario.{name}.seed"] = (int(sc.get("seed", 1)) + i) % 2**64  # seeds are u64
         texts.append(set_values(text, values) if values else text)
     primary = SEARCH_SCHEMES.index(configured) if configured in SEARCH_SCHEMES else 0
     return texts, primary
