@@ -1077,18 +1077,15 @@ impl SimulatedRig {
     fn closed_form_end(
         &self,
         cl: &crate::closed_form::Closed,
-        mut h: f64,
+        h: f64,
         dir: f64,
         floor: f64,
         just_reversed: bool,
         settle: f64,
     ) -> (f64, crate::closed_form::Cx, f64, bool) {
-        use crate::closed_form::{cexp_tiny, cexp_unit, Cx};
+        use crate::closed_form::{cexp_unit, Cx};
         use core::ops::Mul;
         let lam = self.inv_tau;
-        let p2 = cl.p.norm_sqr();
-        let mut reversal = false;
-        let mut end = (Cx::new(1.0, 0.0), 1.0);
         // Every 2 H / 3 (as the other schemes), and at most 1 / (2 |p|) and
         // tau / 2 apart (a drive's excursion past zero 0.85 / |p| long was
         // missed at 1 / |p| on the noise to Nyquist of tests/accuracy.rs).
@@ -1143,71 +1140,22 @@ impl SimulatedRig {
                     let (g, s) = cl.drive_and_slope(lo, ea, e);
                     (g_lo, s_lo) = (g * dir, s * dir);
                 }
-                let (mut a, mut b) = (lo, t1);
-                let mut tt = a;
-                let (mut et, mut eat) = (e, ea);
                 // Right after a reversal the drive's sign at the start is
                 // rounding: the zero sought is the next one.
                 let fresh = lo == 0.0 && just_reversed;
-                if g_lo > 0.0 || fresh {
-                    tt = if fresh {
-                        0.5 * b
+                let (tt, et, eat) = if g_lo > 0.0 || fresh {
+                    let start = if fresh {
+                        0.5 * t1
                     } else {
                         // (To 1e-5 of the grid step: Newton's method on the closed
                         // form follows, and the cubic's own error is larger.)
                         lo + dt * crossing_to(g_lo, s_lo, g1, s1, dt, 1.0e-5)
                     };
-                    let mut from: Option<f64> = None;
-                    for _ in 0..40 {
-                        match from {
-                            Some(t_prev) if p2 * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
-                                let d = tt - t_prev;
-                                et = et.mul(cexp_tiny(cl.p.scale(d)));
-                                eat *= decay(lam * d);
-                            }
-                            _ => {
-                                et = e.mul(cexp_unit(cl.p.scale(tt - lo)));
-                                eat = ea * decay(lam * (tt - lo));
-                            }
-                        }
-                        from = Some(tt);
-                        let (gc, sc) = cl.drive_and_slope(tt, eat, et);
-                        let (gc, sc) = (gc * dir, sc * dir);
-                        if gc > 0.0 {
-                            a = tt;
-                        } else {
-                            b = tt;
-                        }
-                        // Close enough: the Newton step `gc / sc` is the
-                        // time error of the reversal, `delta`, which costs at
-                        // most (T / k_e) J |sc| delta^2 of position (`settle`,
-                        // docs/simulator.md, "Reversals"), while `|p delta|`
-                        // stays below 1e-3 (where the step measures the error).
-                        if gc * gc <= settle * sc.abs() && p2 * (gc * gc) <= 1.0e-6 * (sc * sc) {
-                            break;
-                        }
-                        let mut next = tt - gc / sc;
-                        if !(next > a && next < b) {
-                            next = 0.5 * (a + b);
-                        }
-                        let d = next - tt;
-                        if p2 * d * d < 1.0e-12 {
-                            // Quadratic convergence: `next` is at rounding.
-                            et = et.mul(cexp_tiny(cl.p.scale(d)));
-                            eat *= decay(lam * d);
-                            tt = next;
-                            break;
-                        }
-                        if b - a <= 1.0e-13 * h {
-                            break;
-                        }
-                        tt = next;
-                    }
-                }
-                h = tt;
-                end = (et, eat);
-                reversal = true;
-                break;
+                    self.refine_reversal(cl, (lo, t1), start, (e, ea), dir, settle, h)
+                } else {
+                    (lo, e, ea)
+                };
+                return (tt, et, eat, true);
             }
             next_eval = i + skip(g1, s1);
             lo = t1;
@@ -1217,10 +1165,84 @@ impl SimulatedRig {
             ea = ea1;
             i += 1.0;
         }
-        if !reversal {
-            end = (e, ea);
+        (h, e, ea, false)
+    }
+
+    /// The reversal in `bracket = (lo, hi)` of the closed-form step `cl` (the
+    /// drive, times `dir`, positive at `lo` or just reversed there, below zero
+    /// at `hi`), by Newton's method on the closed form from `start`, kept
+    /// inside the bracket (bisection where a Newton step leaves it), until the
+    /// reversal's time error costs at most `settle` (docs/simulator.md,
+    /// "Reversals"). `at_lo` is `(e^{p lo}, e^{-lam lo})`; `h` the step's
+    /// length (the bracket's resolution is relative to it). Returns the time
+    /// found, and `e^{pt}` and `e^{-lam t}` there.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn refine_reversal(
+        &self,
+        cl: &crate::closed_form::Closed,
+        bracket: (f64, f64),
+        start: f64,
+        at_lo: (crate::closed_form::Cx, f64),
+        dir: f64,
+        settle: f64,
+        h: f64,
+    ) -> (f64, crate::closed_form::Cx, f64) {
+        use crate::closed_form::{cexp_tiny, cexp_unit};
+        use core::ops::Mul;
+        let lam = self.inv_tau;
+        let p2 = cl.p.norm_sqr();
+        let (lo, (e, ea)) = (bracket.0, at_lo);
+        let (mut a, mut b) = bracket;
+        let mut tt = start;
+        let (mut et, mut eat) = (e, ea);
+        let mut from: Option<f64> = None;
+        for _ in 0..40 {
+            match from {
+                Some(t_prev) if p2 * (tt - t_prev) * (tt - t_prev) < 1.0e-6 => {
+                    let d = tt - t_prev;
+                    et = et.mul(cexp_tiny(cl.p.scale(d)));
+                    eat *= decay(lam * d);
+                }
+                _ => {
+                    et = e.mul(cexp_unit(cl.p.scale(tt - lo)));
+                    eat = ea * decay(lam * (tt - lo));
+                }
+            }
+            from = Some(tt);
+            let (gc, sc) = cl.drive_and_slope(tt, eat, et);
+            let (gc, sc) = (gc * dir, sc * dir);
+            if gc > 0.0 {
+                a = tt;
+            } else {
+                b = tt;
+            }
+            // Close enough: the Newton step `gc / sc` is the time error of
+            // the reversal, `delta`, which costs at most (T / k_e) J |sc|
+            // delta^2 of position (`settle`, docs/simulator.md, "Reversals"),
+            // while `|p delta|` stays below 1e-3 (where the step measures the
+            // error).
+            if gc * gc <= settle * sc.abs() && p2 * (gc * gc) <= 1.0e-6 * (sc * sc) {
+                break;
+            }
+            let mut next = tt - gc / sc;
+            if !(next > a && next < b) {
+                next = 0.5 * (a + b);
+            }
+            let d = next - tt;
+            if p2 * d * d < 1.0e-12 {
+                // Quadratic convergence: `next` is at rounding.
+                et = et.mul(cexp_tiny(cl.p.scale(d)));
+                eat *= decay(lam * d);
+                tt = next;
+                break;
+            }
+            if b - a <= 1.0e-13 * h {
+                break;
+            }
+            tt = next;
         }
-        (h, end.0, end.1, reversal)
+        (tt, et, eat)
     }
 
     /// [`SimulatedRig::substep`] with or without a contact force depending on
