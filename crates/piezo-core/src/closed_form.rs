@@ -142,7 +142,9 @@ pub(crate) struct Closed {
     dt: Cx,
 }
 
-/// The plant's constants the closed form needs.
+/// The plant's constants the closed form needs, with the parts of its
+/// arithmetic that do not depend on the hysteresis branch (which changes only
+/// `k_e`), computed once with the rig ([`Oscillator::new`]).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Oscillator {
     pub mass: f64,
@@ -151,6 +153,41 @@ pub(crate) struct Oscillator {
     pub tr: f64,
     pub cap: f64,
     pub lam: f64,
+    /// `sigma = Re p = -c / (2 m)`, the decay rate of the oscillator's modes, in 1/s.
+    sigma: f64,
+    /// `sigma^2`, in 1/s^2.
+    sigma2: f64,
+    /// `2 m`, in kg (`P'(p) = 2 m p + c = i 2 m omega`).
+    two_m: f64,
+    /// `P(s) - k_e = m s^2 + c s` at `s = -lam`, `-2 lam` and `2 sigma`, in N/m.
+    pol_lam: f64,
+    pol_2lam: f64,
+    pol_2sigma: f64,
+}
+
+impl Oscillator {
+    /// The oscillator of mass `mass` (kg), damping `damping` (N s/m),
+    /// stiffness `stiffness` (N/m), transformer ratio `tr` (N/V),
+    /// capacitance `cap` (F), driven by the amplifier of rate `lam` (1/s).
+    pub fn new(mass: f64, damping: f64, stiffness: f64, tr: f64, cap: f64, lam: f64) -> Self {
+        let (m, c) = (mass, damping);
+        let sigma = -0.5 * c / m;
+        let pol = |x: f64| m * x * x + c * x;
+        Self {
+            mass,
+            damping,
+            stiffness,
+            tr,
+            cap,
+            lam,
+            sigma,
+            sigma2: sigma * sigma,
+            two_m: 2.0 * m,
+            pol_lam: pol(-lam),
+            pol_2lam: pol(-2.0 * lam),
+            pol_2sigma: pol(2.0 * sigma),
+        }
+    }
 }
 
 impl Closed {
@@ -169,12 +206,11 @@ impl Closed {
         force: f64,
         branch: (f64, f64, f64, f64),
     ) -> Option<Self> {
-        let Oscillator { mass: m, damping: c, stiffness: k, tr, cap, lam } = *o;
+        let Oscillator { mass: m, damping: c, stiffness: k, tr, cap, lam, sigma, .. } = *o;
         let (w0, vh0, inv_d, c2) = branch;
         let kappa = tr * inv_d;
         let ke = k + tr * kappa;
-        let sigma = -0.5 * c / m;
-        let om2 = ke / m - sigma * sigma;
+        let om2 = ke / m - o.sigma2;
         if om2.is_nan() || om2 <= 0.01 * ke / m {
             return None;
         }
@@ -182,13 +218,12 @@ impl Closed {
         let inv_om = 1.0 / om;
         let pp = Cx::new(sigma, om);
         let poly = |z: Cx| z.mul(z).scale(m).add(z.scale(c)).add(Cx::new(ke, 0.0));
-        let polr = |x: f64| m * x * x + c * x + ke;
         let dv = v - u;
         let g = tr - kappa * cap;
         let a0 = g * u - tr * vh0 + kappa * w0 - force;
         let a1 = g * dv;
         let inv_ke = 1.0 / ke;
-        let inv_pl = 1.0 / polr(-lam);
+        let inv_pl = 1.0 / (o.pol_lam + ke);
         let x0 = a0 * inv_ke;
         let x1 = a1 * inv_pl;
         let al = x - x0 - x1;
@@ -201,14 +236,14 @@ impl Closed {
         let q = -tr * c2;
         let qc = q * u0 * u0 * inv_ke;
         let qa = q * 2.0 * u0 * ua * inv_pl;
-        let qaa = q * ua * ua / polr(-2.0 * lam);
-        let qs = q * 0.5 * zu.norm_sqr() / polr(2.0 * sigma);
+        let qaa = q * ua * ua / (o.pol_2lam + ke);
+        let qs = q * 0.5 * zu.norm_sqr() / (o.pol_2sigma + ke);
         let pl = Cx::new(sigma - lam, om);
         let kpa = div(zu.scale(q * 2.0 * ua), poly(pl));
         let p2 = pp.scale(2.0);
         let k2p = div(zu.mul(zu).scale(q * 0.5), poly(p2));
         // P'(p) = 2 m p + c = i 2 m omega.
-        let kres = div(zu.scale(q * 2.0 * u0), Cx::new(0.0, 2.0 * m * om));
+        let kres = div(zu.scale(q * 2.0 * u0), Cx::new(0.0, o.two_m * om));
         let xq0 = qc + qa + qaa + qs + kpa.re + k2p.re;
         let xqd0 = -lam * qa - 2.0 * lam * qaa + 2.0 * sigma * qs + kpa.mul(pl).re + k2p.mul(p2).re + kres.re;
         let ah = -xq0;
@@ -335,7 +370,7 @@ mod tests {
     /// (by differences), and it starts at the given state.
     #[test]
     fn closed_form_starts_at_the_state_and_solves_the_oscillator() {
-        let o = Oscillator { mass: 0.05, damping: 60.0, stiffness: 2.0e7, tr: 6.0, cap: 2.0e-6, lam: 1.0 / 20e-6 };
+        let o = Oscillator::new(0.05, 60.0, 2.0e7, 6.0, 2.0e-6, 1.0 / 20e-6);
         let (w0, vh0, inv_d, c2) = (1.0e-4, 3.0, 1.0 / 4.0e-6, 0.0);
         let (x, xd, v, u, f) = (1.0e-6, 2.0e-3, 40.0, 55.0, 3.0);
         let cl = Closed::new(&o, x, xd, v, u, f, (w0, vh0, inv_d, c2)).expect("underdamped");

@@ -498,6 +498,8 @@ pub struct SimulatedRig {
     taylor: TaylorConsts,
     branch: Option<Branch>,
     work: StepCount,
+    /// The mechanics' constants for `scheme = "exponential"` (the closed form's).
+    oscillator: crate::closed_form::Oscillator,
 }
 
 /// The mutable state of [`SimulatedRig::integrate`]'s loop: the plant state,
@@ -562,6 +564,14 @@ impl SimulatedRig {
             taylor: TaylorConsts::new(substep_s, params.amplifier.time_constant_s, &p),
             branch: None,
             work: StepCount { next_step_s: substep_s, ..StepCount::default() },
+            oscillator: crate::closed_form::Oscillator::new(
+                p.mass_kg,
+                p.damping_n_s_per_m,
+                p.stiffness_n_per_m,
+                p.transformer_ratio_n_per_v,
+                p.capacitance_f,
+                1.0 / params.amplifier.time_constant_s,
+            ),
         };
         rig.state.voltage_v = v0;
         rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
@@ -1013,14 +1023,12 @@ impl SimulatedRig {
         watch: Option<(f64, f64, f64)>,
         just_reversed: bool,
     ) -> Option<(Step, f64, bool)> {
-        use crate::closed_form::{cexp, Closed, Oscillator};
+        use crate::closed_form::{cexp, Closed};
         let p = &self.params.plant;
         let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
         let lam = self.inv_tau;
-        let osc =
-            Oscillator { mass: p.mass_kg, damping: p.damping_n_s_per_m, stiffness: p.stiffness_n_per_m, tr, cap, lam };
         let quad = branch.quadratic();
-        let cl = Closed::new(&osc, s.x_m, s.v_m_per_s, s.voltage_v, u, force_n, quad)?;
+        let cl = Closed::new(&self.oscillator, s.x_m, s.v_m_per_s, s.voltage_v, u, force_n, quad)?;
         let (w0, v_h0, inv_d0, c2) = quad;
         let k_e = p.stiffness_n_per_m + tr * tr * inv_d0;
         let (mut h, mut end, mut reversal) = match watch {
