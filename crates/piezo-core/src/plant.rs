@@ -181,8 +181,19 @@ impl PlantState {
 /// Quantises `value` to `bits` over `[min, max]`, saturating at the ends.
 #[inline]
 pub fn quantise(value: f64, min: f64, max: f64, bits: u8) -> f64 {
+    quantise_lsb(value, min, max, lsb(min, max, bits))
+}
+
+/// The step of `bits` over `[min, max]`: `(max - min) / (2^bits - 1)`.
+#[inline]
+fn lsb(min: f64, max: f64, bits: u8) -> f64 {
     let levels = libm::exp2(f64::from(bits)) - 1.0;
-    let lsb = (max - min) / levels;
+    (max - min) / levels
+}
+
+/// [`quantise`] with its step `lsb` ([`lsb`]) given.
+#[inline]
+fn quantise_lsb(value: f64, min: f64, max: f64, lsb: f64) -> f64 {
     let clamped = value.clamp(min, max);
     min + libm::round((clamped - min) / lsb) * lsb
 }
@@ -500,6 +511,8 @@ pub struct SimulatedRig {
     work: StepCount,
     /// The mechanics' constants for `scheme = "exponential"` (the closed form's).
     oscillator: crate::closed_form::Oscillator,
+    /// The DAC's step, in V ([`SimulatedRig::dac`]).
+    dac_lsb_v: f64,
 }
 
 /// The mutable state of [`SimulatedRig::integrate`]'s loop: the plant state,
@@ -572,6 +585,7 @@ impl SimulatedRig {
                 p.capacitance_f,
                 1.0 / params.amplifier.time_constant_s,
             ),
+            dac_lsb_v: lsb(params.amplifier.voltage_min_v, params.amplifier.voltage_max_v, params.amplifier.dac_bits),
         };
         rig.state.voltage_v = v0;
         rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
@@ -612,7 +626,7 @@ impl SimulatedRig {
     #[inline]
     pub fn dac(&self, command_v: f64) -> f64 {
         let a = &self.params.amplifier;
-        quantise(command_v, a.voltage_min_v, a.voltage_max_v, a.dac_bits)
+        quantise_lsb(command_v, a.voltage_min_v, a.voltage_max_v, self.dac_lsb_v)
     }
 
     /// Where the prescribed force jumps inside `(t0, t1)`, if it does (a step
