@@ -1116,7 +1116,7 @@ impl SimulatedRig {
         let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
         let dt = h / n;
         let ed = cexp_unit(cl.p.scale(dt));
-        let ead = decay(lam * dt);
+        let ead = decay_long(lam * dt);
         let (mut e, mut ea) = (Cx::new(1.0, 0.0), 1.0);
         let mut lo = 0.0;
         // The drive and its slope at the last grid point (against `dir`).
@@ -1228,7 +1228,7 @@ impl SimulatedRig {
                 }
                 _ => {
                     et = e.mul(cexp_unit(cl.p.scale(tt - lo)));
-                    eat = ea * decay(lam * (tt - lo));
+                    eat = ea * decay_long(lam * (tt - lo));
                 }
             }
             from = Some(tt);
