@@ -1118,7 +1118,6 @@ impl SimulatedRig {
         let ed = cexp_unit(cl.p.scale(dt));
         let ead = decay_long(lam * dt);
         let (mut e, mut ea) = (Cx::new(1.0, 0.0), 1.0);
-        let mut lo = 0.0;
         // The drive and its slope at the last grid point (against `dir`).
         let (g0, s0) = cl.drive_and_slope(0.0, 1.0, e);
         let (mut g_lo, mut s_lo) = (g0 * dir, s0 * dir);
@@ -1138,20 +1137,25 @@ impl SimulatedRig {
             }
         };
         let mut next_eval = skip(g_lo, s_lo);
-        let mut lo_known = true;
+        // The next grid point.
         let mut i = 1.0;
-        while i <= n {
+        loop {
+            // The points the bound clears: passed by the products alone.
+            let first = i;
+            while i < next_eval && i <= n {
+                e = e.mul(ed);
+                ea *= ead;
+                i += 1.0;
+            }
+            if i > n {
+                break;
+            }
+            // The point before this one (the last evaluated one unless skipped).
+            let lo_known = i == first;
+            let lo = dt * (i - 1.0);
             let e1 = e.mul(ed);
             let ea1 = ea * ead;
             let t1 = dt * i;
-            if i < next_eval {
-                lo = t1;
-                lo_known = false;
-                e = e1;
-                ea = ea1;
-                i += 1.0;
-                continue;
-            }
             // (The drive's linear modes alone miss a short excursion of
             // the drive past zero on the noise to Nyquist of
             // tests/accuracy.rs: all of it is checked.)
@@ -1180,8 +1184,6 @@ impl SimulatedRig {
                 return (tt, et, eat, true);
             }
             next_eval = i + skip(g1, s1);
-            lo = t1;
-            lo_known = true;
             (g_lo, s_lo) = (g1, s1);
             e = e1;
             ea = ea1;
