@@ -125,10 +125,10 @@ def test_simulation_failure_has_its_own_exit_code_and_results_for_what_ran(tmp_p
 
     real = ex.simulate
 
-    def failing(cfg, name):
+    def failing(cfg, name, **options):
         if name == ex.E2:
             raise SimulationError("simulation failed at t = 0.1 s: plant hysteresis: ill-posed (test)")
-        return real(cfg, name)
+        return real(cfg, name, **options)
 
     monkeypatch.setattr(ex, "simulate", failing)
     code = cli.main(["experiments", "--out", str(tmp_path)])
