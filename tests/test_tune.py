@@ -279,6 +279,62 @@ def test_stage_2_runs_the_second_scheme_at_the_next_noise_seed():
             assert cfg.scenario_names() == ps.Config.from_toml(text).scenario_names()
 
 
+def test_held_out_draws_are_none_of_the_searched_ones():
+    # Stage 2's discrete choices are taken on noise draws the searches never ran (docs/tuning.md,
+    # "Held-out draws"): every scenario's seeds under the held-out texts and their schemes are
+    # apart from the searched ones, and the texts are valid configurations (the u64 seed's wrap).
+    text = tuning.set_values(ps.DEFAULT_CONFIG_TOML, {"scenario.e3_closed_loop_compensated.seed": 2**64 - 2})
+
+    def draws(t):
+        texts, _ = tuning._search_texts(t)
+        out = {}
+        for u in texts:
+            data = tuning.tomllib.loads(u)
+            for name, sc in data["scenario"].items():
+                out.setdefault(name, set()).add((data["simulator"].get("scheme", "runge_kutta"), sc.get("seed", 1)))
+        return out
+
+    searched = draws(text)
+    held = tuning._held_out_texts(text)
+    assert len(held) == len(tuning.HELD_OUT_SEED_OFFSETS) >= 2
+    seen = {name: set() for name in searched}
+    for t in held:
+        ps.Config.from_toml(t)
+        for name, d in draws(t).items():
+            assert not d & searched[name], (name, d & searched[name])
+            assert not d & seen[name], name  # each held-out draw is a new one
+            seen[name] |= d
+    assert {s for _, s in seen["e3_closed_loop_compensated"]} == {0, 1, 2, 3}  # 2**64 - 2 + 2 ... + 5, wrapped
+
+
+def test_held_out_costs_compare_candidates_with_the_reference_on_the_same_draws(monkeypatch):
+    # held_out_costs: the geometric mean of each scenario's error over the held-out texts, the
+    # weighted cost (log ratios, increases weighted) relative to the reference's errors there;
+    # infinite for a candidate that faults on one draw, and for all where the reference faults.
+    seen = []
+
+    def simulate_set(ev, text, values):
+        seed = tuning.tomllib.loads(text)["scenario"]["e3_closed_loop_compensated"].get("seed", 1)
+        seen.append((seed, values["k"]))
+        if values["k"] == "faulty" and seed == 5:
+            return {"a": tuning.ScenarioResult(1.0, "following_error"), "b": tuning.ScenarioResult(1.0, None)}
+        scale = {"ref": 1.0, "better": 0.5, "worse": 2.0, "faulty": 1.0}[values["k"]]
+        return {"a": tuning.ScenarioResult(scale * seed, None), "b": tuning.ScenarioResult(seed, None)}
+
+    monkeypatch.setattr(tuning, "_simulate_set", simulate_set)
+    monkeypatch.setattr(tuning, "_submit_set", lambda ev, text, values: None)
+    text = ps.DEFAULT_CONFIG_TOML
+    costs = tuning.held_out_costs(None, text, {"k": "ref"}, [{"k": "better"}, {"k": "worse"}, {"k": "faulty"}])
+    assert costs[0] == pytest.approx(math.log(0.5))
+    assert costs[1] == pytest.approx((1 + tuning.WORSENING_WEIGHT) * math.log(2.0))
+    assert costs[2] == math.inf
+    assert {s for s, _ in seen} == {1 + o for o in tuning.HELD_OUT_SEED_OFFSETS}  # the held-out texts only
+    monkeypatch.setattr(
+        tuning, "_simulate_set", lambda ev, t, v: {"a": tuning.ScenarioResult(math.inf, "diverged")}
+    )
+    assert tuning.held_out_costs(None, text, {"k": "ref"}, [{"k": "better"}]) == [math.inf]
+
+
 def test_budgets_shrink_with_the_simulated_work():
     # The searches' budgets are simulated work (docs/tuning.md, stage 2): a stack whose simulation
     # takes more sub-steps a period than SUBSTEPS_PER_PERIOD_BUDGETED gets proportionally fewer runs.

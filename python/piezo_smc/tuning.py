@@ -20,7 +20,8 @@ to check the result and to run the scenarios. It works in two stages:
    way, the stiffened observer ``[observer_model]`` (docs/gains.md, round 4) is
    designed on top (:func:`design_stiffened`: its model's ``den`` from the nominal
    Duhem parameters, its law within the margins) and kept, and searched on, only
-   where it lowers the scenarios' errors (:attr:`TuneReport.observer_model` says which).
+   where it lowers the scenarios' errors on noise draws that no search ran
+   (:func:`held_out_costs`; :attr:`TuneReport.observer_model` says which).
 
 The result is the input configuration's text with the tuned keys replaced
 (comments and scenarios kept), validated by ``Config.from_toml`` (what
@@ -1101,6 +1102,56 @@ def _search_texts(text: str) -> Tuple[List[str], int]:
     return texts, primary
 
 
+#: Stage 2's discrete choices (the stiffened observer or not, the compensation lead at the
+#: analysed lag or as searched) are taken on noise draws the searches never saw: a search's result
+#: is biased low on the draws it searched (it kept the moves that were lucky there), so a
+#: comparison on those draws favours the longer search, by about as much as the differences it
+#: decides (the stiffened observer left out at x 1.028 with a kernel whose last bits differ,
+#: docs/tuning.md, "Held-out draws"). Each candidate is run once more on each of these offsets of
+#: every scenario's seed, under each of :data:`SEARCH_SCHEMES` (the i-th scheme at offset + i):
+#: the draws at seeds + 2 ... + 5, while the searches run at + 0 and + 1.
+HELD_OUT_SEED_OFFSETS = (2, 4)
+
+
+def _held_out_texts(sim_text: str) -> List[str]:
+    """``sim_text`` with every scenario's noise seed + each of :data:`HELD_OUT_SEED_OFFSETS`
+    (modulo 2**64; the seed's default is 1)."""
+    data = tomllib.loads(sim_text)
+    out = []
+    for offset in HELD_OUT_SEED_OFFSETS:
+        seeds: Dict[str, Value] = {
+            f"scenario.{name}.seed": (int(sc.get("seed", 1)) + offset) % 2**64
+            for name, sc in data.get("scenario", {}).items()
+        }
+        out.append(set_values(sim_text, seeds))
+    return out
+
+
+def held_out_costs(
+    ev: "_Evaluator", sim_text: str, reference: Mapping[str, Value], candidates: Sequence[Mapping[str, Value]]
+) -> List[float]:
+    """Each candidate's :func:`weighted_cost` on the held-out draws (:func:`_held_out_texts`, each
+    scenario's error the geometric mean over them, :func:`_combined`), relative to the
+    ``reference`` design's errors on the same draws; infinite where a candidate is refused or
+    faults, and for all where the reference does."""
+    texts = _held_out_texts(sim_text)
+    for values in [reference, *candidates]:  # all queued at once
+        for t in texts:
+            _submit_set(ev, t, values)
+
+    def errors(values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
+        sets = [_simulate_set(ev, t, values) for t in texts]
+        if any(s is None for s in sets):
+            return None
+        return _combined(sets, 0)  # type: ignore[arg-type]
+
+    ref = errors(reference)
+    if ref is None or any(r.fault is not None or not math.isfinite(r.error) for r in ref.values()):
+        return [math.inf for _ in candidates]
+    base = {n: max(r.error, 1e-300) for n, r in ref.items()}
+    return [weighted_cost(errors(c), base) for c in candidates]
+
+
 def _combined(sets: Sequence[Mapping[str, ScenarioResult]], primary: int) -> Dict[str, ScenarioResult]:
     """One result per scenario from its runs under each scheme: the geometric mean of the errors
     (infinite where one is), the first fault, the ``primary`` run's sub-steps and all runs' work."""
@@ -1208,6 +1259,7 @@ def design_by_simulation(
     sim_text: str,
     max_evaluations: int,
     progress: Optional[Progress] = None,
+    start_index: Optional[int] = None,
 ) -> Tuple[Dict[str, Value], Dict[str, ScenarioResult], Dict[str, ScenarioResult], int, List[float]]:
     """Stage 2: a coordinate search on the scenarios' errors (sum of log ratios to
     the stage-1 design), each candidate within the margins and fault-free.
@@ -1215,8 +1267,9 @@ def design_by_simulation(
     ``starts``: the stage-1 designs (the nominal structure first, then its variants: the
     compensation lead switched, the stiffened observer where it is designed). Each is simulated; the search starts from
     the one of lowest cost relative to the first (a start that faults or is refused
-    costs infinity). Returns the best point, the chosen start's and the best point's
-    results, the simulated sets and each start's cost."""
+    costs infinity), or from ``starts[start_index]`` where that is given (chosen on other
+    draws, :func:`held_out_costs`) and does not fault here. Returns the best point, the chosen start's and the best
+    point's results, the simulated sets and each start's cost."""
 
     def evaluate(values: Mapping[str, Value]) -> Optional[Dict[str, ScenarioResult]]:
         return _simulate_set(ev, sim_text, values)
@@ -1243,6 +1296,8 @@ def design_by_simulation(
         base = {n: max(r.error, 1e-300) for n, r in firsts[costs.index(min(costs))].items()}  # type: ignore[union-attr]
         costs = [cost(f) for f in firsts]
     chosen = min(range(len(starts)), key=lambda i: (costs[i], i))
+    if start_index is not None and math.isfinite(costs[start_index]):
+        chosen = start_index
     start, first = dict(starts[chosen]), firsts[chosen]
     assert first is not None
     if not base:
@@ -2203,11 +2258,12 @@ def _stage_2(
     """Stage 2 (:func:`design_by_simulation`): the nominal structure from its stage-1 design
     (:data:`NOMINAL_SHARE` of the budget), then, where the analysis admits one, the stiffened
     observer added to that result (:func:`design_stiffened`); both are simulated and the rest
-    of the budget searches on from the better one (with the stiffened observer, over its keys
-    too). The nominal structure's search also goes on to the whole budget; the stiffened
-    observer is kept only where its search ends at a lower weighted cost (relative to the
-    stage-1 design) than that. Then the position law is balanced between the compensated and
-    the uncompensated closed loops (:func:`balance_position_law`)."""
+    of the budget searches on from the better one on the held-out draws (:func:`held_out_costs`;
+    with the stiffened observer, over its keys too). The nominal structure's search also goes on
+    to the whole budget; the stiffened observer is kept only where its search ends at a lower
+    weighted cost on the held-out draws (relative to the stage-1 design there) than that. Then
+    the position law is balanced between the compensated and the uncompensated closed loops
+    (:func:`balance_position_law`)."""
     budget = max_evaluations if max_evaluations is not None else default_evaluations(text)
     report.stage1_values = {k: float(x) for k, x in values.items()}  # type: ignore[arg-type]
     sim_text = _shortened(text, data, SEARCH_WINDOW_S)
@@ -2240,32 +2296,39 @@ def _stage_2(
     report.stage1_errors = {k: r.error for k, r in first.items()}
     stiffened = _with_lead_variants(ev, design_stiffened(ev, nominal, progress))
     rest = max(len(stiffened) + 1, budget - n)
-    values, last, costs, m = nominal, half, [0.0], 0
-    if stiffened:
-        values, _, last, m, costs = design_by_simulation(ev, [nominal] + stiffened, sim_text, rest, progress)
+    values, last = nominal, half
+    terms = max(len(first), 1)
+    ratio = lambda cost: f"x {math.exp(cost / terms):.3f}" if math.isfinite(cost) else "faults"  # noqa: E731
+    # Half way: the nominal structure's result against the stiffened designs added to it, on the
+    # held-out draws (the nominal result is biased low on the searched ones); the search goes on
+    # with the stiffened observer from the best of them where one is better there.
+    held = held_out_costs(ev, sim_text, stage1, [nominal] + stiffened) if stiffened else []
+    pick = min(range(len(held)), key=lambda i: (held[i], i)) if held else 0
+    if pick > 0:
+        values, _, last, _, _ = design_by_simulation(
+            ev, [nominal] + stiffened, sim_text, rest, progress, start_index=pick
+        )
     # The nominal structure's own search with the whole budget (its first part is the search
     # above, remembered, so only the rest is simulated): where the search with the stiffened
-    # observer went on from a start that was better half way, it must also end better than
-    # this, on stage 2's cost relative to the stage-1 design; otherwise the nominal one is kept.
+    # observer went on, it must also end better than this on the held-out draws (relative to the
+    # stage-1 design there); otherwise the nominal one is kept.
     if progress:
         progress("  the nominal structure searched on to the whole budget")
     alone, _, alone_last, _, _ = design_by_simulation(ev, starts1, sim_text, n + rest, progress)
     report.simulations = len(ev.results)  # the distinct scenario sets simulated
     dropped = ""
     if "observer_model.k_u" in values:
-        base = {k: max(r.error, 1e-300) for k, r in first.items()}
-        with_model, without = weighted_cost(last, base), weighted_cost(alone_last, base)
+        with_model, without = held_out_costs(ev, sim_text, stage1, [values, alone])
         if without < with_model:
-            terms = max(len(base), 1)
             dropped = (
-                f"left out: the nominal structure searched on to the same budget ends lower (weighted errors "
-                f"x {math.exp(without / terms):.3f} of the stage-1 design's against x "
-                f"{math.exp(with_model / terms):.3f} with it)"
+                f"left out: the nominal structure searched on to the same budget ends lower on held-out noise "
+                f"draws (weighted errors {ratio(without)} of the stage-1 design's against {ratio(with_model)} "
+                "with it)"
             )
             values, last = alone, alone_last
     else:
         values, last = alone, alone_last
-    values, last, report.compensation_lead = _lead_at_lag(ev, values, last, first, sim_text)
+    values, last, report.compensation_lead = _lead_at_lag(ev, values, last, stage1, sim_text)
     report.simulations = len(ev.results)
     if progress:
         progress(f"  compensation lead: {report.compensation_lead}")
@@ -2290,11 +2353,11 @@ def _stage_2(
     elif not stiffened:
         report.observer_model = "left out: no stiffened observer keeps its loops within the margins"
     else:
-        ratio = math.exp(min(costs[1:]) / max(len(last), 1)) if math.isfinite(min(costs[1:])) else math.inf
         kept = "observer_model.k_u" in values
         report.observer_model = (
             f"{'kept' if kept else 'left out (no gain)'}: added to the nominal structure after "
-            f"{n} simulated sets, the weighted errors x {ratio:.3f} (the best of {len(stiffened)} designs)"
+            f"{n} simulated sets, weighted errors on held-out noise draws {ratio(min(held[1:]))} of the "
+            f"stage-1 design's (the best of {len(stiffened)} designs) against {ratio(held[0])} without it"
         )
     ev.check_texts = checked
     return values
@@ -2304,14 +2367,15 @@ def _lead_at_lag(
     ev: _Evaluator,
     values: Dict[str, Value],
     last: Dict[str, ScenarioResult],
-    first: Mapping[str, ScenarioResult],
+    reference: Mapping[str, Value],
     sim_text: str,
 ) -> Tuple[Dict[str, Value], Dict[str, ScenarioResult], str]:
     """Stage 2's result ``values`` (its set's results ``last``) with the compensation lead at the
     design's analysed lag (:func:`compensation_lag_s`, :meth:`_Evaluator.lag`), kept where that
-    keeps the margins and lowers the weighted cost relative to the stage-1 design's results
-    ``first`` by more than 1e-3 (one more simulated set; none where the lead is within 0.5 % of
-    the lag or the design has the stiffened observer). The search's budget may end before its
+    keeps the margins, does not fault on the searched draws and lowers the weighted cost on the
+    held-out draws (:func:`held_out_costs`, relative to the ``reference`` design, the stage-1 one)
+    by more than 1e-3 (a few more simulated sets; none where the lead is within 0.5 % of the lag
+    or the design has the stiffened observer). The search's budget may end before its
     last step size, where the lead's moves include the lag (:data:`LAG_MOVE_STEP`): this tries it
     once on the result. Returns the values, their results and what was done."""
     lag = ev.lag(values)
@@ -2324,11 +2388,12 @@ def _lead_at_lag(
     if not ev.feasible(trial):
         return values, last, f"{lead:.4g} s as searched (the analysed lag {lag:.4g} s breaks a margin)"
     res = _simulate_set(ev, sim_text, trial)
-    base = {k: max(r.error, 1e-300) for k, r in first.items()}
-    was, now = weighted_cost(last, base), weighted_cost(res, base)
-    terms = max(len(base), 1)
-    ratio = f"weighted errors x {math.exp(now / terms):.3f} against x {math.exp(was / terms):.3f}"
-    if res is not None and now < was - 1e-3:
+    was, now = held_out_costs(ev, sim_text, reference, [values, trial])
+    terms = max(len(last), 1)
+    x = lambda cost: f"x {math.exp(cost / terms):.3f}" if math.isfinite(cost) else "faults"  # noqa: E731
+    ratio = f"weighted errors on held-out noise draws {x(now)} against {x(was)}"
+    faults = res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values())
+    if not faults and now < was - 1e-3:
         return trial, res, f"{lag:.4g} s, the analysed lag (the search's {lead:.4g} s): {ratio}"
     return values, last, f"{lead:.4g} s as searched (at the analysed lag {lag:.4g} s: {ratio})"
 
