@@ -19,6 +19,8 @@ pub struct PositionController {
     law: IncrementalSmc,
     velocity: VelocityEstimator,
     c: f64,
+    /// `C + g / Ts` of the velocity estimator ([`VelocityEstimator::sigma_started`]).
+    c_plus: f64,
     nominal: PlantParams,
     /// `1 / T` of the nominal model, precomputed.
     inv_t_v_per_n: f64,
@@ -52,10 +54,12 @@ impl PositionController {
         u_limit_v: f64,
         lead_s: f64,
     ) -> Self {
+        let velocity = VelocityEstimator::new(velocity_cutoff_hz, sample_time_s);
         Self {
             law: IncrementalSmc::new(gains, sample_time_s, -u_limit_v, u_limit_v),
-            velocity: VelocityEstimator::new(velocity_cutoff_hz, sample_time_s),
+            velocity,
             c: gains.c,
+            c_plus: gains.c + velocity.gain_per_ts(),
             nominal,
             inv_t_v_per_n: 1.0 / nominal.transformer_ratio_n_per_v,
             lead_s,
@@ -69,6 +73,7 @@ impl PositionController {
     pub fn set_gains(&mut self, gains: SmcGains) {
         self.law.set_gains(gains);
         self.c = gains.c;
+        self.c_plus = gains.c + self.velocity.gain_per_ts();
     }
 
     /// The law's gains.
@@ -131,8 +136,13 @@ impl PositionController {
     #[inline(always)]
     fn period<const STARTED: bool>(&mut self, r: &Setpoint, x_m: f64) -> ControllerOutput {
         let e = r.value - x_m;
-        let velocity = if STARTED { self.velocity.update_started(e) } else { self.velocity.update(e) };
-        let sigma = velocity + self.c * e;
+        // Once the estimator has started, sigma in one product and one sum from
+        // `e` (`VelocityEstimator::sigma_started`), primed or not.
+        let sigma = if STARTED || self.velocity.started() {
+            self.velocity.sigma_started(e, self.c_plus)
+        } else {
+            self.velocity.update(e) + self.c * e
+        };
         let u = if STARTED { self.law.update_started(sigma, 1.0) } else { self.law.update(sigma, 1.0) };
         let ff = if self.feedforward { self.feedforward_v(r) } else { 0.0 };
         ControllerOutput { v_ctr_v: ff + u, sigma, error: e }

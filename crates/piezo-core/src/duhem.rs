@@ -272,20 +272,19 @@ impl Duhem {
     }
 }
 
-/// No increment of `v_h` without a charge drive. Out of line and cold: with
-/// a sensor's noise the drive is rarely exactly zero, and the hint keeps the
-/// estimator's step on the other branch.
-#[cold]
-#[inline(never)]
-fn still_drive() -> Result<f64, DuhemError> {
-    Ok(0.0)
-}
+/// The largest charge drive step `|C dv + T dx|` (in C) that the estimator's
+/// one-division increment takes: far beyond any physical one (a stack's charge
+/// is of the order of 1e-4 C), small enough that the half step stays finite for
+/// any coefficient above the limit.
+pub const FAST_DRIVE_MAX_C: f64 = 1.0e100;
 
 /// The estimator of `v_h` driven by measured voltage and position, for
 /// `F_hys = T_N v_h` in the external-force estimate (16).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HysteresisEstimator {
     model: Duhem,
+    /// `a + C`, precomputed for the one-division increment.
+    beta: f64,
     /// `1 / (a + C)`, precomputed for the step relaxation's centre line.
     inv_beta: f64,
     /// `b + C`, precomputed (the same sum [`Duhem::denominator_f`] forms).
@@ -310,6 +309,7 @@ impl HysteresisEstimator {
         let alpha = model.params.alpha_per_v;
         Self {
             model,
+            beta: model.params.a_f + model.capacitance_f,
             inv_beta,
             bc,
             limit_f,
@@ -345,25 +345,57 @@ impl HysteresisEstimator {
 
     /// [`Duhem::increment`] from the estimate's `v_h` and its charge `q` (at
     /// the finite operating point `(last_v, last_x)`, so `q` is finite only
-    /// where `v_h` is), the same
-    /// operations in the same order (bit for bit the same result, test
-    /// `estimator_increment_is_the_models`), with the constant sums formed once
-    /// and the direction found once for both stages (the kernel's step).
+    /// where `v_h` is), with one division in place of two (the kernel's step).
+    ///
+    /// The midpoint's coefficient is `den2 = den1 + alpha_s ((a + C) h - dr/2)`
+    /// with the half step `h = dr / (2 den1)`, so
+    /// `den2 = (den1^2 + (alpha_s dr / 2) (a + C - den1)) / den1` and the
+    /// increment `dr / den2 = dr den1 / (den1^2 + (alpha_s dr / 2) (a + C - den1))`.
+    /// It differs from [`Duhem::increment`] only by rounding (test
+    /// `estimator_increment_is_the_models`). Where that path would not
+    /// give a plain result (a non-finite input, no drive, a drive beyond
+    /// [`FAST_DRIVE_MAX_C`], a coefficient at or below the limit) the model's
+    /// own two-stage arithmetic ([`HysteresisEstimator::increment_exact`])
+    /// decides, so the errors are the model's, with their values.
     #[inline(always)]
     fn increment(&self, dr_c: f64, q: f64) -> Result<f64, DuhemError> {
+        // `v_h` is finite where `q = C (v - v_h) + T x` is (the operating
+        // point `(v, x)` is finite: only finite ones are kept), so testing `q`
+        // tests both. With `|dr| < FAST_DRIVE_MAX_C` (NaN fails it) and `q`
+        // finite, the half step and the midpoint are finite: the model's test
+        // of them cannot fail.
+        if !(dr_c.abs() < FAST_DRIVE_MAX_C && q.abs() <= f64::MAX) || dr_c == 0.0 {
+            return self.increment_exact(dr_c, q);
+        }
+        // The coefficient for either direction, from the state alone, and the
+        // drive's sign picks one: `bc + (-alpha) t` is `bc - alpha t` exactly.
+        // `alpha_s dr` is `alpha |dr|` exactly (the signs agree).
+        let alpha = self.alpha_by_direction[1];
+        let t = self.model.params.a_f * self.v_h - q;
+        let den = if dr_c > 0.0 { self.bc + alpha * t } else { self.bc - alpha * t };
+        let num = den * den + (0.5 * alpha * dr_c.abs()) * (self.beta - den);
+        // den > limit and den2 = num / den > limit (den > 0).
+        if !(den > self.limit_f && num > self.limit_f * den) {
+            return self.increment_exact(dr_c, q);
+        }
+        Ok(dr_c * den / num)
+    }
+
+    /// The model's two-stage increment ([`Duhem::increment`]) with the
+    /// estimator's constant sums: the same operations in the same order, so
+    /// the same value and errors bit for bit.
+    #[cold]
+    #[inline(never)]
+    fn increment_exact(&self, dr_c: f64, q: f64) -> Result<f64, DuhemError> {
         let m = &self.model;
         let p = &m.params;
         let v_h = self.v_h;
-        // `v_h` is finite where `q = C (v - v_h) + T x` is (the operating
-        // point `(v, x)` is finite: only finite ones are kept), so testing `q`
-        // tests both.
         if !(dr_c.is_finite() && q.is_finite()) {
             return Err(DuhemError::NonFinite);
         }
         if dr_c == 0.0 {
-            return still_drive();
+            return Ok(0.0);
         }
-        // alpha times the motion's sign (+1 or -1).
         let alpha_s = self.alpha_by_direction[usize::from(dr_c > 0.0)];
         let den = self.bc + alpha_s * (p.a_f * v_h - q);
         if den <= self.limit_f {
@@ -425,14 +457,18 @@ impl HysteresisEstimator {
         let q = m.charge_c(self.last_v, self.v_h, self.last_x);
         let dr = m.capacitance_f * (v - self.last_v) + m.transformer_ratio_n_per_v * (x - self.last_x);
         let dv_h = self.increment(dr, q)?;
-        self.v_h += dv_h;
         let kappa = m.params.step_relaxation_per_v;
         if kappa > 0.0 {
             // Towards the centre line a v_h = q = C (v - v_h) + T x, by a fraction
-            // of the voltage step (at most all the way).
+            // `w` of the voltage step (at most all the way):
+            // `(1 - w) (v_h + dv_h) + w centre`, with the part without the
+            // increment formed first (the increment ends a division's chain).
             let centre = (m.capacitance_f * v + m.transformer_ratio_n_per_v * x) * self.inv_beta;
             let w = (kappa * (v - self.last_v).abs()).min(1.0);
-            self.v_h += w * (centre - self.v_h);
+            let keep = 1.0 - w;
+            self.v_h = (keep * self.v_h + w * centre) + keep * dv_h;
+        } else {
+            self.v_h += dv_h;
         }
         self.last_v = v;
         self.last_x = x;
@@ -546,9 +582,10 @@ mod tests {
 
     #[test]
     fn estimator_increment_is_the_models() {
-        // The estimator's own increment (the kernel's fast path) gives the
-        // model's bit for bit, errors included, over states far and near the
-        // ill-posed region, both directions, and zero and non-finite drives.
+        // The estimator's own increment (the kernel's one-division path) gives
+        // the model's to rounding, and the same errors; its two-stage fallback
+        // gives the model's bit for bit. Over states far and near the
+        // ill-posed region, both directions, and zero, huge and non-finite drives.
         let m = rig();
         let mut est = HysteresisEstimator::new(m);
         let mut s = 0x2545_f491_4f6c_dd1du64;
@@ -571,12 +608,22 @@ mod tests {
             (-1e-6, 0.0, -1.0),
             (f64::INFINITY, 0.0, 0.0),
         ]);
+        cases.extend([(2e100, 0.0, 0.0), (-1e300, 1.0, 0.0), (1e-6, f64::INFINITY, 0.0), (1e-6, 0.0, f64::NAN)]);
         let mut errors = 0;
+        let mut worst: f64 = 0.0;
         for (dr, v_h, q) in cases {
             est.v_h = v_h;
-            let (a, b) = (est.increment(dr, q), m.increment(dr, v_h, q));
+            let (a, exact, b) = (est.increment(dr, q), est.increment_exact(dr, q), m.increment(dr, v_h, q));
+            match (exact, b) {
+                (Ok(e), Ok(b)) => assert_eq!(e.to_bits(), b.to_bits(), "{dr:e} {v_h} {q:e}"),
+                (e, b) => assert_eq!(e, b, "{dr:e} {v_h} {q:e}"),
+            }
             match (a, b) {
-                (Ok(a), Ok(b)) => assert_eq!(a.to_bits(), b.to_bits(), "{dr:e} {v_h} {q:e}"),
+                (Ok(a), Ok(b)) => {
+                    let rel = if b == 0.0 { (a - b).abs() } else { ((a - b) / b).abs() };
+                    worst = worst.max(rel);
+                    assert!(rel <= 1e-12, "{dr:e} {v_h} {q:e}: {a:e} vs {b:e}");
+                }
                 (a, b) => {
                     assert_eq!(a, b, "{dr:e} {v_h} {q:e}");
                     errors += 1;
@@ -584,6 +631,7 @@ mod tests {
             }
         }
         assert!(errors > 3, "the cases include ill-posed states: {errors}");
+        println!("worst relative difference of the one-division increment: {worst:e}");
     }
 
     #[test]

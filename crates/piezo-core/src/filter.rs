@@ -31,6 +31,8 @@ pub fn clamp(x: f64, lo: f64, hi: f64) -> f64 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LowPass {
     gain: f64,
+    /// `1 - g`, precomputed.
+    keep: f64,
     y: f64,
     started: bool,
 }
@@ -38,7 +40,8 @@ pub struct LowPass {
 impl LowPass {
     /// A low-pass with cut-off `cutoff_hz` sampled every `sample_time_s`.
     pub fn new(cutoff_hz: f64, sample_time_s: f64) -> Self {
-        Self { gain: Self::gain_for(cutoff_hz, sample_time_s), y: 0.0, started: false }
+        let gain = Self::gain_for(cutoff_hz, sample_time_s);
+        Self { gain, keep: 1.0 - gain, y: 0.0, started: false }
     }
 
     /// The smoothing gain `g` for a cut-off and period.
@@ -68,13 +71,20 @@ impl LowPass {
     /// same arithmetic without the test.
     #[inline(always)]
     pub(crate) fn update_started(&mut self, u: f64) -> f64 {
-        self.y += self.gain * (u - self.y);
-        // A state decaying to zero (the velocity of a still stage) would reach
-        // subnormal numbers, on which arithmetic is many times slower: flush.
-        if self.y.abs() < TINY {
-            self.y = 0.0;
-        }
-        self.y
+        // `(1 - g) y + g u`: from the input, one product and one sum (the
+        // form `y + g (u - y)` is three operations deep).
+        self.settle(self.keep * self.y + self.gain * u)
+    }
+
+    /// Keeps `y` as the state, flushed to zero below [`TINY`], and returns it
+    /// unflushed: the flush is off the path from the input to the output. A
+    /// state decaying to zero (the velocity of a still stage) would reach
+    /// subnormal numbers, on which arithmetic is many times slower; the value
+    /// returned is at least `(1 - g) TINY` or zero, far from them.
+    #[inline(always)]
+    fn settle(&mut self, y: f64) -> f64 {
+        self.y = if y.abs() < TINY { 0.0 } else { y };
+        y
     }
 
     /// Whether the filter has had its first sample.
@@ -94,6 +104,25 @@ impl LowPass {
     }
 }
 
+/// `q + lead v`, with `q` the low-pass `filter` of `u` and `v` the velocity
+/// estimate `slope` of `q`, both started, given `lead_gain = 1 + lead g / Ts`
+/// of `slope` (the kernel's compensation (15) with its lead): from `u`, four
+/// operations deep (the filter, then the estimate, then the lead: six). Both
+/// move as their `update_started`.
+#[inline(always)]
+pub(crate) fn lowpass_with_lead_started(
+    filter: &mut LowPass,
+    slope: &mut VelocityEstimator,
+    u: f64,
+    lead: f64,
+    lead_gain: f64,
+) -> f64 {
+    let q = filter.update_started(u);
+    let rest = slope.rest();
+    slope.update_started(q);
+    lead_gain * q + lead * rest
+}
+
 /// Velocity from a sampled signal: the backward difference `(u(k) - u(k-1)) / Ts`
 /// smoothed by a first-order low-pass at `cutoff_hz`. Its transfer function is
 /// `V(z) = g (z - 1) / (Ts (z - (1 - g)))`, which the loop analysis uses.
@@ -101,6 +130,8 @@ impl LowPass {
 pub struct VelocityEstimator {
     /// `1 / Ts`, so the step multiplies instead of dividing.
     inv_sample_time_s: f64,
+    /// `g / Ts`, precomputed: the estimate is `(1 - g) y - (g / Ts) u(k-1) + (g / Ts) u(k)`.
+    gain_per_ts: f64,
     lowpass: LowPass,
     last: f64,
     started: bool,
@@ -109,9 +140,11 @@ pub struct VelocityEstimator {
 impl VelocityEstimator {
     /// An estimator with the given cut-off and period.
     pub fn new(cutoff_hz: f64, sample_time_s: f64) -> Self {
+        let lowpass = LowPass::new(cutoff_hz, sample_time_s);
         Self {
             inv_sample_time_s: 1.0 / sample_time_s,
-            lowpass: LowPass::new(cutoff_hz, sample_time_s),
+            gain_per_ts: lowpass.gain / sample_time_s,
+            lowpass,
             last: 0.0,
             started: false,
         }
@@ -120,6 +153,9 @@ impl VelocityEstimator {
     /// Takes one sample, returns the velocity estimate (unit of the signal per s).
     #[inline]
     pub fn update(&mut self, u: f64) -> f64 {
+        if self.started() {
+            return self.update_started(u);
+        }
         let raw = if self.started { (u - self.last) * self.inv_sample_time_s } else { 0.0 };
         self.started = true;
         self.last = u;
@@ -138,9 +174,37 @@ impl VelocityEstimator {
     /// tests.
     #[inline(always)]
     pub(crate) fn update_started(&mut self, u: f64) -> f64 {
-        let raw = (u - self.last) * self.inv_sample_time_s;
+        // `(1 - g) y + (g / Ts) (u - u(k-1))`: a still signal adds exactly
+        // nothing, so the state decays to the flush (grouped as `rest() + (g /
+        // Ts) u` it would keep a rounding error of the size of an ulp of
+        // `(g / Ts) u` for ever).
+        let y = self.lowpass.keep * self.lowpass.y + self.gain_per_ts * (u - self.last);
         self.last = u;
-        self.lowpass.update_started(raw)
+        self.lowpass.settle(y)
+    }
+
+    /// The sliding variable `v + c u` with this sample's velocity estimate `v`
+    /// of an estimator that has had its first sample, given
+    /// `c_plus = c + g / Ts` ([`VelocityEstimator::gain_per_ts`]): one product
+    /// and one sum from `u` (the estimate and then `+ c u` are two sums deep).
+    /// The estimator moves as [`VelocityEstimator::update_started`].
+    #[inline(always)]
+    pub(crate) fn sigma_started(&mut self, u: f64, c_plus: f64) -> f64 {
+        let sigma = self.rest() + c_plus * u;
+        self.update_started(u);
+        sigma
+    }
+
+    /// The part of the estimate that the new sample does not enter,
+    /// `(1 - g) y - (g / Ts) u(k-1)`.
+    #[inline(always)]
+    fn rest(&self) -> f64 {
+        self.lowpass.keep * self.lowpass.y - self.gain_per_ts * self.last
+    }
+
+    /// `g / Ts`, the weight of the new sample in the estimate.
+    pub(crate) fn gain_per_ts(&self) -> f64 {
+        self.gain_per_ts
     }
 
     /// Whether the estimator has had its first sample.

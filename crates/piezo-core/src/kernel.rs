@@ -150,6 +150,9 @@ pub struct Kernel {
     compensation_filter: LowPass,
     compensation_slope: VelocityEstimator,
     compensation_lead_s: f64,
+    /// `1 + compensation_lead_s g / Ts` of `compensation_slope`
+    /// ([`crate::filter::lowpass_with_lead_started`]).
+    compensation_lead_gain: f64,
     model_matching_lag_s: f64,
     position: PositionController,
     force: ForceController,
@@ -255,6 +258,9 @@ impl Kernel {
             compensation_filter: LowPass::new(q_cutoff_hz, ts),
             compensation_slope: VelocityEstimator::new(filter.compensation_lead_cutoff_hz, ts),
             compensation_lead_s: filter.compensation_lead_s,
+            compensation_lead_gain: 1.0
+                + filter.compensation_lead_s
+                    * VelocityEstimator::new(filter.compensation_lead_cutoff_hz, ts).gain_per_ts(),
             model_matching_lag_s,
             position: PositionController::new(
                 params.controller,
@@ -664,14 +670,19 @@ impl Kernel {
 
         // Compensation (15): Q-filtered u_c with a lead on its slope and, in open
         // loop, the model matching of the setpoint's path (see `Kernel::new`).
-        let (q_u_c, q_slope) = if PRIMED {
-            let q = self.compensation_filter.update_started(obs.u_c_v);
-            (q, self.compensation_slope.update_started(q))
+        // Once both filters have started, the same arithmetic primed or not.
+        let u_comp = if PRIMED || (self.compensation_filter.started() && self.compensation_slope.started()) {
+            crate::filter::lowpass_with_lead_started(
+                &mut self.compensation_filter,
+                &mut self.compensation_slope,
+                obs.u_c_v,
+                self.compensation_lead_s,
+                self.compensation_lead_gain,
+            )
         } else {
             let q = self.compensation_filter.update(obs.u_c_v);
-            (q, self.compensation_slope.update(q))
+            q + self.compensation_lead_s * self.compensation_slope.update(q)
         };
-        let u_comp = q_u_c + self.compensation_lead_s * q_slope;
         let matching = if self.mode == Mode::OpenLoop { -self.model_matching_lag_s * setpoint.rate } else { 0.0 };
         let wanted = if self.compensation { ctr.v_ctr_v + u_comp + matching } else { ctr.v_ctr_v };
         let safe_v = self.params.limits.safe_voltage_v;

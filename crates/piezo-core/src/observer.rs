@@ -83,6 +83,8 @@ pub struct DisturbanceObserver {
     nominal: PlantParams,
     transformer_ratio_n_per_v: f64,
     c: f64,
+    /// `C + g / Ts` of the velocity estimator ([`VelocityEstimator::sigma_started`]).
+    c_plus: f64,
     law: IncrementalSmc,
     velocity: VelocityEstimator,
     state: Vector2<f64>,
@@ -102,6 +104,8 @@ struct Rebuild {
     voltage: f64,
     position: f64,
     ratio: f64,
+    /// `1 / ratio`, so that the prior's rewriting multiplies instead of dividing.
+    inv_ratio: f64,
 }
 
 /// Largest `|u_c|` the observer accumulates, in V (anti-windup bound).
@@ -119,6 +123,7 @@ impl DisturbanceObserver {
         velocity_cutoff_hz: f64,
     ) -> Self {
         let amp = AmplifiedMechanics::zoh(&nominal, amplifier_tau_s, sample_time_s);
+        let velocity = VelocityEstimator::new(velocity_cutoff_hz, sample_time_s);
         Self {
             mech: Mechanics::zoh(&nominal, sample_time_s),
             voltage_gain: Vector2::new(amp.phi[(0, 2)], amp.phi[(1, 2)]),
@@ -131,8 +136,9 @@ impl DisturbanceObserver {
             nominal,
             transformer_ratio_n_per_v: nominal.transformer_ratio_n_per_v,
             c: gains.c,
+            c_plus: gains.c + velocity.gain_per_ts(),
             law: IncrementalSmc::new(gains, sample_time_s, -U_C_LIMIT_V, U_C_LIMIT_V),
-            velocity: VelocityEstimator::new(velocity_cutoff_hz, sample_time_s),
+            velocity,
             state: Vector2::zeros(),
             started: false,
             rebuild: None,
@@ -158,11 +164,9 @@ impl DisturbanceObserver {
         let den = model.small_signal_den_f;
         let mut obs = Self::new(stiff, amplifier_tau_s, gains, sample_time_s, velocity_cutoff_hz);
         let t = nominal.transformer_ratio_n_per_v;
-        obs.rebuild = Some(Rebuild {
-            voltage: nominal.capacitance_f / den,
-            position: t / den,
-            ratio: stiff.transformer_ratio_n_per_v / t,
-        });
+        let ratio = stiff.transformer_ratio_n_per_v / t;
+        obs.rebuild =
+            Some(Rebuild { voltage: nominal.capacitance_f / den, position: t / den, ratio, inv_ratio: 1.0 / ratio });
         obs.transformer_ratio_n_per_v = t;
         obs
     }
@@ -222,6 +226,12 @@ impl DisturbanceObserver {
             self.law.reset_to(u0);
         }
         let e = x_m - self.state[0];
+        if self.velocity.started() && self.law.started() {
+            // The arithmetic of `update_started`.
+            let sigma = self.velocity.sigma_started(e, self.c_plus);
+            let u = self.law.update_started(sigma, -1.0);
+            return self.output(x_m, v_v, sigma, u);
+        }
         let sigma = self.velocity.update(e) + self.c * e;
         let u = self.law.update(sigma, -1.0);
         self.output(x_m, v_v, sigma, u)
@@ -234,7 +244,7 @@ impl DisturbanceObserver {
     pub(crate) fn update_started(&mut self, x_m: f64, v_v: f64, last_command_v: f64) -> ObserverOutput {
         self.predict(v_v, last_command_v);
         let e = x_m - self.state[0];
-        let sigma = self.velocity.update_started(e) + self.c * e;
+        let sigma = self.velocity.sigma_started(e, self.c_plus);
         let u = self.law.update_started(sigma, -1.0);
         self.output(x_m, v_v, sigma, u)
     }
@@ -247,11 +257,10 @@ impl DisturbanceObserver {
     /// The model over the period that just ended (see the module's "Timing").
     #[inline(always)]
     fn predict(&mut self, v_v: f64, last_command_v: f64) {
-        self.state = self.mech.phi * self.state
-            + self.voltage_gain * self.last_v
-            + self.command_gain * last_command_v
-            + self.delayed_command_gain * self.previous_command_v
-            - self.mech.gamma * self.model_u;
+        // Summed as a tree (two sums deep after the products, not four).
+        let inputs = (self.voltage_gain * self.last_v + self.command_gain * last_command_v)
+            + (self.delayed_command_gain * self.previous_command_v - self.mech.gamma * self.model_u);
+        self.state = self.mech.phi * self.state + inputs;
         self.last_v = v_v;
         self.previous_command_v = last_command_v;
     }
@@ -309,7 +318,9 @@ impl DisturbanceObserver {
     #[inline(always)]
     fn apply_prior(&mut self, mut out: ObserverOutput, x_m: f64, v_v: f64, prior_u_c_v: f64) -> ObserverOutput {
         let (prior, ratio) = match self.rebuild {
-            Some(r) => ((prior_u_c_v - r.voltage * v_v - r.position * x_m) / r.ratio, r.ratio),
+            // `/ ratio` as `* (1 / ratio)`: a division less on the chain from
+            // one period's u_c to the next period's model (within an ulp or so).
+            Some(r) => ((prior_u_c_v - r.voltage * v_v - r.position * x_m) * r.inv_ratio, r.ratio),
             None => (prior_u_c_v, 1.0),
         };
         // update() set model_u to the law's output and u_c to its rebuild.

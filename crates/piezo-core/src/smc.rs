@@ -20,6 +20,9 @@ pub struct IncrementalSmc {
     k_d: f64,
     /// `K_u / Ts`, precomputed (the step multiplies instead of dividing).
     k_per_ts: f64,
+    /// `K_u D + K_u / Ts`, precomputed: the increment is
+    /// `(K_u D + K_u / Ts) sigma(k) - (K_u / Ts) sigma(k-1)`.
+    k_sum: f64,
     u: f64,
     sigma_prev: f64,
     started: bool,
@@ -35,6 +38,7 @@ impl IncrementalSmc {
             gains,
             k_d: gains.k_u * gains.d,
             k_per_ts: gains.k_u / sample_time_s,
+            k_sum: gains.k_u * gains.d + gains.k_u / sample_time_s,
             u: 0.0,
             sigma_prev: 0.0,
             started: false,
@@ -64,6 +68,9 @@ impl IncrementalSmc {
     /// to the bounds.
     #[inline]
     pub fn update(&mut self, sigma: f64, sign: f64) -> f64 {
+        if self.started {
+            return self.update_started(sigma, sign);
+        }
         let du = self.increment(sigma);
         self.apply(sign * du)
     }
@@ -73,9 +80,12 @@ impl IncrementalSmc {
     /// the test.
     #[inline(always)]
     pub(crate) fn update_started(&mut self, sigma: f64, sign: f64) -> f64 {
-        let du = self.k_d * sigma + self.k_per_ts * (sigma - self.sigma_prev);
+        // u + sign (k_sum sigma - (K_u / Ts) sigma_prev), with the part that
+        // does not hang on sigma formed first: one product and one sum from sigma.
+        let base = self.u - sign * (self.k_per_ts * self.sigma_prev);
         self.sigma_prev = sigma;
-        self.apply(sign * du)
+        self.u = crate::filter::clamp(base + sign * (self.k_sum * sigma), self.u_min, self.u_max);
+        self.u
     }
 
     /// Adds `du` to the output, clamped to the bounds, and returns it.
@@ -102,6 +112,7 @@ impl IncrementalSmc {
         let ts = self.gains.k_u / self.k_per_ts;
         self.k_d = gains.k_u * gains.d;
         self.k_per_ts = gains.k_u / ts;
+        self.k_sum = self.k_d + self.k_per_ts;
         self.gains = gains;
         self.started = false;
     }
