@@ -27,40 +27,30 @@ pub(crate) fn div(a: Cx, b: Cx) -> Cx {
     Cx::new((a.re * b.re + a.im * b.im) * inv, (a.im * b.re - a.re * b.im) * inv)
 }
 
-/// Both parts of `z` finite.
-#[inline(always)]
-fn finite_cx(z: Cx) -> bool {
-    z.re.is_finite() && z.im.is_finite()
-}
-
 /// `Re(a b)`.
 #[inline(always)]
 fn re_mul(a: Cx, b: Cx) -> f64 {
     a.re * b.re - a.im * b.im
 }
 
-/// `exp(z)` for `|z| <= 0.25`: Taylor of degree 11 (relative error below 1e-17).
+/// `c0 + c1 z` for real `c0`, `c1`.
+#[inline(always)]
+fn lin(c0: f64, c1: f64, z: Cx) -> Cx {
+    Cx::new(c0 + c1 * z.re, c1 * z.im)
+}
+
+/// `exp(z)` for `|z| <= 0.25`: Taylor of degree 11 (relative error below 1e-17),
+/// by Estrin's scheme (the pairs `c_k + c_{k+1} z` combined by `z^2` and
+/// `z^4`): seven complex products, at most four in a chain, where Horner's rule
+/// takes eleven, all in a chain.
 #[inline(always)]
 fn cexp_small(z: Cx) -> Cx {
-    const INV_FACT: [f64; 11] = [
-        1.0,
-        1.0,
-        0.5,
-        1.0 / 6.0,
-        1.0 / 24.0,
-        1.0 / 120.0,
-        1.0 / 720.0,
-        1.0 / 5040.0,
-        1.0 / 40320.0,
-        1.0 / 362_880.0,
-        1.0 / 3_628_800.0,
-    ];
-    let mut e = Cx::new(1.0 / 39_916_800.0, 0.0);
-    for k in (0..11).rev() {
-        e = e.mul(z);
-        e.re += INV_FACT[k];
-    }
-    e
+    let z2 = z.mul(z);
+    let z4 = z2.mul(z2);
+    let q0 = lin(1.0, 1.0, z).add(lin(0.5, 1.0 / 6.0, z).mul(z2));
+    let q1 = lin(1.0 / 24.0, 1.0 / 120.0, z).add(lin(1.0 / 720.0, 1.0 / 5040.0, z).mul(z2));
+    let q2 = lin(1.0 / 40320.0, 1.0 / 362_880.0, z).add(lin(1.0 / 3_628_800.0, 1.0 / 39_916_800.0, z).mul(z2));
+    q0.add(q1.add(q2.mul(z4)).mul(z4))
 }
 
 /// `exp(z)` for `|z| <= 1`: [`cexp_small`] of `z / 4` squared twice.
@@ -71,15 +61,14 @@ pub(crate) fn cexp_unit(z: Cx) -> Cx {
     e.mul(e)
 }
 
-/// `exp(z)` for `|z| <= 1e-3`: Taylor of degree 6 (relative error below 2e-21).
+/// `exp(z)` for `|z| <= 1e-3`: Taylor of degree 6 (relative error below 2e-21),
+/// by Estrin's scheme as [`cexp_small`].
 #[inline(always)]
 pub(crate) fn cexp_tiny(z: Cx) -> Cx {
-    let mut e = Cx::new(1.0 / 720.0, 0.0);
-    for f in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-        e = e.mul(z);
-        e.re += f;
-    }
-    e
+    let z2 = z.mul(z);
+    let q0 = lin(1.0, 1.0, z).add(lin(0.5, 1.0 / 6.0, z).mul(z2));
+    let q1 = lin(1.0 / 24.0, 1.0 / 120.0, z).add(z2.scale(1.0 / 720.0));
+    q0.add(q1.mul(z2.mul(z2)))
 }
 
 /// `exp(z)` for any `z` with `Re z <= 0` or moderate: [`cexp_unit`] of
@@ -157,8 +146,11 @@ pub(crate) struct Oscillator {
     sigma: f64,
     /// `sigma^2`, in 1/s^2.
     sigma2: f64,
-    /// `2 m`, in kg (`P'(p) = 2 m p + c = i 2 m omega`).
-    two_m: f64,
+    /// `1 / (2 m)`, in 1/kg (`P'(p) = 2 m p + c = i 2 m omega`).
+    inv_two_m: f64,
+    /// `m lam^2` and `2 m lam`, in N/m and N s/m (`P(p - lam) = m lam^2 - i 2 m lam omega`).
+    m_lam2: f64,
+    two_m_lam: f64,
     /// `P(s) - k_e = m s^2 + c s` at `s = -lam`, `-2 lam` and `2 sigma`, in N/m.
     pol_lam: f64,
     pol_2lam: f64,
@@ -182,7 +174,9 @@ impl Oscillator {
             lam,
             sigma,
             sigma2: sigma * sigma,
-            two_m: 2.0 * m,
+            inv_two_m: 0.5 / m,
+            m_lam2: m * lam * lam,
+            two_m_lam: 2.0 * m * lam,
             pol_lam: pol(-lam),
             pol_2lam: pol(-2.0 * lam),
             pol_2sigma: pol(2.0 * sigma),
@@ -217,7 +211,6 @@ impl Closed {
         let om = libm::sqrt(om2);
         let inv_om = 1.0 / om;
         let pp = Cx::new(sigma, om);
-        let poly = |z: Cx| z.mul(z).scale(m).add(z.scale(c)).add(Cx::new(ke, 0.0));
         let dv = v - u;
         let g = tr - kappa * cap;
         let a0 = g * u - tr * vh0 + kappa * w0 - force;
@@ -238,12 +231,15 @@ impl Closed {
         let qa = q * 2.0 * u0 * ua * inv_pl;
         let qaa = q * ua * ua / (o.pol_2lam + ke);
         let qs = q * 0.5 * zu.norm_sqr() / (o.pol_2sigma + ke);
+        // `P` at `p - lam` and `2p` from `P(p) = 0` and `P'(p) = 2 m p + c =
+        // i 2 m omega`: `P(p - lam) = m lam^2 - lam P'(p)`, `P(2p) = -2 c p - 3 k_e`.
         let pl = Cx::new(sigma - lam, om);
-        let kpa = div(zu.scale(q * 2.0 * ua), poly(pl));
+        let kpa = div(zu.scale(q * 2.0 * ua), Cx::new(o.m_lam2, -o.two_m_lam * om));
         let p2 = pp.scale(2.0);
-        let k2p = div(zu.mul(zu).scale(q * 0.5), poly(p2));
-        // P'(p) = 2 m p + c = i 2 m omega.
-        let kres = div(zu.scale(q * 2.0 * u0), Cx::new(0.0, o.two_m * om));
+        let k2p = div(zu.mul(zu).scale(q * 0.5), Cx::new(-2.0 * c * sigma - 3.0 * ke, -2.0 * c * om));
+        // `K / P'(p) = -i K / (2 m omega)`.
+        let kr = zu.scale(q * 2.0 * u0 * o.inv_two_m * inv_om);
+        let kres = Cx::new(kr.im, -kr.re);
         let xq0 = qc + qa + qaa + qs + kpa.re + k2p.re;
         let xqd0 = -lam * qa - 2.0 * lam * qaa + 2.0 * sigma * qs + kpa.mul(pl).re + k2p.mul(p2).re + kres.re;
         let ah = -xq0;
@@ -283,12 +279,11 @@ impl Closed {
             d2p: r2p.mul(p2),
             dt: rt.mul(pp),
         };
-        let finite = (closed.c0 + closed.ca + closed.caa + closed.cs).is_finite()
-            && finite_cx(z)
-            && finite_cx(kpa)
-            && finite_cx(k2p)
-            && finite_cx(kres);
-        finite.then_some(closed)
+        // A NaN or an infinity in any coefficient makes the sum one: one test.
+        let sum = (closed.c0 + closed.ca + closed.caa + closed.cs)
+            + (z.re + z.im + kpa.re + kpa.im)
+            + (k2p.re + k2p.im + kres.re + kres.im);
+        sum.is_finite().then_some(closed)
     }
 
     /// `(x, x')` at `t`.

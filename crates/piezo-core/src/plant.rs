@@ -1050,7 +1050,7 @@ impl SimulatedRig {
                 // The jump of the branch's slope dv_h/dw at a reversal, bound
                 // by twice `1 / D + 1 / D'` (`D' = 2 (b + C) - D` the
                 // coefficient the other way), for the reversal's tolerance.
-                let d_back = 2.0 * (p.hysteresis.b_f + cap) - 1.0 / inv_d0;
+                let d_back = 2.0 * (p.hysteresis.b_f + cap) - branch.denominator_f();
                 let jump = 2.0 * (inv_d0 + 1.0 / d_back);
                 let settle =
                     if d_back > 0.0 && jump.is_finite() { REVERSAL_TOLERANCE_M * k_e / (tr * jump) } else { 0.0 };
@@ -1128,10 +1128,10 @@ impl SimulatedRig {
         // that turns the drive is evaluated when it was skipped, so the
         // bracket and all after it are the same as with every point evaluated.
         let m2 = cl.drive_curvature_bound(h);
-        let inv_dt = 1.0 / dt;
+        let inv_m2_dt = 1.0 / (m2 * dt);
         let skip = |g: f64, s: f64| {
             if g > 0.0 && m2 > 0.0 && m2.is_finite() {
-                (s + libm::sqrt(s * s + 2.0 * m2 * g)) / m2 * inv_dt
+                (s + libm::sqrt(s * s + 2.0 * m2 * g)) * inv_m2_dt
             } else {
                 0.0
             }
