@@ -1173,9 +1173,10 @@ impl SimulatedRig {
                     let start = if fresh {
                         0.5 * t1
                     } else {
-                        // (To 1e-5 of the grid step: Newton's method on the closed
-                        // form follows, and the cubic's own error is larger.)
-                        lo + dt * crossing_to(g_lo, s_lo, g1, s1, dt, 1.0e-5)
+                        // (To a tenth of the grid step: Newton's method on the
+                        // closed form follows; tighter, the cubic's further
+                        // steps cost more than they spare it.)
+                        lo + dt * crossing_to(g_lo, s_lo, g1, s1, dt, 0.1)
                     };
                     self.refine_reversal(cl, (lo, t1), start, (e, ea), dir, settle, h)
                 } else {
