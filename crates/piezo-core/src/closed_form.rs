@@ -117,10 +117,14 @@ pub(crate) struct Closed {
     kpa_d: Cx,
     k2p_d: Cx,
     // The drive: r = ra ea + raa ea^2 + rs |e|^2 + Re(rz e) + ea Re(rpa e)
-    // + Re(r2p e^2) + t Re(rt e), and its slope's coefficients.
+    // + Re(r2p e^2) + t Re(rt e), and its slope's coefficients (`da`, `daa`,
+    // `ds` those of the real modes: `-lam ra`, `-2 lam raa`, `2 sigma rs`).
     ra: f64,
     raa: f64,
     rs: f64,
+    da: f64,
+    daa: f64,
+    ds: f64,
     rz: Cx,
     rpa: Cx,
     r2p: Cx,
@@ -249,6 +253,9 @@ impl Closed {
         let zp = z.mul(pp);
         let kpa_d = kpa.mul(pl);
         let k2p_d = k2p.mul(p2);
+        let ra = -cap * lam * dv - tr * lam * ca;
+        let raa = -2.0 * tr * lam * caa;
+        let rs = 2.0 * tr * sigma * cs;
         let rz = zp.add(kres).scale(tr);
         let rpa = kpa_d.scale(tr);
         let r2p = k2p_d.scale(tr);
@@ -267,9 +274,12 @@ impl Closed {
             zp,
             kpa_d,
             k2p_d,
-            ra: -cap * lam * dv - tr * lam * ca,
-            raa: -2.0 * tr * lam * caa,
-            rs: 2.0 * tr * sigma * cs,
+            ra,
+            raa,
+            rs,
+            da: -lam * ra,
+            daa: -2.0 * lam * raa,
+            ds: 2.0 * sigma * rs,
             rz,
             rpa,
             r2p,
@@ -333,9 +343,8 @@ impl Closed {
             + (self.rs * es + re_mul(self.rz, e))
             + (ea * re_mul(self.rpa, e) + re_mul(self.r2p, e2))
             + t * re_mul(self.rt, e);
-        let lam = self.lam;
-        let d = (-lam * self.ra * ea - 2.0 * lam * self.raa * eaa)
-            + (2.0 * self.p.re * self.rs * es + re_mul(self.dz, e))
+        let d = (self.da * ea + self.daa * eaa)
+            + (self.ds * es + re_mul(self.dz, e))
             + (ea * re_mul(self.dpa, e) + re_mul(self.d2p, e2))
             + t * re_mul(self.dt, e);
         (r, d)
