@@ -15,7 +15,7 @@ use serde::Deserialize;
 
 use crate::controller::{ForceController, PositionController};
 use crate::discrete::{dc_group_delay_s, AmplifiedMechanics, Mechanics};
-use crate::duhem::{Duhem, HysteresisEstimator};
+use crate::duhem::{Duhem, DuhemError, HysteresisEstimator};
 use crate::filter::{clamp, LowPass, VelocityEstimator};
 use crate::learning::Learning;
 use crate::observer::{DisturbanceObserver, ObserverOutput};
@@ -590,32 +590,25 @@ impl Kernel {
             obs.u_c_v = s.u_c_v;
             obs.f_d_hat_n = s.f_d_hat_n;
         }
-        let (x_hys, hysteresis) = if PRIMED {
-            let x_hys = self.hysteresis_input.update_started(x);
-            (x_hys, self.hysteresis.update_started(v, x_hys))
-        } else {
-            let x_hys = self.hysteresis_input.update(x);
-            (x_hys, self.hysteresis.update(v, x_hys))
-        };
-        // The v_h estimate only feeds the force estimate: an ill-posed state is a
-        // fault in force mode; elsewhere the estimate holds and is flagged.
-        let (v_h, hysteresis_held) = match hysteresis {
-            Ok(v_h) => (v_h, false),
-            Err(e) if self.mode == Mode::Force => {
-                return self.safe(Fault::Model(e), Telemetry { observer: obs, ..Telemetry::default() });
+        // The v_h estimate (7) feeds the force estimate, which only the force
+        // law uses: in force mode it comes before that law (an ill-posed state
+        // is a fault); elsewhere it feeds the telemetry alone, holds on an
+        // ill-posed state (flagged), and comes after the command
+        // (`hysteresis_after_command`), so that its chain (a division) does not hold
+        // up the command's. The estimator depends on nothing else in the step,
+        // so the order changes no bit.
+        let t_n = self.params.nominal.transformer_ratio_n_per_v;
+        let partial = |(v_h, hysteresis_held): (f64, bool), learned_m: f64| {
+            let f_hys_hat_n = t_n * v_h;
+            Telemetry {
+                observer: obs,
+                v_h_hat_v: v_h,
+                f_hys_hat_n,
+                f_ext_hat_n: obs.f_d_hat_n - f_hys_hat_n,
+                hysteresis_held,
+                learned_m,
+                ..Telemetry::default()
             }
-            Err(_) => (self.hysteresis.hold(v, x_hys), true),
-        };
-        let f_hys_hat_n = self.params.nominal.transformer_ratio_n_per_v * v_h;
-        let f_ext_hat_n = obs.f_d_hat_n - f_hys_hat_n;
-        let partial = |learned_m: f64| Telemetry {
-            observer: obs,
-            v_h_hat_v: v_h,
-            f_hys_hat_n,
-            f_ext_hat_n,
-            hysteresis_held,
-            learned_m,
-            ..Telemetry::default()
         };
 
         // Controller.
@@ -647,25 +640,34 @@ impl Kernel {
                 let limit_m = self.params.limits.following_error_max_m;
                 // A commanded stop leaves the setpoint on purpose: not a fault.
                 if following > limit_m && self.state == State::Running {
-                    return self.safe(Fault::FollowingError { error_m: following, limit_m }, partial(learned_m));
+                    let h = self.hysteresis_after_command::<PRIMED>(x, v);
+                    return self.safe(Fault::FollowingError { error_m: following, limit_m }, partial(h, learned_m));
                 }
                 out
             }
             Mode::Force => {
+                let v_h = match self.advance_hysteresis::<PRIMED>(x, v).1 {
+                    Ok(v_h) => v_h,
+                    Err(e) => {
+                        return self.safe(Fault::Model(e), Telemetry { observer: obs, ..Telemetry::default() });
+                    }
+                };
+                let f_ext_hat_n = obs.f_d_hat_n - t_n * v_h;
                 let out = self.force.update(setpoint, f_ext_hat_n);
                 let limit_n = self.params.limits.force_error_max_n;
                 if out.error.abs() > limit_n && self.state == State::Running {
-                    return self.safe(Fault::ForceError { error_n: out.error.abs(), limit_n }, partial(learned_m));
+                    let h = (v_h, false);
+                    return self.safe(Fault::ForceError { error_n: out.error.abs(), limit_n }, partial(h, learned_m));
                 }
                 out
             }
         };
-        let telemetry = |limited: bool| Telemetry {
+        let telemetry = |h: (f64, bool), limited: bool| Telemetry {
             v_ctr_v: ctr.v_ctr_v,
             sigma_ctr: ctr.sigma,
             error: ctr.error,
             limited,
-            ..partial(learned_m)
+            ..partial(h, learned_m)
         };
 
         // Compensation (15): Q-filtered u_c with a lead on its slope and, in open
@@ -691,7 +693,8 @@ impl Kernel {
             _ => wanted,
         };
         if !lead.is_finite() {
-            return self.safe(Fault::NonFiniteCommand, telemetry(false));
+            let h = self.hysteresis_after_command::<PRIMED>(x, v);
+            return self.safe(Fault::NonFiniteCommand, telemetry(h, false));
         }
 
         // Limits: slew rate, then the amplifier range.
@@ -717,10 +720,41 @@ impl Kernel {
         if self.state == State::Stopping && (out - safe_v).abs() <= f64::EPSILON * 1e3 {
             self.state = State::Stopped;
         }
+        let h = self.hysteresis_after_command::<PRIMED>(x, v);
         if !PRIMED {
             self.primed = self.all_started();
         }
-        Output { voltage_v: out, state: self.state, telemetry: telemetry(limited) }
+        Output { voltage_v: out, state: self.state, telemetry: telemetry(h, limited) }
+    }
+
+    /// Advances the `v_h` estimator (7) on the voltage `v` and the position
+    /// `x` through its input filter; returns the filtered position and the
+    /// estimate or the estimator's error (its state unchanged).
+    #[inline(always)]
+    fn advance_hysteresis<const PRIMED: bool>(&mut self, x: f64, v: f64) -> (f64, Result<f64, DuhemError>) {
+        if PRIMED {
+            let x_hys = self.hysteresis_input.update_started(x);
+            (x_hys, self.hysteresis.update_started(v, x_hys))
+        } else {
+            let x_hys = self.hysteresis_input.update(x);
+            (x_hys, self.hysteresis.update(v, x_hys))
+        }
+    }
+
+    /// The period's `v_h` estimate and whether it held, once the command is
+    /// formed: in force mode the estimate the force law used (formed before
+    /// it, where an ill-posed state is a fault, so never held); in every other
+    /// mode the estimator advances now, and an ill-posed state holds the
+    /// estimate.
+    #[inline(always)]
+    fn hysteresis_after_command<const PRIMED: bool>(&mut self, x: f64, v: f64) -> (f64, bool) {
+        if self.mode == Mode::Force {
+            return (self.hysteresis.v_h(), false);
+        }
+        match self.advance_hysteresis::<PRIMED>(x, v) {
+            (_, Ok(v_h)) => (v_h, false),
+            (x_hys, Err(_)) => (self.hysteresis.hold(v, x_hys), true),
+        }
     }
 }
 
