@@ -1127,6 +1127,12 @@ def _held_out_texts(sim_text: str) -> List[str]:
     return out
 
 
+def _cost_ratio(cost: float, terms: int) -> str:
+    """A :func:`weighted_cost` over ``terms`` scenarios as the geometric-mean error ratio it
+    stands for (``"x 0.943"``), or ``"faults"`` where it is infinite."""
+    return f"x {math.exp(cost / terms):.3f}" if math.isfinite(cost) else "faults"
+
+
 def held_out_costs(
     ev: "_Evaluator", sim_text: str, reference: Mapping[str, Value], candidates: Sequence[Mapping[str, Value]]
 ) -> List[float]:
@@ -2298,7 +2304,7 @@ def _stage_2(
     rest = max(len(stiffened) + 1, budget - n)
     values, last = nominal, half
     terms = max(len(first), 1)
-    ratio = lambda cost: f"x {math.exp(cost / terms):.3f}" if math.isfinite(cost) else "faults"  # noqa: E731
+    ratio = lambda cost: _cost_ratio(cost, terms)  # noqa: E731
     # Half way: the nominal structure's result against the stiffened designs added to it, on the
     # held-out draws (the nominal result is biased low on the searched ones); the search goes on
     # with the stiffened observer from the best of them where one is better there.
@@ -2390,8 +2396,7 @@ def _lead_at_lag(
     res = _simulate_set(ev, sim_text, trial)
     was, now = held_out_costs(ev, sim_text, reference, [values, trial])
     terms = max(len(last), 1)
-    x = lambda cost: f"x {math.exp(cost / terms):.3f}" if math.isfinite(cost) else "faults"  # noqa: E731
-    ratio = f"weighted errors on held-out noise draws {x(now)} against {x(was)}"
+    ratio = f"weighted errors on held-out noise draws {_cost_ratio(now, terms)} against {_cost_ratio(was, terms)}"
     faults = res is None or any(r.fault is not None or not math.isfinite(r.error) for r in res.values())
     if not faults and now < was - 1e-3:
         return trial, res, f"{lag:.4g} s, the analysed lag (the search's {lead:.4g} s): {ratio}"
