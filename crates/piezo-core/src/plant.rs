@@ -233,6 +233,13 @@ fn crossing_to(r0: f64, d0: f64, r1: f64, d1: f64, len: f64, settle: f64) -> f64
     th
 }
 
+/// [`SimulatedRig::integrate_scheme`]'s scheme: [`Scheme::RungeKutta`].
+const SCHEME_RUNGE_KUTTA: u8 = 0;
+/// [`SimulatedRig::integrate_scheme`]'s scheme: [`Scheme::Taylor`].
+const SCHEME_TAYLOR: u8 = 1;
+/// [`SimulatedRig::integrate_scheme`]'s scheme: [`Scheme::Exponential`].
+const SCHEME_EXPONENTIAL: u8 = 2;
+
 /// A stretch of a control period: start `t` (s), length `h` (s),
 /// `r6 = exp(-h / (6 tau))` for the amplifier's exact solution at the nodes, and
 /// `force_until` (s): the latest time at which the prescribed force is sampled
@@ -1334,7 +1341,29 @@ impl SimulatedRig {
     /// shortened where the error estimates ask for it, each ending at a
     /// reversal of the hysteresis or a jump of the prescribed force that falls
     /// inside it (docs/simulator.md).
+    #[inline]
     fn integrate(
+        &self,
+        state: &mut PlantState,
+        current: &mut Option<Branch>,
+        work: &mut StepCount,
+        t0: f64,
+        length: f64,
+        u: f64,
+    ) -> Result<(), SimError> {
+        // One copy of the loop per scheme: each has only its own steps' code
+        // (the Taylor step's loop-invariant set-up, hoisted by the compiler,
+        // otherwise runs at every call whatever the scheme).
+        match self.params.simulator.scheme {
+            Scheme::RungeKutta => self.integrate_scheme::<SCHEME_RUNGE_KUTTA>(state, current, work, t0, length, u),
+            Scheme::Taylor => self.integrate_scheme::<SCHEME_TAYLOR>(state, current, work, t0, length, u),
+            Scheme::Exponential => self.integrate_scheme::<SCHEME_EXPONENTIAL>(state, current, work, t0, length, u),
+        }
+    }
+
+    /// [`SimulatedRig::integrate`] for the scheme `SCHEME` (one of
+    /// `SCHEME_RUNGE_KUTTA`, `SCHEME_TAYLOR`, `SCHEME_EXPONENTIAL`).
+    fn integrate_scheme<const SCHEME: u8>(
         &self,
         state: &mut PlantState,
         current: &mut Option<Branch>,
@@ -1352,11 +1381,11 @@ impl SimulatedRig {
         let mut h = work.next_step_s.min(h_max);
         let mut walk = Walk { state, current, work, t: t0, just_reversed: false, zero_reversals: 0 };
         let mut exact = false;
-        let mut taylor = self.params.simulator.scheme == Scheme::Taylor
+        let mut taylor = SCHEME == SCHEME_TAYLOR
             && !contact
             && (self.force_override.is_some() || !matches!(self.environment, ExternalForce::Prescribed { .. }));
         // The closed form takes a held force, not a ramp.
-        let mut exponential = self.params.simulator.scheme == Scheme::Exponential
+        let mut exponential = SCHEME == SCHEME_EXPONENTIAL
             && !contact
             && match self.force_override {
                 Some(f) => f.slope_n_per_s == 0.0,
