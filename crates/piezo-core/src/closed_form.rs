@@ -71,6 +71,36 @@ pub(crate) fn cexp_tiny(z: Cx) -> Cx {
     q0.add(q1.mul(z2.mul(z2)))
 }
 
+/// `exp(z) = e^{Re z} (cos Im z + i sin Im z)` for a grid step of the closed
+/// form (`|p dt| <= 1 / 2`): where `|Re z| < 0.1` and `|Im z| <= 0.5`, the real
+/// factor by its [5/5] Padé approximant ([`crate::plant::decay`], error below
+/// 1e-22) and the cosine and sine by their Taylor polynomials to `y^7` and
+/// `y^6` in `y = (Im z)^2` (the first terms left out below 2.3e-17); about
+/// half the operations of [`cexp_unit`]'s complex polynomial and squarings.
+/// Elsewhere [`cexp`].
+#[inline(always)]
+pub(crate) fn cexp_step(z: Cx) -> Cx {
+    if !(z.re.abs() < 0.1 && z.im.abs() <= 0.5) {
+        return cexp(z);
+    }
+    let th = z.im;
+    let y = th * th;
+    let c = 1.0
+        + y * (-1.0 / 2.0
+            + y * (1.0 / 24.0
+                + y * (-1.0 / 720.0
+                    + y * (1.0 / 40_320.0
+                        + y * (-1.0 / 3_628_800.0 + y * (1.0 / 479_001_600.0 + y * (-1.0 / 87_178_291_200.0)))))));
+    let sn = th
+        * (1.0
+            + y * (-1.0 / 6.0
+                + y * (1.0 / 120.0
+                    + y * (-1.0 / 5040.0
+                        + y * (1.0 / 362_880.0 + y * (-1.0 / 39_916_800.0 + y * (1.0 / 6_227_020_800.0)))))));
+    let m = crate::plant::decay(-z.re);
+    Cx::new(m * c, m * sn)
+}
+
 /// `exp(z)` for any `z` with `Re z <= 0` or moderate: [`cexp_unit`] of
 /// `z / 2^k` squared `k` times, `2^k >= |z|` (each squaring at most doubles
 /// the relative error); `libm` for a large argument.
@@ -334,6 +364,16 @@ impl Closed {
             + abs(self.rt) * (2.0 * libm::sqrt(p2) + p2 * h)
     }
 
+    /// The drive and its slope at the step's start: [`Closed::drive_and_slope`]
+    /// at `t = 0` (`e^{-lam t} = 1`, `e^{pt} = 1`) by its sums alone, the same
+    /// terms in the same order (so the same values for finite coefficients).
+    #[inline(always)]
+    pub fn drive_and_slope_at_start(&self) -> (f64, f64) {
+        let r = (self.ra + self.raa) + (self.rs + self.rz.re) + (self.rpa.re + self.r2p.re);
+        let d = (self.da + self.daa) + (self.ds + self.dz.re) + (self.dpa.re + self.d2p.re);
+        (r, d)
+    }
+
     /// The drive and its slope at `t`.
     #[inline(always)]
     pub fn drive_and_slope(&self, t: f64, ea: f64, e: Cx) -> (f64, f64) {
@@ -363,6 +403,14 @@ mod tests {
             let (c, s) = (m * libm::cos(im), m * libm::sin(im));
             let scale = m.max(1e-300);
             assert!((e.re - c).abs() <= 1e-13 * scale && (e.im - s).abs() <= 1e-13 * scale, "{re} {im}: {e:?}");
+        }
+        for &(re, im) in
+            &[(0.0, 0.0), (-0.003, 0.5), (-0.0999, -0.5), (0.05, 0.31), (-0.01, 1e-9), (-0.2, 0.4), (-0.01, 0.7)]
+        {
+            let e = cexp_step(Cx::new(re, im));
+            let m = libm::exp(re);
+            let (c, s) = (m * libm::cos(im), m * libm::sin(im));
+            assert!((e.re - c).abs() <= 4e-16 * m && (e.im - s).abs() <= 4e-16 * m, "step {re} {im}: {e:?}");
         }
         let t = cexp_tiny(Cx::new(-3e-4, 7e-4));
         let m = libm::exp(-3e-4);

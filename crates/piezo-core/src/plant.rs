@@ -311,7 +311,7 @@ fn inv_fifth_root(x: f64) -> f64 {
 /// usual sub-step against the amplifier lag; its error there is below 1e-22,
 /// so the result is exp(-x) to rounding), else `libm::exp`.
 #[inline(always)]
-fn decay(x: f64) -> f64 {
+pub(crate) fn decay(x: f64) -> f64 {
     if x < 0.1 {
         let x2 = x * x;
         let even = 1.0 + x2 * (1.0 / 9.0 + x2 * (1.0 / 1008.0));
@@ -1112,7 +1112,7 @@ impl SimulatedRig {
         just_reversed: bool,
         settle: f64,
     ) -> (f64, crate::closed_form::Cx, f64, bool) {
-        use crate::closed_form::{cexp_unit, Cx};
+        use crate::closed_form::{cexp_step, Cx};
         use core::ops::Mul;
         let lam = self.inv_tau;
         // Every 2 H / 3 (as the other schemes), and at most 1 / (2 |p|) and
@@ -1122,11 +1122,11 @@ impl SimulatedRig {
         let c = (h * rate).min(4096.0);
         let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
         let dt = h / n;
-        let ed = cexp_unit(cl.p.scale(dt));
+        let ed = cexp_step(cl.p.scale(dt));
         let ead = decay_long(lam * dt);
         let (mut e, mut ea) = (Cx::new(1.0, 0.0), 1.0);
         // The drive and its slope at the last grid point (against `dir`).
-        let (g0, s0) = cl.drive_and_slope(0.0, 1.0, e);
+        let (g0, s0) = cl.drive_and_slope_at_start();
         let (mut g_lo, mut s_lo) = (g0 * dir, s0 * dir);
         // Grid points where a bound on the drive's curvature proves the drive
         // positive from the last evaluated point (`g + s d - M2 d^2 / 2 > 0`
@@ -1220,7 +1220,7 @@ impl SimulatedRig {
         settle: f64,
         h: f64,
     ) -> (f64, crate::closed_form::Cx, f64) {
-        use crate::closed_form::{cexp_tiny, cexp_unit};
+        use crate::closed_form::{cexp_step, cexp_tiny};
         use core::ops::Mul;
         let lam = self.inv_tau;
         let p2 = cl.p.norm_sqr();
@@ -1237,7 +1237,7 @@ impl SimulatedRig {
                     eat *= decay(lam * d);
                 }
                 _ => {
-                    et = e.mul(cexp_unit(cl.p.scale(tt - lo)));
+                    et = e.mul(cexp_step(cl.p.scale(tt - lo)));
                     eat = ea * decay_long(lam * (tt - lo));
                 }
             }
