@@ -1099,7 +1099,8 @@ impl SimulatedRig {
     /// `floor`; right after a reversal, `just_reversed`, the next one), or at
     /// `h`. Returns that length, `e^{pt}` and `e^{-lam t}` there, and whether
     /// it is a reversal. The drive is checked on a grid at least every
-    /// `2 Ts / (3 substeps)`, `1 / (2 |p|)` and `tau / 2`; a reversal is
+    /// `1 / (2 |p|)` and `tau / 2` (the modes' rates; not the sub-steps'
+    /// `2 Ts / (3 substeps)`, which the closed form does not have); a reversal is
     /// located from the cubic through the drive and its slope at the bracket's
     /// ends ([`crossing`]), then by Newton's method on the closed form.
     #[inline(always)]
@@ -1115,10 +1116,13 @@ impl SimulatedRig {
         use crate::closed_form::{cexp_step, Cx};
         use core::ops::Mul;
         let lam = self.inv_tau;
-        // Every 2 H / 3 (as the other schemes), and at most 1 / (2 |p|) and
-        // tau / 2 apart (a drive's excursion past zero 0.85 / |p| long was
-        // missed at 1 / |p| on the noise to Nyquist of tests/accuracy.rs).
-        let rate = (2.0 * libm::sqrt(cl.p.norm_sqr()).max(lam)).max(1.5 / self.substep_s);
+        // At most 1 / (2 |p|) and tau / 2 apart (a drive's excursion past zero
+        // 0.85 / |p| long was missed at 1 / |p| on the noise to Nyquist of
+        // tests/accuracy.rs). Until 2026-12-25 also every 2 H / 3, as the
+        // other schemes, which set the grid on the reference rig (13
+        // sub-steps): the same results on the fine replay and the hard inputs
+        // without it.
+        let rate = 2.0 * libm::sqrt(cl.p.norm_sqr()).max(lam);
         let c = (h * rate).min(4096.0);
         let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
         let dt = h / n;
