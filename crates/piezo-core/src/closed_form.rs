@@ -170,7 +170,6 @@ pub(crate) struct Closed {
 /// `k_e`), computed once with the rig ([`Oscillator::new`]).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Oscillator {
-    pub mass: f64,
     pub damping: f64,
     pub stiffness: f64,
     pub tr: f64,
@@ -180,6 +179,8 @@ pub(crate) struct Oscillator {
     sigma: f64,
     /// `sigma^2`, in 1/s^2.
     sigma2: f64,
+    /// `1 / m`, in 1/kg.
+    inv_m: f64,
     /// `1 / (2 m)`, in 1/kg (`P'(p) = 2 m p + c = i 2 m omega`).
     inv_two_m: f64,
     /// `m lam^2` and `2 m lam`, in N/m and N s/m (`P(p - lam) = m lam^2 - i 2 m lam omega`).
@@ -200,7 +201,6 @@ impl Oscillator {
         let sigma = -0.5 * c / m;
         let pol = |x: f64| m * x * x + c * x;
         Self {
-            mass,
             damping,
             stiffness,
             tr,
@@ -208,6 +208,7 @@ impl Oscillator {
             lam,
             sigma,
             sigma2: sigma * sigma,
+            inv_m: 1.0 / m,
             inv_two_m: 0.5 / m,
             m_lam2: m * lam * lam,
             two_m_lam: 2.0 * m * lam,
@@ -234,12 +235,15 @@ impl Closed {
         force: f64,
         branch: (f64, f64, f64, f64),
     ) -> Option<Self> {
-        let Oscillator { mass: m, damping: c, stiffness: k, tr, cap, lam, sigma, .. } = *o;
+        let Oscillator { damping: c, stiffness: k, tr, cap, lam, sigma, .. } = *o;
         let (w0, vh0, inv_d, c2) = branch;
         let kappa = tr * inv_d;
         let ke = k + tr * kappa;
-        let om2 = ke / m - o.sigma2;
-        if om2.is_nan() || om2 <= 0.01 * ke / m {
+        // (By the reciprocal of `m`: the square root and `1 / omega`, on
+        // which most of the coefficients wait, start one division earlier.)
+        let ke_m = ke * o.inv_m;
+        let om2 = ke_m - o.sigma2;
+        if om2.is_nan() || om2 <= 0.01 * ke_m {
             return None;
         }
         let om = libm::sqrt(om2);
@@ -439,7 +443,7 @@ mod tests {
             let acc = (xp - 2.0 * x1 + xm) / (hd * hd);
             let vt = u + (v - u) * libm::exp(-o.lam * t);
             let rhs = (o.tr - kappa * o.cap) * vt - o.tr * vh0 + kappa * w0 - f;
-            let res = o.mass * acc + o.damping * v1 + ke * x1 - rhs;
+            let res = acc / o.inv_m + o.damping * v1 + ke * x1 - rhs;
             assert!(res.abs() < 1e-4 * rhs.abs().max(ke * x1.abs()), "t {t}: residual {res}");
         }
     }
