@@ -28,6 +28,11 @@ mod plain_rk4;
 /// commands against the fine solution (`examples/plain_rk4.rs`).
 const PLAIN_RK4_STEPS_1NM: u32 = 36;
 
+// The results are black-boxed by reference (`black_box(&out)`), in the
+// baseline as in the kernel's steps: the step writes its 144-byte `Output`
+// into the caller's slot either way, and `black_box(out)` by value added a
+// `memcpy` call of it per iteration (about 5-10 ns, docs/benchmarks.md,
+// "fifth pass"), which is the harness's cost, not the step's.
 fn benches(c: &mut Criterion) {
     let cfg = Config::default_config().expect("default config");
     let mech = Mechanics::zoh(&cfg.nominal, cfg.loop_.sample_time_s);
@@ -35,7 +40,7 @@ fn benches(c: &mut Criterion) {
     c.bench_function("baseline_nominal_model_update", |b| {
         b.iter(|| {
             s = mech.phi * s + mech.gamma * black_box(1.0);
-            black_box(s)
+            black_box(&s);
         })
     });
 
@@ -45,7 +50,8 @@ fn benches(c: &mut Criterion) {
         b.iter(|| {
             seq = seq.wrapping_add(1);
             let m = Measurement { sequence: seq, position_m: black_box(24e-6), force_n: 0.0, voltage_v: 50.0 };
-            black_box(k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 }))
+            let out = k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 });
+            black_box(&out);
         })
     });
 
@@ -61,7 +67,8 @@ fn benches(c: &mut Criterion) {
             i = i.wrapping_add(1);
             let x = positions[(i % 10_000) as usize];
             let m = Measurement { sequence: i, position_m: black_box(x), force_n: 0.0, voltage_v: 50.0 };
-            black_box(k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 }))
+            let out = k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 });
+            black_box(&out);
         })
     });
 

@@ -529,10 +529,12 @@ impl Kernel {
         if !all_finite(setpoint.value, setpoint.rate, setpoint.accel) {
             return self.safe(Fault::NonFiniteSetpoint, Telemetry::default());
         }
-        if self.primed {
-            self.run::<true>(measurement, setpoint)
+        if !self.primed {
+            self.run::<false, false>(measurement, setpoint)
+        } else if self.mode == Mode::Position && self.compensation {
+            self.run::<true, true>(measurement, setpoint)
         } else {
-            self.run::<false>(measurement, setpoint)
+            self.run::<true, false>(measurement, setpoint)
         }
     }
 
@@ -558,9 +560,18 @@ impl Kernel {
 
     /// The step after the checks. `PRIMED` (the kernel is `primed`): the
     /// filters, estimators and laws run without their start-up tests, the
-    /// same arithmetic as otherwise.
+    /// same arithmetic as otherwise. `POSITION_COMPENSATED` (only with
+    /// `PRIMED`; the kernel's mode is `Position` with compensation, both fixed
+    /// at construction): the same step with the mode's and the compensation's
+    /// tests resolved at compile time.
     #[inline(always)]
-    fn run<const PRIMED: bool>(&mut self, measurement: &Measurement, setpoint: &Setpoint) -> Output {
+    fn run<const PRIMED: bool, const POSITION_COMPENSATED: bool>(
+        &mut self,
+        measurement: &Measurement,
+        setpoint: &Setpoint,
+    ) -> Output {
+        let mode = if POSITION_COMPENSATED { Mode::Position } else { self.mode };
+        let compensation = POSITION_COMPENSATED || self.compensation;
         let x = measurement.position_m;
         let v = measurement.voltage_v;
         if !PRIMED && !self.started {
@@ -613,7 +624,7 @@ impl Kernel {
 
         // Controller.
         let mut learned_m = 0.0;
-        let ctr = match self.mode {
+        let ctr = match mode {
             Mode::OpenLoop => {
                 // The amplifier lags by tau: lead the (smooth, known) setpoint by it.
                 let v = setpoint.value + self.params.amplifier.time_constant_s * setpoint.rate;
@@ -627,7 +638,7 @@ impl Kernel {
                 }
                 let corrected = Setpoint { value: setpoint.value + learned_m, ..*setpoint };
                 let out = match &mut self.pid {
-                    Some(pid) if self.mode == Mode::PositionPid => {
+                    Some(pid) if mode == Mode::PositionPid => {
                         let p = pid.update(corrected.value, x);
                         let ff =
                             if self.position.feedforward() { self.position.feedforward_v(&corrected) } else { 0.0 };
@@ -640,7 +651,7 @@ impl Kernel {
                 let limit_m = self.params.limits.following_error_max_m;
                 // A commanded stop leaves the setpoint on purpose: not a fault.
                 if following > limit_m && self.state == State::Running {
-                    let h = self.hysteresis_after_command::<PRIMED>(x, v);
+                    let h = self.hysteresis_after_command::<PRIMED>(mode, x, v);
                     return self.safe(Fault::FollowingError { error_m: following, limit_m }, partial(h, learned_m));
                 }
                 out
@@ -685,15 +696,15 @@ impl Kernel {
             let q = self.compensation_filter.update(obs.u_c_v);
             q + self.compensation_lead_s * self.compensation_slope.update(q)
         };
-        let matching = if self.mode == Mode::OpenLoop { -self.model_matching_lag_s * setpoint.rate } else { 0.0 };
-        let wanted = if self.compensation { ctr.v_ctr_v + u_comp + matching } else { ctr.v_ctr_v };
+        let matching = if mode == Mode::OpenLoop { -self.model_matching_lag_s * setpoint.rate } else { 0.0 };
+        let wanted = if compensation { ctr.v_ctr_v + u_comp + matching } else { ctr.v_ctr_v };
         let safe_v = self.params.limits.safe_voltage_v;
         let lead = match self.state {
             State::Stopping | State::Stopped => safe_v,
             _ => wanted,
         };
         if !lead.is_finite() {
-            let h = self.hysteresis_after_command::<PRIMED>(x, v);
+            let h = self.hysteresis_after_command::<PRIMED>(mode, x, v);
             return self.safe(Fault::NonFiniteCommand, telemetry(h, false));
         }
 
@@ -705,7 +716,7 @@ impl Kernel {
         let limited = out != lead;
         if limited {
             // Anti-windup: what the limits removed is removed from the law too.
-            match self.mode {
+            match mode {
                 Mode::Position => self.position.unwind(lead - out),
                 Mode::PositionPid => {
                     if let Some(p) = &mut self.pid {
@@ -720,7 +731,7 @@ impl Kernel {
         if self.state == State::Stopping && (out - safe_v).abs() <= f64::EPSILON * 1e3 {
             self.state = State::Stopped;
         }
-        let h = self.hysteresis_after_command::<PRIMED>(x, v);
+        let h = self.hysteresis_after_command::<PRIMED>(mode, x, v);
         if !PRIMED {
             self.primed = self.all_started();
         }
@@ -747,8 +758,8 @@ impl Kernel {
     /// mode the estimator advances now, and an ill-posed state holds the
     /// estimate.
     #[inline(always)]
-    fn hysteresis_after_command<const PRIMED: bool>(&mut self, x: f64, v: f64) -> (f64, bool) {
-        if self.mode == Mode::Force {
+    fn hysteresis_after_command<const PRIMED: bool>(&mut self, mode: Mode, x: f64, v: f64) -> (f64, bool) {
+        if mode == Mode::Force {
             return (self.hysteresis.v_h(), false);
         }
         match self.advance_hysteresis::<PRIMED>(x, v) {
