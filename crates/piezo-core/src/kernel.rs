@@ -168,6 +168,9 @@ pub struct Kernel {
     /// one of them restarts): then the step runs them without their start-up
     /// tests ([`Kernel::run`]).
     primed: bool,
+    /// `mode == Position && compensation` (both fixed at construction): the
+    /// primed step runs `Kernel::run::<true, true>`.
+    position_compensated: bool,
     /// The measurements' accepted ranges `[position, force, voltage]` as
     /// `[min, max]` pairs ([`Kernel::check`]), each bound limited to the finite
     /// numbers, so that a reading inside them is finite and in range.
@@ -285,6 +288,7 @@ impl Kernel {
             stale_periods: 0,
             started: false,
             primed: false,
+            position_compensated: mode == Mode::Position && compensation,
             measurement_bounds,
             max_step_v: params.limits.slew_rate_v_per_s * ts,
         })
@@ -531,7 +535,7 @@ impl Kernel {
         }
         if !self.primed {
             self.run::<false, false>(measurement, setpoint)
-        } else if self.mode == Mode::Position && self.compensation {
+        } else if self.position_compensated {
             self.run::<true, true>(measurement, setpoint)
         } else {
             self.run::<true, false>(measurement, setpoint)
@@ -703,7 +707,10 @@ impl Kernel {
             State::Stopping | State::Stopped => safe_v,
             _ => wanted,
         };
-        if !lead.is_finite() {
+        // `lead - lead` is 0 for a finite `lead`, NaN otherwise (`is_finite`
+        // as one subtraction and one comparison, not an integer mask).
+        #[allow(clippy::eq_op)]
+        if lead - lead != 0.0 {
             let h = self.hysteresis_after_command::<PRIMED>(mode, x, v);
             return self.safe(Fault::NonFiniteCommand, telemetry(h, false));
         }
