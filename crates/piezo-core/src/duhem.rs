@@ -294,6 +294,8 @@ pub struct HysteresisEstimator {
     /// `[-alpha, alpha]`: alpha times the sign of a falling (index 0) and a
     /// rising (index 1) drive, exactly (a negation, not a product).
     alpha_by_direction: [f64; 2],
+    /// `0.5 alpha`, precomputed (the same product the increment formed first).
+    half_alpha: f64,
     v_h: f64,
     last_v: f64,
     last_x: f64,
@@ -314,6 +316,7 @@ impl HysteresisEstimator {
             bc,
             limit_f,
             alpha_by_direction: [-alpha, alpha],
+            half_alpha: 0.5 * alpha,
             v_h: 0.0,
             last_v: 0.0,
             last_x: 0.0,
@@ -373,7 +376,7 @@ impl HysteresisEstimator {
         let alpha = self.alpha_by_direction[1];
         let t = self.model.params.a_f * self.v_h - q;
         let den = if dr_c > 0.0 { self.bc + alpha * t } else { self.bc - alpha * t };
-        let num = den * den + (0.5 * alpha * dr_c.abs()) * (self.beta - den);
+        let num = den * den + (self.half_alpha * dr_c.abs()) * (self.beta - den);
         // den > limit and den2 = num / den > limit (den > 0).
         if !(den > self.limit_f && num > self.limit_f * den) {
             return self.increment_exact(dr_c, q);
