@@ -240,6 +240,26 @@ impl Duhem {
     /// below [`MIN_DENOMINATOR_FRACTION`] of `b + C`.
     #[inline]
     pub fn branch(&self, v_h: f64, w: f64, sign: f64) -> Result<Branch, DuhemError> {
+        self.branch_by::<false>(v_h, w, sign)
+    }
+
+    /// [`Duhem::branch`] with the series' coefficients formed from their
+    /// closed forms in `g = (a + C - D0) / D0` and `mu = alpha s`
+    /// (`c_n = mu^(n-1) P_n(g)`, 20 products and sums, no division by the
+    /// factorials): the same coefficients to rounding, not to the bit. For the
+    /// exponential scheme alone (the others keep [`Duhem::branch`]'s bits).
+    ///
+    /// # Errors
+    /// As [`Duhem::branch`].
+    #[inline]
+    pub fn branch_by_closed_series(&self, v_h: f64, w: f64, sign: f64) -> Result<Branch, DuhemError> {
+        self.branch_by::<true>(v_h, w, sign)
+    }
+
+    /// [`Duhem::branch`] (`CLOSED = false`) or
+    /// [`Duhem::branch_by_closed_series`] (`CLOSED = true`).
+    #[inline(always)]
+    fn branch_by<const CLOSED: bool>(&self, v_h: f64, w: f64, sign: f64) -> Result<Branch, DuhemError> {
         let p = &self.params;
         let beta = p.a_f + self.capacitance_f;
         let mu = p.alpha_per_v * sign;
@@ -250,9 +270,30 @@ impl Duhem {
             return Err(DuhemError::IllPosed { denominator_f: d0, limit_f: limit, v_h_v: v_h, q_c: q });
         }
         let inv_d0 = 1.0 / d0;
+        let g = (beta - d0) * inv_d0;
+        if CLOSED {
+            // The reversion below with r_n substituted: c2 = -mu g / 2,
+            // c3 = mu^2 g (1/6 + g/2), c4 = -mu^3 g (1/24 + 5 g / 12 + 5 g^2 / 8),
+            // c5 = mu^4 g (1/120 + 5 g / 24 + 7 g^2 / 8 + 7 g^3 / 8).
+            let gm = g * mu;
+            let gm2 = gm * mu;
+            let gm3 = gm2 * mu;
+            let gm4 = gm3 * mu;
+            return Ok(Branch {
+                w0: w,
+                v_h0: v_h,
+                d0,
+                inv_d0,
+                mu,
+                beta,
+                c2: -0.5 * gm,
+                c3: gm2 * (1.0 / 6.0 + 0.5 * g),
+                c4: gm3 * (-1.0 / 24.0 + g * (-5.0 / 12.0 + g * (-5.0 / 8.0))),
+                c5: gm4 * (1.0 / 120.0 + g * (5.0 / 24.0 + g * (7.0 / 8.0 + g * (7.0 / 8.0)))),
+            });
+        }
         // w - w0 = D0 z (1 + r2 z + r3 z^2 + ...), r_n = (beta - D0)/D0 (-mu)^(n-1) / n!,
         // inverted by the series reversion (Abramowitz & Stegun 3.6.25).
-        let g = (beta - d0) * inv_d0;
         let r2 = g * mu * 0.5;
         let r3 = -g * mu * mu / 6.0;
         let r4 = g * mu * mu * mu / 24.0;
@@ -660,6 +701,27 @@ mod tests {
         let m = rig();
         assert!(matches!(m.branch(0.0, 1.0, 1.0), Err(DuhemError::IllPosed { .. })));
         assert!(m.branch(0.0, 0.0, -1.0).is_ok());
+    }
+
+    #[test]
+    fn the_closed_series_is_the_reversion_to_rounding() {
+        let m = rig();
+        let mut worst = 0.0f64;
+        for &(v_h, w, sign) in
+            &[(0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (3.0, 2.0e-5, 1.0), (-5.0, -4.0e-5, -1.0), (12.0, 1.5e-4, -1.0)]
+        {
+            let (a, b) = (m.branch(v_h, w, sign).unwrap(), m.branch_by_closed_series(v_h, w, sign).unwrap());
+            assert_eq!((a.w0, a.v_h0, a.d0, a.inv_d0, a.mu, a.beta), (b.w0, b.v_h0, b.d0, b.inv_d0, b.mu, b.beta));
+            for (x, y) in [(a.c2, b.c2), (a.c3, b.c3), (a.c4, b.c4), (a.c5, b.c5)] {
+                worst = worst.max((x - y).abs() / x.abs().max(f64::MIN_POSITIVE));
+            }
+            let u = 4.0e-3 / a.c2.abs().max(f64::MIN_POSITIVE) * a.inv_d0.signum();
+            for t in [0.1, 0.5, 1.0] {
+                let wt = w + t * u / a.inv_d0;
+                assert!((a.v_h(wt) - b.v_h(wt)).abs() <= 1e-14 * (a.v_h(wt) - v_h).abs(), "{v_h} {w} {sign} {t}");
+            }
+        }
+        assert!(worst <= 1e-14, "{worst}");
     }
 
     #[test]

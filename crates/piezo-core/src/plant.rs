@@ -1306,13 +1306,14 @@ impl SimulatedRig {
     /// Accepts a step (a Taylor step or a Runge-Kutta sub-step) of length `len`
     /// that ends at `t_end` in `next`: stores it and counts it; at a reversal
     /// (`reversal`, the branch ran the way `dir`) opens the new branch the other
-    /// way and counts the reversals of zero length (shorter than `h_min`) in a
+    /// way (by the series' closed forms where `closed`, the exponential scheme) and counts the reversals of zero length (shorter than `h_min`) in a
     /// row.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn accept(
         &self,
         walk: &mut Walk<'_>,
+        closed: bool,
         next: PlantState,
         t_end: f64,
         len: f64,
@@ -1330,7 +1331,12 @@ impl SimulatedRig {
             walk.work.reversals += 1;
             let p = &self.params.plant;
             let w = p.capacitance_f * next.voltage_v + p.transformer_ratio_n_per_v * next.x_m;
-            *walk.current = Some(self.duhem.branch(next.v_h_v, w, -dir)?);
+            let branch = if closed {
+                self.duhem.branch_by_closed_series(next.v_h_v, w, -dir)
+            } else {
+                self.duhem.branch(next.v_h_v, w, -dir)
+            };
+            *walk.current = Some(branch?);
             walk.just_reversed = true;
             walk.zero_reversals = if len < h_min { walk.zero_reversals + 1 } else { 0 };
         } else {
@@ -1377,6 +1383,9 @@ impl SimulatedRig {
         u: f64,
     ) -> Result<(), SimError> {
         let contact = self.force_override.is_none() && matches!(self.environment, ExternalForce::Contact { .. });
+        // The exponential scheme's branches by the series' closed forms
+        // (`Duhem::branch_by_closed_series`); the others' as before, bit for bit.
+        let closed = SCHEME == SCHEME_EXPONENTIAL;
         let p = &self.params.plant;
         let (cap, tr) = (p.capacitance_f, p.transformer_ratio_n_per_v);
         let h_max = self.substep_s;
@@ -1433,7 +1442,12 @@ impl SimulatedRig {
             // right after a reversal the current one starts there.)
             if (exponential && !walk.just_reversed) || !matches!(walk.current, Some(b) if b.sign() == dir && b.near(w))
             {
-                *walk.current = Some(self.duhem.branch(s.v_h_v, w, dir)?);
+                let branch = if closed {
+                    self.duhem.branch_by_closed_series(s.v_h_v, w, dir)
+                } else {
+                    self.duhem.branch(s.v_h_v, w, dir)
+                };
+                *walk.current = Some(branch?);
             }
             let Some(branch) = walk.current.as_ref() else { return Err(SimError::NonFiniteState { time_s: t }) };
             // A Taylor step where it serves: no contact, no prescribed force of
@@ -1449,7 +1463,7 @@ impl SimulatedRig {
                         walk.work.rejected += 1;
                         continue;
                     }
-                    self.accept(&mut walk, step.state, t + h_t, h_t, reversal, dir, h_min)?;
+                    self.accept(&mut walk, closed, step.state, t + h_t, h_t, reversal, dir, h_min)?;
                     continue;
                 }
             }
@@ -1459,7 +1473,7 @@ impl SimulatedRig {
                 let just = walk.just_reversed;
                 if let Some((step, h_e, reversal)) = self.exponential_step(&s, branch, u, remaining, force, watch, just)
                 {
-                    self.accept(&mut walk, step.state, t + h_e, h_e, reversal, dir, h_min)?;
+                    self.accept(&mut walk, closed, step.state, t + h_e, h_e, reversal, dir, h_min)?;
                     continue;
                 }
                 // The closed form does not serve: Runge-Kutta sub-steps with
@@ -1508,7 +1522,7 @@ impl SimulatedRig {
                 walk.work.rejected += 1;
                 continue;
             }
-            self.accept(&mut walk, step.state, t_end, h_try, reversal, dir, h_min)?;
+            self.accept(&mut walk, closed, step.state, t_end, h_try, reversal, dir, h_min)?;
             if !reversal && h_try < h_max {
                 // Longer again as far as the estimate allows.
                 let grow = if err > 0.0 { 0.9 * inv_fifth_root(err) } else { 4.0 };
