@@ -511,6 +511,9 @@ pub struct SimulatedRig {
     inv_mass: f64,
     inv_omega: f64,
     drive_floor: f64,
+    /// `REVERSAL_TOLERANCE_M / (4 T (b + C))`, in m V / C^2 (the closed-form
+    /// step's reversal tolerance per `k_e D D'`).
+    settle_per: f64,
     substep_s: f64,
     r6: f64,
     taylor: TaylorConsts,
@@ -579,6 +582,8 @@ impl SimulatedRig {
             // 1e-9 of the drive of a full-range voltage change in one period.
             drive_floor: 1.0e-9 * p.capacitance_f * (params.amplifier.voltage_max_v - params.amplifier.voltage_min_v)
                 / params.sample_time_s,
+            settle_per: REVERSAL_TOLERANCE_M
+                / (4.0 * p.transformer_ratio_n_per_v * (p.hysteresis.b_f + p.capacitance_f)),
             substep_s,
             r6: libm::exp(-substep_s / (6.0 * params.amplifier.time_constant_s)),
             taylor: TaylorConsts::new(substep_s, params.amplifier.time_constant_s, &p),
@@ -1056,11 +1061,12 @@ impl SimulatedRig {
             Some((_, dir, floor)) => {
                 // The jump of the branch's slope dv_h/dw at a reversal, bound
                 // by twice `1 / D + 1 / D'` (`D' = 2 (b + C) - D` the
-                // coefficient the other way), for the reversal's tolerance.
-                let d_back = 2.0 * (p.hysteresis.b_f + cap) - branch.denominator_f();
-                let jump = 2.0 * (inv_d0 + 1.0 / d_back);
-                let settle =
-                    if d_back > 0.0 && jump.is_finite() { REVERSAL_TOLERANCE_M * k_e / (tr * jump) } else { 0.0 };
+                // coefficient the other way), for the reversal's tolerance
+                // `REVERSAL_TOLERANCE_M k_e / (T jump)`: with `D + D' = 2 (b + C)`
+                // that is `k_e D D'` times `settle_per`, no division.
+                let d0 = branch.denominator_f();
+                let d_back = 2.0 * (p.hysteresis.b_f + cap) - d0;
+                let settle = if d_back > 0.0 { self.settle_per * k_e * (d0 * d_back) } else { 0.0 };
                 let (h, e, ea, reversal) = self.closed_form_end(&cl, remaining, dir, floor, just_reversed, settle);
                 (h, Some((e, ea)), reversal)
             }
