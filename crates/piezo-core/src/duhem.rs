@@ -710,7 +710,10 @@ mod tests {
         for &(v_h, w, sign) in
             &[(0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (3.0, 2.0e-5, 1.0), (-5.0, -4.0e-5, -1.0), (12.0, 1.5e-4, -1.0)]
         {
-            let (a, b) = (m.branch(v_h, w, sign).unwrap(), m.branch_by_closed_series(v_h, w, sign).unwrap());
+            let (a, b) = (
+                m.branch(v_h, w, sign).expect("well-posed"),
+                m.branch_by_closed_series(v_h, w, sign).expect("well-posed"),
+            );
             assert_eq!((a.w0, a.v_h0, a.d0, a.inv_d0, a.mu, a.beta), (b.w0, b.v_h0, b.d0, b.inv_d0, b.mu, b.beta));
             for (x, y) in [(a.c2, b.c2), (a.c3, b.c3), (a.c4, b.c4), (a.c5, b.c5)] {
                 worst = worst.max((x - y).abs() / x.abs().max(f64::MIN_POSITIVE));
