@@ -179,7 +179,7 @@ def test_config_replace():
     # defaults=True: the settings in effect, each left-out key at its documented default.
     bare = cfg.replace({"simulator": None, "limits": None, "filter.velocity_cutoff_hz": None})
     full = bare.to_dict(defaults=True)
-    assert full["simulator"] == {"substeps": 13, "scheme": "runge_kutta"}
+    assert full["simulator"] == {"substeps": 13, "scheme": "exponential"}
     assert full["limits"]["slew_rate_v_per_s"] == 1.0e4 and full["filter"]["velocity_cutoff_hz"] == 2000.0
     assert full["filter"]["compensation_cutoff_hz"] == cfg.to_dict()["filter"]["compensation_cutoff_hz"]  # as written
     assert full["loop"]["delay_s"] == 0.0 and full["scenario"] == bare.to_dict()["scenario"]

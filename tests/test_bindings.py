@@ -22,37 +22,43 @@ def test_simulate_arrays(default_config):
         assert np.all(np.isfinite(a)), name
     settings = {"scenario", "mode", "compensation", "feedforward", "seed", "sample_time_s"}
     assert set(run) == set(piezo_smc.RECORD_FIELDS) | {"first_fault", "first_fault_time_s", "substeps"} | settings
-    # The simulator's work with the default scheme ("runge_kutta"): at least the configured
-    # sub-steps in every period, deterministic.
+    # The simulator's work with the default scheme ("exponential"): at least one step in every
+    # period and fewer than the Runge-Kutta scheme's sub-steps, deterministic.
+    assert default_config.to_dict()["simulator"]["scheme"] == "exponential"
     substeps = default_config.to_dict()["simulator"]["substeps"]
-    assert default_config.to_dict()["simulator"]["scheme"] == "runge_kutta"
-    assert isinstance(run["substeps"], int) and run["substeps"] >= n * substeps
+    assert isinstance(run["substeps"], int) and n <= run["substeps"] < n * substeps
     assert piezo_smc.simulate(default_config, E3)["substeps"] == run["substeps"]
     assert run["scenario"] == E3 and run["sample_time_s"] == default_config.sample_time_s
     assert run["first_fault"] is None and run["first_fault_time_s"] is None
     assert np.allclose(np.diff(run["time_s"]), default_config.sample_time_s)
 
 
-@pytest.mark.parametrize("scheme", ["taylor", "exponential"])
-def test_simulate_opt_in_schemes(default_config, scheme):
-    """`simulator.scheme = "taylor"` or `"exponential"`: their steps are longer than
-    `Ts / simulator.substeps` (docs/simulator.md), so at least one step a period and at most
-    the configured sub-steps and the reversals' splits (about two a period on e3), fewer than
-    the default scheme's; deterministic. Closing the loop turns the schemes' sub-nanometre
-    difference into tens of nanometres (docs/simulator.md, "Why not two closed-loop runs"),
-    so the closed loop's rms error is compared, within 10 % of the default scheme's."""
-    taylor = default_config.replace({"simulator.scheme": scheme})
-    assert taylor.to_dict()["simulator"]["scheme"] == scheme
-    assert taylor != default_config
-    n = taylor.scenario_info(E3)["periods"]
-    substeps = taylor.to_dict()["simulator"]["substeps"]
-    run = simulate(taylor, E3)
+@pytest.mark.parametrize("scheme", ["runge_kutta", "taylor"])
+def test_simulate_other_schemes(default_config, scheme):
+    """`simulator.scheme = "runge_kutta"` or `"taylor"` against the default `"exponential"`
+    (docs/simulator.md, "Schemes"): the Runge-Kutta scheme's longest sub-step is
+    `Ts / simulator.substeps`, so it takes at least the configured sub-steps a period; a Taylor
+    step is longer, at least one a period and at most the configured sub-steps and the
+    reversals' splits (about two a period on e3); the default's closed-form steps are the
+    fewest; deterministic. Closing the loop turns the schemes' sub-nanometre difference into
+    tens of nanometres (docs/simulator.md, "Why not two closed-loop runs"), so the closed loop's
+    rms error is compared, within 10 % of the default scheme's."""
+    other = default_config.replace({"simulator.scheme": scheme})
+    assert other.to_dict()["simulator"]["scheme"] == scheme
+    assert other != default_config
+    n = other.scenario_info(E3)["periods"]
+    substeps = other.to_dict()["simulator"]["substeps"]
+    run = simulate(other, E3)
     default = simulate(default_config, E3)
-    assert isinstance(run["substeps"], int) and n <= run["substeps"] <= n * (substeps + 3)
-    assert run["substeps"] < default["substeps"]
-    assert simulate(taylor, E3)["substeps"] == run["substeps"]
+    assert isinstance(run["substeps"], int)
+    if scheme == "runge_kutta":
+        assert run["substeps"] >= n * substeps
+    else:
+        assert n <= run["substeps"] <= n * (substeps + 3)
+    assert run["substeps"] > default["substeps"]
+    assert simulate(other, E3)["substeps"] == run["substeps"]
     assert np.all(np.isfinite(run["x_m"])) and run["first_fault"] is None
-    after = run["time_s"] >= taylor.scenario_info(E3)["metric_from_s"]
+    after = run["time_s"] >= other.scenario_info(E3)["metric_from_s"]
     rms = float(np.sqrt(np.mean((run["reference"] - run["x_m"])[after] ** 2)))
     rms_default = float(np.sqrt(np.mean((default["reference"] - default["x_m"])[after] ** 2)))
     assert abs(rms - rms_default) <= 0.1 * rms_default, (rms, rms_default)

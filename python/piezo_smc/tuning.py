@@ -34,6 +34,7 @@ to a stack's stroke and force range, so that they compare across stacks.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -1085,12 +1086,19 @@ def weighted_cost(res: Optional[Mapping[str, ScenarioResult]], base: Mapping[str
 SEARCH_SCHEMES = ("runge_kutta", "taylor")
 
 
+@functools.lru_cache(maxsize=None)
+def _default_scheme() -> str:
+    """The simulator's scheme where a configuration leaves ``simulator.scheme`` out (the
+    kernel's default, docs/config.md)."""
+    return str(Config.default().replace({"simulator.scheme": None}).to_dict(defaults=True)["simulator"]["scheme"])
+
+
 def _search_texts(text: str) -> Tuple[List[str], int]:
     """``text`` once for each of :data:`SEARCH_SCHEMES`: that scheme selected and, for the i-th,
     every scenario's noise seed (its ``seed``, default 1) + i (modulo 2**64); and the index of the configured
     scheme's text (0 where the configured scheme is not one of them)."""
     data = tomllib.loads(text)
-    configured = data.get("simulator", {}).get("scheme", "runge_kutta")
+    configured = data.get("simulator", {}).get("scheme", _default_scheme())
     texts = []
     for i, scheme in enumerate(SEARCH_SCHEMES):
         values: Dict[str, Value] = {} if scheme == configured else {"simulator.scheme": f'"{scheme}"'}

@@ -104,7 +104,8 @@ fn plant(c: &mut Criterion) {
             black_box(p.y[0])
         })
     });
-    // The simulator with each scheme (the default, `runge_kutta`, unsuffixed).
+    // The simulator with each scheme (`runge_kutta`, the default until 2026-12-25,
+    // unsuffixed; `exponential` is the default now).
     for (name, scheme) in [
         ("simulator_period_e3_open_loop", Scheme::RungeKutta),
         ("simulator_period_e3_open_loop_taylor", Scheme::Taylor),

@@ -554,7 +554,7 @@ pub struct SimulatorParams {
 
 impl Default for SimulatorParams {
     fn default() -> Self {
-        Self { substeps: DEFAULT_SUBSTEPS, scheme: Scheme::RungeKutta }
+        Self { substeps: DEFAULT_SUBSTEPS, scheme: Scheme::Exponential }
     }
 }
 
@@ -563,19 +563,19 @@ impl Default for SimulatorParams {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 #[cfg_attr(feature = "serde", derive(Deserialize, Serialize), serde(rename_all = "snake_case"))]
 pub enum Scheme {
-    /// `"runge_kutta"` (the default): Butcher's sixth-order Runge-Kutta
-    /// sub-steps of at most `Ts / substeps` everywhere.
-    #[default]
+    /// `"runge_kutta"`: Butcher's sixth-order Runge-Kutta sub-steps of at
+    /// most `Ts / substeps` everywhere.
     RungeKutta,
     /// `"taylor"`: between reversals, without a contact or a prescribed force of
     /// the environment, Taylor steps of the position as long as their estimate
     /// allows; the Runge-Kutta sub-steps elsewhere.
     Taylor,
-    /// `"exponential"`: between reversals, without a contact, a prescribed
+    /// `"exponential"` (the default): between reversals, without a contact, a prescribed
     /// force of the environment or a force ramp, one closed-form step of the
     /// mechanics on the branch to second order per segment between reversals
     /// (as long as the branch's estimate allows); the Runge-Kutta sub-steps
     /// elsewhere.
+    #[default]
     Exponential,
 }
 

@@ -18,9 +18,15 @@
 //! * the hysteresis is not integrated in time: (7) is rate-independent, so along
 //!   a motion of one direction `v_h` is a function of the charge drive
 //!   `w = C v + T x` alone, which [`crate::duhem::Branch`] evaluates to rounding;
+//! * with `simulator.scheme = "exponential"` (the default,
+//!   [`crate::params::Scheme`]) the mechanics take one closed-form step per
+//!   segment between reversals where there is no contact, no prescribed force
+//!   of the environment and no force ramp (the linear part solved exactly, the
+//!   branch to second order; `closed_form.rs`, docs/simulator.md), and the Runge-Kutta
+//!   sub-steps below elsewhere;
 //! * the mechanics take one step of Butcher's seven-stage sixth-order
 //!   Runge-Kutta method per sub-step, with `v_h(w)` inside (`simulator.scheme =
-//!   "runge_kutta"`, the default); with `simulator.scheme = "taylor"`
+//!   "runge_kutta"`); with `simulator.scheme = "taylor"`
 //!   ([`crate::params::Scheme`]) they take Taylor steps between reversals where
 //!   there is no contact and no prescribed force of the environment: the
 //!   position's Taylor polynomial from the recurrence of the mechanics on the

@@ -6,8 +6,9 @@
 //! for its direction) at 1280 steps per period, every reversal of the drive
 //! located by bisection, every jump of the force stepped to. Required: within
 //! 1 nm of position at every period, and "ill-posed" only where the fine
-//! solution is ill-posed too (docs/simulator.md). Both schemes of the
-//! simulator (`simulator.scheme`, "runge_kutta" and "taylor") are checked.
+//! solution is ill-posed too (docs/simulator.md). Every scheme of the
+//! simulator (`simulator.scheme`: "exponential", the default, "runge_kutta"
+//! and "taylor") is checked.
 
 #![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
 
