@@ -5,7 +5,7 @@
 //! the largest position difference at the period starts is printed, with the
 //! simulator's wall time per period (docs/simulator.md, "Accuracy").
 //! `cargo run --release -p piezo-core --example fine_replay -- [n] [substeps] [scheme]`
-//! (`scheme`: `runge_kutta`, the default, `taylor` or `exponential`; `simulator.scheme`)
+//! (`scheme`: `exponential`, the default configuration's, `runge_kutta` or `taylor`; `simulator.scheme`)
 use std::time::Instant;
 
 use piezo_core::config::Config;

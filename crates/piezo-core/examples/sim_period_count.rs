@@ -4,7 +4,7 @@
 //! `valgrind --tool=callgrind --toggle-collect='*advance_count*'` (simulator) or
 //! `--toggle-collect='*plain_count*'` (baseline): per simulated period, the
 //! count divided by the periods printed. The simulator runs with the scheme
-//! given (`runge_kutta`, the default, `taylor` or `exponential`; `simulator.scheme`) on the
+//! given (`exponential`, the default configuration's, `runge_kutta` or `taylor`; `simulator.scheme`) on the
 //! commands of the default configuration's closed loop.
 //! `cargo run --release -p piezo-core --example sim_period_count -- [scenario] [repeats] [scheme]`
 use piezo_core::config::Config;
@@ -22,11 +22,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = Config::default_config()?;
     let name = std::env::args().nth(1).unwrap_or_else(|| "e3_closed_loop_compensated".into());
     let repeats: usize = std::env::args().nth(2).map(|s| s.parse()).transpose()?.unwrap_or(1);
-    let scheme = std::env::args().nth(3).unwrap_or_else(|| "runge_kutta".into());
-    let scheme = Scheme::from_name(&scheme).ok_or("scheme: expected `runge_kutta`, `taylor` or `exponential`")?;
     let sc = cfg.scenario(&name)?.scenario();
     let mut rig = cfg.rig_params();
-    rig.simulator.scheme = scheme;
+    if let Some(scheme) = std::env::args().nth(3) {
+        rig.simulator.scheme =
+            Scheme::from_name(&scheme).ok_or("scheme: expected `exponential`, `runge_kutta` or `taylor`")?;
+    }
+    let scheme = rig.simulator.scheme;
     let mut commands = Vec::new();
     piezo_core::scenario::run(cfg.rig_params(), cfg.kernel_params(), &sc, |r| commands.push(r.voltage_command_v))?;
     let (mut x, mut y) = (0.0, 0.0);

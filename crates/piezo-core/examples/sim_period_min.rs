@@ -1,5 +1,5 @@
 //! Wall time per simulated e3 period on a shared machine: e3's commands replayed
-//! open loop in chunks of 100 periods through `scheme = "exponential"`, the default
+//! open loop in chunks of 100 periods through `scheme = "exponential"` (the default),
 //! `runge_kutta` and the plain RK4 baseline (36 steps a period), one after another
 //! in each of `passes` passes; each chunk's fastest pass is kept and the minima
 //! summed. A chunk takes about 0.1-0.2 ms, so most are timed at least once without

@@ -1,7 +1,7 @@
 //! Work of the simulator's error control per period on a scenario of the default
 //! configuration (closed loop): sub-steps taken, redone, reversals.
 //! `cargo run --release -p piezo-core --example steps -- [scenario] [substeps] [scheme]`
-//! (`scheme`: `runge_kutta`, the default, `taylor` or `exponential`; `simulator.scheme`)
+//! (`scheme`: `exponential`, the default configuration's, `runge_kutta` or `taylor`; `simulator.scheme`)
 use piezo_core::config::Config;
 use piezo_core::reference::Signal;
 use piezo_core::Simulation;
