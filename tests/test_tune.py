@@ -231,11 +231,14 @@ def test_tuned_stacks_keep_the_margins_and_run_without_a_fault(name):
     text = short(_spread_stack(name), 0.3)
     tuned, report = tuning.tune_toml(text, max_evaluations=2)
     cfg = _check_tuned(tuned, report)
-    # The simulated work stage 2 measured (the configured scheme's): with the Runge-Kutta scheme
-    # at least the configured sub-steps in every period (its longest sub-step is Ts / substeps);
-    # the Taylor scheme steps from reversal to reversal (docs/simulator.md), at least once a period.
+    # The simulated work stage 2 measured (the configured scheme's runs, or runge_kutta's where
+    # the configured scheme is not one of SEARCH_SCHEMES, as the default exponential): with the
+    # Runge-Kutta scheme at least the configured sub-steps in every period (its longest sub-step
+    # is Ts / substeps); the Taylor scheme steps from reversal to reversal (docs/simulator.md), at
+    # least once a period.
     sim = cfg.to_dict()["simulator"]
-    least = sim["substeps"] if sim.get("scheme", "runge_kutta") == "runge_kutta" else 1
+    _, primary = tuning._search_texts(tuned)
+    least = sim["substeps"] if tuning.SEARCH_SCHEMES[primary] == "runge_kutta" else 1
     assert report.substeps_per_period >= least
 
 
@@ -246,7 +249,7 @@ def test_stage_2_does_not_depend_on_the_configured_scheme():
     # to the last digit (a search on one scheme's errors takes another path with the other).
     text = short(_spread_stack("soft-5kHz"), 0.3)
     designs = []
-    for scheme in tuning.SEARCH_SCHEMES:
+    for scheme in tuning.SEARCH_SCHEMES + ("exponential",):  # the default, not searched
         tuned, report = tuning.tune_toml(
             tuning.set_values(text, {"simulator.scheme": f'"{scheme}"'}), max_evaluations=6
         )
@@ -256,18 +259,20 @@ def test_stage_2_does_not_depend_on_the_configured_scheme():
         values = {k: data[t].get(n) for k in keys for t, _, n in [k.rpartition(".")] if t in data}
         designs.append((values, report.stage1_errors, report.stage2_errors))
     assert designs[0][1] and designs[0][2]
-    assert designs[0] == designs[1]
+    assert designs[0] == designs[1] == designs[2]
 
 
 def test_stage_2_runs_the_second_scheme_at_the_next_noise_seed():
     # Each candidate runs under each of SEARCH_SCHEMES, the i-th at every scenario's seed + i
     # (docs/tuning.md, "Two noise seeds"); the configured scheme's run is the one whose
-    # sub-steps are reported, whichever it is.
+    # sub-steps are reported, or the first's where the configured scheme is not one of them (the
+    # default exponential), and every text names its scheme.
     base = tuning.set_values(ps.DEFAULT_CONFIG_TOML, {"scenario.e3_closed_loop_compensated.seed": 2**64 - 1})
-    for configured in tuning.SEARCH_SCHEMES:
+    for configured in tuning.SEARCH_SCHEMES + ("exponential",):
         text = tuning.set_values(base, {"simulator.scheme": f'"{configured}"'})
         texts, primary = tuning._search_texts(text)
-        assert tuning.SEARCH_SCHEMES[primary] == configured
+        searched = configured in tuning.SEARCH_SCHEMES
+        assert tuning.SEARCH_SCHEMES[primary] == (configured if searched else tuning.SEARCH_SCHEMES[0])
         assert len(texts) == len(tuning.SEARCH_SCHEMES)
         for i, (t, scheme) in enumerate(zip(texts, tuning.SEARCH_SCHEMES)):
             cfg = ps.Config.from_toml(t)  # valid, the seed's wrap included
@@ -291,7 +296,8 @@ def test_held_out_draws_are_none_of_the_searched_ones():
         for u in texts:
             data = tuning.tomllib.loads(u)
             for name, sc in data["scenario"].items():
-                out.setdefault(name, set()).add((data["simulator"].get("scheme", "runge_kutta"), sc.get("seed", 1)))
+                scheme = data.get("simulator", {}).get("scheme", tuning._default_scheme())
+                out.setdefault(name, set()).add((scheme, sc.get("seed", 1)))
         return out
 
     searched = draws(text)
@@ -372,7 +378,7 @@ def reference_rig():
 
 
 #: The noise seeds the tuned reference rig is compared with the default at: the errors vary by up to
-#: 10 % from seed to seed (e2's max error 38.6-43.2 nm for the default at seeds 1-6), and the
+#: 10 % from seed to seed (e2's max error 37.6-40.5 nm for the default at seeds 1-6), and the
 #: closed loops turn a change of the last bits into another trajectory (docs/tuning.md, "The
 #: simulation's noise floor"), so one seed's ratio says little.
 COMPARED_SEEDS = (1, 2, 3)

@@ -131,8 +131,8 @@ def simulate(
 
     Returns one numpy array per record field (float64; ``fault_code`` uint16)
     plus ``first_fault`` (str or None), ``first_fault_time_s`` (float or None),
-    ``substeps`` (int: the simulator's steps over the run, Taylor steps and Runge-Kutta
-    sub-steps, accepted and redone; its deterministic work), ``scenario``, ``mode``, ``compensation``,
+    ``substeps`` (int: the simulator's steps over the run, closed-form, Taylor and
+    Runge-Kutta steps, accepted and redone; its deterministic work), ``scenario``, ``mode``, ``compensation``,
     ``feedforward``, ``seed`` and ``sample_time_s``.
     """
 

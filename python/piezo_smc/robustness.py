@@ -13,7 +13,7 @@ Two studies, each with one name:
 Per scenario the spread reports ``{"metric", "nominal", "p50", "p95", "max", "ill_posed",
 "failures", "failed"}`` (docs/robustness.md). ``ill_posed`` counts the draws whose own Duhem
 model (7) has no solution on that scenario's excitation, confirmed at
-``FINE_SUBSTEPS_FACTOR`` times finer simulator sub-steps: a property of the drawn model
+``FINE_SUBSTEPS_FACTOR`` times finer Runge-Kutta sub-steps: a property of the drawn model
 (paper-notes note 10), not of the controller or the integrator. ``failures`` counts every
 other run that faults or cannot be simulated; ``failed`` names each with its parameters and
 the reason. A failing draw never stops the sweep.
@@ -91,13 +91,16 @@ def evaluate(
     """Runs scenario ``name`` on each ``(index, rig)`` of ``draws``; returns one
     ``{"draw", "status", ...}`` per draw: status ``"ok"`` with ``metric`` and
     ``value``, ``"ill_posed"`` or ``"failed"`` with ``reason``. Ill-posed runs are
-    rerun at ``FINE_SUBSTEPS_FACTOR`` times finer sub-steps to confirm them."""
+    rerun at ``FINE_SUBSTEPS_FACTOR`` times finer Runge-Kutta sub-steps
+    (``simulator.scheme = "runge_kutta"``) to confirm them."""
     rigs = [r for _, r in draws]
     results = simulate_rigs(config, name, rigs, threads=threads)
     substeps = rig_parameters(config)["simulator.substeps"]
     suspects = [i for i, r in enumerate(results) if r["error"] is not None and r["ill_posed"]]
+    # Confirmed on the Runge-Kutta sub-steps: under the closed-form steps of the default
+    # ``exponential`` scheme the sub-steps set only the reversal grid (docs/simulator.md).
     fine = simulate_rigs(
-        config,
+        config.replace({"simulator.scheme": "runge_kutta"}) if suspects else config,
         name,
         [dict(rigs[i], **{"simulator.substeps": substeps * FINE_SUBSTEPS_FACTOR}) for i in suspects],
         threads=threads,

@@ -1227,7 +1227,8 @@ def run_with_schemes(
 ) -> Optional[Dict[str, ScenarioResult]]:
     """The scenarios ``names`` (default: all) of ``text`` with ``values``, run with each of
     :data:`SEARCH_SCHEMES`, combined (:func:`_combined`; the sub-steps reported are the configured
-    scheme's); None where the configuration refuses the values."""
+    scheme's, or the first's where it is not one of them, as the default ``exponential``); None
+    where the configuration refuses the values."""
     # Each run (a scenario under a scheme) is independent and deterministic: they run on a
     # thread per core (simulate releases the GIL), and the results are the same as one after
     # the other, in the same order.
@@ -2074,8 +2075,10 @@ WORK_EVALUATIONS_MIN = 4
 
 def substeps_per_period(cfg: Config, results: Mapping[str, ScenarioResult], work: bool = False) -> float:
     """The simulator's sub-steps per control period over a scenario set's runs (deterministic:
-    the simulation is): the configured scheme's, or with ``work`` those of every run behind the
-    results (stage 2 runs each of :data:`SEARCH_SCHEMES`)."""
+    the simulation is): the configured scheme's (the first of :data:`SEARCH_SCHEMES`' where it is
+    not one of them, as the default ``exponential``: the budgets are counted in Runge-Kutta
+    sub-steps), or with ``work`` those of every run behind the results (stage 2 runs each of
+    :data:`SEARCH_SCHEMES`)."""
     periods = sum(int(cfg.scenario_info(n)["periods"]) for n in results)
     return sum(r.work if work else r.substeps for r in results.values()) / max(periods, 1)
 

@@ -4,9 +4,9 @@
 //! plant alone a plain classical RK4 of the same plant (`baseline/plain_rk4.rs`)
 //! at the steps per period it needs for 1 nm on e3's commands
 //! (`cargo run --release -p piezo-core --example plain_rk4`), beside the
-//! simulator replaying the same commands, with its default scheme
-//! (`simulator_period_e3_open_loop`) and with `simulator.scheme = "taylor"`
-//! (`simulator_period_e3_open_loop_taylor`).
+//! simulator replaying the same commands with each `simulator.scheme`:
+//! `runge_kutta` (`simulator_period_e3_open_loop`), `taylor` (`..._taylor`)
+//! and `exponential`, the default (`..._exponential`).
 //! `cargo bench -p piezo-core`
 
 #![allow(missing_docs)]

@@ -1,8 +1,12 @@
 //! Simulator convergence on every scenario of the default configuration: the
 //! commands of each closed-loop run are replayed open-loop with `n` and `16 n`
 //! sub-steps, and the largest position difference is printed (docs/simulator.md).
-//! `cargo run --release -p piezo-core --example convergence -- [n ...]`
+//! The configuration's scheme unless `SCHEME` names another: under the default
+//! `exponential` the sub-steps set only the reversal grid and the Runge-Kutta
+//! fallback, so `SCHEME=runge_kutta` is the study of the sub-steps themselves.
+//! `[SCHEME=name] cargo run --release -p piezo-core --example convergence -- [n ...]`
 use piezo_core::config::Config;
+use piezo_core::params::Scheme;
 use piezo_core::scenario::{replay, run};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -12,6 +16,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for (name, sc) in &cfg.scenario {
             let s = sc.scenario();
             let mut rig = cfg.rig_params();
+            if let Ok(name) = std::env::var("SCHEME") {
+                rig.simulator.scheme =
+                    Scheme::from_name(&name).ok_or("SCHEME: expected `exponential`, `runge_kutta` or `taylor`")?;
+            }
             rig.simulator.substeps = n;
             let mut commands = Vec::new();
             run(rig, cfg.kernel_params(), &s, |r| commands.push(r.voltage_command_v))?;

@@ -47,9 +47,10 @@
 //! as its estimate allows, and hands the span to Runge-Kutta sub-steps with the
 //! exact branch where the branch's estimate exceeds [`STEP_TOLERANCE_M`]
 //! (docs/simulator.md, test `accuracy.rs` against an independent fine solution).
-//! The test `default_substeps_agree_with_16x_finer` checks the default against
-//! 16x finer sub-steps on every scenario of the reference file (within 1 nm;
-//! measured 0.25-0.46 nm at the default 13 with the default scheme).
+//! The test `runge_kutta_at_default_substeps_agrees_with_16x_finer` checks
+//! `scheme = "runge_kutta"` at the default sub-steps against 16x finer ones on
+//! every scenario of the reference file (within 1 nm; measured 0.25-0.46 nm at
+//! the default 13, 2026-12-13, when it was the default scheme).
 //! See `docs/simulator.md`.
 
 use rand_core::SeedableRng;
@@ -546,7 +547,7 @@ struct Walk<'a> {
 /// The work of the error control in the last control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StepCount {
-    /// Steps taken (accepted): Taylor steps and Runge-Kutta sub-steps.
+    /// Steps taken (accepted): closed-form, Taylor and Runge-Kutta steps.
     pub accepted: u32,
     /// Steps redone: Runge-Kutta sub-steps shorter or with the exact branch, a
     /// Taylor step with the exact branch in Runge-Kutta sub-steps.

@@ -184,7 +184,7 @@ pub struct Summary {
     pub periods: usize,
     /// The first fault the kernel latched, and when.
     pub first_fault: Option<(f64, Fault)>,
-    /// Steps the simulator took over the run (Taylor steps and Runge-Kutta
+    /// Steps the simulator took over the run (closed-form, Taylor and Runge-Kutta
     /// sub-steps), accepted and redone ([`crate::plant::StepCount`]): the run's simulated work, which
     /// depends on the stack and the gains but not on the machine (the tuner
     /// budgets its searches in it, `docs/tuning.md`).

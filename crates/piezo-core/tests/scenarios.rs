@@ -4,6 +4,7 @@
 #![allow(clippy::panic, clippy::unwrap_used)]
 
 use piezo_core::config::{Config, ConfigError, DEFAULT_CONFIG_TOML};
+use piezo_core::params::Scheme;
 use piezo_core::reference::Signal;
 use piezo_core::scenario::{replay, run};
 use piezo_core::{Kernel, SimulatedRig};
@@ -82,9 +83,15 @@ fn substep_deviation(cfg: &Config, name: &str) -> f64 {
     let s = cfg.scenario(name).expect("exists").scenario();
     let mut commands = Vec::new();
     run(cfg.rig_params(), cfg.kernel_params(), &s, |r| commands.push(r.voltage_command_v)).expect("runs");
+    // The Runge-Kutta sub-steps everywhere: under the default `exponential`
+    // scheme the sub-steps set only the reversal grid and the fallback, so
+    // finer ones barely change the run (its accuracy is `accuracy.rs`'s and
+    // `fine_replay`'s, against an independent solution).
+    let mut rig = cfg.rig_params();
+    rig.simulator.scheme = Scheme::RungeKutta;
     let mut coarse = Vec::new();
-    replay(cfg.rig_params(), s.external_force, &commands, |st| coarse.push(st.x_m)).expect("replays");
-    let mut fine_rig = cfg.rig_params();
+    replay(rig, s.external_force, &commands, |st| coarse.push(st.x_m)).expect("replays");
+    let mut fine_rig = rig;
     fine_rig.simulator.substeps *= 16;
     let mut worst: f64 = 0.0;
     let mut i = 0;
@@ -100,7 +107,7 @@ fn substep_deviation(cfg: &Config, name: &str) -> f64 {
 // Measured 2026-12-13 at the default 13 sub-steps: e1 0.29 nm, e2 0.25 nm,
 // e3 0.30 nm, e4 0.33 nm, e5 0.46 nm (docs/simulator.md).
 #[test]
-fn default_substeps_agree_with_16x_finer() {
+fn runge_kutta_at_default_substeps_agrees_with_16x_finer() {
     let cfg = Config::default_config().expect("valid");
     let mut report = String::new();
     let mut worst: f64 = 0.0;

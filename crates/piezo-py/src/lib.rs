@@ -637,7 +637,7 @@ impl PyConfig {
 /// Runs a scenario of `config` in Rust, with the GIL released, and returns
 /// {field: numpy array} for every record field plus `first_fault` (str or
 /// None), `first_fault_time_s` (float or None), `substeps` (int: the simulator's
-/// steps over the run, Taylor steps and Runge-Kutta sub-steps, accepted and
+/// steps over the run, closed-form, Taylor and Runge-Kutta steps, accepted and
 /// redone, its deterministic work) and the
 /// run's settings (`scenario`, `mode`, `compensation`, `feedforward`, `seed`,
 /// `sample_time_s`).
