@@ -509,8 +509,12 @@ fn fault_case(emu_args: &[&str], expect_code: i32, expect_msg: &str) -> (RtResul
     let e = emu(emu_args);
     let name = format!("fault{}.mcap", emu_args.join("_").replace('-', ""));
     let log = tmp(&name);
-    // The dead link's test keeps the default 10 periods; the others widen it.
-    let dead_after = if expect_code == 5 { "10" } else { WIDE };
+    // The bus-off test keeps the default 10 periods of missing measurements
+    // (the dead link it tests); the others widen it, so that a target or rig
+    // held off the CPU for a few periods on a loaded machine does not end their
+    // run for another reason first (the lost heartbeat's measurements go on:
+    // its dead link is the heartbeat's timeout).
+    let dead_after = if emu_args.contains(&"--bus-off-after") { "10" } else { WIDE };
     let r = rt(&e.link, &["--duration", "2", "--log", log.to_str().unwrap(), "--dead-after", dead_after]);
     let _ = e.stats();
     assert_eq!(r.code, expect_code, "{}\n{}", r.stdout, r.stderr);
