@@ -271,7 +271,7 @@ impl Duhem {
         }
         let inv_d0 = 1.0 / d0;
         let g = (beta - d0) * inv_d0;
-        if CLOSED {
+        let (c2, c3, c4, c5) = if CLOSED {
             // The reversion below with r_n substituted: c2 = -mu g / 2,
             // c3 = mu^2 g (1/6 + g/2), c4 = -mu^3 g (1/24 + 5 g / 12 + 5 g^2 / 8),
             // c5 = mu^4 g (1/120 + 5 g / 24 + 7 g^2 / 8 + 7 g^3 / 8).
@@ -279,37 +279,27 @@ impl Duhem {
             let gm2 = gm * mu;
             let gm3 = gm2 * mu;
             let gm4 = gm3 * mu;
-            return Ok(Branch {
-                w0: w,
-                v_h0: v_h,
-                d0,
-                inv_d0,
-                mu,
-                beta,
-                c2: -0.5 * gm,
-                c3: gm2 * (1.0 / 6.0 + 0.5 * g),
-                c4: gm3 * (-1.0 / 24.0 + g * (-5.0 / 12.0 + g * (-5.0 / 8.0))),
-                c5: gm4 * (1.0 / 120.0 + g * (5.0 / 24.0 + g * (7.0 / 8.0 + g * (7.0 / 8.0)))),
-            });
-        }
-        // w - w0 = D0 z (1 + r2 z + r3 z^2 + ...), r_n = (beta - D0)/D0 (-mu)^(n-1) / n!,
-        // inverted by the series reversion (Abramowitz & Stegun 3.6.25).
-        let r2 = g * mu * 0.5;
-        let r3 = -g * mu * mu / 6.0;
-        let r4 = g * mu * mu * mu / 24.0;
-        let r5 = -g * mu * mu * mu * mu / 120.0;
-        Ok(Branch {
-            w0: w,
-            v_h0: v_h,
-            d0,
-            inv_d0,
-            mu,
-            beta,
-            c2: -r2,
-            c3: 2.0 * r2 * r2 - r3,
-            c4: 5.0 * r2 * r3 - r4 - 5.0 * r2 * r2 * r2,
-            c5: 6.0 * r2 * r4 + 3.0 * r3 * r3 + 14.0 * r2 * r2 * r2 * r2 - r5 - 21.0 * r2 * r2 * r3,
-        })
+            (
+                -0.5 * gm,
+                gm2 * (1.0 / 6.0 + 0.5 * g),
+                gm3 * (-1.0 / 24.0 + g * (-5.0 / 12.0 + g * (-5.0 / 8.0))),
+                gm4 * (1.0 / 120.0 + g * (5.0 / 24.0 + g * (7.0 / 8.0 + g * (7.0 / 8.0)))),
+            )
+        } else {
+            // w - w0 = D0 z (1 + r2 z + r3 z^2 + ...), r_n = (beta - D0)/D0 (-mu)^(n-1) / n!,
+            // inverted by the series reversion (Abramowitz & Stegun 3.6.25).
+            let r2 = g * mu * 0.5;
+            let r3 = -g * mu * mu / 6.0;
+            let r4 = g * mu * mu * mu / 24.0;
+            let r5 = -g * mu * mu * mu * mu / 120.0;
+            (
+                -r2,
+                2.0 * r2 * r2 - r3,
+                5.0 * r2 * r3 - r4 - 5.0 * r2 * r2 * r2,
+                6.0 * r2 * r4 + 3.0 * r3 * r3 + 14.0 * r2 * r2 * r2 * r2 - r5 - 21.0 * r2 * r2 * r3,
+            )
+        };
+        Ok(Branch { w0: w, v_h0: v_h, d0, inv_d0, mu, beta, c2, c3, c4, c5 })
     }
 }
 
