@@ -7,6 +7,12 @@
 //! simulator replaying the same commands with each `simulator.scheme`:
 //! `runge_kutta` (`simulator_period_e3_open_loop`), `taylor` (`..._taylor`)
 //! and `exponential`, the default (`..._exponential`).
+//!
+//! Everything runs on the detected instruction set (`piezo_core::isa`, AVX
+//! where the processor has it), as a user's kernel and rig do, the baselines
+//! too (`Isa::run`, as a plain RK4 compiled for the host would); the
+//! `..._generic` benches run the kernel and the default scheme on the generic
+//! instruction set (SSE2 on x86-64), for the detection's gain.
 //! `cargo bench -p piezo-core`
 
 #![allow(missing_docs)]
@@ -16,6 +22,7 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion};
 use piezo_core::config::Config;
 use piezo_core::discrete::Mechanics;
+use piezo_core::isa::Isa;
 use piezo_core::params::Scheme;
 use piezo_core::plant::SimulatedRig;
 use piezo_core::reference::Signal;
@@ -37,9 +44,13 @@ fn benches(c: &mut Criterion) {
     let cfg = Config::default_config().expect("default config");
     let mech = Mechanics::zoh(&cfg.nominal, cfg.loop_.sample_time_s);
     let mut s = nalgebra::Vector2::new(1e-6, 0.0);
+    let isa = Isa::detected();
     c.bench_function("baseline_nominal_model_update", |b| {
         b.iter(|| {
-            s = mech.phi * s + mech.gamma * black_box(1.0);
+            isa.run(
+                #[inline(always)]
+                || s = mech.phi * s + mech.gamma * black_box(1.0),
+            );
             black_box(&s);
         })
     });
@@ -59,18 +70,24 @@ fn benches(c: &mut Criterion) {
     // (a still one once made filter states subnormal, at 2.6x the cost). The
     // positions (one period of a 1 um sine) are computed before the timing, so
     // that only the step is timed.
-    let mut k = Kernel::new(cfg.kernel_params(), Mode::Position, true).expect("valid");
     let positions: Vec<f64> = (0..10_000u32).map(|i| 24e-6 + 1e-6 * libm::sin(f64::from(i) * 6.283e-4)).collect();
-    let mut i = 0u32;
-    c.bench_function("kernel_step_position_compensated_moving", |b| {
-        b.iter(|| {
-            i = i.wrapping_add(1);
-            let x = positions[(i % 10_000) as usize];
-            let m = Measurement { sequence: i, position_m: black_box(x), force_n: 0.0, voltage_v: 50.0 };
-            let out = k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 });
-            black_box(&out);
-        })
-    });
+    for (name, on) in [
+        ("kernel_step_position_compensated_moving", isa),
+        ("kernel_step_position_compensated_moving_generic", Isa::GENERIC),
+    ] {
+        let mut k = Kernel::new(cfg.kernel_params(), Mode::Position, true).expect("valid");
+        k.set_isa(on);
+        let mut i = 0u32;
+        c.bench_function(name, |b| {
+            b.iter(|| {
+                i = i.wrapping_add(1);
+                let x = positions[(i % 10_000) as usize];
+                let m = Measurement { sequence: i, position_m: black_box(x), force_n: 0.0, voltage_v: 50.0 };
+                let out = k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 });
+                black_box(&out);
+            })
+        });
+    }
 
     let sc = cfg.scenario("e3_closed_loop_compensated").expect("exists").scenario();
     let mut sim = Simulation::new(cfg.rig_params(), cfg.kernel_params(), &sc).expect("valid");
@@ -94,31 +111,41 @@ fn plant(c: &mut Criterion) {
     let rig = cfg.rig_params();
     let mut i = 0usize;
     let mut p = plain_rk4::PlainRk4::new(rig);
+    let isa = Isa::detected();
     c.bench_function("baseline_plain_rk4_period_e3_1nm", |b| {
         b.iter(|| {
             if i == commands.len() {
                 (i, p) = (0, plain_rk4::PlainRk4::new(rig));
             }
-            p.advance(black_box(commands[i]), PLAIN_RK4_STEPS_1NM);
+            isa.run(
+                #[inline(always)]
+                || p.advance(black_box(commands[i]), PLAIN_RK4_STEPS_1NM),
+            );
             i += 1;
             black_box(p.y[0])
         })
     });
     // The simulator with each scheme (`runge_kutta`, the default until 2026-12-25,
     // unsuffixed; `exponential` is the default now).
-    for (name, scheme) in [
-        ("simulator_period_e3_open_loop", Scheme::RungeKutta),
-        ("simulator_period_e3_open_loop_taylor", Scheme::Taylor),
-        ("simulator_period_e3_open_loop_exponential", Scheme::Exponential),
+    for (name, scheme, on) in [
+        ("simulator_period_e3_open_loop", Scheme::RungeKutta, isa),
+        ("simulator_period_e3_open_loop_taylor", Scheme::Taylor, isa),
+        ("simulator_period_e3_open_loop_exponential", Scheme::Exponential, isa),
+        ("simulator_period_e3_open_loop_exponential_generic", Scheme::Exponential, Isa::GENERIC),
     ] {
         let mut rig = rig;
         rig.simulator.scheme = scheme;
+        let new_rig = || {
+            let mut r = SimulatedRig::new(rig, sc.external_force, 0).expect("valid");
+            r.set_isa(on);
+            r
+        };
         let mut i = 0usize;
-        let mut sim = SimulatedRig::new(rig, sc.external_force, 0).expect("valid");
+        let mut sim = new_rig();
         c.bench_function(name, |b| {
             b.iter(|| {
                 if i == commands.len() {
-                    (i, sim) = (0, SimulatedRig::new(rig, sc.external_force, 0).expect("valid"));
+                    (i, sim) = (0, new_rig());
                 }
                 sim.advance(black_box(commands[i])).expect("runs");
                 i += 1;

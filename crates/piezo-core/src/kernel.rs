@@ -17,6 +17,7 @@ use crate::controller::{ForceController, PositionController};
 use crate::discrete::{dc_group_delay_s, AmplifiedMechanics, Mechanics};
 use crate::duhem::{Duhem, DuhemError, HysteresisEstimator};
 use crate::filter::{clamp, LowPass, VelocityEstimator};
+use crate::isa::Isa;
 use crate::learning::Learning;
 use crate::observer::{DisturbanceObserver, ObserverOutput};
 use crate::params::{KernelParams, ParamError};
@@ -177,6 +178,8 @@ pub struct Kernel {
     measurement_bounds: [f64; 6],
     /// The slew limit per period, `limits.slew_rate_v_per_s * sample_time_s`.
     max_step_v: f64,
+    /// The instruction set [`Kernel::step`] runs on ([`Isa::detected`] at construction).
+    isa: Isa,
 }
 
 impl Kernel {
@@ -291,7 +294,20 @@ impl Kernel {
             position_compensated: mode == Mode::Position && compensation,
             measurement_bounds,
             max_step_v: params.limits.slew_rate_v_per_s * ts,
+            isa: Isa::detected(),
         })
+    }
+
+    /// The instruction set that [`Kernel::step`] runs on: [`Isa::detected`]
+    /// unless set with [`Kernel::set_isa`].
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Runs [`Kernel::step`] on `isa` from now on ([`Isa::GENERIC`] or
+    /// [`Isa::detected`]): the same outputs bit for bit, at another speed.
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.isa = isa;
     }
 
     /// The parameters.
@@ -519,7 +535,19 @@ impl Kernel {
 
     /// Runs one control period on `measurement` with `setpoint` (V, m or N by
     /// mode) and returns the command.
+    ///
+    /// Runs on [`Kernel::isa`] (the same outputs on every instruction set).
     pub fn step(&mut self, measurement: &Measurement, setpoint: &Setpoint) -> Output {
+        let isa = self.isa;
+        isa.run(
+            #[inline(always)]
+            || self.step_on_isa(measurement, setpoint),
+        )
+    }
+
+    /// [`Kernel::step`], inlined into each instruction set's copy.
+    #[inline(always)]
+    fn step_on_isa(&mut self, measurement: &Measurement, setpoint: &Setpoint) -> Output {
         if let State::Faulted(_) = self.state {
             return Output {
                 voltage_v: self.params.limits.safe_voltage_v,

@@ -13,6 +13,7 @@
 //! * [`kernel`]: one `step` per control period: checks, filters, observer,
 //!   force estimate (16), controller, compensation (15), limits;
 //! * [`mod@reference`]: allocation-free reference generators;
+//! * [`isa`]: the instruction set the step and the simulator run on (AVX where detected);
 //! * [`analysis`]: discrete-time closed-loop poles and margins;
 //! * [`scenario`]: kernel and rig in closed loop;
 //! * `config` (feature `std`): the TOML configuration.
@@ -20,7 +21,8 @@
 //! `no_std` without the default `std` feature. SI units throughout.
 #![doc = include_str!("../README.md")]
 #![cfg_attr(not(feature = "std"), no_std)]
-#![forbid(unsafe_code)]
+// `unsafe` only in `isa` (the call into the AVX copy of the hot loops).
+#![deny(unsafe_code)]
 
 #[cfg(feature = "serde")]
 extern crate alloc;
@@ -34,6 +36,7 @@ pub mod defaults;
 pub mod discrete;
 pub mod duhem;
 pub mod filter;
+pub mod isa;
 pub mod kernel;
 pub mod learning;
 pub mod observer;

@@ -58,6 +58,7 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use crate::duhem::{Branch, Duhem, DuhemError};
+use crate::isa::Isa;
 use crate::kernel::Measurement;
 use crate::params::{ParamError, RigParams, Scheme};
 use crate::reference::{Reference, Signal};
@@ -530,6 +531,8 @@ pub struct SimulatedRig {
     oscillator: crate::closed_form::Oscillator,
     /// The DAC's step, in V ([`SimulatedRig::dac`]).
     dac_lsb_v: f64,
+    /// The instruction set [`SimulatedRig::advance`] runs on ([`Isa::detected`] at construction).
+    isa: Isa,
 }
 
 /// The mutable state of [`SimulatedRig::integrate`]'s loop: the plant state,
@@ -605,10 +608,23 @@ impl SimulatedRig {
                 1.0 / params.amplifier.time_constant_s,
             ),
             dac_lsb_v: lsb(params.amplifier.voltage_min_v, params.amplifier.voltage_max_v, params.amplifier.dac_bits),
+            isa: Isa::detected(),
         };
         rig.state.voltage_v = v0;
         rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
         Ok(rig)
+    }
+
+    /// The instruction set that [`SimulatedRig::advance`] runs on:
+    /// [`Isa::detected`] unless set with [`SimulatedRig::set_isa`].
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Runs [`SimulatedRig::advance`] on `isa` from now on ([`Isa::GENERIC`]
+    /// or [`Isa::detected`]): the same results bit for bit, at another speed.
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.isa = isa;
     }
 
     /// The work of the error control in the last period ([`SimulatedRig::advance`]).
@@ -1044,9 +1060,31 @@ impl SimulatedRig {
     /// Runge-Kutta sub-steps.
     ///
     /// [`Closed`]: crate::closed_form::Closed
-    #[inline(never)]
+    ///
+    /// A function of its own (on [`SimulatedRig::isa`]), not inlined into the
+    /// sub-step loop.
+    #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn exponential_step(
+        &self,
+        s: &PlantState,
+        branch: &Branch,
+        u: f64,
+        remaining: f64,
+        force_n: f64,
+        watch: Option<(f64, f64, f64)>,
+        just_reversed: bool,
+    ) -> Option<(Step, f64, bool)> {
+        self.isa.run(
+            #[inline(always)]
+            || self.exponential_step_on_isa(s, branch, u, remaining, force_n, watch, just_reversed),
+        )
+    }
+
+    /// [`SimulatedRig::exponential_step`], inlined into each instruction set's copy.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn exponential_step_on_isa(
         &self,
         s: &PlantState,
         branch: &Branch,
@@ -1364,7 +1402,7 @@ impl SimulatedRig {
     /// shortened where the error estimates ask for it, each ending at a
     /// reversal of the hysteresis or a jump of the prescribed force that falls
     /// inside it (docs/simulator.md).
-    #[inline]
+    #[inline(always)]
     fn integrate(
         &self,
         state: &mut PlantState,
@@ -1386,6 +1424,7 @@ impl SimulatedRig {
 
     /// [`SimulatedRig::integrate`] for the scheme `SCHEME` (one of
     /// `SCHEME_RUNGE_KUTTA`, `SCHEME_TAYLOR`, `SCHEME_EXPONENTIAL`).
+    #[inline(always)]
     fn integrate_scheme<const SCHEME: u8>(
         &self,
         state: &mut PlantState,
@@ -1581,7 +1620,19 @@ impl SimulatedRig {
     /// A non-finite command, an ill-posed hysteresis state ([`SimError::OutsideDomain`]
     /// on a rig with `a >= 2 b + C`, else [`SimError::Model`]), or a non-finite state;
     /// the rig is then left as it was before the period (state and time).
+    ///
+    /// Runs on [`SimulatedRig::isa`] (the same results on every instruction set).
     pub fn advance(&mut self, command_v: f64) -> Result<(), SimError> {
+        let isa = self.isa;
+        isa.run(
+            #[inline(always)]
+            || self.advance_on_isa(command_v),
+        )
+    }
+
+    /// [`SimulatedRig::advance`], inlined into each instruction set's copy.
+    #[inline(always)]
+    fn advance_on_isa(&mut self, command_v: f64) -> Result<(), SimError> {
         if !command_v.is_finite() {
             return Err(SimError::NonFiniteCommand);
         }

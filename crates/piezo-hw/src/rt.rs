@@ -645,9 +645,10 @@ fn meta_json(
     start_unix_ns: u64,
     asked_hz: f64,
     rig_caps: Capabilities,
+    kernel_isa: piezo_core::isa::Isa,
 ) -> String {
     format!(
-        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"requested_rate_hz\":{},\"loop_delay_s\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"batch_len\":{},\"record_len\":{},\"rig_capabilities\":{},\"rig_seq_counts_periods\":{},\"config_toml\":{}}}",
+        "{{\"program\":\"piezo-rt\",\"piezo_hw_version\":\"{}\",\"protocol_version\":\"{}.{}\",\"start_unix_ns\":{},\"scenario\":{},\"rate_hz\":{},\"requested_rate_hz\":{},\"loop_delay_s\":{},\"link\":{},\"protocol\":\"{}\",\"link_config\":{},\"bus_load\":{},\"realtime\":{{\"sched_fifo\":{},\"mlockall\":{}}},\"kernel_isa\":\"{}\",\"batch_len\":{},\"record_len\":{},\"rig_capabilities\":{},\"rig_seq_counts_periods\":{},\"config_toml\":{}}}",
         env!("CARGO_PKG_VERSION"),
         crate::protocol::PROTOCOL_MAJOR,
         crate::protocol::PROTOCOL_MINOR,
@@ -662,6 +663,7 @@ fn meta_json(
         p.load,
         rt.fifo.is_ok(),
         rt.mlock.is_ok(),
+        kernel_isa.name(),
         mcaplog::BATCH_LEN,
         mcaplog::SAMPLE_RECORD_LEN,
         rig_caps.0,
@@ -792,7 +794,7 @@ pub fn run(opts: &RtOptions, stop: &Arc<AtomicBool>) -> RunReport {
             if opts.json_decimation > 0 { opts.json_decimation } else { ((p.rate_hz / 1000.0).round() as u32).max(1) };
         let lc = LoggerConfig {
             decimation: dec,
-            meta_json: meta_json(opts, &p, &rt, start_unix_ns, asked_hz, rig_caps),
+            meta_json: meta_json(opts, &p, &rt, start_unix_ns, asked_hz, rig_caps, kernel.isa()),
             start_unix_ns: Some(start_unix_ns),
             ..LoggerConfig::default()
         };

@@ -400,6 +400,7 @@ fn e3_closed_loop_over_tcp_slcan_with_log() {
     let meta: Value = serde_json::from_str(&c.meta[0]).unwrap();
     assert!(meta["config_toml"].as_str().unwrap().contains("[scenario.e3_closed_loop_compensated]"));
     assert_eq!(meta["rate_hz"].as_f64(), Some(1000.0));
+    assert_eq!(meta["kernel_isa"].as_str(), Some(piezo_core::isa::Isa::detected().name()), "{meta}");
     // Classic CAN has no room for the rig's seq: not asked for, not granted.
     assert_eq!(meta["rig_seq_counts_periods"], Value::Bool(false), "{meta}");
     assert!(c.events.iter().any(|e| e.contains("\"stop_requested\"")));
