@@ -588,7 +588,7 @@ impl SimulatedRig {
             force_override: None,
             inv_tau: 1.0 / params.amplifier.time_constant_s,
             inv_mass: 1.0 / p.mass_kg,
-            inv_omega: libm::sqrt(p.mass_kg / p.stiffness_n_per_m),
+            inv_omega: crate::isa::sqrt(p.mass_kg / p.stiffness_n_per_m),
             // 1e-9 of the drive of a full-range voltage change in one period.
             drive_floor: 1.0e-9 * p.capacitance_f * (params.amplifier.voltage_max_v - params.amplifier.voltage_min_v)
                 / params.sample_time_s,
@@ -1173,7 +1173,7 @@ impl SimulatedRig {
         // other schemes, which set the grid on the reference rig (13
         // sub-steps): the same results on the fine replay and the hard inputs
         // without it.
-        let rate = 2.0 * libm::sqrt(cl.p.norm_sqr()).max(lam);
+        let rate = 2.0 * crate::isa::sqrt(cl.p.norm_sqr()).max(lam);
         let c = (h * rate).min(4096.0);
         let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
         let dt = h / n;
@@ -1193,7 +1193,7 @@ impl SimulatedRig {
         let inv_m2_dt = 1.0 / (m2 * dt);
         let skip = |g: f64, s: f64| {
             if g > 0.0 && m2 > 0.0 && m2.is_finite() {
-                (s + libm::sqrt(s * s + 2.0 * m2 * g)) * inv_m2_dt
+                (s + crate::isa::sqrt(s * s + 2.0 * m2 * g)) * inv_m2_dt
             } else {
                 0.0
             }
