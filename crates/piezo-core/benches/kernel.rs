@@ -8,11 +8,12 @@
 //! `runge_kutta` (`simulator_period_e3_open_loop`), `taylor` (`..._taylor`)
 //! and `exponential`, the default (`..._exponential`).
 //!
-//! Everything runs on the detected instruction set (`piezo_core::isa`, AVX
-//! where the processor has it), as a user's kernel and rig do, the baselines
-//! too (`Isa::run`, as a plain RK4 compiled for the host would); the
-//! `..._generic` benches run the kernel and the default scheme on the generic
-//! instruction set (SSE2 on x86-64), for the detection's gain.
+//! The kernel runs on the detected instruction set (`piezo_core::isa`, AVX
+//! where the processor has it), as a user's kernel does, and its baseline too
+//! (`Isa::run`); `kernel_step_position_compensated_moving_generic` runs the
+//! kernel on the generic instruction set (SSE2 on x86-64), for the
+//! detection's gain (more robustly by `examples/isa_time.rs`). The simulator
+//! and its baseline run on the generic set.
 //! `cargo bench -p piezo-core`
 
 #![allow(missing_docs)]
@@ -111,41 +112,31 @@ fn plant(c: &mut Criterion) {
     let rig = cfg.rig_params();
     let mut i = 0usize;
     let mut p = plain_rk4::PlainRk4::new(rig);
-    let isa = Isa::detected();
     c.bench_function("baseline_plain_rk4_period_e3_1nm", |b| {
         b.iter(|| {
             if i == commands.len() {
                 (i, p) = (0, plain_rk4::PlainRk4::new(rig));
             }
-            isa.run(
-                #[inline(always)]
-                || p.advance(black_box(commands[i]), PLAIN_RK4_STEPS_1NM),
-            );
+            p.advance(black_box(commands[i]), PLAIN_RK4_STEPS_1NM);
             i += 1;
             black_box(p.y[0])
         })
     });
     // The simulator with each scheme (`runge_kutta`, the default until 2026-12-25,
     // unsuffixed; `exponential` is the default now).
-    for (name, scheme, on) in [
-        ("simulator_period_e3_open_loop", Scheme::RungeKutta, isa),
-        ("simulator_period_e3_open_loop_taylor", Scheme::Taylor, isa),
-        ("simulator_period_e3_open_loop_exponential", Scheme::Exponential, isa),
-        ("simulator_period_e3_open_loop_exponential_generic", Scheme::Exponential, Isa::GENERIC),
+    for (name, scheme) in [
+        ("simulator_period_e3_open_loop", Scheme::RungeKutta),
+        ("simulator_period_e3_open_loop_taylor", Scheme::Taylor),
+        ("simulator_period_e3_open_loop_exponential", Scheme::Exponential),
     ] {
         let mut rig = rig;
         rig.simulator.scheme = scheme;
-        let new_rig = || {
-            let mut r = SimulatedRig::new(rig, sc.external_force, 0).expect("valid");
-            r.set_isa(on);
-            r
-        };
         let mut i = 0usize;
-        let mut sim = new_rig();
+        let mut sim = SimulatedRig::new(rig, sc.external_force, 0).expect("valid");
         c.bench_function(name, |b| {
             b.iter(|| {
                 if i == commands.len() {
-                    (i, sim) = (0, new_rig());
+                    (i, sim) = (0, SimulatedRig::new(rig, sc.external_force, 0).expect("valid"));
                 }
                 sim.advance(black_box(commands[i])).expect("runs");
                 i += 1;

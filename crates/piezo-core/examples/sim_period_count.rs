@@ -5,11 +5,9 @@
 //! `--toggle-collect='*plain_count*'` (baseline): per simulated period, the
 //! count divided by the periods printed. The simulator runs with the scheme
 //! given (`exponential`, the default configuration's, `runge_kutta` or `taylor`; `simulator.scheme`) on the
-//! commands of the default configuration's closed loop, both on the instruction
-//! set given (`detected`, the default, or `generic`; `piezo_core::isa`).
-//! `cargo run --release -p piezo-core --example sim_period_count -- [scenario] [repeats] [scheme] [isa]`
+//! commands of the default configuration's closed loop.
+//! `cargo run --release -p piezo-core --example sim_period_count -- [scenario] [repeats] [scheme]`
 use piezo_core::config::Config;
-use piezo_core::isa::Isa;
 use piezo_core::params::Scheme;
 use piezo_core::plant::SimulatedRig;
 
@@ -30,23 +28,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         rig.simulator.scheme =
             Scheme::from_name(&scheme).ok_or("scheme: expected `exponential`, `runge_kutta` or `taylor`")?;
     }
-    let isa = match std::env::args().nth(4).as_deref() {
-        None | Some("detected") => Isa::detected(),
-        Some("generic") => Isa::GENERIC,
-        Some(_) => return Err("isa: expected `detected` or `generic`".into()),
-    };
     let scheme = rig.simulator.scheme;
     let mut commands = Vec::new();
     piezo_core::scenario::run(cfg.rig_params(), cfg.kernel_params(), &sc, |r| commands.push(r.voltage_command_v))?;
     let (mut x, mut y) = (0.0, 0.0);
     for _ in 0..repeats {
         let mut sim = SimulatedRig::new(rig, sc.external_force, 0)?;
-        sim.set_isa(isa);
         x += advance_count(&mut sim, &commands)?;
         let mut p = plain_rk4::PlainRk4::new(cfg.rig_params());
-        y += plain_count(&mut p, &commands, isa);
+        y += plain_count(&mut p, &commands);
     }
-    println!("{} periods, {x} {y} ({}, {})", commands.len() * repeats, scheme.name(), isa.name());
+    println!("{} periods, {x} {y} ({})", commands.len() * repeats, scheme.name());
     Ok(())
 }
 
@@ -59,14 +51,9 @@ fn advance_count(sim: &mut SimulatedRig, commands: &[f64]) -> Result<f64, piezo_
 }
 
 #[inline(never)]
-fn plain_count(p: &mut plain_rk4::PlainRk4, commands: &[f64], isa: Isa) -> f64 {
-    isa.run(
-        #[inline(always)]
-        || {
-            for &c in commands {
-                p.advance(c, PLAIN_RK4_STEPS_1NM);
-            }
-        },
-    );
+fn plain_count(p: &mut plain_rk4::PlainRk4, commands: &[f64]) -> f64 {
+    for &c in commands {
+        p.advance(c, PLAIN_RK4_STEPS_1NM);
+    }
     p.y[0]
 }

@@ -1386,7 +1386,7 @@ mod tests {
                 }
                 xs[i] = next;
             }
-            let norm = crate::isa::sqrt(norm2);
+            let norm = libm::sqrt(norm2);
             for x in xs.iter_mut() {
                 for v in x.iter_mut() {
                     *v /= norm;
@@ -1412,7 +1412,7 @@ mod tests {
         let (m, k, t) = (0.1, 1.0e6, 1.33);
         kernel.nominal.mass_kg = m;
         kernel.nominal.stiffness_n_per_m = k;
-        kernel.nominal.damping_n_s_per_m = 2.0 * 0.05 * crate::isa::sqrt(k * m);
+        kernel.nominal.damping_n_s_per_m = 2.0 * 0.05 * libm::sqrt(k * m);
         kernel.nominal.transformer_ratio_n_per_v = t;
         let mut plant = kernel.nominal;
         plant.stiffness_n_per_m *= 1.1;

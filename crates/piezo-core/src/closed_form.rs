@@ -106,7 +106,7 @@ pub(crate) fn cexp_step(z: Cx) -> Cx {
 /// the relative error); `libm` for a large argument.
 #[inline]
 pub(crate) fn cexp(z: Cx) -> Cx {
-    let r = crate::isa::sqrt(z.norm_sqr());
+    let r = libm::sqrt(z.norm_sqr());
     if r <= 1.0 {
         return cexp_unit(z);
     }
@@ -246,7 +246,7 @@ impl Closed {
         if om2.is_nan() || om2 <= 0.01 * ke_m {
             return None;
         }
-        let om = crate::isa::sqrt(om2);
+        let om = libm::sqrt(om2);
         let inv_om = 1.0 / om;
         let pp = Cx::new(sigma, om);
         let dv = v - u;
@@ -361,11 +361,11 @@ impl Closed {
         }
         let p2 = p.norm_sqr();
         let pl2 = (p.re - lam) * (p.re - lam) + p.im * p.im;
-        let abs = |z: Cx| crate::isa::sqrt(z.norm_sqr());
+        let abs = |z: Cx| libm::sqrt(z.norm_sqr());
         (self.ra.abs() * (lam * lam) + self.raa.abs() * (4.0 * lam * lam))
             + (self.rs.abs() * (4.0 * p.re * p.re) + abs(self.rz) * p2)
             + (abs(self.rpa) * pl2 + abs(self.r2p) * (4.0 * p2))
-            + abs(self.rt) * (2.0 * crate::isa::sqrt(p2) + p2 * h)
+            + abs(self.rt) * (2.0 * libm::sqrt(p2) + p2 * h)
     }
 
     /// The drive and its slope at the step's start: [`Closed::drive_and_slope`]

@@ -1,24 +1,26 @@
-//! The instruction set that the hot loops run on: [`Kernel::step`](crate::Kernel::step)
-//! and [`SimulatedRig::advance`](crate::SimulatedRig::advance).
+//! The instruction set that [`Kernel::step`](crate::Kernel::step) runs on.
 //!
-//! The kernel is built for its target's generic instruction set (on x86-64,
-//! SSE2), so that one build runs on every processor of that target. On x86-64 both loops
-//! are compiled a second time with AVX enabled, and a kernel or rig runs that
-//! copy where the processor (and the operating system) supports AVX, detected
-//! once when it is built ([`Isa::detected`]). AVX's three-operand (VEX)
-//! instructions need no register copies: the same arithmetic in about 16 %
-//! fewer instructions (`docs/benchmarks.md`). The results are the same bit for
-//! bit: AVX changes how the operations are encoded, not which operations run
-//! or in which order (no fused multiply-add is enabled).
+//! The crate is built for its target's generic instruction set (on x86-64,
+//! SSE2), so that one build runs on every processor of that target. On x86-64
+//! the kernel's step is compiled a second time with AVX enabled, and a kernel
+//! runs that copy where the processor (and the operating system) supports
+//! AVX, detected once when the kernel is built ([`Isa::detected`]). AVX's
+//! three-operand (VEX) instructions need no register copies: the same
+//! arithmetic in 12 % fewer instructions, about 6 % less time a step
+//! (`docs/benchmarks.md`). The results are the same bit for bit: AVX changes
+//! how the operations are encoded, not which operations run or in which order
+//! (no fused multiply-add is enabled).
+//!
+//! The simulator stays on the generic set: its AVX copy took 13 % fewer
+//! instructions but 1-4 % more time a period on the same machine.
 //!
 //! This module holds the crate's only `unsafe` code: the call into the AVX
 //! copy, sound because an [`Isa`] that selects AVX exists only where the
-//! processor has it, and [`sqrt`] as the SSE2 intrinsic (in every x86-64
-//! processor).
+//! processor has it.
 #![allow(unsafe_code)]
 
-/// The instruction set of a kernel's or a simulated rig's hot loop: the
-/// target's generic one, or on x86-64 AVX where detected.
+/// The instruction set of a kernel's step: the target's generic one, or on
+/// x86-64 AVX where detected.
 ///
 /// Only [`Isa::GENERIC`] and [`Isa::detected`] make one, so a value that
 /// selects AVX always comes from a processor that has it.
@@ -80,31 +82,6 @@ impl Isa {
     }
 }
 
-/// The square root (IEEE, correctly rounded: the same bits as `libm::sqrt`),
-/// encoded for the copy it is inlined into.
-///
-/// `libm::sqrt` on x86-64 is inline assembly of the legacy SSE `sqrtsd`,
-/// which the compiler cannot re-encode: inside the AVX copy, where the upper
-/// halves of the `ymm` registers are in use, each one then pays a transition
-/// of the register state (on the machine of `docs/benchmarks.md` it made the
-/// simulator's AVX copy 1.6x slower than the generic one). The SSE2
-/// intrinsic is the same instruction, which the compiler encodes as
-/// `vsqrtsd` under AVX.
-#[inline(always)]
-pub fn sqrt(x: f64) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use core::arch::x86_64::{_mm_cvtsd_f64, _mm_set_sd, _mm_sqrt_pd};
-        // SAFETY: SSE2 is part of the x86-64 baseline: every x86-64 processor
-        // has it. The intrinsics take and return values (no memory access).
-        unsafe { _mm_cvtsd_f64(_mm_sqrt_pd(_mm_set_sd(x))) }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        libm::sqrt(x)
-    }
-}
-
 /// `f()` compiled for the target's generic instruction set.
 #[inline(never)]
 fn with_generic<R>(f: impl FnOnce() -> R) -> R {
@@ -142,19 +119,5 @@ mod tests {
         assert_eq!(isa.run(|| 2 + 2), 4);
         #[cfg(all(target_arch = "x86_64", feature = "std"))]
         assert_eq!(isa.name() == "avx", std::arch::is_x86_feature_detected!("avx"));
-    }
-
-    #[test]
-    fn sqrt_is_libm_s_bit_for_bit() {
-        let mut x = 1.0e-310_f64;
-        while x < 1e300 {
-            for v in [x, x * 1.000_000_1, x * 3.7] {
-                assert_eq!(sqrt(v).to_bits(), libm::sqrt(v).to_bits(), "{v:e}");
-            }
-            x *= 1.37;
-        }
-        for v in [0.0, -0.0, -1.0, f64::INFINITY, f64::NEG_INFINITY, f64::NAN, f64::MIN_POSITIVE, f64::MAX] {
-            assert_eq!(sqrt(v).to_bits(), libm::sqrt(v).to_bits(), "{v:e}");
-        }
     }
 }

@@ -101,7 +101,7 @@ pub fn q_half_width(q_cutoff_hz: f64, sample_time_s: f64) -> usize {
 /// The standard deviation of the Gaussian, in samples: `Q(f) = exp(-(2 pi f sigma)^2 / 2)`
 /// is `1/sqrt(2)` at the cut-off.
 fn q_sigma_samples(q_cutoff_hz: f64, sample_time_s: f64) -> f64 {
-    crate::isa::sqrt(core::f64::consts::LN_2) / (2.0 * core::f64::consts::PI * q_cutoff_hz * sample_time_s)
+    libm::sqrt(core::f64::consts::LN_2) / (2.0 * core::f64::consts::PI * q_cutoff_hz * sample_time_s)
 }
 
 /// The Q-filter's one-sided taps `q_0, q_1, ..., q_M` (the filter is

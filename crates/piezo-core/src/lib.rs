@@ -13,7 +13,7 @@
 //! * [`kernel`]: one `step` per control period: checks, filters, observer,
 //!   force estimate (16), controller, compensation (15), limits;
 //! * [`mod@reference`]: allocation-free reference generators;
-//! * [`isa`]: the instruction set the step and the simulator run on (AVX where detected);
+//! * [`isa`]: the instruction set the kernel step runs on (AVX where detected);
 //! * [`analysis`]: discrete-time closed-loop poles and margins;
 //! * [`scenario`]: kernel and rig in closed loop;
 //! * `config` (feature `std`): the TOML configuration.

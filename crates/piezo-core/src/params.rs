@@ -247,7 +247,7 @@ impl PlantParams {
 
     /// Undamped natural frequency of the mechanical part in rad/s.
     pub fn natural_frequency_rad_s(&self) -> f64 {
-        crate::isa::sqrt(self.stiffness_n_per_m / self.mass_kg)
+        libm::sqrt(self.stiffness_n_per_m / self.mass_kg)
     }
 }
 

@@ -58,7 +58,6 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use crate::duhem::{Branch, Duhem, DuhemError};
-use crate::isa::Isa;
 use crate::kernel::Measurement;
 use crate::params::{ParamError, RigParams, Scheme};
 use crate::reference::{Reference, Signal};
@@ -531,8 +530,6 @@ pub struct SimulatedRig {
     oscillator: crate::closed_form::Oscillator,
     /// The DAC's step, in V ([`SimulatedRig::dac`]).
     dac_lsb_v: f64,
-    /// The instruction set [`SimulatedRig::advance`] runs on ([`Isa::detected`] at construction).
-    isa: Isa,
 }
 
 /// The mutable state of [`SimulatedRig::integrate`]'s loop: the plant state,
@@ -588,7 +585,7 @@ impl SimulatedRig {
             force_override: None,
             inv_tau: 1.0 / params.amplifier.time_constant_s,
             inv_mass: 1.0 / p.mass_kg,
-            inv_omega: crate::isa::sqrt(p.mass_kg / p.stiffness_n_per_m),
+            inv_omega: libm::sqrt(p.mass_kg / p.stiffness_n_per_m),
             // 1e-9 of the drive of a full-range voltage change in one period.
             drive_floor: 1.0e-9 * p.capacitance_f * (params.amplifier.voltage_max_v - params.amplifier.voltage_min_v)
                 / params.sample_time_s,
@@ -608,23 +605,10 @@ impl SimulatedRig {
                 1.0 / params.amplifier.time_constant_s,
             ),
             dac_lsb_v: lsb(params.amplifier.voltage_min_v, params.amplifier.voltage_max_v, params.amplifier.dac_bits),
-            isa: Isa::detected(),
         };
         rig.state.voltage_v = v0;
         rig.state.x_m = (p.transformer_ratio_n_per_v * v0 - environment.force_n(0.0, 0.0)) / p.stiffness_n_per_m;
         Ok(rig)
-    }
-
-    /// The instruction set that [`SimulatedRig::advance`] runs on:
-    /// [`Isa::detected`] unless set with [`SimulatedRig::set_isa`].
-    pub fn isa(&self) -> Isa {
-        self.isa
-    }
-
-    /// Runs [`SimulatedRig::advance`] on `isa` from now on ([`Isa::GENERIC`]
-    /// or [`Isa::detected`]): the same results bit for bit, at another speed.
-    pub fn set_isa(&mut self, isa: Isa) {
-        self.isa = isa;
     }
 
     /// The work of the error control in the last period ([`SimulatedRig::advance`]).
@@ -1060,31 +1044,9 @@ impl SimulatedRig {
     /// Runge-Kutta sub-steps.
     ///
     /// [`Closed`]: crate::closed_form::Closed
-    ///
-    /// A function of its own (on [`SimulatedRig::isa`]), not inlined into the
-    /// sub-step loop.
-    #[inline(always)]
+    #[inline(never)]
     #[allow(clippy::too_many_arguments)]
     fn exponential_step(
-        &self,
-        s: &PlantState,
-        branch: &Branch,
-        u: f64,
-        remaining: f64,
-        force_n: f64,
-        watch: Option<(f64, f64, f64)>,
-        just_reversed: bool,
-    ) -> Option<(Step, f64, bool)> {
-        self.isa.run(
-            #[inline(always)]
-            || self.exponential_step_on_isa(s, branch, u, remaining, force_n, watch, just_reversed),
-        )
-    }
-
-    /// [`SimulatedRig::exponential_step`], inlined into each instruction set's copy.
-    #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn exponential_step_on_isa(
         &self,
         s: &PlantState,
         branch: &Branch,
@@ -1173,7 +1135,7 @@ impl SimulatedRig {
         // other schemes, which set the grid on the reference rig (13
         // sub-steps): the same results on the fine replay and the hard inputs
         // without it.
-        let rate = 2.0 * crate::isa::sqrt(cl.p.norm_sqr()).max(lam);
+        let rate = 2.0 * libm::sqrt(cl.p.norm_sqr()).max(lam);
         let c = (h * rate).min(4096.0);
         let n = ((c as u32 + u32::from(((c as u32) as f64) < c)).max(1)) as f64;
         let dt = h / n;
@@ -1193,7 +1155,7 @@ impl SimulatedRig {
         let inv_m2_dt = 1.0 / (m2 * dt);
         let skip = |g: f64, s: f64| {
             if g > 0.0 && m2 > 0.0 && m2.is_finite() {
-                (s + crate::isa::sqrt(s * s + 2.0 * m2 * g)) * inv_m2_dt
+                (s + libm::sqrt(s * s + 2.0 * m2 * g)) * inv_m2_dt
             } else {
                 0.0
             }
@@ -1402,7 +1364,7 @@ impl SimulatedRig {
     /// shortened where the error estimates ask for it, each ending at a
     /// reversal of the hysteresis or a jump of the prescribed force that falls
     /// inside it (docs/simulator.md).
-    #[inline(always)]
+    #[inline]
     fn integrate(
         &self,
         state: &mut PlantState,
@@ -1424,7 +1386,6 @@ impl SimulatedRig {
 
     /// [`SimulatedRig::integrate`] for the scheme `SCHEME` (one of
     /// `SCHEME_RUNGE_KUTTA`, `SCHEME_TAYLOR`, `SCHEME_EXPONENTIAL`).
-    #[inline(always)]
     fn integrate_scheme<const SCHEME: u8>(
         &self,
         state: &mut PlantState,
@@ -1620,19 +1581,7 @@ impl SimulatedRig {
     /// A non-finite command, an ill-posed hysteresis state ([`SimError::OutsideDomain`]
     /// on a rig with `a >= 2 b + C`, else [`SimError::Model`]), or a non-finite state;
     /// the rig is then left as it was before the period (state and time).
-    ///
-    /// Runs on [`SimulatedRig::isa`] (the same results on every instruction set).
     pub fn advance(&mut self, command_v: f64) -> Result<(), SimError> {
-        let isa = self.isa;
-        isa.run(
-            #[inline(always)]
-            || self.advance_on_isa(command_v),
-        )
-    }
-
-    /// [`SimulatedRig::advance`], inlined into each instruction set's copy.
-    #[inline(always)]
-    fn advance_on_isa(&mut self, command_v: f64) -> Result<(), SimError> {
         if !command_v.is_finite() {
             return Err(SimError::NonFiniteCommand);
         }

@@ -63,7 +63,7 @@ impl PlainRk4 {
     }
 
     /// One period with `command_v` (before the DAC) in `n` equal RK4 steps.
-    #[inline(always)]
+    #[inline]
     pub fn advance(&mut self, command_v: f64, n: u32) {
         let a = &self.rig.amplifier;
         let u = quantise(command_v, a.voltage_min_v, a.voltage_max_v, a.dac_bits);
