@@ -4,8 +4,8 @@
 //! 50 us), so that each pair of chunks meets the same load; the median over
 //! the pairs of their ratio is printed with each set's median time a step.
 //! Position mode with compensation, the moving measurement of
-//! `benches/kernel.rs`.
-//! `cargo run --release -p piezo-core --example isa_time -- [pairs]`
+//! `benches/kernel.rs` (or with `still`, its still one).
+//! `cargo run --release -p piezo-core --example isa_time -- [pairs] [still]`
 use std::hint::black_box;
 use std::time::Instant;
 
@@ -24,7 +24,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let fast = Isa::detected();
     println!("detected: {}", fast.name());
 
-    let positions: Vec<f64> = (0..10_000u32).map(|i| 24e-6 + 1e-6 * libm::sin(f64::from(i) * 6.283e-4)).collect();
+    let still = std::env::args().nth(2).as_deref() == Some("still");
+    let positions: Vec<f64> =
+        (0..10_000u32).map(|i| if still { 24e-6 } else { 24e-6 + 1e-6 * libm::sin(f64::from(i) * 6.283e-4) }).collect();
     let mut kernels = [Isa::GENERIC, fast].map(|isa| {
         let mut k = Kernel::new(cfg.kernel_params(), Mode::Position, true).expect("valid");
         k.set_isa(isa);
@@ -45,7 +47,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             times[j].push(t0.elapsed().as_secs_f64() / f64::from(chunk) * 1e9);
         }
     }
-    report("kernel step", &times);
+    report(if still { "kernel step, still" } else { "kernel step, moving" }, &times);
     Ok(())
 }
 

@@ -387,7 +387,7 @@ impl HysteresisEstimator {
     /// increment `dr / den2 = dr den1 / (den1^2 + (alpha_s dr / 2) (a + C - den1))`.
     /// It differs from [`Duhem::increment`] only by rounding (test
     /// `estimator_increment_is_the_models`). Where that path would not
-    /// give a plain result (a non-finite input, no drive, a drive beyond
+    /// give a plain result (a non-finite input, a drive beyond
     /// [`FAST_DRIVE_MAX_C`], a coefficient at or below the limit) the model's
     /// own two-stage arithmetic ([`HysteresisEstimator::increment_exact`])
     /// decides, so the errors are the model's, with their values.
@@ -398,7 +398,12 @@ impl HysteresisEstimator {
         // tests both. With `|dr| < FAST_DRIVE_MAX_C` (NaN fails it) and `q`
         // finite, the half step and the midpoint are finite: the model's test
         // of them cannot fail.
-        if !(dr_c.abs() < FAST_DRIVE_MAX_C && q.abs() <= f64::MAX) || dr_c == 0.0 {
+        // No drive (a still stack: voltage and position repeat) takes this
+        // path too: `dr = +0` gives the increment `+0` (`den`, `num` > 0), as
+        // the model's arithmetic does, without its call (`dr = -0`, only from
+        // `-0` readings after `+0` ones, gives `-0`: the same sum with any
+        // `v_h` but `-0`).
+        if !(dr_c.abs() < FAST_DRIVE_MAX_C && q.abs() <= f64::MAX) {
             return self.increment_exact(dr_c, q);
         }
         // The coefficient for either direction, from the state alone, and the
