@@ -21,7 +21,7 @@
 //! `no_std` without the default `std` feature. SI units throughout.
 #![doc = include_str!("../README.md")]
 #![cfg_attr(not(feature = "std"), no_std)]
-// `unsafe` only in `isa` (the call into the AVX copy of the hot loops).
+// `unsafe` only in `isa` (the call into the AVX copy of the kernel step).
 #![deny(unsafe_code)]
 
 #[cfg(feature = "serde")]
