@@ -88,13 +88,6 @@ fn with_generic<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-impl Default for Isa {
-    /// [`Isa::detected`].
-    fn default() -> Self {
-        Isa::detected()
-    }
-}
-
 /// `f()` compiled with AVX enabled.
 ///
 /// # Safety
