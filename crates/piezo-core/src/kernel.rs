@@ -814,6 +814,16 @@ mod tests {
         Kernel::new(cfg.kernel_params(), mode, compensation).expect("valid")
     }
 
+    /// A kernel is 16-byte aligned (its observers' state, see
+    /// `observer::AlignedState`) and no more: the Python bindings' objects
+    /// hold one, and Python aligns its objects to 16 bytes.
+    #[test]
+    fn kernel_is_16_byte_aligned() {
+        assert_eq!(core::mem::align_of::<Kernel>(), 16);
+        let k = kernel(Mode::Position, true);
+        assert_eq!(core::ptr::from_ref(&k) as usize % 16, 0);
+    }
+
     fn m(sequence: u32, x: f64, v: f64) -> Measurement {
         Measurement { sequence, position_m: x, force_n: 0.0, voltage_v: v }
     }

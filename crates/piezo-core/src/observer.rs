@@ -87,7 +87,7 @@ pub struct DisturbanceObserver {
     c_plus: f64,
     law: IncrementalSmc,
     velocity: VelocityEstimator,
-    state: Vector2<f64>,
+    state: AlignedState,
     started: bool,
     rebuild: Option<Rebuild>,
     /// The model's input over the period that just ended besides `v`: the
@@ -96,6 +96,17 @@ pub struct DisturbanceObserver {
     /// Whether the observer runs with a prior (`update_with_prior`).
     with_prior: bool,
 }
+
+/// The model's state `[x_hat, v_hat]`, on a 16-byte boundary. The step
+/// stores it as one 16-byte vector and reads it back the next period; at an
+/// address 8 past a 16-byte boundary that store can straddle two cache lines,
+/// which the next period's loads of it then wait out (about 10 % of the step
+/// where the kernel lands so: `examples/align_time.rs`, docs/benchmarks.md,
+/// "eighth pass"). Aligned, it makes the observer and the kernel 16-byte
+/// aligned, so that no placement of a kernel splits it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C, align(16))]
+struct AlignedState(Vector2<f64>);
 
 /// How a stiffened observer rebuilds `u_c` from its law's output `u'` and the
 /// measurements: `u_c = voltage v + position x + ratio u'`.
@@ -139,7 +150,7 @@ impl DisturbanceObserver {
             c_plus: gains.c + velocity.gain_per_ts(),
             law: IncrementalSmc::new(gains, sample_time_s, -U_C_LIMIT_V, U_C_LIMIT_V),
             velocity,
-            state: Vector2::zeros(),
+            state: AlignedState(Vector2::zeros()),
             started: false,
             rebuild: None,
             model_u: 0.0,
@@ -188,13 +199,13 @@ impl DisturbanceObserver {
         self.law.reset_to(0.0);
         self.model_u = 0.0;
         self.velocity.reset();
-        self.state = Vector2::zeros();
+        self.state = AlignedState(Vector2::zeros());
     }
 
     /// Starts from a given estimate instead of the first measurement (used to
     /// test convergence from a mismatch).
     pub fn start_at(&mut self, x_hat_m: f64, u_c_v: f64, v_v: f64) {
-        self.state = Vector2::new(x_hat_m, 0.0);
+        self.state = AlignedState(Vector2::new(x_hat_m, 0.0));
         self.last_v = v_v;
         self.previous_command_v = v_v;
         self.law.reset_to(u_c_v);
@@ -216,7 +227,7 @@ impl DisturbanceObserver {
             // Bumpless start: the model at the measurement, at rest, and u_c at
             // the static disturbance v - k x / T.
             self.started = true;
-            self.state = Vector2::new(x_m, 0.0);
+            self.state = AlignedState(Vector2::new(x_m, 0.0));
             // With a prior (`update_with_prior`) the prior carries that value.
             let u0 = if self.with_prior {
                 0.0
@@ -225,7 +236,7 @@ impl DisturbanceObserver {
             };
             self.law.reset_to(u0);
         }
-        let e = x_m - self.state[0];
+        let e = x_m - self.state.0[0];
         if self.velocity.started() && self.law.started() {
             // The arithmetic of `update_started`.
             let sigma = self.velocity.sigma_started(e, self.c_plus);
@@ -243,7 +254,7 @@ impl DisturbanceObserver {
     #[inline(always)]
     pub(crate) fn update_started(&mut self, x_m: f64, v_v: f64, last_command_v: f64) -> ObserverOutput {
         self.predict(v_v, last_command_v);
-        let e = x_m - self.state[0];
+        let e = x_m - self.state.0[0];
         let sigma = self.velocity.sigma_started(e, self.c_plus);
         let u = self.law.update_started(sigma, -1.0);
         self.output(x_m, v_v, sigma, u)
@@ -260,7 +271,7 @@ impl DisturbanceObserver {
         // Summed as a tree (two sums deep after the products, not four).
         let inputs = (self.voltage_gain * self.last_v + self.command_gain * last_command_v)
             + (self.delayed_command_gain * self.previous_command_v - self.mech.gamma * self.model_u);
-        self.state = self.mech.phi * self.state + inputs;
+        self.state = AlignedState(self.mech.phi * self.state.0 + inputs);
         self.last_v = v_v;
         self.previous_command_v = last_command_v;
     }
@@ -274,7 +285,7 @@ impl DisturbanceObserver {
             None => u,
         };
         ObserverOutput {
-            x_hat_m: self.state[0],
+            x_hat_m: self.state.0[0],
             u_c_v: u_c,
             f_d_hat_n: self.transformer_ratio_n_per_v * u_c,
             sigma_m_per_s: sigma,
@@ -341,6 +352,18 @@ mod tests {
 
     fn gains() -> SmcGains {
         crate::defaults::OBSERVER
+    }
+
+    /// The state that the step stores as one 16-byte vector sits on a 16-byte
+    /// boundary of every observer, and an observer on one of its container's:
+    /// no placement splits it across two cache lines (`AlignedState`).
+    #[test]
+    fn state_is_on_a_16_byte_boundary() {
+        assert_eq!(core::mem::align_of::<AlignedState>(), 16);
+        assert!(core::mem::align_of::<DisturbanceObserver>() >= 16);
+        assert_eq!(core::mem::offset_of!(DisturbanceObserver, state) % 16, 0);
+        let obs = DisturbanceObserver::new(nominal(), 1e-4, gains(), 1e-4, 2_000.0);
+        assert_eq!(core::ptr::from_ref(&obs.state) as usize % 16, 0);
     }
 
     /// Run the observer on a plant that equals the nominal model plus a constant
