@@ -1060,13 +1060,20 @@ fn the_end_of_the_run_at_the_reference_peak_is_a_clean_stop() {
     // more than the limit, and that must not be a fault. A held reference makes
     // this hold on a loaded machine too: on e3's sine the reference fell with
     // the ramp, and periods the loop skipped (the reference moved on, the ramp
-    // did not) brought the deviation down to 18 um in a CI run.
+    // did not) brought the deviation down to 18 um in a CI run. The slew limit
+    // is 1 V a period (1e3 V/s at 1 kHz; the trapezoid's rise needs about a
+    // third of it), so that the ramp takes tens of periods: at 10 V a period it
+    // took about seven, and a loaded machine's lost periods (the ramp went on,
+    // the rig's clock did not) ended it with the stage only 20 um down.
     let text = std::fs::read_to_string(config_1khz()).unwrap();
     let sine = r#"reference = { kind = "sine", offset = 24.0e-6, amplitude = 24.0e-6, frequency_hz = 5.0 }"#;
     let held = r#"reference = { kind = "trapezoid", low = 0.0, high = 50.0e-6, delay_s = 0.05, rise_s = 0.2, hold_s = 10.0, fall_s = 0.2, period_s = 20.0 }"#;
-    assert!(text.contains("following_error_max_m = 40.0e-6") && text.contains(sine));
-    let text =
-        text.replace("following_error_max_m = 40.0e-6", "following_error_max_m = 30.0e-6").replacen(sine, held, 1);
+    let slew = "slew_rate_v_per_s = 1.0e4";
+    assert!(text.contains("following_error_max_m = 40.0e-6") && text.contains(sine) && text.contains(slew));
+    let text = text
+        .replace("following_error_max_m = 40.0e-6", "following_error_max_m = 30.0e-6")
+        .replacen(sine, held, 1)
+        .replacen(slew, "slew_rate_v_per_s = 1.0e3", 1);
     let cfg = tmp("stop_at_peak.toml");
     std::fs::write(&cfg, text).unwrap();
     let (r, _es, c) = case(&[], &["--duration", "1.25", "--scenario", "e3_closed_loop_compensated"], &cfg);
