@@ -32,6 +32,10 @@ use piezo_core::{Kernel, Measurement, Mode, Setpoint, Simulation};
 #[path = "baseline/plain_rk4.rs"]
 mod plain_rk4;
 
+mod inputs {
+    pub mod moving;
+}
+
 /// Steps per period the plain RK4 needs for 1 nm (max over the run) on e3's
 /// commands against the fine solution (`examples/plain_rk4.rs`).
 const PLAIN_RK4_STEPS_1NM: u32 = 36;
@@ -71,7 +75,7 @@ fn benches(c: &mut Criterion) {
     // (a still one once made filter states subnormal, at 2.6x the cost). The
     // positions (one period of a 1 um sine) are computed before the timing, so
     // that only the step is timed.
-    let positions: Vec<f64> = (0..10_000u32).map(|i| 24e-6 + 1e-6 * libm::sin(f64::from(i) * 6.283e-4)).collect();
+    let positions = inputs::moving::positions(false);
     for (name, on) in [
         ("kernel_step_position_compensated_moving", isa),
         ("kernel_step_position_compensated_moving_generic", Isa::GENERIC),
@@ -82,9 +86,7 @@ fn benches(c: &mut Criterion) {
         c.bench_function(name, |b| {
             b.iter(|| {
                 i = i.wrapping_add(1);
-                let x = positions[(i % 10_000) as usize];
-                let m = Measurement { sequence: i, position_m: black_box(x), force_n: 0.0, voltage_v: 50.0 };
-                let out = k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 });
+                let out = k.step(&inputs::moving::measurement(&positions, i), &inputs::moving::SETPOINT);
                 black_box(&out);
             })
         });

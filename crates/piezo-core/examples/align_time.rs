@@ -11,8 +11,10 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use piezo_core::config::Config;
-use piezo_core::reference::Setpoint;
-use piezo_core::{Kernel, Measurement, Mode};
+use piezo_core::{Kernel, Mode};
+
+#[path = "../benches/inputs/moving.rs"]
+mod moving;
 
 /// A kernel `PAD` bytes (rounded up to its alignment) past a 64-byte boundary.
 #[repr(C, align(64))]
@@ -25,9 +27,7 @@ struct Placed<const PAD: usize> {
 fn chunk(kernel: &mut Kernel, positions: &[f64], start: u32, n: u32) -> f64 {
     let t = Instant::now();
     for i in start..start + n {
-        let x = positions[(i % 10_000) as usize];
-        let m = Measurement { sequence: i, position_m: black_box(x), force_n: 0.0, voltage_v: 50.0 };
-        let out = kernel.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 });
+        let out = kernel.step(&moving::measurement(positions, i), &moving::SETPOINT);
         black_box(&out);
     }
     t.elapsed().as_secs_f64() * 1e9 / f64::from(n)
@@ -36,7 +36,7 @@ fn chunk(kernel: &mut Kernel, positions: &[f64], start: u32, n: u32) -> f64 {
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let rounds: u32 = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(200).max(1);
     let cfg = Config::default_config()?;
-    let positions: Vec<f64> = (0..10_000u32).map(|i| 24e-6 + 1e-6 * libm::sin(f64::from(i) * 6.283e-4)).collect();
+    let positions = moving::positions(false);
     let new = || Kernel::new(cfg.kernel_params(), Mode::Position, true);
     let mut p0 = Box::new(Placed::<0> { pad: [], kernel: new()? });
     let mut p16 = Box::new(Placed::<16> { pad: [0; 16], kernel: new()? });

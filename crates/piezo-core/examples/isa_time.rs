@@ -11,7 +11,10 @@ use std::time::Instant;
 
 use piezo_core::config::Config;
 use piezo_core::isa::Isa;
-use piezo_core::{Kernel, Measurement, Mode, Setpoint};
+use piezo_core::{Kernel, Mode};
+
+#[path = "../benches/inputs/moving.rs"]
+mod moving;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -19,14 +22,13 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let pairs: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(2_000);
+    let pairs: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(2_000).max(1);
     let cfg = Config::default_config()?;
     let fast = Isa::detected();
     println!("detected: {}", fast.name());
 
     let still = std::env::args().nth(2).as_deref() == Some("still");
-    let positions: Vec<f64> =
-        (0..10_000u32).map(|i| if still { 24e-6 } else { 24e-6 + 1e-6 * libm::sin(f64::from(i) * 6.283e-4) }).collect();
+    let positions = moving::positions(still);
     let mut kernels = [Isa::GENERIC, fast].map(|isa| {
         let mut k = Kernel::new(cfg.kernel_params(), Mode::Position, true).expect("valid");
         k.set_isa(isa);
@@ -39,9 +41,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let t0 = Instant::now();
             for _ in 0..chunk {
                 *i = i.wrapping_add(1);
-                let x = positions[(*i % 10_000) as usize];
-                let m = Measurement { sequence: *i, position_m: black_box(x), force_n: 0.0, voltage_v: 50.0 };
-                let out = k.step(&m, &Setpoint { value: 24e-6, rate: 1e-4, accel: 0.0 });
+                let out = k.step(&moving::measurement(&positions, *i), &moving::SETPOINT);
                 black_box(&out);
             }
             times[j].push(t0.elapsed().as_secs_f64() / f64::from(chunk) * 1e9);
